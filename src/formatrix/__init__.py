@@ -1,0 +1,50 @@
+"""formatrix: energy-based formation control of multi-robot systems.
+
+Built on Crespo, Junco and Nacusse, "Formation Matrix and Energy-based Control of
+Multi-Agent Systems". Layers (a lower one never imports a higher one)::
+
+    graph -> geometry / rigidity -> couplings / agents -> controllers
+          -> closedloop -> simulation -> scenarios -> plots / report -> cli
+"""
+
+from .couplings import BarrierSpring, Coupling, QuadraticSpring
+from .exceptions import (
+    DegenerateConfigurationError,
+    FormatrixError,
+    FormatrixTypeError,
+    FormatrixValueError,
+    GraphError,
+    RigidityError,
+    ScenarioError,
+    SimulationError,
+)
+from .geometry import (
+    beta_matrix,
+    distances,
+    edge_vectors,
+    formation_matrix,
+    formation_operator,
+    formation_product,
+    formation_sparse,
+    formation_transpose_product,
+    leader_angle,
+    leader_matrix,
+    transformation_matrix,
+    unit_vectors,
+    wrap_angle,
+)
+from .graph import (
+    Graph,
+    complete_graph,
+    from_networkx,
+    henneberg_graph,
+    incidence_matrix,
+    incidence_sparse,
+    triangular_lattice,
+)
+from .porthamiltonian import IPSModel, casimir
+from .rigidity import RigidityReport, is_minimally_rigid, is_rigid, rigidity_report, trivial_motions
+
+__version__ = "0.1.0"
+
+__all__ = [name for name in dir() if not name.startswith("_")]

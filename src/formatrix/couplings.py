@@ -1,0 +1,165 @@
+"""Elementary Coupling Blocks (ECBs): virtual springs H(zt) and dampers b, vectorised over edges.
+
+A coupling is the spring part of an ECB: an energy ``H(zt)`` of the length error
+``zt = z - z*`` on every edge, with force ``f_r = dH/dzt`` (positive attracts) and
+stiffness ``d2H/dzt2``. The damper is the per-edge coefficient ``b_k`` [N s/m] kept
+beside it by the controllers (paper eq. model_ECBk: ``f = dH/dzt + b zeta``).
+
+To add a Hamiltonian, subclass :class:`Coupling` and provide ``energy``, ``force`` and
+``stiffness`` (vectorised: arrays of shape (m,) in and out).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _validate
+
+__all__ = ["Coupling", "BarrierSpring", "QuadraticSpring"]
+
+
+class Coupling(ABC):
+    """Interface of a spring Hamiltonian on m edges.
+
+    Subclasses hold ``z_star`` (shape (m,), [m]) and implement
+
+    * ``energy(zt) -> (m,)`` [J], with minimum 0 at ``zt = 0``;
+    * ``force(zt) -> (m,)`` [N], ``dH/dzt``;
+    * ``stiffness(zt) -> (m,)`` [N/m], ``d2H/dzt2``.
+    """
+
+    z_star: np.ndarray
+
+    @property
+    def m(self) -> int:
+        """Number of edges."""
+        return int(self.z_star.shape[0])
+
+    @abstractmethod
+    def energy(self, zt): ...
+
+    @abstractmethod
+    def force(self, zt): ...
+
+    @abstractmethod
+    def stiffness(self, zt): ...
+
+    def total_energy(self, zt) -> float:
+        """``H_s(zt) = sum_k H_k(zt_k)`` [J]."""
+        return float(np.sum(self.energy(zt)))
+
+    def params(self) -> dict:
+        """The parameters as plain lists (for saving a configuration)."""
+        return {"type": type(self).__name__}
+
+
+def _zstar(z_star, m):
+    return _validate.per_item(z_star, "z_star", m if m is not None else np.size(z_star), positive=True, unit="m")
+
+
+@dataclass(frozen=True, eq=False, init=False)
+class BarrierSpring(Coupling):
+    """The paper's barrier Hamiltonian (Section IX):
+
+    ``H(zt) = mu (zt + z*^3 / (2 (zt + z*)^2) - z*/2)`` for ``zt < 0`` (compression),
+    ``H(zt) = (3 / (2 z*)) mu zt^2`` for ``zt >= 0`` (traction).
+
+    H is C2 at ``zt = 0`` (force 0, stiffness ``3 mu / z*`` on both sides) and its
+    force ``mu (1 - z*^3 / z^3)`` tends to ``-inf`` as the distance ``z = zt + z*`` tends
+    to 0, which keeps coupled agents apart.
+
+    Parameters
+    ----------
+    z_star : float or (m,) array [m], > 0
+        Rest lengths (desired distances).
+    mu : float or (m,) array [N], > 0
+        Strength ``mu_R``.
+    m : int, optional
+        Number of edges when both parameters are scalars (default 1).
+
+    >>> s = BarrierSpring(1.5, 10.0)
+    >>> s.energy(np.array([0.0, 0.5]))
+    array([0. , 2.5])
+    >>> s.force(np.array([0.0, -1.0]))
+    array([   0., -260.])
+    """
+
+    z_star: np.ndarray
+    mu: np.ndarray
+
+    def __init__(self, z_star, mu, *, m: int | None = None):
+        if m is None:
+            m = max(np.size(z_star), np.size(mu))
+        object.__setattr__(self, "z_star", _zstar(z_star, m))
+        object.__setattr__(self, "mu", _validate.per_item(mu, "mu", m, positive=True, unit="N"))
+
+    def energy(self, zt):
+        zt = np.asarray(zt, dtype=float)
+        zs, mu = self.z_star, self.mu
+        z = zt + zs
+        with np.errstate(divide="ignore", invalid="ignore"):
+            comp = mu * (zt + zs**3 / (2.0 * z**2) - zs / 2.0)
+        return np.where(zt < 0, np.where(z > 0, comp, np.inf), 1.5 * mu * zt**2 / zs)
+
+    def force(self, zt):
+        zt = np.asarray(zt, dtype=float)
+        zs, mu = self.z_star, self.mu
+        z = zt + zs
+        with np.errstate(divide="ignore", invalid="ignore"):
+            comp = mu * (1.0 - (zs / z) ** 3)
+        return np.where(zt < 0, np.where(z > 0, comp, -np.inf), 3.0 * mu * zt / zs)
+
+    def stiffness(self, zt):
+        zt = np.asarray(zt, dtype=float)
+        zs, mu = self.z_star, self.mu
+        z = zt + zs
+        with np.errstate(divide="ignore", invalid="ignore"):
+            comp = 3.0 * mu * zs**3 / z**4
+        return np.where(zt < 0, np.where(z > 0, comp, np.inf), 3.0 * mu / zs + 0.0 * zt)
+
+    def params(self) -> dict:
+        return {"type": "barrier", "z_star": self.z_star.tolist(), "mu": self.mu.tolist()}
+
+    def __repr__(self) -> str:
+        return f"BarrierSpring(m={self.m})"
+
+
+@dataclass(frozen=True, eq=False, init=False)
+class QuadraticSpring(Coupling):
+    """A linear spring ``H(zt) = k zt^2 / 2`` (no collision barrier).
+
+    Parameters
+    ----------
+    z_star : float or (m,) array [m], > 0
+    k : float or (m,) array [N/m], > 0
+
+    >>> QuadraticSpring(1.0, 4.0).force(np.array([0.5]))
+    array([2.])
+    """
+
+    z_star: np.ndarray
+    k: np.ndarray
+
+    def __init__(self, z_star, k, *, m: int | None = None):
+        if m is None:
+            m = max(np.size(z_star), np.size(k))
+        object.__setattr__(self, "z_star", _zstar(z_star, m))
+        object.__setattr__(self, "k", _validate.per_item(k, "k", m, positive=True, unit="N/m"))
+
+    def energy(self, zt):
+        return 0.5 * self.k * np.asarray(zt, dtype=float) ** 2
+
+    def force(self, zt):
+        return self.k * np.asarray(zt, dtype=float)
+
+    def stiffness(self, zt):
+        return self.k + 0.0 * np.asarray(zt, dtype=float)
+
+    def params(self) -> dict:
+        return {"type": "quadratic", "z_star": self.z_star.tolist(), "k": self.k.tolist()}
+
+    def __repr__(self) -> str:
+        return f"QuadraticSpring(m={self.m})"

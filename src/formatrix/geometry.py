@@ -1,0 +1,287 @@
+"""Geometry of a formation: edge vectors, distances, the Formation Matrix F(r), A(r), T(r).
+
+Shapes (one convention, see ``docs/notation.md``): positions ``(n, d)``, edge vectors
+``(m, d)``, distances ``(m,)``. The paper's stacked vector ``r`` (length ``d n``) is
+``positions.reshape(-1)``: agent ``i`` occupies entries ``d i .. d i + d - 1``.
+
+Two ways to use F:
+
+* :func:`formation_matrix` builds the dense ``(m, d n)`` matrix ``beta^T (D^T kron I_d)``
+  (small teams, tests, the literal baseline);
+* :func:`formation_product` / :func:`formation_transpose_product` compute ``F v`` and
+  ``F^T f`` in O(m) time and memory, never forming F; :func:`formation_operator` wraps
+  them as a :class:`scipy.sparse.linalg.LinearOperator` and :func:`formation_sparse`
+  gives a CSR matrix with ``2 d m`` entries.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import LinearOperator
+
+from . import _validate
+from .exceptions import DegenerateConfigurationError, FormatrixValueError, GraphError
+from .graph import as_edges, incidence_matrix
+
+__all__ = [
+    "edge_vectors",
+    "distances",
+    "unit_vectors",
+    "beta_matrix",
+    "formation_matrix",
+    "formation_product",
+    "formation_transpose_product",
+    "formation_operator",
+    "formation_sparse",
+    "leader_angle",
+    "leader_matrix",
+    "transformation_matrix",
+    "wrap_angle",
+]
+
+
+def _prepare(positions, edges):
+    r = _validate.positions(positions)
+    e = as_edges(edges, r.shape[0])
+    return r, e
+
+
+def edge_vectors(positions, edges) -> np.ndarray:
+    """Edge vectors ``dr_k = r_j - r_i`` for edges ``(i, j)``, shape (m, d) [m].
+
+    >>> edge_vectors([[0, 0], [3, 4]], [(0, 1)])
+    array([[3., 4.]])
+    """
+    r, e = _prepare(positions, edges)
+    return r[e[:, 1]] - r[e[:, 0]]
+
+
+def distances(positions, edges) -> np.ndarray:
+    """Edge lengths ``z_k = |r_j - r_i|`` (paper eq. distance), shape (m,) [m].
+
+    >>> distances([[0, 0], [3, 4], [0, 4]], [(0, 1), (1, 2)])
+    array([5., 3.])
+    """
+    return np.linalg.norm(edge_vectors(positions, edges), axis=1)
+
+
+def _units(dr: np.ndarray, edges: np.ndarray, names=None):
+    z = np.linalg.norm(dr, axis=1)
+    if np.any(z == 0):
+        k = int(np.flatnonzero(z == 0)[0])
+        i, j = (int(v) for v in edges[k])
+        raise DegenerateConfigurationError(
+            f"agents {i} and {j} (edge {k}) coincide: the edge has length 0 and no direction; "
+            "F(r) is undefined where two coupled agents meet"
+        )
+    return z, dr / z[:, None]
+
+
+def unit_vectors(positions, edges) -> np.ndarray:
+    """Unit edge directions ``(c_k, s_k[, ...]) = dr_k / z_k``, shape (m, d).
+
+    Raises :class:`DegenerateConfigurationError` if two coupled agents coincide.
+
+    >>> unit_vectors([[0, 0], [3, 4]], [(0, 1)])
+    array([[0.6, 0.8]])
+    """
+    r, e = _prepare(positions, edges)
+    return _units(r[e[:, 1]] - r[e[:, 0]], e)[1]
+
+
+def beta_matrix(positions, edges) -> np.ndarray:
+    """The paper's block-diagonal ``beta(r)``, shape (d m, m): column k holds ``u_k`` in rows ``d k..``.
+
+    >>> beta_matrix([[0, 0], [3, 4]], [(0, 1)])
+    array([[0.6],
+           [0.8]])
+    """
+    u = unit_vectors(positions, edges)
+    m, d = u.shape
+    B = np.zeros((d * m, m))
+    B[np.arange(d * m), np.repeat(np.arange(m), d)] = u.ravel()
+    return B
+
+
+def formation_matrix(positions, edges) -> np.ndarray:
+    """The Formation Matrix ``F(r) = beta(r)^T (D^T kron I_d)``, dense, shape (m, d n).
+
+    Row k has ``-u_k`` in the columns of its positive end i and ``+u_k`` in those of j,
+    so that ``F(r) r = z`` (paper eq. distance_2) and ``F(r) rdot = zdot`` (eq. dot_z).
+    Use :func:`formation_product` for large teams.
+
+    >>> F = formation_matrix([[0, 0], [3, 4]], [(0, 1)])
+    >>> F
+    array([[-0.6, -0.8,  0.6,  0.8]])
+    >>> F @ np.array([0, 0, 3, 4.0])
+    array([5.])
+    """
+    r, e = _prepare(positions, edges)
+    n, d = r.shape
+    _, u = _units(r[e[:, 1]] - r[e[:, 0]], e)
+    m = e.shape[0]
+    F = np.zeros((m, d * n))
+    rows = np.arange(m)[:, None]
+    cols = np.arange(d)[None, :]
+    F[rows, d * e[:, 0][:, None] + cols] = -u
+    F[rows, d * e[:, 1][:, None] + cols] = u
+    return F
+
+
+def formation_product(units: np.ndarray, edges: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``F(r) v`` without forming F: ``(F v)_k = u_k . (v_j - v_i)``, O(m).
+
+    Parameters
+    ----------
+    units : (m, d) unit edge vectors (from :func:`unit_vectors`)
+    edges : (m, 2) validated edges
+    v : (n, d) per-agent vectors (velocities, say)
+
+    Returns
+    -------
+    (m,) array.
+
+    >>> e = np.array([[0, 1]]); u = unit_vectors([[0, 0], [3, 4]], e)
+    >>> formation_product(u, e, np.array([[0, 0], [1.0, 0]]))
+    array([0.6])
+    """
+    return np.einsum("kd,kd->k", units, v[edges[:, 1]] - v[edges[:, 0]])
+
+
+def formation_transpose_product(units: np.ndarray, edges: np.ndarray, f: np.ndarray, n: int) -> np.ndarray:
+    """``F(r)^T f`` without forming F, as per-agent vectors, shape (n, d), O(n + m).
+
+    Agent i (positive end) receives ``-u_k f_k``, agent j receives ``+u_k f_k``.
+    The ECB forces on the agents are ``-F^T f`` (eq. fuerzas_ECB).
+
+    >>> e = np.array([[0, 1]]); u = unit_vectors([[0, 0], [3, 4]], e)
+    >>> formation_transpose_product(u, e, np.array([1.0]), 2)
+    array([[-0.6, -0.8],
+           [ 0.6,  0.8]])
+    """
+    d = units.shape[1]
+    w = units * f[:, None]
+    out = np.empty((n, d))
+    # bincount is the fastest scatter-add numpy offers (np.add.at is several times slower)
+    for a in range(d):
+        out[:, a] = np.bincount(edges[:, 1], w[:, a], minlength=n) - np.bincount(edges[:, 0], w[:, a], minlength=n)
+    return out
+
+
+def formation_operator(positions, edges) -> LinearOperator:
+    """F(r) as a matrix-free :class:`~scipy.sparse.linalg.LinearOperator` of shape (m, d n).
+
+    >>> op = formation_operator([[0, 0], [3, 4]], [(0, 1)])
+    >>> op @ np.array([0, 0, 3, 4.0])
+    array([5.])
+    """
+    r, e = _prepare(positions, edges)
+    n, d = r.shape
+    _, u = _units(r[e[:, 1]] - r[e[:, 0]], e)
+    m = e.shape[0]
+
+    def matvec(v):
+        return formation_product(u, e, np.asarray(v, dtype=float).reshape(n, d))
+
+    def rmatvec(f):
+        return formation_transpose_product(u, e, np.asarray(f, dtype=float).reshape(m), n).ravel()
+
+    return LinearOperator((m, d * n), matvec=matvec, rmatvec=rmatvec, dtype=float)
+
+
+def formation_sparse(positions, edges) -> sp.csr_matrix:
+    """F(r) as a CSR matrix with ``2 d m`` stored entries.
+
+    >>> formation_sparse([[0, 0], [3, 4]], [(0, 1)]).toarray()
+    array([[-0.6, -0.8,  0.6,  0.8]])
+    """
+    r, e = _prepare(positions, edges)
+    n, d = r.shape
+    _, u = _units(r[e[:, 1]] - r[e[:, 0]], e)
+    m = e.shape[0]
+    rows = np.repeat(np.arange(m), 2 * d)
+    cols = np.concatenate([d * e[:, [0]] + np.arange(d), d * e[:, [1]] + np.arange(d)], axis=1).ravel()
+    vals = np.concatenate([-u, u], axis=1).ravel()
+    return sp.csr_matrix((vals, (rows, cols)), shape=(m, d * n))
+
+
+def wrap_angle(a):
+    """Wrap angles to (-pi, pi] [rad].
+
+    >>> float(wrap_angle(3 * np.pi / 2))
+    -1.5707963267948966
+    >>> float(wrap_angle(np.pi))
+    3.141592653589793
+    """
+    w = np.mod(np.asarray(a, dtype=float) + np.pi, 2 * np.pi) - np.pi
+    return np.where(w == -np.pi, np.pi, w)
+
+
+def _leader_pair(r: np.ndarray, leader, neighbour):
+    n = r.shape[0]
+    for name, v in (("leader", leader), ("neighbour", neighbour)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise GraphError(f"`{name}` must be an agent index (int), got {v!r}")
+        if not 0 <= v < n:
+            raise GraphError(f"`{name}` = {v} is out of range; agents are 0..{n - 1}")
+    if leader == neighbour:
+        raise GraphError(f"`leader` and `neighbour` must differ, both are {leader}")
+    if r.shape[1] != 2:
+        raise FormatrixValueError(f"the leader matrix is defined in the plane (d = 2), got d = {r.shape[1]}")
+    dv = r[leader] - r[neighbour]
+    z = float(np.hypot(*dv))
+    if z == 0:
+        raise DegenerateConfigurationError(
+            f"leader {leader} and neighbour {neighbour} coincide: the leader edge has no direction"
+        )
+    return int(leader), int(neighbour), dv, z
+
+
+def leader_angle(positions, leader: int, neighbour: int) -> float:
+    """The leader-edge angle ``alpha``: direction of ``r_L - r_j`` from the x axis [rad], in (-pi, pi].
+
+    >>> round(float(np.degrees(leader_angle([[0, 0], [-0.5, -np.sqrt(3) / 2]], 0, 1))), 9)
+    60.0
+    """
+    r = _validate.positions(positions)
+    _, _, dv, _ = _leader_pair(r, leader, neighbour)
+    return float(np.arctan2(dv[1], dv[0]))
+
+
+def leader_matrix(positions, leader: int, neighbour: int) -> np.ndarray:
+    """The Leader matrix ``A(r)`` (Section VII), shape (3, 2 n), with ``adot = A(r) rdot``.
+
+    ``a = [x_L, y_L, alpha]``; rows 1-2 select the leader's velocity, row 3 is the
+    gradient of ``alpha`` (the direction of ``r_L - r_j``): ``(-s/z, c/z)`` at the leader,
+    ``(s/z, -c/z)`` at the neighbour.
+
+    >>> leader_matrix([[0, 0], [-1, 0]], 0, 1)
+    array([[ 1.,  0.,  0.,  0.],
+           [ 0.,  1.,  0.,  0.],
+           [-0.,  1.,  0., -1.]])
+    """
+    r = _validate.positions(positions)
+    L, j, dv, z = _leader_pair(r, leader, neighbour)
+    c, s = dv / z
+    A = np.zeros((3, 2 * r.shape[0]))
+    A[0, 2 * L] = 1.0
+    A[1, 2 * L + 1] = 1.0
+    A[2, 2 * L : 2 * L + 2] = (-s / z, c / z)
+    A[2, 2 * j : 2 * j + 2] = (s / z, -c / z)
+    return A
+
+
+def transformation_matrix(positions, edges, leader: int, neighbour: int) -> np.ndarray:
+    """``T(r) = [F(r); A(r)]``, shape (m + 3, 2 n); square (2n x 2n) for a minimally rigid graph.
+
+    >>> T = transformation_matrix([[0, 0], [1, 0]], [(0, 1)], 0, 1)
+    >>> T.shape, int(np.linalg.matrix_rank(T))
+    ((4, 4), 4)
+    """
+    return np.vstack([formation_matrix(positions, edges), leader_matrix(positions, leader, neighbour)])
+
+
+def dense_incidence_kron(n: int, edges, d: int) -> np.ndarray:
+    """``D^T kron I_d``, shape (d m, d n): the literal matrix of the paper (oracle only)."""
+    return np.kron(incidence_matrix(n, edges).T, np.eye(d))

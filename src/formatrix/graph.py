@@ -1,0 +1,323 @@
+"""Formation graphs: agents, ordered edges and the incidence matrix D.
+
+Conventions (written once, used everywhere; see ``docs/conventions.md``):
+
+* agents are ``0 .. n-1`` in the Python API (scenario files may name them);
+* edge ``k`` is the ordered pair ``(i, j)``; node ``i`` is its *positive end*:
+  ``D[i, k] = -1`` and ``D[j, k] = +1``, so ``(D^T kron I_d) r`` gives
+  ``dr_k = r_j - r_i`` (the paper's definition of D; its prose says ``r_i - r_j``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import networkx as nx
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from .exceptions import FormatrixTypeError, GraphError
+
+__all__ = [
+    "Graph",
+    "as_edges",
+    "incidence_matrix",
+    "incidence_sparse",
+    "complete_graph",
+    "triangular_lattice",
+    "henneberg_graph",
+    "from_networkx",
+]
+
+
+def as_edges(edges, n: int | None = None, *, name: str = "edges") -> np.ndarray:
+    """Validate an edge list and return it as a read-only ``(m, 2)`` int64 array.
+
+    Rejects non-integer entries, indices outside ``0..n-1``, self-loops and duplicate
+    edges (``(i, j)`` and ``(j, i)`` are the same coupling).
+
+    >>> as_edges([(0, 1), (1, 2)], 3)
+    array([[0, 1],
+           [1, 2]])
+    """
+    if isinstance(edges, (str, bytes)):
+        raise FormatrixTypeError(f"`{name}` must be a list of (i, j) pairs, got a string")
+    arr = np.asarray(edges)
+    if arr.size == 0:
+        arr = arr.reshape(0, 2)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise GraphError(f"`{name}` must be a list of (i, j) pairs, shape (m, 2), got shape {arr.shape}")
+    if arr.dtype.kind == "f":
+        if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
+            raise FormatrixTypeError(f"`{name}` must hold integer agent indices, got non-integer values")
+        arr = arr.astype(np.int64)
+    elif arr.dtype.kind not in "iu":
+        raise FormatrixTypeError(f"`{name}` must hold integer agent indices, got dtype {arr.dtype}")
+    arr = np.ascontiguousarray(arr, dtype=np.int64)
+    if arr.shape[0]:
+        lo = arr.min()
+        if lo < 0:
+            k = int(np.argwhere(arr < 0)[0, 0])
+            raise GraphError(f"`{name}`[{k}] = {tuple(arr[k])} refers to agent {lo}; agents are 0..{(n or 1) - 1}")
+        if n is not None and arr.max() >= n:
+            k = int(np.argwhere(arr >= n)[0, 0])
+            raise GraphError(
+                f"`{name}`[{k}] = {tuple(int(v) for v in arr[k])} refers to agent {int(arr[k].max())}, "
+                f"but there are {n} agents (0..{n - 1})"
+            )
+        loops = np.flatnonzero(arr[:, 0] == arr[:, 1])
+        if loops.size:
+            k = int(loops[0])
+            raise GraphError(f"`{name}`[{k}] = ({arr[k, 0]}, {arr[k, 1]}) is a self-loop; an edge joins two different agents")
+        key = np.sort(arr, axis=1)
+        _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+        if np.any(counts > 1):
+            dup = key[np.flatnonzero(counts > 1)[0]]
+            ks = np.flatnonzero(np.all(key == dup, axis=1))
+            raise GraphError(
+                f"`{name}` holds the edge between agents {dup[0]} and {dup[1]} twice "
+                f"(at positions {int(ks[0])} and {int(ks[1])}); each pair may be coupled once"
+            )
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Graph:
+    """An undirected formation graph with ordered (oriented) edges.
+
+    Parameters
+    ----------
+    n : int
+        Number of agents (>= 2).
+    edges : array_like, shape (m, 2)
+        Ordered pairs ``(i, j)``, 0-based; ``i`` is the positive end of the edge.
+    names : sequence of str, optional
+        Display names of the agents (the paper's are ``"1" .. "6"``).
+    allow_disconnected : bool
+        A formation needs a connected graph; set True only for analysis of parts.
+
+    >>> g = Graph(3, [(0, 1), (1, 2), (0, 2)])
+    >>> g.n, g.m
+    (3, 3)
+    """
+
+    n: int
+    edges: np.ndarray
+    names: tuple[str, ...] | None = None
+    allow_disconnected: bool = field(default=False, repr=False)
+
+    def __post_init__(self):
+        if isinstance(self.n, bool) or not isinstance(self.n, (int, np.integer)):
+            raise FormatrixTypeError(f"`n` (number of agents) must be an integer, got {self.n!r}")
+        if self.n < 2:
+            raise GraphError(f"a formation needs at least 2 agents, got n = {self.n}")
+        object.__setattr__(self, "n", int(self.n))
+        object.__setattr__(self, "edges", as_edges(self.edges, self.n))
+        if self.names is not None:
+            names = tuple(str(s) for s in self.names)
+            if len(names) != self.n:
+                raise GraphError(f"`names` must give one name per agent ({self.n}), got {len(names)}")
+            if len(set(names)) != len(names):
+                raise GraphError(f"`names` must be distinct, got {names}")
+            object.__setattr__(self, "names", names)
+        if not self.allow_disconnected:
+            ncomp, labels = connected_components(self.adjacency(), directed=False)
+            if ncomp > 1:
+                parts = [np.flatnonzero(labels == c) for c in range(ncomp)]
+                show = "; ".join("{" + ", ".join(self.label(i) for i in p[:6]) + ("..." if p.size > 6 else "") + "}" for p in parts[:3])
+                raise GraphError(f"the graph is disconnected: {ncomp} components ({show}); a formation needs a connected graph")
+
+    @property
+    def m(self) -> int:
+        """Number of edges."""
+        return int(self.edges.shape[0])
+
+    @property
+    def tails(self) -> np.ndarray:
+        """Positive ends ``i`` of the edges, shape (m,)."""
+        return self.edges[:, 0]
+
+    @property
+    def heads(self) -> np.ndarray:
+        """Negative ends ``j`` of the edges, shape (m,)."""
+        return self.edges[:, 1]
+
+    def label(self, i: int) -> str:
+        """Display name of agent ``i``."""
+        return self.names[i] if self.names is not None else str(i)
+
+    def adjacency(self) -> sp.csr_matrix:
+        """Symmetric 0/1 adjacency matrix, sparse ``(n, n)``."""
+        m = self.m
+        data = np.ones(2 * m)
+        rows = np.concatenate([self.tails, self.heads])
+        cols = np.concatenate([self.heads, self.tails])
+        return sp.csr_matrix((data, (rows, cols)), shape=(self.n, self.n))
+
+    def incidence(self) -> np.ndarray:
+        """Dense incidence matrix D, shape (n, m); see :func:`incidence_matrix`."""
+        return incidence_matrix(self.n, self.edges)
+
+    def to_networkx(self) -> nx.Graph:
+        """An undirected ``networkx.Graph``; each edge keeps ``index`` and ``tail`` attributes."""
+        g = nx.Graph()
+        g.add_nodes_from(range(self.n))
+        if self.names is not None:
+            nx.set_node_attributes(g, dict(enumerate(self.names)), "name")
+        for k, (i, j) in enumerate(self.edges.tolist()):
+            g.add_edge(i, j, index=k, tail=i)
+        return g
+
+    def __repr__(self) -> str:
+        return f"Graph(n={self.n}, m={self.m})"
+
+
+def incidence_matrix(n: int, edges) -> np.ndarray:
+    """The incidence matrix D of the paper, shape (n, m).
+
+    ``D[i, k] = -1`` if agent i is the positive end (first entry) of edge k,
+    ``+1`` if it is the negative end, 0 otherwise. Every column sums to zero.
+
+    >>> incidence_matrix(3, [(0, 1), (1, 2)])
+    array([[-1.,  0.],
+           [ 1., -1.],
+           [ 0.,  1.]])
+    """
+    e = as_edges(edges, n)
+    m = e.shape[0]
+    D = np.zeros((n, m))
+    k = np.arange(m)
+    D[e[:, 0], k] = -1.0
+    D[e[:, 1], k] = 1.0
+    return D
+
+
+def incidence_sparse(n: int, edges) -> sp.csr_matrix:
+    """Sparse CSR incidence matrix, same entries as :func:`incidence_matrix`, O(m) memory.
+
+    >>> incidence_sparse(3, [(0, 1), (1, 2)]).toarray()[:, 1]
+    array([ 0., -1.,  1.])
+    """
+    e = as_edges(edges, n)
+    m = e.shape[0]
+    k = np.arange(m)
+    return sp.csr_matrix(
+        (np.r_[-np.ones(m), np.ones(m)], (np.r_[e[:, 0], e[:, 1]], np.r_[k, k])), shape=(n, m)
+    )
+
+
+def complete_graph(n: int, names=None) -> Graph:
+    """The complete graph K_n: edges ``(i, j)``, ``i < j``, in lexicographic order.
+
+    >>> complete_graph(4).edges.tolist()
+    [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]
+    """
+    i, j = np.triu_indices(int(n), k=1)
+    return Graph(int(n), np.column_stack([i, j]), names=names)
+
+
+def triangular_lattice(rows: int, cols: int, *, spacing: float = 1.0) -> tuple[Graph, np.ndarray]:
+    """A patch of the triangular lattice: ``rows x cols`` agents, every nearest pair coupled.
+
+    Row ``r`` is shifted by half a spacing when ``r`` is odd. The result is rigid
+    (every triangle is), with ``3 rows cols - 2 (rows + cols) + 1`` edges for
+    ``rows, cols >= 2``.
+
+    Returns
+    -------
+    graph : Graph
+    positions : ndarray, shape (rows * cols, 2) [m]
+        The lattice points (a natural target shape; all edges have length ``spacing``).
+
+    >>> g, p = triangular_lattice(2, 3)
+    >>> g.n, g.m
+    (6, 9)
+    """
+    rows, cols = int(rows), int(cols)
+    if rows < 1 or cols < 1 or rows * cols < 2:
+        raise GraphError(f"a lattice patch needs rows, cols >= 1 and at least 2 agents, got {rows} x {cols}")
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    r, c = np.divmod(np.arange(rows * cols), cols)
+    pos = np.column_stack([(c + 0.5 * (r % 2)) * spacing, r * spacing * np.sqrt(3) / 2])
+    parts = [np.column_stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()])]  # along rows
+    # between row r and r+1: each node connects to the two nodes above it
+    # even row r (unshifted) -> row r+1 (shifted right): above-left = same column, above-right = column-1
+    for lower, upper, shift in ((idx[0:-1:2], idx[1::2], -1), (idx[1:-1:2], idx[2::2], +1)):
+        k = min(lower.shape[0], upper.shape[0])
+        lo, up = lower[:k], upper[:k]
+        parts.append(np.column_stack([lo.ravel(), up.ravel()]))
+        if shift == -1:
+            parts.append(np.column_stack([lo[:, 1:].ravel(), up[:, :-1].ravel()]))
+        else:
+            parts.append(np.column_stack([lo[:, :-1].ravel(), up[:, 1:].ravel()]))
+    edges = np.concatenate(parts, axis=0)
+    return Graph(rows * cols, edges), pos
+
+
+def henneberg_graph(n: int, rng: np.random.Generator | int | None = None) -> Graph:
+    """A random minimally rigid graph in the plane, grown by Henneberg type-I steps.
+
+    Starts from the edge (0, 1); agent ``v`` (v = 2 .. n-1) is joined to two distinct
+    agents chosen uniformly among ``0 .. v-1``. The result has ``2n - 3`` edges and is
+    generically minimally rigid (Laman).
+
+    Parameters
+    ----------
+    n : int
+        Number of agents, >= 2.
+    rng : numpy.random.Generator or int seed
+        Source of randomness (seeded for reproducibility).
+
+    >>> g = henneberg_graph(6, np.random.default_rng(0))
+    >>> g.m == 2 * 6 - 3
+    True
+    """
+    n = int(n)
+    if n < 2:
+        raise GraphError(f"a formation needs at least 2 agents, got n = {n}")
+    rng = np.random.default_rng(rng)
+    v = np.arange(2, n)
+    # two distinct earlier agents for each new v, vectorised: a in [0, v), b in [0, v-1) shifted past a
+    a = np.floor(rng.random(v.size) * v).astype(np.int64)
+    b = np.floor(rng.random(v.size) * (v - 1)).astype(np.int64)
+    b = b + (b >= a)
+    edges = np.concatenate([[[0, 1]], np.column_stack([a, v]), np.column_stack([b, v])])
+    return Graph(n, edges)
+
+
+def from_networkx(g: nx.Graph, *, names_attr: str = "name") -> Graph:
+    """A :class:`Graph` from a networkx graph.
+
+    Nodes are relabelled ``0..n-1`` in the graph's node order (their original labels
+    become the names unless a ``names_attr`` attribute is set on every node). If every
+    edge carries an ``index`` attribute (as :meth:`Graph.to_networkx` writes), the
+    edge order and orientation (``tail``) are restored.
+
+    >>> g = complete_graph(3)
+    >>> from_networkx(g.to_networkx()).edges.tolist()
+    [[0, 1], [0, 2], [1, 2]]
+    """
+    if not isinstance(g, nx.Graph):
+        raise FormatrixTypeError(f"expected a networkx.Graph, got {type(g).__name__}")
+    if g.is_directed():
+        g = g.to_undirected(as_view=False)
+    nodes = list(g.nodes)
+    pos = {u: k for k, u in enumerate(nodes)}
+    data = list(g.edges(data=True))
+    if data and all("index" in d for _, _, d in data):
+        data.sort(key=lambda e: e[2]["index"])
+    edges = []
+    for u, v, d in data:
+        tail = d.get("tail", u)
+        i, j = (pos[u], pos[v]) if tail == u else (pos[v], pos[u])
+        edges.append((i, j))
+    names_map = nx.get_node_attributes(g, names_attr)
+    if len(names_map) == len(nodes):
+        names = [names_map[u] for u in nodes]
+    elif nodes != list(range(len(nodes))):
+        names = [str(u) for u in nodes]
+    else:
+        names = None
+    return Graph(len(nodes), np.array(edges, dtype=np.int64).reshape(-1, 2), names=names)
