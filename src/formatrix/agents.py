@@ -1,0 +1,222 @@
+"""Agent (robot) models: the point mass and the three-omni-wheel rigid body of Section II-C.
+
+Models never integrate themselves: they give accelerations from inputs, and the
+simulator integrates. All parameters are per robot, shape (n,), SI units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _validate
+from .exceptions import FormatrixValueError
+
+__all__ = ["PointMass", "OmniRobot", "omni_input_matrix", "omni_input_matrix_inverse"]
+
+
+@dataclass(frozen=True, eq=False, init=False)
+class PointMass:
+    """n point masses in d dimensions (paper eq. pto_mat_din): ``rdot = M^-1 p``, ``pdot = u``.
+
+    Parameters
+    ----------
+    masses : float or (n,) array [kg], > 0
+    n : int
+        Number of agents.
+    d : int
+        Dimension (2 in the paper; any d >= 1).
+
+    >>> PointMass(1.5, n=2).acceleration(np.ones((2, 2)))
+    array([[0.66666667, 0.66666667],
+           [0.66666667, 0.66666667]])
+    """
+
+    masses: np.ndarray
+    n: int
+    d: int
+    rigid_body = False
+
+    def __init__(self, masses, *, n: int, d: int = 2):
+        object.__setattr__(self, "n", int(n))
+        object.__setattr__(self, "d", int(d))
+        object.__setattr__(self, "masses", _validate.per_item(masses, "masses", int(n), positive=True, unit="kg"))
+
+    @property
+    def translational_mass(self) -> np.ndarray:
+        """Mass m_i that multiplies the translational acceleration, (n,) [kg]."""
+        return self.masses
+
+    def acceleration(self, forces) -> np.ndarray:
+        """``rddot = M^-1 u`` for forces (n, d) [N] -> (n, d) [m/s^2]."""
+        return forces / self.masses[:, None]
+
+    def params(self) -> dict:
+        return {"model": "point_mass", "masses": self.masses.tolist(), "d": self.d}
+
+
+def omni_input_matrix(phi, wheel_radius, arm) -> np.ndarray:
+    """``G_i(q_i)`` of the paper, stacked, shape (n, 3, 3): wheel torques -> base wrench.
+
+    ``G = (1/R) [[c(phi+pi/3), -c(phi), c(phi-pi/3)], [s(phi+pi/3), -s(phi), -c(phi+pi/6)], [L, L, L]]``.
+    (``-c(phi + pi/6) = s(phi - pi/3)``: the wheels push along unit vectors 120 deg apart.)
+
+    >>> G = omni_input_matrix(np.array([0.0]), np.array([0.5]), np.array([1.0]))
+    >>> np.round(G[0], 6)
+    array([[ 1.      , -2.      ,  1.      ],
+           [ 1.732051, -0.      , -1.732051],
+           [ 2.      ,  2.      ,  2.      ]])
+    """
+    phi = np.asarray(phi, dtype=float)
+    R = np.asarray(wheel_radius, dtype=float)
+    L = np.asarray(arm, dtype=float)
+    G = np.empty(phi.shape + (3, 3))
+    G[..., 0, 0] = np.cos(phi + np.pi / 3)
+    G[..., 0, 1] = -np.cos(phi)
+    G[..., 0, 2] = np.cos(phi - np.pi / 3)
+    G[..., 1, 0] = np.sin(phi + np.pi / 3)
+    G[..., 1, 1] = -np.sin(phi)
+    G[..., 1, 2] = -np.cos(phi + np.pi / 6)
+    G[..., 2, :] = L[..., None]
+    return G / R[..., None, None]
+
+
+def omni_input_matrix_inverse(phi, wheel_radius, arm) -> np.ndarray:
+    """``G_i(q_i)^-1`` in closed form, shape (n, 3, 3).
+
+    The columns of G are ``(e_w / R, L / R)`` with unit vectors e_w 120 deg apart, for which
+    ``sum_w e_w = 0`` and ``sum_w e_w e_w^T = (3/2) I``. Hence row w of the inverse is
+    ``R (2/3 e_w^T, 1 / (3 L))``: exact, no linear solve.
+
+    >>> phi, R, L = np.array([0.3]), np.array([0.024]), np.array([0.2])
+    >>> np.allclose(omni_input_matrix(phi, R, L) @ omni_input_matrix_inverse(phi, R, L), np.eye(3))
+    True
+    """
+    phi = np.asarray(phi, dtype=float)
+    R = np.asarray(wheel_radius, dtype=float)
+    L = np.asarray(arm, dtype=float)
+    ang = np.stack([phi + np.pi / 3, phi + np.pi, phi - np.pi / 3], axis=-1)  # wheel directions
+    Gi = np.empty(phi.shape + (3, 3))
+    Gi[..., :, 0] = (2.0 / 3.0) * np.cos(ang)
+    Gi[..., :, 1] = (2.0 / 3.0) * np.sin(ang)
+    Gi[..., :, 2] = (1.0 / (3.0 * L))[..., None]
+    return Gi * R[..., None, None]
+
+
+@dataclass(frozen=True, eq=False, init=False)
+class OmniRobot:
+    """Omnidirectional bases with three omni-wheels at 120 deg (paper eq. MB_dynamic_equation).
+
+    ``M_b qddot + C(q, qdot) qdot = G(q) tau`` per robot, ``q = (x, y, phi)``, with
+    ``M_b = diag(m, m, I)``, ``m = m_b + 3 J_r / (2 R^2)``, ``I = I_b + 3 J_r L^2 / (2 R^2)`` and
+    ``C = [[0, a phidot, 0], [-a phidot, 0, 0], [0, 0, 0]]``, ``a = 3 J_r / (2 R^2)``.
+
+    Parameters (each a float or an (n,) array)
+    ------------------------------------------
+    base_mass : m_b [kg], > 0
+    arm : L [m], > 0, centre of mass to wheel axis
+    wheel_radius : R [m], > 0
+    base_inertia : I_b [kg m^2], > 0
+    wheel_inertia : J_r [kg m^2], >= 0
+    n : int
+
+    >>> robot = OmniRobot(base_mass=1.5, arm=0.2, wheel_radius=0.024, base_inertia=0.0216,
+    ...                   wheel_inertia=12.24e-6, n=1)
+    >>> float(robot.translational_mass[0])
+    1.531875
+    """
+
+    base_mass: np.ndarray
+    arm: np.ndarray
+    wheel_radius: np.ndarray
+    base_inertia: np.ndarray
+    wheel_inertia: np.ndarray
+    n: int
+    d = 2
+    rigid_body = True
+
+    def __init__(self, *, base_mass, arm, wheel_radius, base_inertia, wheel_inertia, n: int):
+        n = int(n)
+        object.__setattr__(self, "n", n)
+        for name, value, unit, pos in (
+            ("base_mass", base_mass, "kg", True),
+            ("arm", arm, "m", True),
+            ("wheel_radius", wheel_radius, "m", True),
+            ("base_inertia", base_inertia, "kg m^2", True),
+            ("wheel_inertia", wheel_inertia, "kg m^2", False),
+        ):
+            arr = _validate.per_item(value, name, n, positive=pos, nonnegative=not pos, unit=unit)
+            object.__setattr__(self, name, arr)
+
+    @property
+    def coriolis_coefficient(self) -> np.ndarray:
+        """``a = 3 J_r / (2 R^2)`` [kg], (n,)."""
+        return 1.5 * self.wheel_inertia / self.wheel_radius**2
+
+    @property
+    def translational_mass(self) -> np.ndarray:
+        """``m = m_b + 3 J_r / (2 R^2)`` [kg], (n,)."""
+        return self.base_mass + self.coriolis_coefficient
+
+    @property
+    def rotational_inertia(self) -> np.ndarray:
+        """``I = I_b + 3 J_r L^2 / (2 R^2)`` [kg m^2], (n,)."""
+        return self.base_inertia + self.coriolis_coefficient * self.arm**2
+
+    def mass_matrix(self) -> np.ndarray:
+        """``M_b`` per robot, (n, 3, 3) [kg, kg m^2]."""
+        M = np.zeros((self.n, 3, 3))
+        M[:, 0, 0] = M[:, 1, 1] = self.translational_mass
+        M[:, 2, 2] = self.rotational_inertia
+        return M
+
+    def coriolis_matrix(self, qdot) -> np.ndarray:
+        """``C_i(q_i, qdot_i)`` per robot, (n, 3, 3)."""
+        qdot = np.asarray(qdot, dtype=float)
+        C = np.zeros((self.n, 3, 3))
+        w = self.coriolis_coefficient * qdot[:, 2]
+        C[:, 0, 1] = w
+        C[:, 1, 0] = -w
+        return C
+
+    def coriolis_force(self, qdot) -> np.ndarray:
+        """``C(q, qdot) qdot`` per robot, (n, 3) [N, N m], without forming C."""
+        w = self.coriolis_coefficient * qdot[:, 2]
+        out = np.zeros((self.n, 3))
+        out[:, 0] = w * qdot[:, 1]
+        out[:, 1] = -w * qdot[:, 0]
+        return out
+
+    def input_matrix(self, q) -> np.ndarray:
+        """``G_i(q_i)`` per robot, (n, 3, 3) [1/m]."""
+        return omni_input_matrix(np.asarray(q, dtype=float)[:, 2], self.wheel_radius, self.arm)
+
+    def input_matrix_inverse(self, q) -> np.ndarray:
+        """``G_i(q_i)^-1`` per robot, (n, 3, 3) [m], in closed form."""
+        return omni_input_matrix_inverse(np.asarray(q, dtype=float)[:, 2], self.wheel_radius, self.arm)
+
+    def torques(self, q, wrench) -> np.ndarray:
+        """Wheel torques ``tau = G^-1 w`` for base wrenches w (n, 3) [N, N, N m] -> (n, 3) [N m]."""
+        return np.einsum("nij,nj->ni", self.input_matrix_inverse(q), wrench)
+
+    def acceleration(self, q, qdot, tau) -> np.ndarray:
+        """``qddot = M_b^-1 (G(q) tau - C(q, qdot) qdot)``, (n, 3)."""
+        w = np.einsum("nij,nj->ni", self.input_matrix(q), tau) - self.coriolis_force(qdot)
+        out = np.empty_like(w)
+        out[:, :2] = w[:, :2] / self.translational_mass[:, None]
+        out[:, 2] = w[:, 2] / self.rotational_inertia
+        return out
+
+    def params(self) -> dict:
+        return {"model": "omni", "base_mass": self.base_mass.tolist(), "arm": self.arm.tolist(),
+                "wheel_radius": self.wheel_radius.tolist(), "base_inertia": self.base_inertia.tolist(),
+                "wheel_inertia": self.wheel_inertia.tolist()}
+
+
+def check_plant(plant, n: int, d: int) -> None:
+    """Raise if a plant does not match the team size / dimension."""
+    if plant.n != n:
+        raise FormatrixValueError(f"the robot model describes {plant.n} agents, the graph has {n}")
+    if plant.d != d:
+        raise FormatrixValueError(f"the robot model works in d = {plant.d}, the positions have d = {d}")

@@ -1,0 +1,203 @@
+"""The closed loop: a plant (point masses or omni-wheel bases) driven by the formation law,
+an optional external law (leader or position control) and, for rigid bodies, the
+orientation PD through the inverse-dynamics torque law.
+
+The flat solver state is packed and unpacked here and nowhere else
+(:class:`StateLayout`): ``y = (r, rdot[, phi, phidot][, zt])``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .agents import OmniRobot, PointMass, check_plant
+from .controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
+from .exceptions import FormatrixTypeError, FormatrixValueError
+
+__all__ = ["StateLayout", "ClosedLoop"]
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """Where each block sits in the flat state vector.
+
+    ``r`` (n, d) [m], ``v = rdot`` (n, d) [m/s], optionally ``phi`` (n,) [rad],
+    ``w = phidot`` (n,) [rad/s] (rigid bodies) and ``zt`` (m,) [m] (dynamic formation law).
+    """
+
+    n: int
+    d: int
+    rigid: bool
+    m_dynamic: int = 0
+
+    @property
+    def size(self) -> int:
+        return 2 * self.n * self.d + (2 * self.n if self.rigid else 0) + self.m_dynamic
+
+    def pack(self, r, v, phi=None, w=None, zt=None) -> np.ndarray:
+        parts = [np.ravel(r), np.ravel(v)]
+        if self.rigid:
+            parts += [np.ravel(phi), np.ravel(w)]
+        if self.m_dynamic:
+            parts.append(np.ravel(zt))
+        return np.concatenate(parts).astype(float, copy=False)
+
+    def unpack(self, y):
+        """``(r, v, phi, w, zt)``; absent blocks are None. Views into ``y`` (no copies)."""
+        n, d = self.n, self.d
+        k = n * d
+        r = y[:k].reshape(n, d)
+        v = y[k:2 * k].reshape(n, d)
+        o = 2 * k
+        phi = w = zt = None
+        if self.rigid:
+            phi, w = y[o:o + n], y[o + n:o + 2 * n]
+            o += 2 * n
+        if self.m_dynamic:
+            zt = y[o:o + self.m_dynamic]
+        return r, v, phi, w, zt
+
+
+@dataclass(frozen=True, eq=False)
+class ClosedLoop:
+    """Plant + controllers, giving the right-hand side and every diagnostic of a state.
+
+    Parameters
+    ----------
+    plant : PointMass or OmniRobot
+    formation : FormationLaw
+        The CbI law (static, or dynamic with zt as state).
+    external : LeaderControl or PositionControl or None
+        The signal nu (None: the formation law alone).
+    orientation : OrientationControl, optional
+        Required for an OmniRobot plant; its torques go through ``tau = G^-1 (u_r + u_phi + C qdot)``.
+    """
+
+    plant: PointMass | OmniRobot
+    formation: FormationLaw
+    external: LeaderControl | PositionControl | None = None
+    orientation: OrientationControl | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.plant, (PointMass, OmniRobot)):
+            raise FormatrixTypeError(f"`plant` must be a PointMass or an OmniRobot, got {type(self.plant).__name__}")
+        if not isinstance(self.formation, FormationLaw):
+            raise FormatrixTypeError(f"`formation` must be a FormationLaw, got {type(self.formation).__name__}")
+        g = self.formation.graph
+        check_plant(self.plant, g.n, self.plant.d)
+        if self.external is not None and not isinstance(self.external, (LeaderControl, PositionControl)):
+            raise FormatrixTypeError(f"`external` must be LeaderControl, PositionControl or None, got {type(self.external).__name__}")
+        if self.external is not None and self.plant.d != 2:
+            raise FormatrixValueError(f"leader and position control are planar (d = 2), the plant has d = {self.plant.d}")
+        if isinstance(self.external, PositionControl) and self.external.n != g.n:
+            raise FormatrixValueError(f"the VRS has {self.external.n} points, the graph has {g.n} agents")
+        if isinstance(self.external, LeaderControl) and self.external.graph.n != g.n:
+            raise FormatrixValueError("the leader control and the formation law use different graphs")
+        if self.plant.rigid_body and self.orientation is None:
+            raise FormatrixValueError("an OmniRobot plant needs an `orientation` controller (OrientationControl)")
+        if self.orientation is not None and not self.plant.rigid_body:
+            raise FormatrixValueError("`orientation` control needs rigid-body robots (OmniRobot); point masses have no angle")
+        if self.orientation is not None and self.orientation.inertia.shape[0] != g.n:
+            raise FormatrixValueError(f"the orientation controller is set for {self.orientation.inertia.shape[0]} robots, the graph has {g.n}")
+
+    @property
+    def graph(self):
+        return self.formation.graph
+
+    @property
+    def layout(self) -> StateLayout:
+        return StateLayout(self.graph.n, self.plant.d, self.plant.rigid_body,
+                           self.graph.m if self.formation.dynamic else 0)
+
+    @property
+    def masses(self) -> np.ndarray:
+        return self.plant.translational_mass
+
+    @property
+    def kind(self) -> str:
+        """``"leader"``, ``"position"`` or ``"formation"``."""
+        if isinstance(self.external, LeaderControl):
+            return "leader"
+        if isinstance(self.external, PositionControl):
+            return "position"
+        return "formation"
+
+    # ------------------------------------------------------------------ hot path
+    def _step(self, t, y):
+        lay = self.layout
+        r, v, phi, w, zt = lay.unpack(y)
+        fo = self.formation.evaluate(r, v, zt)
+        ext = self.external.evaluate(t, r, v) if self.external is not None else None
+        u_r = fo["u"] if ext is None else fo["u"] + ext["nu"]
+        out = {"formation": fo, "external": ext, "u_r": u_r}
+        if self.plant.rigid_body:
+            ori = self.orientation.evaluate(t, phi, w)
+            q = np.column_stack([r, phi])
+            qdot = np.column_stack([v, w])
+            wrench = np.column_stack([u_r, ori["u_phi"]]) + self.plant.coriolis_force(qdot)
+            tau = self.plant.torques(q, wrench)
+            qdd = self.plant.acceleration(q, qdot, tau)
+            acc, alpha = qdd[:, :2], qdd[:, 2]
+            out.update(orientation=ori, torques=tau)
+        else:
+            acc, alpha = self.plant.acceleration(u_r), None
+        out["ydot"] = lay.pack(v, acc, w, alpha, fo["zdot"] if self.formation.dynamic else None)
+        out["acc"] = acc
+        return out
+
+    def rhs(self, t, y) -> np.ndarray:
+        """``dy/dt`` at time t [s] and flat state y."""
+        return self._step(t, y)["ydot"]
+
+    # ------------------------------------------------------------------ diagnostics
+    def initial_state(self, positions, velocities, angles=None, angular_velocities=None, zt=None) -> np.ndarray:
+        """Flat initial state; for the dynamic law the default ``zt(0)`` is on Omega_c."""
+        lay = self.layout
+        if lay.m_dynamic and zt is None:
+            e = self.graph.edges
+            zt = np.linalg.norm(positions[e[:, 1]] - positions[e[:, 0]], axis=1) - self.formation.z_star
+        return lay.pack(positions, velocities, angles, angular_velocities, zt)
+
+    def diagnostics(self, t, y) -> dict:
+        """Every named quantity at one state (energies [J], powers [W], errors, torques)."""
+        s = self._step(t, y)
+        r, v, phi, w, _ = self.layout.unpack(y)
+        fo, ext = s["formation"], s["external"]
+        m = self.masses
+        kinetic = float(0.5 * np.sum(m[:, None] * v**2))
+        spring = self.formation.coupling.total_energy(fo["zt"])
+        W = kinetic + spring
+        nu = ext["nu"] if ext is not None else np.zeros_like(v)
+        b = self.formation.damping
+        zdot = fo["zdot"]
+        # dW/dt from the actual plant motion, and from the pH power balance
+        ztdot = zdot  # static and dynamic law alike: zt' = F rdot
+        dW = float(np.sum(m[:, None] * v * s["acc"]) + fo["f_r"] @ ztdot)
+        balance = float(-zdot @ (b * zdot) + np.sum(v * nu))
+        d = {
+            "kinetic_energy": kinetic, "spring_energy": spring, "total_energy": W,
+            "power_dissipated": float(zdot @ (b * zdot)), "power_supplied": float(np.sum(v * nu)),
+            "power_balance_residual": dW - balance, "distances": fo["z"], "distance_errors": fo["zt"],
+            "spring_forces": fo["f_r"], "ecb_forces": fo["f"], "nu": nu,
+        }
+        if self.plant.rigid_body:
+            d["rotational_energy"] = float(0.5 * np.sum(self.plant.rotational_inertia * w**2))
+            d["wheel_torques"] = s["torques"]
+            d["angle_error"] = s["orientation"]["angle_error"]
+        if self.kind == "leader":
+            at = ext["leader_error"]
+            d["leader_error"] = at
+            d["lyapunov"] = W + self.external.lyapunov_extra(at)
+        elif self.kind == "position":
+            d["position_error"] = ext["position_error"]
+            d["omega"] = ext["omega"]
+            d["lyapunov"] = self.external.lyapunov(ext["position_error"], ext["position_error_rate"], spring)
+            # the sliding term's stability condition rho > |F^T f| (Proposition 6)
+            FTf = np.sqrt(np.sum(fo["u"] ** 2))
+            d["rho_margin"] = self.external.rho - FTf
+            d["target_positions"] = ext["target"]
+        else:
+            d["lyapunov"] = W
+        return d

@@ -1,0 +1,463 @@
+"""Control laws of the paper (Sections V-VIII), each a thin object holding its gains.
+
+* :class:`FormationLaw` - the static CbI law ``u = -F^T (f_r(zt) + B F rdot)`` (eq.
+  feedback_control_law, without nu), and its dynamic form with zt as controller state.
+* :class:`LeaderControl` - ``nu = A^T (K_Pa d(at)/dt + K_Ia at)`` (eq. v_leaderagent).
+* :class:`PositionControl` - ``nu = M r*'' + K_Ds rt' + K_Ps rt + omega`` (eq.
+  v_positioncontrol) with the sliding term ``omega = rho lambda / max(|lambda|, eps)``.
+* :class:`OrientationControl` - ``u_phi = I (phi*'' + K_Dphi phit' + K_Pphi phit)``.
+* inverse dynamics ``tau = G(q)^-1 (u_r + u_phi + C qdot)`` is
+  :meth:`formatrix.agents.OmniRobot.torques` applied by the closed loop.
+
+Each law is evaluated at ``(t, positions, velocities)`` and vectorised over edges/agents.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+
+from . import _validate
+from .couplings import Coupling
+from .exceptions import FormatrixValueError, GraphError, RigidityError
+from .geometry import (
+    _units,
+    formation_product,
+    formation_transpose_product,
+    transformation_matrix,
+    wrap_angle,
+)
+from .graph import Graph
+from .references import Reference
+from .rigidity import is_minimally_rigid, rigidity_report
+
+__all__ = [
+    "FormationLaw",
+    "LeaderControl",
+    "PositionControl",
+    "OrientationControl",
+    "lyapunov_matrix",
+    "sliding_term",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class FormationLaw:
+    """The CbI formation law on a graph with ECBs (spring ``coupling``, dampers ``damping``).
+
+    Parameters
+    ----------
+    graph : Graph
+    coupling : Coupling
+        Spring Hamiltonians on the m edges (rest lengths ``coupling.z_star``).
+    damping : float or (m,) [N s/m], >= 0
+        Damper coefficients b_k.
+    dynamic : bool
+        False: the static law, ``zt = F(r) r - z*`` (on the Casimir leaf Omega_c).
+        True: zt is a controller state integrated as ``ztdot = F(r) rdot`` (Remark 5);
+        it equals the static law when ``zt(0) = F(r(0)) r(0) - z*``.
+    """
+
+    graph: Graph
+    coupling: Coupling
+    damping: np.ndarray
+    dynamic: bool = False
+
+    def __post_init__(self):
+        if self.coupling.m != self.graph.m:
+            raise FormatrixValueError(f"`coupling` is defined on {self.coupling.m} edges, the graph has {self.graph.m}")
+        object.__setattr__(self, "damping", _validate.per_item(self.damping, "damping", self.graph.m,
+                                                                 nonnegative=True, unit="N s/m"))
+
+    @property
+    def z_star(self) -> np.ndarray:
+        return self.coupling.z_star
+
+    def evaluate(self, positions, velocities, zt=None) -> dict:
+        """Forces and edge quantities at a state.
+
+        Returns a dict with ``u`` (n, d) [N] (``-F^T f``), ``z``, ``zt``, ``zdot`` (m,),
+        ``f_r`` (spring force, m,), ``f`` (total ECB effort ``f_r + B zdot``), ``units`` (m, d).
+        For the dynamic law ``zt`` must be given (the controller state).
+        """
+        e = self.graph.edges
+        z, u = _units(positions[e[:, 1]] - positions[e[:, 0]], e)
+        zdot = formation_product(u, e, velocities)
+        if zt is None:
+            zt = z - self.coupling.z_star
+        f_r = self.coupling.force(zt)
+        f = f_r + self.damping * zdot
+        forces = -formation_transpose_product(u, e, f, self.graph.n)
+        return {"u": forces, "z": z, "zt": zt, "zdot": zdot, "f_r": f_r, "f": f, "units": u}
+
+
+def _target_check(graph: Graph, leader: int, neighbour: int, target) -> None:
+    T = transformation_matrix(target, graph.edges, leader, neighbour)
+    rank = int(np.linalg.matrix_rank(T))
+    if rank < 2 * graph.n:
+        rep = rigidity_report(target, graph.edges)
+        raise RigidityError(
+            f"T(r*) = [F(r*); A(r*)] is singular at the target (rank {rank} < 2n = {2 * graph.n}); "
+            f"rank F(r*) = {rep.rank}, expected {rep.expected_rank}: the target configuration is degenerate "
+            "for this graph and leader edge"
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class LeaderControl:
+    """Leader-agent control (Section VII): place the formation by its leader and one leader edge.
+
+    ``a = (x_L, y_L, alpha)`` with alpha the direction of ``r_L - r_j`` (j the neighbour),
+    ``at = a* - a`` (angle wrapped to (-pi, pi]) and
+    ``nu = A(r)^T (K_Pa d(at)/dt + K_Ia at)``, ``d(at)/dt = a*' - A(r) rdot``.
+
+    Parameters
+    ----------
+    graph : Graph
+        Must be minimally rigid (Proposition 3 needs T(r) square and full rank).
+    leader, neighbour : int
+        The leader agent and its neighbour on the leader edge (an edge of the graph).
+    KPa, KIa : scalar, (3,) or (3, 3), symmetric positive definite [N/m, N/m / N/rad ...]
+    reference : Reference of size 3
+        ``a*(t)`` with exact derivatives.
+    target : (n, 2) array, optional [m]
+        The desired configuration r*; if given, T(r*) must be nonsingular.
+    """
+
+    graph: Graph
+    leader: int
+    neighbour: int
+    KPa: np.ndarray
+    KIa: np.ndarray
+    reference: Reference
+    target: np.ndarray | None = None
+
+    def __post_init__(self):
+        g = self.graph
+        for name in ("leader", "neighbour"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise GraphError(f"`{name}` must be an agent index, got {v!r}")
+            if not 0 <= v < g.n:
+                raise GraphError(f"`{name}` = {v} is out of range; agents are 0..{g.n - 1}")
+        L, j = int(self.leader), int(self.neighbour)
+        pair = {(L, j), (j, L)}
+        if not any(tuple(e) in pair for e in g.edges.tolist()):
+            inc = [tuple(e) for e in g.edges.tolist() if L in e]
+            raise GraphError(
+                f"the leader edge ({g.label(L)}, {g.label(j)}) is not an edge of the graph; "
+                f"edges incident to the leader {g.label(L)}: {[(g.label(a), g.label(b)) for a, b in inc]}"
+            )
+        if not is_minimally_rigid(g):
+            raise RigidityError(
+                f"leader control needs a minimally rigid graph (m = 2n - 3 = {2 * g.n - 3} edges, Laman), "
+                f"got n = {g.n}, m = {g.m}, which is "
+                + ("rigid with redundant edges" if g.m > 2 * g.n - 3 else "not rigid")
+                + "; T(r) = [F; A] must be square and invertible (Proposition 3)"
+            )
+        object.__setattr__(self, "KPa", _validate.gain_matrix(self.KPa, "KPa", 3))
+        object.__setattr__(self, "KIa", _validate.gain_matrix(self.KIa, "KIa", 3))
+        if self.reference.size != 3:
+            raise FormatrixValueError(f"the leader reference a*(t) must have 3 components (x, y, alpha), got {self.reference.size}")
+        if self.target is not None:
+            tgt = _validate.positions(self.target, "target", n=g.n)
+            object.__setattr__(self, "target", tgt)
+            _target_check(g, L, j, tgt)
+
+    def state(self, positions, velocities):
+        """``a`` (3,) and ``adot = A(r) rdot`` (3,), without forming A."""
+        L, j = self.leader, self.neighbour
+        dv = positions[L] - positions[j]
+        z2 = dv @ dv
+        if z2 == 0:
+            from .exceptions import DegenerateConfigurationError
+            raise DegenerateConfigurationError(f"leader {L} and neighbour {j} coincide: the leader angle is undefined")
+        alpha = np.arctan2(dv[1], dv[0])
+        dvel = velocities[L] - velocities[j]
+        alpha_dot = (dv[0] * dvel[1] - dv[1] * dvel[0]) / z2
+        a = np.array([positions[L, 0], positions[L, 1], alpha])
+        adot = np.array([velocities[L, 0], velocities[L, 1], alpha_dot])
+        return a, adot, dv, z2
+
+    def evaluate(self, t, positions, velocities) -> dict:
+        """``nu`` (n, 2) [N], the error ``at`` (3,) and its rate ``atdot`` (3,)."""
+        a_ref, a_ref_dot, _ = self.reference.evaluate(t)
+        a, adot, dv, z2 = self.state(positions, velocities)
+        at = a_ref - a
+        at[2] = wrap_angle(at[2])
+        atdot = a_ref_dot - adot
+        w = self.KPa @ atdot + self.KIa @ at
+        nu = np.zeros_like(positions)
+        L, j = self.leader, self.neighbour
+        nu[L] += w[:2]
+        grad = np.array([-dv[1], dv[0]]) / z2  # d alpha / d r_L; d alpha / d r_j = -grad
+        nu[L] += w[2] * grad
+        nu[j] -= w[2] * grad
+        return {"nu": nu, "leader_error": at, "leader_error_rate": atdot}
+
+    def lyapunov_extra(self, at) -> float:
+        """``at^T K_Ia at / 2`` [J], the term that V adds to W (eq. lyap_leader)."""
+        return float(0.5 * at @ self.KIa @ at)
+
+
+def lyapunov_matrix(H, P) -> np.ndarray:
+    """Solve ``H^T Q + Q H = -P`` for Q with scipy's Bartels-Stewart solver.
+
+    >>> H = np.array([[0.0, 1.0], [-2.0, -3.0]])
+    >>> Q = lyapunov_matrix(H, np.eye(2))
+    >>> bool(np.allclose(H.T @ Q + Q @ H, -np.eye(2)))
+    True
+    """
+    H = np.asarray(H, dtype=float)
+    eig = np.linalg.eigvals(H)
+    if np.any(eig.real >= 0):
+        raise FormatrixValueError(f"H must be Hurwitz for the Lyapunov equation to have a PD solution; max Re(eig) = {eig.real.max():.3g}")
+    Q = sla.solve_continuous_lyapunov(H.T, -np.asarray(P, dtype=float))
+    return 0.5 * (Q + Q.T)
+
+
+def sliding_term(lam, rho: float, eps: float) -> np.ndarray:
+    """``omega = rho lambda / max(|lambda|, eps)`` (eq. omega with a boundary layer eps >= 0).
+
+    eps = 0 is the paper's discontinuous law (omega = 0 at lambda = 0).
+
+    >>> sliding_term(np.array([3.0, 4.0]), 10.0, 0.0)
+    array([6., 8.])
+    >>> sliding_term(np.array([0.03, 0.04]), 10.0, 0.1)
+    array([3., 4.])
+    """
+    norm = float(np.sqrt(lam.ravel() @ lam.ravel()))
+    den = max(norm, eps)
+    if den == 0.0:
+        return np.zeros_like(lam)
+    return (rho / den) * lam
+
+
+def _as_diag_or_matrix(value, name, size):
+    """Gains as a diagonal vector when diagonal (the common case, O(n)) else a dense matrix."""
+    arr = _validate.float_array(value, name)
+    if arr.ndim == 0:
+        if arr <= 0:
+            raise FormatrixValueError(f"`{name}` must be positive definite, got {float(arr)}")
+        return np.full(size, float(arr))
+    if arr.ndim == 1:
+        if arr.shape != (size,):
+            raise FormatrixValueError(f"`{name}` as a diagonal must have shape ({size},), got {arr.shape}")
+        if np.any(arr <= 0):
+            raise FormatrixValueError(f"`{name}` must be positive definite, got diagonal entry {arr.min()}")
+        return arr
+    M = _validate.gain_matrix(arr, name, size)
+    if np.count_nonzero(M - np.diag(np.diag(M))) == 0:
+        return np.diag(M).copy()
+    return M
+
+
+def _apply(gain, x):
+    return gain * x if gain.ndim == 1 else gain @ x
+
+
+@dataclass(frozen=True, eq=False)
+class PositionControl:
+    """Position control against a Virtual Reference Structure (Section VIII).
+
+    ``r*_i(t) = r_S(t) + R(phi_S(t)) r_i^S``, ``rt = r* - r`` and
+    ``nu = M r*'' + K_Ds rt' + K_Ps rt + omega``, with the sliding term
+    ``omega = rho lambda / max(|lambda|, eps)``, ``lambda = 2 D^T Q xi``, ``xi = (rt, rt')``,
+    where Q solves ``H^T Q + Q H = -P`` for ``H = [[0, I], [-M^-1 K_Ps, -M^-1 K_Ds]]``.
+
+    Parameters
+    ----------
+    shape : (n, 2) [m]
+        VRS points ``r_i^S`` in the structure frame.
+    masses : (n,) [kg]
+        Translational masses (M in the feed-forward and in H).
+    frame_position : Reference of size 2
+        ``r_S(t)`` [m].
+    frame_angle : Reference of size 1, optional
+        ``phi_S(t)`` [rad] (default constant 0).
+    KPs, KDs : scalar, (2n,) diagonal or (2n, 2n) SPD [N/m], [N s/m]
+    rho : float [N], >= 0
+        Sliding gain (0 disables omega; the paper's stability condition is rho > |F^T f|).
+    eps : float [N s/m ...], >= 0
+        Boundary layer of the sliding term (0: the paper's discontinuous law).
+    P : scalar or (4n, 4n) SPD, optional
+        Right-hand side of the Lyapunov equation (default I).
+
+    When the gains and P are diagonal per coordinate (the usual case), Q decouples into
+    2x2 blocks, one per coordinate; each distinct block is solved with scipy and the
+    cost stays O(n). Otherwise the dense 4n x 4n equation is solved.
+    """
+
+    shape: np.ndarray
+    masses: np.ndarray
+    frame_position: Reference
+    KPs: np.ndarray
+    KDs: np.ndarray
+    rho: float = 0.0
+    eps: float = 0.0
+    frame_angle: Reference | None = None
+    P: np.ndarray | float | None = None
+    _Q: tuple = field(init=False, repr=False)
+
+    def __post_init__(self):
+        shape = _validate.positions(self.shape, "shape")
+        if shape.shape[1] != 2:
+            raise FormatrixValueError(f"the VRS `shape` must be (n, 2), got {shape.shape}")
+        n = shape.shape[0]
+        object.__setattr__(self, "shape", shape)
+        object.__setattr__(self, "masses", _validate.per_item(self.masses, "masses", n, positive=True, unit="kg"))
+        object.__setattr__(self, "KPs", _as_diag_or_matrix(self.KPs, "KPs", 2 * n))
+        object.__setattr__(self, "KDs", _as_diag_or_matrix(self.KDs, "KDs", 2 * n))
+        object.__setattr__(self, "rho", _validate.scalar(self.rho, "rho", nonnegative=True, unit="N"))
+        object.__setattr__(self, "eps", _validate.scalar(self.eps, "eps", nonnegative=True))
+        if self.frame_position.size != 2:
+            raise FormatrixValueError(f"`frame_position` r_S(t) must have 2 components, got {self.frame_position.size}")
+        if self.frame_angle is not None and self.frame_angle.size != 1:
+            raise FormatrixValueError(f"`frame_angle` phi_S(t) must have 1 component, got {self.frame_angle.size}")
+        object.__setattr__(self, "_Q", self._solve_Q())
+
+    @property
+    def n(self) -> int:
+        return int(self.shape.shape[0])
+
+    def _minv(self):
+        return 1.0 / np.repeat(self.masses, 2)
+
+    def H_matrix(self) -> np.ndarray:
+        """The dense ``(4n, 4n)`` matrix H of Proposition 6 (analysis / tests)."""
+        k = 2 * self.n
+        Minv = np.diag(self._minv())
+        KP = np.diag(self.KPs) if self.KPs.ndim == 1 else self.KPs
+        KD = np.diag(self.KDs) if self.KDs.ndim == 1 else self.KDs
+        return np.block([[np.zeros((k, k)), np.eye(k)], [-Minv @ KP, -Minv @ KD]])
+
+    def _P_dense(self):
+        k = 4 * self.n
+        if self.P is None:
+            return np.eye(k)
+        P = _validate.float_array(self.P, "P")
+        if P.ndim == 0:
+            if P <= 0:
+                raise FormatrixValueError(f"`P` must be positive definite, got {float(P)}")
+            return float(P) * np.eye(k)
+        return _validate.gain_matrix(P, "P", k)
+
+    def _solve_Q(self):
+        k = 2 * self.n
+        P_scalar = None
+        if self.P is None:
+            P_scalar = 1.0
+        elif np.ndim(self.P) == 0:
+            P_scalar = _validate.scalar(self.P, "P", positive=True)
+        if self.KPs.ndim == 1 and self.KDs.ndim == 1 and P_scalar is not None:
+            minv = self._minv()
+            a, b = self.KPs * minv, self.KDs * minv
+            pairs, inverse = np.unique(np.column_stack([a, b]), axis=0, return_inverse=True)
+            blocks = np.array([lyapunov_matrix(np.array([[0.0, 1.0], [-pa, -pb]]), P_scalar * np.eye(2)) for pa, pb in pairs])
+            blk = blocks[inverse.ravel()]
+            # lambda = 2 M^-1 (Q21 rt + Q22 rt'); per coordinate Q21 = blk[:,1,0], Q22 = blk[:,1,1]
+            return ("diag", blk)
+        if k > 2000:
+            raise FormatrixValueError(
+                f"a dense Lyapunov solve for 2n = {k} is too large; use diagonal KPs, KDs and a scalar P"
+            )
+        Q = lyapunov_matrix(self.H_matrix(), self._P_dense())
+        return ("dense", Q)
+
+    def Q_matrix(self) -> np.ndarray:
+        """The dense Lyapunov solution Q, (4n, 4n)."""
+        kind, data = self._Q
+        if kind == "dense":
+            return data
+        k = 2 * self.n
+        Q = np.zeros((2 * k, 2 * k))
+        idx = np.arange(k)
+        Q[idx, idx] = data[:, 0, 0]
+        Q[idx, k + idx] = data[:, 0, 1]
+        Q[k + idx, idx] = data[:, 1, 0]
+        Q[k + idx, k + idx] = data[:, 1, 1]
+        return Q
+
+    def target(self, t):
+        """``r*(t)``, ``r*'(t)``, ``r*''(t)``, each (n, 2) [m, m/s, m/s^2]."""
+        p, v, acc = self.frame_position.evaluate(t)
+        if self.frame_angle is None:
+            S = self.shape
+            return p + S, np.broadcast_to(v, S.shape).copy(), np.broadcast_to(acc, S.shape).copy()
+        ph, w, al = (float(x[0]) for x in self.frame_angle.evaluate(t))
+        c, s = np.cos(ph), np.sin(ph)
+        RS = self.shape @ np.array([[c, s], [-s, c]])            # R(phi) r^S, row-wise
+        JRS = np.column_stack([-RS[:, 1], RS[:, 0]])             # d/dphi (R r^S)
+        return p + RS, v + w * JRS, acc + al * JRS - w**2 * RS
+
+    def evaluate(self, t, positions, velocities) -> dict:
+        """``nu`` (n, 2) [N] and the errors ``rt``, ``rtdot``, the sliding term ``omega``, ``lambda``."""
+        rs, vs, acc = self.target(t)
+        rt = (rs - positions).ravel()
+        rtd = (vs - velocities).ravel()
+        minv = self._minv()
+        kind, data = self._Q
+        if kind == "diag":
+            lam = 2.0 * minv * (data[:, 1, 0] * rt + data[:, 1, 1] * rtd)
+        else:
+            k = rt.size
+            lam = 2.0 * minv * (data[k:, :k] @ rt + data[k:, k:] @ rtd)
+        omega = sliding_term(lam, self.rho, self.eps) if self.rho > 0 else np.zeros_like(lam)
+        m2 = np.repeat(self.masses, 2)
+        nu = m2 * acc.ravel() + _apply(self.KDs, rtd) + _apply(self.KPs, rt) + omega
+        n = self.n
+        return {"nu": nu.reshape(n, 2), "position_error": rt.reshape(n, 2), "position_error_rate": rtd.reshape(n, 2),
+                "omega": omega.reshape(n, 2), "lambda": lam.reshape(n, 2), "target": rs}
+
+    def lyapunov(self, rt, rtd, spring_energy) -> float:
+        """``V_p = rt'^T M rt' / 2 + rt^T K_Ps rt / 2 + H_c(zt)`` [J] (eq. Lyapunov_function_2)."""
+        rt, rtd = np.ravel(rt), np.ravel(rtd)
+        m2 = np.repeat(self.masses, 2)
+        return float(0.5 * rtd @ (m2 * rtd) + 0.5 * rt @ _apply(self.KPs, rt) + spring_energy)
+
+
+@dataclass(frozen=True, eq=False)
+class OrientationControl:
+    """Orientation PD per robot: ``u_phi = I (phi*'' + K_Dphi phit' + K_Pphi phit)``, ``phit = phi* - phi``.
+
+    Closed with the inverse dynamics it gives ``phit'' + K_D phit' + K_P phit = 0``.
+
+    Parameters
+    ----------
+    inertia : (n,) [kg m^2]
+        ``I = I_b + 3 J_r L^2 / (2 R^2)``.
+    KP, KD : float or (n,) [1/s^2], [1/s], > 0
+    reference : Reference of size n, optional
+        ``phi*(t)`` per robot (default constant 0).
+    wrap : bool
+        Wrap phit to (-pi, pi] so each robot turns the short way (default True).
+    """
+
+    inertia: np.ndarray
+    KP: np.ndarray
+    KD: np.ndarray
+    reference: Reference | None = None
+    wrap: bool = True
+
+    def __post_init__(self):
+        n = np.size(self.inertia)
+        object.__setattr__(self, "inertia", _validate.per_item(self.inertia, "inertia", n, positive=True, unit="kg m^2"))
+        object.__setattr__(self, "KP", _validate.per_item(self.KP, "K_Pphi", n, positive=True, unit="1/s^2"))
+        object.__setattr__(self, "KD", _validate.per_item(self.KD, "K_Dphi", n, positive=True, unit="1/s"))
+        if self.reference is not None and self.reference.size != n:
+            raise FormatrixValueError(f"the orientation reference must have {n} components (one per robot), got {self.reference.size}")
+
+    def evaluate(self, t, angles, angular_velocities) -> dict:
+        """``u_phi`` (n,) [N m] and the error ``phit`` (n,) [rad]."""
+        if self.reference is None:
+            ref, dref, ddref = 0.0, 0.0, 0.0
+        else:
+            ref, dref, ddref = self.reference.evaluate(t)
+        err = ref - angles
+        if self.wrap:
+            err = wrap_angle(err)
+        derr = dref - angular_velocities
+        return {"u_phi": self.inertia * (ddref + self.KD * derr + self.KP * err), "angle_error": err,
+                "angle_error_rate": derr}

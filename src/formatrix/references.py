@@ -1,0 +1,189 @@
+"""Reference signals with exact first and second time derivatives.
+
+A reference is a callable ``ref(t) -> (value, velocity, acceleration)``, each of shape
+``(k,)`` for a scalar t (or ``(n_t, k)`` for an array of times). Built from data only:
+no user text is ever evaluated.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from . import _validate
+from .exceptions import FormatrixValueError
+
+__all__ = ["Reference", "ConstantReference", "PaperPath", "WaypointSpline", "StackedReference"]
+
+
+class Reference(ABC):
+    """Interface: ``size`` (k) and ``evaluate(t) -> (value, d/dt, d2/dt2)``."""
+
+    size: int
+
+    @abstractmethod
+    def evaluate(self, t): ...
+
+    def __call__(self, t):
+        return self.evaluate(t)
+
+    def params(self) -> dict:
+        return {"type": type(self).__name__}
+
+
+@dataclass(frozen=True, eq=False, init=False)
+class ConstantReference(Reference):
+    """A constant value; derivatives are zero.
+
+    >>> ConstantReference([1.0, 2.0])(3.0)[0]
+    array([1., 2.])
+    """
+
+    value: np.ndarray
+
+    def __init__(self, value):
+        v = _validate.float_array(value, "value")
+        object.__setattr__(self, "value", np.atleast_1d(v).astype(float))
+
+    @property
+    def size(self) -> int:
+        return int(self.value.shape[0])
+
+    def evaluate(self, t):
+        t = np.asarray(t, dtype=float)
+        v = np.broadcast_to(self.value, t.shape + self.value.shape).copy()
+        z = np.zeros_like(v)
+        return v, z, z.copy()
+
+    def params(self) -> dict:
+        return {"type": "constant", "value": self.value.tolist()}
+
+
+@dataclass(frozen=True, eq=False)
+class PaperPath(Reference):
+    """The reconstructed reference path of the paper's scenarios (``paper_scenarios.md``).
+
+    With ``tau = clip(t / T, 0, 1)`` and ``s = 10 tau^3 - 15 tau^4 + 6 tau^5``:
+    ``x = x0 + dx s``, ``y = y0 + dy s + A sin(2 pi s)``. Defaults: start (-6, 5),
+    displacement (12, -4), amplitude 2 m, duration T = 50 s. Derivatives are exact
+    (chain rule through s; s' and s'' vanish at tau = 0 and 1, so the path is C2).
+
+    >>> p = PaperPath()
+    >>> p(0.0)[0], p(50.0)[0], p(80.0)[1]
+    (array([-6.,  5.]), array([6., 1.]), array([0., 0.]))
+    """
+
+    start: tuple = (-6.0, 5.0)
+    displacement: tuple = (12.0, -4.0)
+    amplitude: float = 2.0
+    duration: float = 50.0
+    size = 2
+
+    def __post_init__(self):
+        _validate.float_array(self.start, "start", shape=(2,))
+        _validate.float_array(self.displacement, "displacement", shape=(2,))
+        _validate.scalar(self.amplitude, "amplitude")
+        _validate.scalar(self.duration, "duration", positive=True, unit="s")
+
+    def evaluate(self, t):
+        t = np.asarray(t, dtype=float)
+        T = float(self.duration)
+        tau = np.clip(t / T, 0.0, 1.0)
+        inside = (t > 0) & (t < T)
+        s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+        ds = np.where(inside, (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T, 0.0)
+        dds = np.where(inside, (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2, 0.0)
+        x0, y0 = (float(v) for v in self.start)
+        dx, dy = (float(v) for v in self.displacement)
+        A, w = float(self.amplitude), 2 * np.pi
+        x = x0 + dx * s
+        y = y0 + dy * s + A * np.sin(w * s)
+        vx = dx * ds
+        vy = (dy + A * w * np.cos(w * s)) * ds
+        ax = dx * dds
+        ay = (dy + A * w * np.cos(w * s)) * dds - A * w**2 * np.sin(w * s) * ds**2
+        st = lambda a, b: np.stack([a, b], axis=-1)  # noqa: E731
+        return st(x, y), st(vx, vy), st(ax, ay)
+
+    def params(self) -> dict:
+        return {"type": "paper_path", "start": list(self.start), "displacement": list(self.displacement),
+                "amplitude": self.amplitude, "duration": self.duration}
+
+
+@dataclass(frozen=True, eq=False, init=False)
+class WaypointSpline(Reference):
+    """A C2 cubic spline through waypoints (scipy ``CubicSpline``), at rest at both ends.
+
+    Before the first time it holds the first point, after the last it holds the last.
+
+    Parameters
+    ----------
+    times : (w,) strictly increasing [s]
+    points : (w, k) waypoints
+
+    >>> ref = WaypointSpline([0, 10], [[0, 0], [5, 5]])
+    >>> ref(10.0)[0], ref(20.0)[1]
+    (array([5., 5.]), array([0., 0.]))
+    """
+
+    times: np.ndarray
+    points: np.ndarray
+
+    def __init__(self, times, points):
+        t = _validate.float_array(times, "times", ndim=1)
+        p = _validate.float_array(points, "points")
+        if p.ndim == 1:
+            p = p[:, None]
+        if t.shape[0] < 2:
+            raise FormatrixValueError(f"`times` needs at least 2 waypoints, got {t.shape[0]}")
+        if p.shape[0] != t.shape[0]:
+            raise FormatrixValueError(f"`points` must have one row per time ({t.shape[0]}), got {p.shape[0]}")
+        if np.any(np.diff(t) <= 0):
+            k = int(np.argmax(np.diff(t) <= 0))
+            raise FormatrixValueError(f"`times` must be strictly increasing, got {t[k]} then {t[k + 1]}")
+        object.__setattr__(self, "times", t)
+        object.__setattr__(self, "points", p)
+        object.__setattr__(self, "_spline", CubicSpline(t, p, bc_type="clamped", axis=0))
+
+    @property
+    def size(self) -> int:
+        return int(self.points.shape[1])
+
+    def evaluate(self, t):
+        t = np.asarray(t, dtype=float)
+        tc = np.clip(t, self.times[0], self.times[-1])
+        inside = ((t >= self.times[0]) & (t <= self.times[-1]))[..., None]
+        sp = self._spline
+        return sp(tc), np.where(inside, sp(tc, 1), 0.0), np.where(inside, sp(tc, 2), 0.0)
+
+    def params(self) -> dict:
+        return {"type": "waypoints", "times": self.times.tolist(), "points": self.points.tolist()}
+
+
+@dataclass(frozen=True, eq=False, init=False)
+class StackedReference(Reference):
+    """Concatenate references component-wise (e.g. a path (x, y) and a constant angle).
+
+    >>> ref = StackedReference(PaperPath(), ConstantReference([np.pi / 3]))
+    >>> ref.size, ref(0.0)[0].round(4)
+    (3, array([-6.    ,  5.    ,  1.0472]))
+    """
+
+    parts: tuple
+
+    def __init__(self, *parts):
+        object.__setattr__(self, "parts", tuple(parts))
+
+    @property
+    def size(self) -> int:
+        return sum(p.size for p in self.parts)
+
+    def evaluate(self, t):
+        outs = [p.evaluate(t) for p in self.parts]
+        return tuple(np.concatenate([o[i] for o in outs], axis=-1) for i in range(3))
+
+    def params(self) -> dict:
+        return {"type": "stacked", "parts": [p.params() for p in self.parts]}
