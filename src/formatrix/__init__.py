@@ -7,7 +7,10 @@ Multi-Agent Systems". Layers (a lower one never imports a higher one)::
           -> closedloop -> simulation -> scenarios -> plots / report -> cli
 """
 
-from .couplings import BarrierSpring, Coupling, QuadraticSpring
+from .agents import OmniRobot, PointMass
+from .closedloop import ClosedLoop, StateLayout
+from .controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl, lyapunov_matrix, sliding_term
+from .couplings import BarrierSpring, CompositeCoupling, Coupling, QuadraticSpring
 from .exceptions import (
     DegenerateConfigurationError,
     FormatrixError,
@@ -43,7 +46,10 @@ from .graph import (
     triangular_lattice,
 )
 from .porthamiltonian import IPSModel, casimir
+from .references import ConstantReference, PaperPath, Reference, StackedReference, WaypointSpline
 from .rigidity import RigidityReport, is_minimally_rigid, is_rigid, rigidity_report, trivial_motions
+from .simulation import InitialState, Problem, Result, SolverOptions, min_pair_distance, simulate
+from .scenarios import Scenario, list_scenarios, load_scenario
 
 __version__ = "0.1.0"
 

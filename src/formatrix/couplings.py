@@ -17,8 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _validate
+from .exceptions import FormatrixTypeError, FormatrixValueError
 
-__all__ = ["Coupling", "BarrierSpring", "QuadraticSpring"]
+__all__ = ["Coupling", "BarrierSpring", "QuadraticSpring", "CompositeCoupling"]
 
 
 class Coupling(ABC):
@@ -100,16 +101,19 @@ class BarrierSpring(Coupling):
         zt = np.asarray(zt, dtype=float)
         zs, mu = self.z_star, self.mu
         z = zt + zs
+        # mu (zt + z*^3 / (2 z^2) - z*/2) over a common denominator: mu zt^2 (3 z* + 2 zt) / (2 z^2).
+        # Same function, but free of the cancellation that made H slightly negative for small |zt|.
         with np.errstate(divide="ignore", invalid="ignore"):
-            comp = mu * (zt + zs**3 / (2.0 * z**2) - zs / 2.0)
+            comp = mu * zt**2 * (3.0 * zs + 2.0 * zt) / (2.0 * z**2)
         return np.where(zt < 0, np.where(z > 0, comp, np.inf), 1.5 * mu * zt**2 / zs)
 
     def force(self, zt):
         zt = np.asarray(zt, dtype=float)
         zs, mu = self.z_star, self.mu
         z = zt + zs
+        # mu (1 - z*^3 / z^3) written as mu zt (z^2 + z z* + z*^2) / z^3 (no cancellation near zt = 0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            comp = mu * (1.0 - (zs / z) ** 3)
+            comp = mu * zt * (z**2 + z * zs + zs**2) / z**3
         return np.where(zt < 0, np.where(z > 0, comp, -np.inf), 3.0 * mu * zt / zs)
 
     def stiffness(self, zt):
@@ -163,3 +167,61 @@ class QuadraticSpring(Coupling):
 
     def __repr__(self) -> str:
         return f"QuadraticSpring(m={self.m})"
+
+
+@dataclass(frozen=True, eq=False, init=False)
+class CompositeCoupling(Coupling):
+    """Different Hamiltonians on different edges: ``parts`` is a list of ``(edge_indices, coupling)``.
+
+    Every edge belongs to exactly one part.
+
+    >>> c = CompositeCoupling(2, [([0], BarrierSpring(1.0, 10.0)), ([1], QuadraticSpring(2.0, 4.0))])
+    >>> c.z_star, c.force(np.array([0.5, 0.5]))
+    (array([1., 2.]), array([15.,  2.]))
+    """
+
+    z_star: np.ndarray
+    parts: tuple
+
+    def __init__(self, m: int, parts):
+        owner = np.full(int(m), -1)
+        clean = []
+        for p, (idx, coupling) in enumerate(parts):
+            idx = np.asarray(idx, dtype=np.int64).ravel()
+            if not isinstance(coupling, Coupling):
+                raise FormatrixTypeError(f"part {p}: expected a Coupling, got {type(coupling).__name__}")
+            if idx.size != coupling.m:
+                raise FormatrixValueError(f"part {p}: {idx.size} edges but its coupling has {coupling.m}")
+            if np.any((idx < 0) | (idx >= m)):
+                raise FormatrixValueError(f"part {p}: edge index out of range 0..{m - 1}")
+            if np.any(owner[idx] >= 0):
+                k = int(idx[np.argmax(owner[idx] >= 0)])
+                raise FormatrixValueError(f"edge {k} is given two Hamiltonians (parts {owner[k]} and {p})")
+            owner[idx] = p
+            clean.append((idx, coupling))
+        if np.any(owner < 0):
+            raise FormatrixValueError(f"edge {int(np.argmax(owner < 0))} has no Hamiltonian")
+        zs = np.empty(int(m))
+        for idx, c in clean:
+            zs[idx] = c.z_star
+        object.__setattr__(self, "z_star", zs)
+        object.__setattr__(self, "parts", tuple(clean))
+
+    def _map(self, method, zt):
+        zt = np.asarray(zt, dtype=float)
+        out = np.empty(self.m)
+        for idx, c in self.parts:
+            out[idx] = getattr(c, method)(zt[idx])
+        return out
+
+    def energy(self, zt):
+        return self._map("energy", zt)
+
+    def force(self, zt):
+        return self._map("force", zt)
+
+    def stiffness(self, zt):
+        return self._map("stiffness", zt)
+
+    def params(self) -> dict:
+        return {"type": "composite", "parts": [{"edges": i.tolist(), **c.params()} for i, c in self.parts]}

@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time as _time
 from dataclasses import dataclass, field
 
@@ -504,17 +503,11 @@ class Result:
     # ------------------------------------------------------------------ I/O
     def save(self, path) -> str:
         """Write NetCDF (h5netcdf engine) atomically: a temporary file, then rename."""
-        path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".nc", dir=folder)
-        os.close(fd)
-        try:
+        from ._io import atomic_path
+
+        with atomic_path(path, suffix=".nc") as tmp:
             self.dataset.to_netcdf(tmp, engine="h5netcdf")
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return path
+        return os.fspath(path)
 
     @classmethod
     def load(cls, path) -> "Result":
