@@ -205,7 +205,7 @@ def rigidity_report(positions, edges, *, tol: float | None = None) -> RigidityRe
     msgs = []
     what = "minimally rigid" if minimal else ("rigid but not minimally rigid (it has redundant edges)" if rigid else "not rigid (it has a generic flex)")
     crit = "Laman / pebble game" if d == 2 else "randomized rank test"
-    msgs.append(f"the graph is generically {what} in {d}D ({crit}); m = {m}, {'=' if m == exp else ('>' if m > exp else '<')} d n - d(d+1)/2 = {exp}")
+    msgs.append(f"the graph is generically {what} in {d}D ({crit}); m = {m} edges {'=' if m == exp else ('>' if m > exp else '<')} d n - d(d+1)/2 = {exp}")
     if d * n <= DENSE_RANK_LIMIT:
         F = formation_matrix(r, e)
         s = sla.svdvals(F) if m else np.zeros(0)

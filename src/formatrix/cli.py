@@ -1,0 +1,265 @@
+"""The ``formatrix`` command.
+
+    formatrix list
+    formatrix show SCENARIO|FILE
+    formatrix run SCENARIO|FILE --out DIR [--force] [--no-animation] [--t-end T]
+    formatrix reproduce --out DIR [--force]
+    formatrix bondgraph SCENARIO|FILE --out DIR [--force]
+
+Exit codes: 0 success, 1 a run that did not complete (collision, solver failure,
+interrupt: the partial result is still written), 2 bad input. Errors are one line on
+stderr (``formatrix: error: ...``); ``--debug`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+from .exceptions import FormatrixError
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+PAPER_SCENARIOS = ("paper-leader", "paper-position-no-omega", "paper-position")
+
+
+class _Reporter:
+    """Progress and messages on stderr; silent with --quiet."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.tty = sys.stderr.isatty()
+        self._last_decile = -1
+
+    def info(self, msg: str) -> None:
+        if not self.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    def progress(self, label: str):
+        self._last_decile = -1
+
+        def cb(t, t_end):
+            if self.quiet:
+                return
+            frac = min(1.0, t / t_end) if t_end else 1.0
+            if self.tty:
+                print(f"\r{label}: t = {t:7.2f} / {t_end:g} s ({100 * frac:5.1f} %)", end="", file=sys.stderr, flush=True)
+                if frac >= 1.0:
+                    print(file=sys.stderr)
+            else:
+                dec = int(frac * 10)
+                if dec > self._last_decile:
+                    self._last_decile = dec
+                    print(f"{label}: t = {t:.2f} / {t_end:g} s ({100 * frac:.0f} %)", file=sys.stderr, flush=True)
+        return cb
+
+
+class _UsageError(FormatrixError, ValueError):
+    pass
+
+
+def _prepare_out(path: str, force: bool) -> str:
+    path = os.path.abspath(path)
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise _UsageError(f"--out {path!r} exists and is not a folder")
+    if os.path.isdir(path) and os.listdir(path) and not force:
+        raise _UsageError(f"the output folder {path!r} exists and is not empty; use --force to write into it")
+    os.makedirs(path, exist_ok=True)
+    return path
+
+
+def _write_json(path, obj):
+    from ._io import write_text
+
+    write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _bondgraph(scenario, folder):
+    from .bondgraph import write_bondgraph_outputs
+
+    cl = scenario.problem.closed_loop
+    return write_bondgraph_outputs(scenario.graph, folder, coupling=cl.formation.coupling,
+                                   damping=cl.formation.damping, masses=cl.masses, with_input=cl.external is not None,
+                                   name=scenario.name)
+
+
+def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True):
+    """Simulate a scenario and write result.nc, summary.json, figures/ and the animation."""
+    from .analysis import summary
+    from .simulation import simulate
+
+    rep.info(f"formatrix: running {scenario.name} ({scenario.problem.t_end:g} s simulated) -> {out}")
+    t0 = time.perf_counter()
+    result = simulate(scenario, progress=rep.progress(scenario.name))
+    wall = time.perf_counter() - t0
+    result.save(os.path.join(out, "result.nc"))
+    summ = summary(result, wall_time_s=wall)
+    _write_json(os.path.join(out, "summary.json"), summ)
+    figures = []
+    if scenario.outputs.get("figures", True):
+        from .plots import write_figures
+
+        figures = write_figures(result, os.path.join(out, "figures"))
+    anim = None
+    if animation and scenario.outputs.get("animation", True):
+        from .animation import write_animation
+
+        rep.info(f"formatrix: writing the animation of {scenario.name}")
+        anim = write_animation(result, os.path.join(out, "animation"), fps=int(scenario.outputs.get("animation_fps", 20)))
+    return result, summ, figures, anim
+
+
+def _cmd_list(args, rep):
+    from .scenarios import list_scenarios
+
+    for name, desc in list_scenarios().items():
+        print(f"{name:28s} {desc}")
+    return EXIT_OK
+
+
+def _cmd_show(args, rep):
+    from .rigidity import rigidity_report
+    from .scenarios import load_scenario
+
+    sc = load_scenario(args.scenario)
+    print(f"# scenario {sc.name} ({sc.source})")
+    if sc.description:
+        print(f"# {sc.description}")
+    print(json.dumps(sc.config, indent=2, default=_json_default))
+    ini = sc.problem.initial
+    if sc.shape is not None:
+        print("\n# rigidity at the desired shape r*")
+        print(rigidity_report(sc.shape, sc.graph))
+    print("\n# rigidity at the initial positions r(0)")
+    print(rigidity_report(ini.positions, sc.graph))
+    return EXIT_OK
+
+
+def _cmd_run(args, rep):
+    from .scenarios import load_scenario
+
+    overrides = {"simulation": {"t_end": args.t_end}} if args.t_end is not None else None
+    sc = load_scenario(args.scenario, overrides=overrides)
+    out = _prepare_out(args.out, args.force)
+    result, summ, figures, anim = run_scenario(sc, out, rep, animation=not args.no_animation)
+    if not result.success:
+        print(f"formatrix: run {sc.name} stopped early ({result.status}): {result.message}; "
+              f"partial result in {os.path.join(out, 'result.nc')}", file=sys.stderr)
+        return EXIT_FAILED
+    rep.info(f"formatrix: {sc.name} done in {summ['wall_time_s']:.1f} s: {len(figures)} figures"
+             + (f", animation {os.path.basename(anim)}" if anim else "") + f" in {out}")
+    return EXIT_OK
+
+
+def _cmd_bondgraph(args, rep):
+    from .scenarios import load_scenario
+
+    sc = load_scenario(args.scenario)
+    out = _prepare_out(args.out, args.force)
+    paths = _bondgraph(sc, out)
+    for p in (paths.values() if isinstance(paths, dict) else paths):
+        rep.info(f"formatrix: wrote {p}")
+    return EXIT_OK
+
+
+def _cmd_reproduce(args, rep):
+    from .report import ReportEntry, paper_claims, write_report
+    from .scenarios import load_scenario
+
+    out = _prepare_out(args.out, args.force)
+    entries, failed = [], []
+    for name in PAPER_SCENARIOS:
+        sc = load_scenario(name)
+        folder = os.path.join(out, name)
+        os.makedirs(folder, exist_ok=True)
+        result, summ, figures, anim = run_scenario(sc, folder, rep, animation=not args.no_animation)
+        if not result.success:
+            failed.append(name)
+        links = [("result.nc", f"{name}/result.nc"), ("summary.json", f"{name}/summary.json")]
+        if anim:
+            links.append((os.path.basename(anim), f"{name}/{os.path.basename(anim)}"))
+        try:
+            bg = _bondgraph(sc, os.path.join(folder, "bondgraph"))
+            for p in (bg.values() if isinstance(bg, dict) else bg):
+                links.append((f"bond graph: {os.path.basename(p)}", os.path.relpath(p, out)))
+        except ImportError:
+            pass
+        entries.append(ReportEntry(name=name, title=sc.description or name, description=sc.description,
+                                   figures=figures, claims=paper_claims(name, result), summary=summ, links=links))
+    path = write_report(entries, os.path.join(out, "report.html"),
+                        title="formatrix: the paper's scenarios reproduced")
+    rep.info(f"formatrix: report written to {path}")
+    if failed:
+        print(f"formatrix: {len(failed)} run(s) stopped early: {', '.join(failed)}; see {path}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--quiet", "-q", action="store_true", help="no progress or messages on stderr")
+    common.add_argument("--debug", action="store_true", help="show the full traceback on errors")
+    p = argparse.ArgumentParser(prog="formatrix", parents=[common],
+                                description="Energy-based formation control of multi-robot systems (Formation Matrix, CbI).")
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"formatrix {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    s = sub.add_parser("list", parents=[common], help="list the built-in scenarios")
+    s.set_defaults(func=_cmd_list)
+    s = sub.add_parser("show", parents=[common], help="print a scenario's resolved configuration and rigidity analysis")
+    s.add_argument("scenario", metavar="SCENARIO|FILE")
+    s.set_defaults(func=_cmd_show)
+    s = sub.add_parser("run", parents=[common], help="simulate a scenario; write result.nc, summary.json, figures, animation")
+    s.add_argument("scenario", metavar="SCENARIO|FILE")
+    s.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    s.add_argument("--force", action="store_true", help="write into an existing, non-empty output folder")
+    s.add_argument("--no-animation", action="store_true", help="skip the animation")
+    s.add_argument("--t-end", type=float, default=None, metavar="T", help="override the horizon [s]")
+    s.set_defaults(func=_cmd_run)
+    s = sub.add_parser("reproduce", parents=[common], help="run the paper's three scenarios and write DIR/report.html")
+    s.add_argument("--out", required=True, metavar="DIR")
+    s.add_argument("--force", action="store_true")
+    s.add_argument("--no-animation", action="store_true")
+    s.set_defaults(func=_cmd_reproduce)
+    s = sub.add_parser("bondgraph", parents=[common], help="write the IPS bond graph (JSON, DOT, picture, equations)")
+    s.add_argument("scenario", metavar="SCENARIO|FILE")
+    s.add_argument("--out", required=True, metavar="DIR")
+    s.add_argument("--force", action="store_true")
+    s.set_defaults(func=_cmd_bondgraph)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    rep = _Reporter(args.quiet)
+    try:
+        return args.func(args, rep)
+    except (FormatrixError, ValueError, TypeError, OSError) as exc:
+        if args.debug:
+            raise
+        kind = "error" if isinstance(exc, (FormatrixError, OSError)) else "internal error"
+        print(f"formatrix: {kind}: {exc}", file=sys.stderr)
+        return EXIT_USAGE if isinstance(exc, FormatrixError) or isinstance(exc, OSError) else EXIT_FAILED
+    except KeyboardInterrupt:
+        print("formatrix: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
