@@ -1,0 +1,203 @@
+"""The closed loops of Sections V-VIII simulated: exactness of the inverse dynamics, Lyapunov
+functions, power balance, Casimir, an analytic oscillator, collisions, NetCDF round trip."""
+
+import numpy as np
+import pytest
+import xarray as xr
+
+import formatrix as fx
+from formatrix.agents import omni_input_matrix, omni_input_matrix_inverse
+
+H = 1.5 * np.sin(np.pi / 3)
+SHAPE = np.array([[0, 0], [-0.75, -H], [0.75, -H], [-1.5, -2 * H], [0, -2 * H], [1.5, -2 * H]])
+G1 = np.array([(1, 2), (1, 3), (2, 3), (2, 4), (2, 5), (3, 5), (3, 6), (4, 5), (5, 6)]) - 1
+Q0 = np.array([[-6, 5, np.pi / 6], [-7, 3, 0], [-5, 3, np.pi / 4], [-7, 2, np.pi / 2], [-6, 1, 3 * np.pi / 2], [-6, 0, np.pi / 4]])
+QD0 = np.array([[1 / 4, 1 / 13, 0], [1 / 5, 1 / 5, 0], [1 / 10, 3 / 20, 0], [1 / 50, 1 / 70, 0], [1 / 7, 1 / 5, 0], [1 / 4, 1 / 30, 0]])
+ROBOT = dict(base_mass=1.5, arm=0.2, wheel_radius=0.024, base_inertia=0.0216, wheel_inertia=12.24e-6)
+FAST = fx.SolverOptions(output_dt=0.05)
+
+
+def _robot(n=6):
+    return fx.OmniRobot(**ROBOT, n=n)
+
+
+def _leader_loop(plant, reference=None, dynamic=False):
+    g = fx.Graph(6, G1)
+    fl = fx.FormationLaw(g, fx.BarrierSpring(1.5, 10.0, m=9), 20.0, dynamic=dynamic)
+    ref = reference or fx.StackedReference(fx.PaperPath(), fx.ConstantReference([np.pi / 3]))
+    ext = fx.LeaderControl(g, 0, 1, 20.0, 20.0, ref, target=SHAPE)
+    ori = fx.OrientationControl(plant.rotational_inertia, 16.0, 8.0) if plant.rigid_body else None
+    return fx.ClosedLoop(plant, fl, ext, ori)
+
+
+def _initial(rigid=True, zt=None):
+    return fx.InitialState(positions=Q0[:, :2], velocities=QD0[:, :2],
+                           angles=Q0[:, 2] if rigid else None, angular_velocities=QD0[:, 2] if rigid else None, zt=zt)
+
+
+def test_inverse_dynamics_equals_point_mass():
+    """tau = G^-1 (u_r + u_phi + C qdot) cancels the base dynamics exactly: same r(t) as point masses."""
+    robot = _robot()
+    rigid = fx.simulate(fx.Problem(closed_loop=_leader_loop(robot), initial=_initial(), t_end=10.0, solver=FAST))
+    pm = fx.PointMass(robot.translational_mass, n=6)
+    point = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm), initial=_initial(False), t_end=10.0, solver=FAST))
+    assert rigid.success and point.success
+    np.testing.assert_allclose(rigid.positions, point.positions, atol=1e-7)
+    assert np.all(np.isfinite(rigid.wheel_torques))
+
+
+def test_orientation_error_obeys_linear_ode():
+    """phit'' + K_D phit' + K_P phit = 0: critically damped for K_P = 16, K_D = 8."""
+    res = fx.simulate(fx.Problem(closed_loop=_leader_loop(_robot()), initial=_initial(), t_end=5.0, solver=FAST))
+    e0 = fx.wrap_angle(0.0 - Q0[:, 2])
+    de0 = -QD0[:, 2]
+    t = res.t[:, None]
+    expected = (e0 + (de0 + 4 * e0) * t) * np.exp(-4 * t)
+    np.testing.assert_allclose(res.dataset["angle_error"].values, expected, atol=1e-7)
+
+
+def test_G_inverse_exact():
+    rng = np.random.default_rng(1)
+    phi = rng.uniform(-10, 10, 50)
+    R = rng.uniform(0.01, 0.1, 50)
+    L = rng.uniform(0.1, 0.5, 50)
+    prod = omni_input_matrix(phi, R, L) @ omni_input_matrix_inverse(phi, R, L)
+    np.testing.assert_allclose(prod, np.broadcast_to(np.eye(3), prod.shape), atol=1e-13)
+
+
+def test_leader_lyapunov_never_increases_constant_reference():
+    """Proposition 4 (ii): dV/dt = -rdot^T T^T gamma T rdot <= 0 for constant a*."""
+    ref = fx.ConstantReference([-4.0, 4.0, np.pi / 3])
+    loop = _leader_loop(fx.PointMass(1.531875, n=6), reference=ref)
+    res = fx.simulate(fx.Problem(closed_loop=loop, initial=_initial(False), t_end=20.0, solver=FAST))
+    V = res.lyapunov
+    assert np.all(np.diff(V) <= 1e-9 * V[0])
+    assert V[-1] < 1e-3 * V[0]
+
+
+def _position_loop(rho=0.0, eps=0.1, reference=None, plant=None):
+    vrs = SHAPE.copy()
+    vrs[[3, 5]] = vrs[[5, 3]]
+    g = fx.complete_graph(6)
+    zs = fx.distances(vrs, g.edges)
+    plant = plant or fx.PointMass(1.531875, n=6)
+    fl = fx.FormationLaw(g, fx.BarrierSpring(zs, 10.0), 20.0)
+    ext = fx.PositionControl(vrs, plant.translational_mass, reference or fx.ConstantReference([-4.0, 3.0]), 5.0, 10.0,
+                             rho=rho, eps=eps)
+    return fx.ClosedLoop(plant, fl, ext)
+
+
+def test_position_lyapunov_never_increases_without_omega():
+    """Proposition 5 (ii): dV_p/dt = -rt'^T Pi rt' <= 0 with omega = 0 and a constant reference."""
+    res = fx.simulate(fx.Problem(closed_loop=_position_loop(rho=0.0), initial=_initial(False), t_end=20.0, solver=FAST))
+    V = res.lyapunov
+    assert np.all(np.diff(V) <= 1e-9 * V[0])
+
+
+def test_power_balance_along_trajectory():
+    """dW/dt (finite differences of the simulated W) equals -zdot^T B zdot + rdot^T nu.
+
+    Central differences are second order: the gap must be small and shrink ~4x when the
+    sampling step halves (checked away from t = 0, where the transient is sharpest)."""
+    gaps = []
+    for dt in (0.002, 0.001):
+        opts = fx.SolverOptions(output_dt=dt, rtol=1e-10, atol=1e-12)
+        res = fx.simulate(fx.Problem(closed_loop=_position_loop(rho=50.0), initial=_initial(False), t_end=2.0, solver=opts))
+        dWdt = np.gradient(res.total_energy, res.t, edge_order=2)
+        balance = res.dataset["power_supplied"].values - res.dataset["power_dissipated"].values
+        sel = res.t > 0.1
+        gaps.append(np.abs(dWdt - balance)[sel].max())
+        scale = np.abs(balance).max()
+        assert np.abs(res.power_balance_residual).max() < 1e-9 * scale
+    assert gaps[1] < 1e-4 * scale
+    assert gaps[1] < gaps[0] / 2.5
+
+
+def test_dynamic_law_on_casimir_leaf_equals_static():
+    pm = fx.PointMass(1.531875, n=6)
+    static = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm), initial=_initial(False), t_end=10.0, solver=FAST))
+    dyn = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm, dynamic=True), initial=_initial(False), t_end=10.0, solver=FAST))
+    np.testing.assert_allclose(dyn.positions, static.positions, atol=1e-7)
+
+
+def test_dynamic_law_off_leaf_keeps_casimir_offset():
+    """Remark 5: off Omega_c the Casimir K = F r - zt keeps its initial offset from z*."""
+    pm = fx.PointMass(1.531875, n=6)
+    z0 = fx.distances(Q0[:, :2], G1)
+    delta = np.linspace(-0.2, 0.2, 9)
+    dyn = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm, dynamic=True), initial=_initial(False, zt=z0 - 1.5 + delta),
+                                 t_end=10.0, solver=FAST))
+    K = dyn.distances - dyn.dataset["controller_zt"].values
+    np.testing.assert_allclose(K, np.broadcast_to(1.5 - delta, K.shape), atol=1e-7)
+    static = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm), initial=_initial(False), t_end=10.0, solver=FAST))
+    assert np.abs(dyn.positions - static.positions).max() > 1e-2  # it drifts from the static law
+
+
+def test_two_agents_quadratic_spring_damped_oscillator():
+    """Two masses, one ECB (k, b), no leader: the length obeys mu z'' + b z' + k (z - z*) = 0, mu = m / 2."""
+    m, k, b, zs = 2.0, 8.0, 1.0, 1.0
+    g = fx.Graph(2, [(0, 1)])
+    loop = fx.ClosedLoop(fx.PointMass(m, n=2), fx.FormationLaw(g, fx.QuadraticSpring(zs, k), b))
+    z0 = 1.5
+    ini = fx.InitialState(positions=[[0, 0], [z0, 0]], velocities=[[0, 0], [0, 0]])
+    res = fx.simulate(fx.Problem(closed_loop=loop, initial=ini, t_end=10.0,
+                                 solver=fx.SolverOptions(output_dt=0.01, rtol=1e-10, atol=1e-12)))
+    mu = m / 2
+    wn, zeta = np.sqrt(k / mu), b / (2 * np.sqrt(k * mu))
+    wd = wn * np.sqrt(1 - zeta**2)
+    t = res.t
+    x0 = z0 - zs
+    analytic = zs + x0 * np.exp(-zeta * wn * t) * (np.cos(wd * t) + zeta * wn / wd * np.sin(wd * t))
+    np.testing.assert_allclose(res.distances[:, 0], analytic, atol=1e-8)
+    np.testing.assert_allclose(res.positions.mean(axis=1), np.broadcast_to([[z0 / 2, 0]], (t.size, 2)), atol=1e-10)
+
+
+def test_lyapunov_equation_residual_machine_precision():
+    ctl = _position_loop(rho=50.0).external
+    Hm, Q = ctl.H_matrix(), ctl.Q_matrix()
+    resid = Hm.T @ Q + Q @ Hm + np.eye(Hm.shape[0])
+    assert np.abs(resid).max() < 1e-12
+    assert np.linalg.eigvalsh(Q).min() > 0
+    # the dense solve (non-diagonal gains) agrees with the decoupled one
+    KP = 5.0 * np.eye(12)
+    KP[0, 1] = KP[1, 0] = 1e-3
+    dense = fx.PositionControl(ctl.shape, ctl.masses, fx.ConstantReference([0.0, 0.0]), KP, 10.0, rho=1.0, eps=0.1)
+    Hd, Qd = dense.H_matrix(), dense.Q_matrix()
+    assert np.abs(Hd.T @ Qd + Qd @ Hd + np.eye(24)).max() < 1e-12
+
+
+def test_agents_driven_at_each_other_collide_cleanly():
+    g = fx.Graph(2, [(0, 1)])
+    loop = fx.ClosedLoop(fx.PointMass(1.0, n=2), fx.FormationLaw(g, fx.QuadraticSpring(1.0, 1.0), 0.0))
+    ini = fx.InitialState(positions=[[0, 0], [1.0, 0.001]], velocities=[[5, 0], [-5, 0]])
+    res = fx.simulate(fx.Problem(closed_loop=loop, initial=ini, t_end=5.0, collision_distance=0.05))
+    assert res.status == "collision"
+    assert res.events[-1]["kind"] == "collision"
+    assert np.all(np.isfinite(res.positions))
+    assert res.min_pair_distance == pytest.approx(0.05, abs=1e-6)
+    assert res.t[-1] < 0.2
+
+
+def test_result_netcdf_roundtrip_bit_for_bit(tmp_path):
+    res = fx.simulate(fx.Problem(closed_loop=_leader_loop(_robot()), initial=_initial(), t_end=2.0, solver=FAST))
+    path = res.save(tmp_path / "r.nc")
+    back = fx.Result.load(path)
+    xr.testing.assert_identical(back.dataset, res.dataset)
+    assert back.events == res.events and back.solver_stats == res.solver_stats
+    assert [p.name for p in tmp_path.iterdir()] == ["r.nc"]
+
+
+def test_near_miss_events_recorded():
+    res = fx.simulate(fx.Problem(closed_loop=_leader_loop(_robot()), initial=_initial(), t_end=3.0, solver=FAST,
+                                 near_distance=1.2))
+    assert any(e["kind"] == "near_miss" for e in res.events)
+    assert all(e["distance"] < 1.2 for e in res.events)
+
+
+def test_min_pair_distance_over_all_pairs():
+    rng = np.random.default_rng(3)
+    r = rng.normal(size=(40, 2))
+    d, i, j = fx.min_pair_distance(r)
+    full = np.linalg.norm(r[:, None] - r[None], axis=2) + np.eye(40) * 1e9
+    assert d == pytest.approx(full.min())
+    assert full[i, j] == pytest.approx(d)
