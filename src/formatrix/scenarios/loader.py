@@ -466,9 +466,11 @@ def _build(doc, label):
             if np.any(owner[idx] >= 0):
                 raise ScenarioError(f"{where}: an edge is overridden twice")
             owner[idx] = o
-            merged = {k: v for k, v in ecb.items() if k in ("mu", "stiffness") and np.ndim(v) == 0}
+            kind_o = ov.get("hamiltonian", hamiltonian)
+            param = "mu" if kind_o == "barrier" else "stiffness"
+            merged = {param: ecb[param]} if kind_o == hamiltonian and param in ecb and np.ndim(ecb[param]) == 0 else {}
             merged.update(ov)
-            parts.append((idx, make(ov.get("hamiltonian", hamiltonian), merged, idx, where)))
+            parts.append((idx, make(kind_o, merged, idx, where)))
         rest = np.flatnonzero(owner < 0)
         if rest.size:
             base = {k: v for k, v in ecb.items() if np.ndim(v) == 0 or k not in ("mu", "stiffness")}
