@@ -31,6 +31,9 @@ __all__ = ["SolverOptions", "InitialState", "Problem", "Result", "simulate", "mi
 
 METHODS = {"DOP853": si.DOP853, "RK45": si.RK45, "RK23": si.RK23, "Radau": si.Radau, "BDF": si.BDF, "LSODA": si.LSODA}
 
+#: Engines: name -> module providing ``simulate(problem, progress=None) -> Result``.
+ENGINES = {"numpy": __name__, "jax": "formatrix.engines.jax_engine"}
+
 #: Above this many agents, pair distances use a k-d tree instead of all pairs.
 PAIRWISE_LIMIT = 1500
 
@@ -178,7 +181,8 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
     ----------
     problem : Problem, or any object with a ``to_problem()`` method (a scenario)
     engine : str
-        ``"numpy"`` (the default and only engine for now).
+        ``"numpy"`` (default: scipy's integrators, vectorised over edges, O(n + m) memory)
+        or ``"jax"`` (the optional extra ``formatrix[jax]``: JAX + diffrax, jit-compiled).
     progress : callable ``(t, t_end)``, optional
         Called at most twice a second during the run.
     **overrides
@@ -198,8 +202,17 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
             problem = dataclasses.replace(problem, **overrides)
         except TypeError as exc:
             raise FormatrixTypeError(f"unknown simulate() option: {exc}") from None
+    if engine not in ENGINES:
+        from .exceptions import suggest
+        raise FormatrixValueError(f"`engine` must be one of {', '.join(repr(e) for e in ENGINES)}, got {engine!r}{suggest(engine, ENGINES)}")
     if engine != "numpy":
-        raise FormatrixValueError(f"`engine` must be 'numpy', got {engine!r}")
+        import importlib
+
+        try:
+            mod = importlib.import_module(ENGINES[engine])
+        except ImportError as exc:
+            raise FormatrixValueError(f"engine {engine!r} is not installed ({exc}); install it with `pip install formatrix[{engine}]`") from None
+        return mod.simulate(problem, progress=progress)
     cl = problem.closed_loop
     opts = problem.solver
     y0 = problem.y0()
