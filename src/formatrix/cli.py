@@ -209,11 +209,14 @@ def _cmd_reproduce(args, rep):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    # --quiet / --debug work before or after the command; SUPPRESS keeps a sub-command's
+    # default from overwriting a value given before it
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--quiet", "-q", action="store_true", help="no progress or messages on stderr")
-    common.add_argument("--debug", action="store_true", help="show the full traceback on errors")
+    common.add_argument("--quiet", "-q", action="store_true", default=argparse.SUPPRESS, help="no progress or messages on stderr")
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the full traceback on errors")
     p = argparse.ArgumentParser(prog="formatrix", parents=[common],
                                 description="Energy-based formation control of multi-robot systems (Formation Matrix, CbI).")
+    p.set_defaults(quiet=False, debug=False)
     from . import __version__
 
     p.add_argument("--version", action="version", version=f"formatrix {__version__}")

@@ -94,14 +94,21 @@ class FormationLaw:
 
 
 def _target_check(graph: Graph, leader: int, neighbour: int, target) -> None:
+    """Raise RigidityError if F(r*) or T(r*) = [F(r*); A(r*)] is rank deficient at the target."""
+    rep = rigidity_report(target, graph.edges)
+    if rep.rank is not None and rep.rank < graph.m:
+        raise RigidityError(
+            f"F(r*) is rank deficient at the target: rank {rep.rank} < m = {graph.m} "
+            f"(expected {rep.expected_rank} for an infinitesimally rigid configuration); "
+            "the target shape is degenerate for this graph (collinear or otherwise special points)"
+        )
     T = transformation_matrix(target, graph.edges, leader, neighbour)
     rank = int(np.linalg.matrix_rank(T))
-    if rank < 2 * graph.n:
-        rep = rigidity_report(target, graph.edges)
+    if rank < T.shape[0]:
         raise RigidityError(
-            f"T(r*) = [F(r*); A(r*)] is singular at the target (rank {rank} < 2n = {2 * graph.n}); "
-            f"rank F(r*) = {rep.rank}, expected {rep.expected_rank}: the target configuration is degenerate "
-            "for this graph and leader edge"
+            f"T(r*) = [F(r*); A(r*)] is singular at the target (rank {rank} < 2n = {2 * graph.n}) although "
+            f"rank F(r*) = {rep.rank}: the leader edge ({graph.label(leader)}, {graph.label(neighbour)}) "
+            "adds no independent direction at this target"
         )
 
 

@@ -153,8 +153,15 @@ class IPSModel:
         f = self.coupling.force(zt) + self.damping * zdot
         pdot = -formation_transpose_product(u, e, f, self.graph.n)
         if nu is not None:
-            pdot = pdot + np.asarray(nu, dtype=float).reshape(pdot.shape)
+            pdot = pdot + self._nu(nu)
         return self.pack(v, pdot, zdot)
+
+    def _nu(self, nu) -> np.ndarray:
+        n, d = self.graph.n, self.d
+        arr = _validate.float_array(nu, "nu")
+        if arr.size != n * d:
+            raise FormatrixValueError(f"`nu` must have shape ({n}, {d}) or ({n * d},), got {arr.shape}")
+        return arr.reshape(n, d)
 
     def power_flows(self, x, nu=None) -> dict:
         """Power flows [W] at state x: into the masses, into the springs, dissipated, supplied.
@@ -165,7 +172,7 @@ class IPSModel:
         r, p, zt = self.unpack(x)
         xdot = self.vector_field(x, nu)
         v, pdot, zdot = self.unpack(xdot)
-        nu_ = np.zeros_like(v) if nu is None else np.asarray(nu, dtype=float).reshape(v.shape)
+        nu_ = np.zeros_like(v) if nu is None else self._nu(nu)
         return {
             "kinetic": float(np.sum(v * pdot)),
             "spring": float(self.coupling.force(zt) @ zdot),

@@ -27,7 +27,7 @@ from ..agents import OmniRobot, PointMass
 from ..closedloop import ClosedLoop
 from ..controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
 from ..couplings import BarrierSpring, CompositeCoupling, QuadraticSpring
-from ..exceptions import FormatrixError, ScenarioError, suggest
+from ..exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError, ScenarioError, suggest
 from ..graph import Graph, complete_graph, henneberg_graph, triangular_lattice
 from ..references import ConstantReference, PaperPath, StackedReference, WaypointSpline
 from ..simulation import InitialState, Problem, SolverOptions
@@ -72,6 +72,26 @@ SCHEMA = {
                    "collision_distance": "number", "near_distance": "number"},
     "outputs": {"snapshots": "numbers", "figures": "bool", "animation": "bool", "animation_fps": "int"},
 }
+
+
+class _ctx:
+    """Re-raise a lower-layer error with the scenario section that caused it.
+
+    Generic value / type errors become ScenarioError; specific ones (GraphError,
+    RigidityError, DegenerateConfigurationError) keep their type.
+    """
+
+    def __init__(self, where):
+        self.where = where
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, et, exc, tb):
+        if exc is None or isinstance(exc, ScenarioError) or not isinstance(exc, FormatrixError):
+            return False
+        cls = type(exc) if type(exc) not in (FormatrixValueError, FormatrixTypeError) else ScenarioError
+        raise cls(f"{self.where}: {exc}") from None
 
 
 def _num(value, where):
@@ -357,11 +377,9 @@ def _build(doc, label):
         for k in ("mass", "dimension"):
             if k in ag:
                 raise ScenarioError(f"[agents].{k} does not apply to model 'omni' (give base_mass, arm, wheel_radius, base_inertia, wheel_inertia)")
-        try:
+        with _ctx("[agents]"):
             plant = OmniRobot(**{k: _per(ag.get(k), f"[agents].{k}", n) for k in
                                  ("base_mass", "arm", "wheel_radius", "base_inertia", "wheel_inertia")}, n=n)
-        except ScenarioError:
-            raise
         d = 2
     else:
         for k in ("base_mass", "arm", "wheel_radius", "base_inertia", "wheel_inertia"):
@@ -370,7 +388,11 @@ def _build(doc, label):
         d = ag.get("dimension", shape.shape[1] if shape is not None else 2)
         if d < 1:
             raise ScenarioError(f"[agents].dimension must be >= 1, got {d}")
-        plant = PointMass(_per(ag.get("mass"), "[agents].mass", n), n=n, d=d)
+        masses = _per(ag.get("mass"), "[agents].mass", n)
+        if np.any(masses <= 0):
+            raise ScenarioError(f"[agents].mass must be > 0 kg, got {masses[np.argmax(masses <= 0)]}")
+        with _ctx("[agents]"):
+            plant = PointMass(masses, n=n, d=d)
     if shape is not None and shape.shape[1] != d:
         raise ScenarioError(f"[shape] points have {shape.shape[1]} coordinates, the agents move in d = {d}")
 
@@ -398,7 +420,8 @@ def _build(doc, label):
                 raise ScenarioError(f"[graph].edges[{k}] must be a pair [i, j], got {_short(e)}")
             edges.append((_agent_index(e[0], names, f"[graph].edges[{k}][0]"),
                           _agent_index(e[1], names, f"[graph].edges[{k}][1]")))
-        graph = Graph(n, np.array(edges, dtype=np.int64).reshape(-1, 2), names=names)
+        with _ctx("[graph]"):
+            graph = Graph(n, np.array(edges, dtype=np.int64).reshape(-1, 2), names=names)
     else:
         raise ScenarioError("[graph] needs `edges` (a list of [i, j] pairs) or `generator` ('complete', 'lattice', 'henneberg')")
     m = graph.m
@@ -431,6 +454,10 @@ def _build(doc, label):
         raise ScenarioError(f"[ecb].z_star must be > 0 m, got {z_star[k]} for edge {k}")
 
     def make(kind, table, idx, where):
+        with _ctx(where):
+            return _make(kind, table, idx, where)
+
+    def _make(kind, table, idx, where):
         zs = z_star[idx] if "z_star" not in table or table is ecb else _per(table["z_star"], f"{where}.z_star", idx.size)
         if kind == "barrier":
             if "stiffness" in table and table is not ecb:
@@ -481,7 +508,8 @@ def _build(doc, label):
         coupling = CompositeCoupling(m, parts)
     damping = _per(ecb.get("damping"), "[ecb].damping", m)
     law = ecb.get("law", "static")
-    formation = FormationLaw(graph, coupling, damping, dynamic=(law == "dynamic"))
+    with _ctx("[ecb]"):
+        formation = FormationLaw(graph, coupling, damping, dynamic=(law == "dynamic"))
 
     # --- initial state
     if pos_cfg is None:
@@ -526,9 +554,10 @@ def _build(doc, label):
     if plant.rigid_body:
         tgt = np.radians(_per(ori.get("target_deg"), "[orientation].target_deg", n, default=0.0))
         ref = ConstantReference(tgt)
-        orientation = OrientationControl(plant.rotational_inertia, _per(ori.get("KP"), "[orientation].KP", n),
-                                         _per(ori.get("KD"), "[orientation].KD", n), reference=ref,
-                                         wrap=ori.get("wrap", True))
+        with _ctx("[orientation]"):
+            orientation = OrientationControl(plant.rotational_inertia, _per(ori.get("KP"), "[orientation].KP", n),
+                                             _per(ori.get("KD"), "[orientation].KD", n), reference=ref,
+                                             wrap=ori.get("wrap", True))
     elif ori:
         raise ScenarioError("[orientation] needs rigid-body robots ([agents].model = 'omni')")
 
@@ -585,8 +614,9 @@ def _build(doc, label):
         target = None
         if lt.get("check_target", True) and shape is not None:
             target = shape
-        external = LeaderControl(graph, L, j, _gain(lt["KPa"], "[controller.leader].KPa"),
-                                 _gain(lt["KIa"], "[controller.leader].KIa"), ref, target=target)
+        with _ctx("[controller.leader]"):
+            external = LeaderControl(graph, L, j, _gain(lt["KPa"], "[controller.leader].KPa"),
+                                     _gain(lt["KIa"], "[controller.leader].KIa"), ref, target=target)
     elif kind == "position":
         pt = ctl.get("position")
         if pt is None:
@@ -599,30 +629,35 @@ def _build(doc, label):
             if k not in pt:
                 raise ScenarioError(f"[controller.position].{k} is required")
         fa = pt.get("frame_angle_deg")
-        external = PositionControl(
-            shape, plant.translational_mass, reference(pt["reference"], "[controller.position.reference]", 2),
-            _gain(pt["KPs"], "[controller.position].KPs"), _gain(pt["KDs"], "[controller.position].KDs"),
-            rho=_num(pt.get("rho", 0.0), "[controller.position].rho"), eps=_num(pt.get("eps", 0.0), "[controller.position].eps"),
-            frame_angle=None if fa is None else ConstantReference([math.radians(_num(fa, "[controller.position].frame_angle_deg"))]),
-            P=None if "P" not in pt else _num(pt["P"], "[controller.position].P"))
+        with _ctx("[controller.position]"):
+            external = PositionControl(
+                shape, plant.translational_mass, reference(pt["reference"], "[controller.position.reference]", 2),
+                _gain(pt["KPs"], "[controller.position].KPs"), _gain(pt["KDs"], "[controller.position].KDs"),
+                rho=_num(pt.get("rho", 0.0), "[controller.position].rho"), eps=_num(pt.get("eps", 0.0), "[controller.position].eps"),
+                frame_angle=None if fa is None else ConstantReference([math.radians(_num(fa, "[controller.position].frame_angle_deg"))]),
+                P=None if "P" not in pt else _num(pt["P"], "[controller.position].P"))
 
-    cl = ClosedLoop(plant, formation, external, orientation)
+    with _ctx("scenario"):
+        cl = ClosedLoop(plant, formation, external, orientation)
 
     sim = doc.get("simulation", {})
     if "t_end" not in sim:
         raise ScenarioError("[simulation].t_end is required (the horizon, in s)")
     sk = {k: (_num(sim[k], f"[simulation].{k}") if k != "method" else sim[k])
           for k in ("method", "rtol", "atol", "max_step", "output_dt") if k in sim}
-    solver = SolverOptions(**sk)
+    with _ctx("[simulation]"):
+        solver = SolverOptions(**sk)
     outs = doc.get("outputs", {})
     snaps = tuple(float(x) for x in np.atleast_1d(_arr(outs.get("snapshots", []), "[outputs].snapshots"))) if outs.get("snapshots") else ()
-    problem = Problem(closed_loop=cl, initial=InitialState(positions=positions, velocities=velocities, angles=angles,
-                                                           angular_velocities=w0, zt=zt0),
-                      t_end=_num(sim["t_end"], "[simulation].t_end"), solver=solver,
-                      collision_distance=_num(sim.get("collision_distance", 0.05), "[simulation].collision_distance"),
-                      near_distance=None if "near_distance" not in sim else _num(sim["near_distance"], "[simulation].near_distance"),
-                      snapshot_times=snaps, name=name, config=doc)
-    problem.y0()  # validates the initial state now (coincident agents, shapes)
+    with _ctx("[simulation]"):
+        problem = Problem(closed_loop=cl, initial=InitialState(positions=positions, velocities=velocities, angles=angles,
+                                                               angular_velocities=w0, zt=zt0),
+                          t_end=_num(sim["t_end"], "[simulation].t_end"), solver=solver,
+                          collision_distance=_num(sim.get("collision_distance", 0.05), "[simulation].collision_distance"),
+                          near_distance=None if "near_distance" not in sim else _num(sim["near_distance"], "[simulation].near_distance"),
+                          snapshot_times=snaps, name=name, config=doc)
+    with _ctx("[initial]"):
+        problem.y0()  # validates the initial state now (coincident agents, shapes)
     return Scenario(name=name, description=str(doc.get("description", "")).strip(), source=label, config=doc,
                     graph=graph, shape=shape, problem=problem)
 

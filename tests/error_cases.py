@@ -1,0 +1,147 @@
+"""Every bad input of docs/errors.md: how it is provoked, the exception type, the exact message.
+
+``python tests/error_cases.py`` rewrites docs/errors.md from this list; test_errors.py checks
+each row and that the document is up to date.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import pathlib
+import sys
+
+import numpy as np
+
+import formatrix as fx
+from formatrix import exceptions as E
+from formatrix.scenarios import scenario_from_dict
+
+TINY = {
+    "name": "tiny", "agents": {"count": 3, "model": "point_mass", "mass": 1.0},
+    "initial": {"positions": [[0, 0], [2, 0], [1, 2]]},
+    "graph": {"edges": [[0, 1], [1, 2], [0, 2]]},
+    "ecb": {"mu": 5.0, "damping": 2.0, "z_star": 1.0},
+    "simulation": {"t_end": 1.0},
+}
+
+
+def tiny(**changes):
+    """The small valid scenario with ``section={key: value}`` changes merged in."""
+    d = copy.deepcopy(TINY)
+    for section, upd in changes.items():
+        if isinstance(upd, dict) and isinstance(d.get(section), dict):
+            d[section].update(upd)
+        else:
+            d[section] = upd
+    return lambda: scenario_from_dict(d)
+
+
+def leader(**overrides):
+    return lambda: fx.load_scenario("paper-leader", overrides=overrides)
+
+
+def position(**overrides):
+    return lambda: fx.load_scenario("paper-position", overrides=overrides)
+
+
+H = 1.5 * math.sin(math.radians(60))
+G1 = [[1, 2], [1, 3], [2, 3], [2, 4], [2, 5], [3, 5], [3, 6], [4, 5], [5, 6]]
+
+# (bad input, how it is provoked, thunk, exception type)
+CASES = [
+    ("unknown key", "`dampin = 1` in [ecb]", tiny(ecb={"dampin": 1.0}), E.ScenarioError),
+    ("misspelt section", "a [simulaton] table", tiny(simulaton={}), E.ScenarioError),
+    ("wrong type", "`mu = \"abc\"` in [ecb]", tiny(ecb={"mu": "abc"}), E.ScenarioError),
+    ("wrong choice", "`model = \"omnii\"` in [agents]", tiny(agents={"count": 3, "model": "omnii", "mass": 1.0}), E.ScenarioError),
+    ("wrong shape (file)", "[initial].velocities with one row for 3 agents", tiny(initial={"velocities": [[0, 0]]}), E.ScenarioError),
+    ("wrong shape (API)", "formation_matrix(positions of shape (3,), ...)", lambda: fx.formation_matrix([1.0, 2.0, 3.0], [(0, 1)]), E.FormatrixValueError),
+    ("wrong type (API)", "formation_matrix(\"abc\", ...)", lambda: fx.formation_matrix("abc", [(0, 1)]), E.FormatrixTypeError),
+    ("agent index out of range (file)", "edge [1, 7] with 3 agents", tiny(graph={"edges": [[0, 1], [1, 7]]}), E.ScenarioError),
+    ("agent index out of range (API)", "Graph(3, [(0, 1), (1, 3)])", lambda: fx.Graph(3, [(0, 1), (1, 3)]), E.GraphError),
+    ("self-loop", "Graph(3, [(0, 1), (1, 1)])", lambda: fx.Graph(3, [(0, 1), (1, 1), (1, 2)]), E.GraphError),
+    ("duplicate edge", "Graph(3, [(0, 1), (1, 0), (1, 2)])", lambda: fx.Graph(3, [(0, 1), (1, 0), (1, 2)]), E.GraphError),
+    ("disconnected graph", "Graph(4, [(0, 1), (2, 3)])", lambda: fx.Graph(4, [(0, 1), (2, 3)]), E.GraphError),
+    ("z* <= 0 (file)", "`z_star = 0` in [ecb]", tiny(ecb={"z_star": 0.0}), E.ScenarioError),
+    ("z* <= 0 (API)", "BarrierSpring(z_star=-1, mu=10)", lambda: fx.BarrierSpring(-1.0, 10.0), E.FormatrixValueError),
+    ("mu <= 0", "`mu = -1` in [ecb]", tiny(ecb={"mu": -1.0}), E.ScenarioError),
+    ("mass <= 0", "`mass = 0` in [agents]", tiny(agents={"count": 3, "model": "point_mass", "mass": 0.0}), E.ScenarioError),
+    ("inertia <= 0", "`base_inertia = -0.01` in paper-leader", leader(agents={"base_inertia": -0.01}), E.ScenarioError),
+    ("wheel radius <= 0", "`wheel_radius = 0` in paper-leader", leader(agents={"wheel_radius": 0.0}), E.ScenarioError),
+    ("negative damping", "`damping = -2` in [ecb]", tiny(ecb={"damping": -2.0}), E.ScenarioError),
+    ("negative gain", "`KPa = -20` in [controller.leader]", leader(controller={"leader": {"KPa": -20.0}}), E.ScenarioError),
+    ("non-symmetric gain matrix", "KIa = [[20, 1, 0], [0, 20, 0], [0, 0, 20]]", leader(controller={"leader": {"KIa": [[20, 1, 0], [0, 20, 0], [0, 0, 20]]}}), E.ScenarioError),
+    ("non-PD gain matrix", "KIa = [[20, 0, 0], [0, -1, 0], [0, 0, 20]]", leader(controller={"leader": {"KIa": [[20, 0, 0], [0, -1, 0], [0, 0, 20]]}}), E.ScenarioError),
+    ("rho < 0", "`rho = -5` in paper-position", position(controller={"position": {"rho": -5.0}}), E.ScenarioError),
+    ("eps < 0", "`eps = -0.1` in paper-position", position(controller={"position": {"eps": -0.1}}), E.ScenarioError),
+    ("t_end <= 0", "`t_end = 0` in [simulation]", tiny(simulation={"t_end": 0.0}), E.ScenarioError),
+    ("NaN (file)", "`mu = nan` in [ecb]", tiny(ecb={"mu": float("nan")}), E.ScenarioError),
+    ("inf (file)", "`t_end = inf` in [simulation]", tiny(simulation={"t_end": float("inf")}), E.ScenarioError),
+    ("NaN (API)", "distances with a NaN coordinate", lambda: fx.distances([[0, 0], [np.nan, 1]], [(0, 1)]), E.FormatrixValueError),
+    ("coincident initial positions", "agents 0 and 1 both at (0, 0)", tiny(initial={"positions": [[0, 0], [0, 0], [1, 2]]}), E.DegenerateConfigurationError),
+    ("coincident agents (API)", "formation_matrix with r_0 = r_1", lambda: fx.formation_matrix([[0, 0], [0, 0], [1, 1]], [(0, 1), (1, 2)]), E.DegenerateConfigurationError),
+    ("leader graph not minimally rigid", "paper-leader on G1 plus edge (1, 5)", leader(graph={"edges": G1 + [[1, 5]]}, ecb={"z_star": "shape"}), E.RigidityError),
+    ("leader edge not incident", "neighbour = \"6\" (no edge (1, 6) in G1)", leader(controller={"leader": {"neighbour": "6"}}), E.GraphError),
+    ("F(r*) rank deficient", "leader control with a collinear target shape", leader(shape={"positions": [[0, 0], [1.5, 0], [3, 0], [4.5, 0], [6, 0], [7.5, 0]]}, ecb={"z_star": "shape"}), E.RigidityError),
+    ("VRS contradicts z*", "`z_star = 1.5` for the complete graph on the VRS", position(ecb={"z_star": 1.5}), E.ScenarioError),
+    ("unknown scenario", "load_scenario(\"paper-leadr\")", lambda: fx.load_scenario("paper-leadr"), E.ScenarioError),
+    ("unknown solver", "`method = \"RK99\"` in [simulation]", tiny(simulation={"method": "RK99"}), E.ScenarioError),
+    ("extends cycle", "a.toml extends b.toml extends a.toml", None, E.ScenarioError),
+]
+
+
+def message(thunk, exc_type) -> str:
+    try:
+        thunk()
+    except exc_type as exc:
+        return str(exc)
+    raise AssertionError("no error raised")
+
+
+def render(messages) -> str:
+    lines = [
+        "# Bad input and the errors it gets",
+        "",
+        "Every row is checked by `tests/test_errors.py` (type and exact message); this page is",
+        "generated from `tests/error_cases.py` (`python tests/error_cases.py`). All these",
+        "exceptions derive from `formatrix.FormatrixError` and from `ValueError` or `TypeError`.",
+        "On the command line each is one line `formatrix: error: <message>` on stderr, exit code 2",
+        "(`--debug` shows the traceback).",
+        "",
+        "Faults during a run are not exceptions: the run stops cleanly and `result.status` says why",
+        "(`collision`, `solver_failure`, `non_finite`, `degenerate`, `interrupted`); the partial",
+        "result is saved and plotted, and `formatrix run` exits 1 naming the file.",
+        "",
+        "| bad input | provoked by | exception | message |",
+        "|---|---|---|---|",
+    ]
+    for (name, how, _, exc), msg in zip(CASES, messages):
+        esc = msg.replace("|", "\\|").replace("\n", " ")
+        lines.append(f"| {name} | {how} | `{exc.__name__}` | {esc} |")
+    return "\n".join(lines) + "\n"
+
+
+def cycle_thunk(tmp):
+    (tmp / "a.toml").write_text('extends = "b.toml"\n')
+    (tmp / "b.toml").write_text('extends = "a.toml"\n')
+    return lambda: fx.load_scenario(str(tmp / "a.toml"))
+
+
+def all_messages(tmp: pathlib.Path):
+    out = []
+    for name, how, thunk, exc in CASES:
+        if thunk is None:
+            thunk = cycle_thunk(tmp)
+        msg = message(thunk, exc)
+        out.append(msg.replace(str(tmp), "<dir>"))
+    return out
+
+
+DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "errors.md"
+
+if __name__ == "__main__":
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        DOC.write_text(render(all_messages(pathlib.Path(d))))
+    print(f"wrote {DOC}", file=sys.stderr)
