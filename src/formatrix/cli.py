@@ -214,9 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--quiet", "-q", action="store_true", default=argparse.SUPPRESS, help="no progress or messages on stderr")
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the full traceback on errors")
-    p = argparse.ArgumentParser(prog="formatrix", parents=[common],
+    p = argparse.ArgumentParser(prog="formatrix",
                                 description="Energy-based formation control of multi-robot systems (Formation Matrix, CbI).")
-    p.set_defaults(quiet=False, debug=False)
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress or messages on stderr")
+    p.add_argument("--debug", action="store_true", help="show the full traceback on errors")
     from . import __version__
 
     p.add_argument("--version", action="version", version=f"formatrix {__version__}")
