@@ -34,6 +34,10 @@ METHODS = {"DOP853": si.DOP853, "RK45": si.RK45, "RK23": si.RK23, "Radau": si.Ra
 #: Engines: name -> module providing ``simulate(problem, progress=None) -> Result``.
 ENGINES = {"numpy": __name__, "jax": "formatrix.engines.jax_engine"}
 
+#: Largest number of output samples and of forced solver steps one run may ask for.
+MAX_SAMPLES = 1e6
+MAX_STEPS = 1e8
+
 #: Above this many agents, pair distances use a k-d tree instead of all pairs.
 PAIRWISE_LIMIT = 1500
 
@@ -64,6 +68,8 @@ class SolverOptions:
         if not (isinstance(self.max_step, (int, float)) and self.max_step > 0):
             raise FormatrixValueError(f"`max_step` must be > 0 s, got {self.max_step!r}")
         _validate.scalar(self.output_dt, "output_dt", positive=True, unit="s")
+        if self.rtol < 1e-13:
+            raise FormatrixValueError(f"`rtol` must be >= 1e-13 (below that it is beneath double precision), got {self.rtol}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -106,6 +112,14 @@ class Problem:
         _validate.scalar(self.collision_distance, "collision_distance", nonnegative=True, unit="m")
         if self.near_distance is not None:
             _validate.scalar(self.near_distance, "near_distance", positive=True, unit="m")
+        samples = self.t_end / self.solver.output_dt
+        if samples > MAX_SAMPLES:
+            raise FormatrixValueError(
+                f"`output_dt` = {self.solver.output_dt} s gives {samples:.3g} samples over t_end = {self.t_end} s; "
+                f"at most {MAX_SAMPLES:.0e} are kept (raise output_dt)")
+        if self.t_end / self.solver.max_step > MAX_STEPS:
+            raise FormatrixValueError(
+                f"`max_step` = {self.solver.max_step} s needs more than {MAX_STEPS:.0e} steps over t_end = {self.t_end} s")
 
     def y0(self) -> np.ndarray:
         cl = self.closed_loop
@@ -225,7 +239,10 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
 
     def fun(t, y):
         nfev[0] += 1
-        return cl.rhs(t, y)
+        ydot = cl.rhs(t, y)
+        if not np.isfinite(ydot).all():
+            raise FloatingPointError(f"the right-hand side is not finite at t = {t:.6g} s")
+        return ydot
 
     wall0 = _time.perf_counter()
     status, message = "success", "the run reached t_end"

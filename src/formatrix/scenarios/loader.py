@@ -36,6 +36,9 @@ __all__ = ["Scenario", "load_scenario", "list_scenarios", "scenario_from_dict", 
 
 _ANY = object()
 
+#: Largest team a scenario file may describe.
+MAX_AGENTS = 1_000_000
+
 # --------------------------------------------------------------------------------------
 # Schema: for every table, the keys it may hold and what each must be. Kinds:
 #   "number", "int", "str", "bool", "numbers" (number or list of numbers),
@@ -343,9 +346,13 @@ def _build(doc, label):
         for k in ("rows", "cols"):
             if k not in shp_t:
                 raise ScenarioError(f"[shape].generator = 'lattice' needs `{k}`")
-        _, shape = triangular_lattice(shp_t["rows"], shp_t["cols"], spacing=_num(shp_t.get("spacing", 1.0), "[shape].spacing"))
-        if shp_t.get("spacing", 1.0) is not None and _num(shp_t.get("spacing", 1.0), "[shape].spacing") <= 0:
-            raise ScenarioError(f"[shape].spacing must be > 0 m, got {shp_t['spacing']}")
+        rows, cols = shp_t["rows"], shp_t["cols"]
+        if rows < 1 or cols < 1 or rows * cols < 2 or rows * cols > MAX_AGENTS:
+            raise ScenarioError(f"[shape] lattice must have rows, cols >= 1 and 2..{MAX_AGENTS:,} agents, got {rows} x {cols}")
+        spacing = _num(shp_t.get("spacing", 1.0), "[shape].spacing")
+        if spacing <= 0:
+            raise ScenarioError(f"[shape].spacing must be > 0 m, got {spacing}")
+        _, shape = triangular_lattice(rows, cols, spacing=spacing)
 
     # --- agents: count and names
     n = None
@@ -368,6 +375,8 @@ def _build(doc, label):
             raise ScenarioError("the number of agents is unknown: give [agents].names, [agents].count or [initial].positions")
     if n < 2:
         raise ScenarioError(f"a formation needs at least 2 agents, got {n}")
+    if n > MAX_AGENTS:
+        raise ScenarioError(f"at most {MAX_AGENTS:,} agents are supported in a scenario file, got {n:,}")
     names = [str(x) for x in ag["names"]] if "names" in ag else [str(i) for i in range(n)]
     if shape is not None and shape.shape[0] != n:
         raise ScenarioError(f"[shape] has {shape.shape[0]} points but the scenario has {n} agents")

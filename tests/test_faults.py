@@ -1,0 +1,88 @@
+"""Faults during a run stop it cleanly; the partial result is kept, saved, reloads and plots."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+import formatrix as fx
+
+
+class Blowup(fx.Coupling):
+    """A repulsive 'spring' whose force grows with the distance: finite-time blow-up."""
+
+    def __init__(self):
+        self.z_star = np.array([1.0])
+
+    def energy(self, zt):
+        return -10.0 * (zt + 1.0) ** 3 / 3
+
+    def force(self, zt):
+        return -10.0 * (zt + 1.0) ** 2
+
+    def stiffness(self, zt):
+        return -20.0 * (zt + 1.0)
+
+
+class NaNAfter(fx.QuadraticSpring):
+    def force(self, zt):
+        f = super().force(zt)
+        return np.where(np.abs(zt) < 0.2, np.nan, f)
+
+
+def _pair(coupling, v=0.0):
+    g = fx.Graph(2, [(0, 1)])
+    loop = fx.ClosedLoop(fx.PointMass(1.0, n=2), fx.FormationLaw(g, coupling, 0.0))
+    return fx.Problem(closed_loop=loop, initial=fx.InitialState(positions=[[0, 0], [1.5, 0]], velocities=[[v, 0], [-v, 0]]),
+                      t_end=5.0)
+
+
+def test_solver_failure_keeps_partial_result(tmp_path):
+    res = fx.simulate(_pair(Blowup()))
+    assert res.status == "solver_failure"
+    assert "Required step size" in res.message
+    assert 0 < res.t[-1] < 5.0
+    assert np.all(np.isfinite(res.positions))
+    back = fx.Result.load(res.save(tmp_path / "r.nc"))
+    assert back.status == "solver_failure" and back.t.size == res.t.size
+
+
+def test_non_finite_state_stops_cleanly():
+    res = fx.simulate(_pair(NaNAfter(1.0, 1.0)))
+    assert res.status == "non_finite"
+    assert np.all(np.isfinite(res.positions))
+
+
+def test_partial_result_is_plotted(tmp_path):
+    from formatrix.plots import write_figures
+
+    res = fx.simulate(_pair(Blowup()))
+    paths = write_figures(res, tmp_path / "figures")
+    assert paths and all(os.path.getsize(p) > 0 for p in paths)
+
+
+def test_sigint_saves_partial_result(tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "formatrix.cli", "run", "paper-position", "--out", str(out),
+                             "--no-animation"], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    seen = False
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if "paper-position: t =" in line and "(0 %)" not in line:
+            seen = True
+            break
+        if proc.poll() is not None:
+            break
+    assert seen, "the run never reported progress"
+    proc.send_signal(signal.SIGINT)
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=120) == 1
+    assert "interrupted" in rest and "result.nc" in rest
+    res = fx.Result.load(out / "result.nc")
+    assert res.status == "interrupted"
+    assert 0 < res.t[-1] < 80.0
+    assert not [p for p in out.iterdir() if p.name.startswith(".tmp-")]
