@@ -27,6 +27,14 @@ def float_array(value, name: str, *, ndim: int | None = None, shape: tuple | Non
     if isinstance(value, (str, bytes, dict)):
         raise FormatrixTypeError(f"`{name}` must be an array of numbers, got {_describe(value)}")
     try:
+        raw = np.asarray(value) if not isinstance(value, np.ndarray) else value
+    except (TypeError, ValueError) as exc:
+        raise FormatrixTypeError(f"`{name}` must be a (rectangular) array of numbers, got {_describe(value)}") from exc
+    if raw.dtype.kind in "cbOSUV" and not (raw.dtype.kind == "O" and raw.size and all(
+            isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in raw.ravel())):
+        what = {"c": "complex", "b": "boolean"}.get(raw.dtype.kind, "non-numeric")
+        raise FormatrixTypeError(f"`{name}` must be an array of real numbers, got {what} values ({_describe(value)})")
+    try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
         raise FormatrixTypeError(f"`{name}` must be an array of numbers, got {_describe(value)}") from exc

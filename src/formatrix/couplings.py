@@ -103,7 +103,7 @@ class BarrierSpring(Coupling):
         z = zt + zs
         # mu (zt + z*^3 / (2 z^2) - z*/2) over a common denominator: mu zt^2 (3 z* + 2 zt) / (2 z^2).
         # Same function, but free of the cancellation that made H slightly negative for small |zt|.
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(all="ignore"):
             comp = mu * zt**2 * (3.0 * zs + 2.0 * zt) / (2.0 * z**2)
         return np.where(zt < 0, np.where(z > 0, comp, np.inf), 1.5 * mu * zt**2 / zs)
 
@@ -112,7 +112,7 @@ class BarrierSpring(Coupling):
         zs, mu = self.z_star, self.mu
         z = zt + zs
         # mu (1 - z*^3 / z^3) written as mu zt (z^2 + z z* + z*^2) / z^3 (no cancellation near zt = 0)
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(all="ignore"):
             comp = mu * zt * (z**2 + z * zs + zs**2) / z**3
         return np.where(zt < 0, np.where(z > 0, comp, -np.inf), 3.0 * mu * zt / zs)
 
@@ -120,7 +120,7 @@ class BarrierSpring(Coupling):
         zt = np.asarray(zt, dtype=float)
         zs, mu = self.z_star, self.mu
         z = zt + zs
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(all="ignore"):
             comp = 3.0 * mu * zs**3 / z**4
         return np.where(zt < 0, np.where(z > 0, comp, np.inf), 3.0 * mu / zs + 0.0 * zt)
 

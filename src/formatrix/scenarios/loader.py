@@ -108,6 +108,8 @@ def _num(value, where):
             v = float(fractions.Fraction(value.strip()))
         except (ValueError, ZeroDivisionError):
             raise ScenarioError(f"{where} must be a number or a fraction like \"1/13\", got {value!r}") from None
+        except OverflowError:
+            raise ScenarioError(f"{where} must be finite, got {value!r}") from None
     else:
         raise ScenarioError(f"{where} must be a number, got {type(value).__name__} {value!r}")
     if not math.isfinite(v):
