@@ -1,0 +1,746 @@
+"""Figures of a run: the paper's plots (Section IX), one PNG per panel.
+
+Every function takes a :class:`~formatrix.simulation.Result` and returns a
+:class:`matplotlib.figure.Figure` built directly (no pyplot, no global state, safe under
+any backend). Agent ``i`` has the same colour (:func:`agent_color`, the tab10 palette) in
+every figure and in the animation; titles name the scenario (``dataset.attrs["name"]``) and,
+for a run that stopped early, its status.
+
+:func:`write_figures` writes the paper's set of figures for a controller kind:
+
+* leader control: ``x(t)``, ``y(t)``, ``zt(t)``, ``at(t)``, the plane at 2.5, 10, 30, 60 s;
+* position control: ``|rt|(t)``, ``zt(t)``, ``z(t)``, ``|omega|(t)``, the plane at 4, 10, 30, 80 s;
+* every run: energies and the Lyapunov function.
+
+(The snapshot times come from ``dataset.attrs["snapshot_times"]`` when the run set them.)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import matplotlib
+import numpy as np
+from matplotlib import patheffects
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle
+
+from ._io import atomic_path
+from .exceptions import FormatrixValueError, suggest
+
+__all__ = [
+    "agent_color",
+    "edge_label",
+    "plot_coordinate",
+    "plot_distance_errors",
+    "plot_distances",
+    "plot_leader_error",
+    "plot_position_error_norm",
+    "plot_omega_norm",
+    "plot_energies",
+    "plot_lyapunov",
+    "plot_plane",
+    "write_figures",
+    "DEFAULT_SNAPSHOTS",
+]
+
+#: The qualitative palette of the agents (agent i -> colour i mod 10).
+AGENT_COLORS = tuple(matplotlib.colormaps["tab10"].colors)
+#: Edge palette (edges are not agents: a different, 20-colour palette).
+EDGE_COLORS = tuple(matplotlib.colormaps["tab20"].colors)
+_EDGE_STYLES = ("-", "--", ":", "-.")
+
+#: The paper's snapshot times [s] per controller kind (Figs. Sim_D_BM_plane, Sim_H_2).
+DEFAULT_SNAPSHOTS = {"leader": (2.5, 10.0, 30.0, 60.0), "position": (4.0, 10.0, 30.0, 80.0)}
+
+#: Arm L of the paper's omni base [m]: the drawn body radius.
+BODY_RADIUS = 0.2
+
+_STYLE = {
+    "font.size": 10,
+    "axes.titlesize": 11,
+    "axes.labelsize": 10,
+    "legend.fontsize": 8.5,
+    "xtick.labelsize": 9,
+    "ytick.labelsize": 9,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "grid.linewidth": 0.6,
+    "lines.linewidth": 1.4,
+    "legend.frameon": False,
+    "figure.dpi": 100,
+}
+
+_TIME_LABEL = "time $t$ [s]"
+
+
+def agent_color(i: int) -> tuple:
+    """RGB colour of agent ``i`` (0-based), the same in every figure.
+
+    >>> agent_color(0) == agent_color(10)
+    True
+    """
+    return AGENT_COLORS[int(i) % len(AGENT_COLORS)]
+
+
+def edge_label(result, k: int) -> str:
+    """``"(i,j)"`` for edge ``k`` with the agents' display names (the paper's numbering)."""
+    names = result.agent_names
+    i, j = (int(v) for v in result.edges[k])
+    return f"({names[i]},{names[j]})"
+
+
+# ---------------------------------------------------------------------- helpers
+def _figure(figsize=(6.4, 3.8)) -> tuple[Figure, object]:
+    fig = Figure(figsize=figsize, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig, fig.add_subplot()
+
+
+def _styled(func):
+    """Run a plotting function under the module's style (a local rc context)."""
+    import functools
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with matplotlib.rc_context(_STYLE):
+            return func(*args, **kwargs)
+
+    return wrapper
+
+
+def _scenario(result) -> str:
+    return str(result.dataset.attrs.get("name", "run"))
+
+
+def _title(result, what: str) -> str:
+    text = f"{_scenario(result)}: {what}"
+    if result.status != "success":
+        text += f"\n[run stopped: {result.status} at t = {result.t[-1]:.4g} s]"
+    return text
+
+
+def _fmt_time(t: float) -> str:
+    return f"{float(t):g}"
+
+
+def _legend(fig, ax, *, ncol=1, handles=None, labels=None):
+    if handles is None:
+        handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="outside right center", ncol=ncol, handlelength=1.8)
+
+
+def _time_axis(ax, result, t_max=None):
+    t = result.t
+    hi = float(t[-1]) if t_max is None else min(float(t_max), float(t[-1]))
+    ax.set_xlim(float(t[0]), hi if hi > t[0] else float(t[0]) + 1.0)
+    ax.set_xlabel(_TIME_LABEL)
+
+
+def _top(values, default: float = 1.0) -> float:
+    """Largest finite value, or ``default`` when there is none (no NaN warnings)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return float(v.max()) if v.size else default
+
+
+def _log_floor(ax, values, decades=14.0):
+    """Log y-axis whose bottom stops ``decades`` below the peak (solver noise is not data);
+    stays linear (from 0) when nothing is positive or the values span under two decades."""
+    v = np.asarray(values, dtype=float)
+    pos = v[np.isfinite(v) & (v > 0)]
+    if not pos.size:
+        return
+    top = float(pos.max())
+    if top < 100.0 * float(pos.min()):
+        ax.set_ylim(0.0, 1.08 * top)
+        return
+    ax.set_yscale("log")
+    ax.set_ylim(max(float(pos.min()), top * 10.0 ** (-decades)) / 2.0, top * 3.0)
+
+
+def _agent_ref(ref, names):
+    """0-based index of an agent named in a configuration (``"1"``), or None."""
+    if isinstance(ref, bool) or ref is None:
+        return None
+    if str(ref) in names:
+        return names.index(str(ref))
+    if isinstance(ref, int) and names == [str(i) for i in range(len(names))] and 0 <= ref < len(names):
+        return ref
+    return None
+
+
+def _leader_config(result) -> dict:
+    ctrl = result.config.get("controller", {})
+    lead = ctrl.get("leader", {}) if isinstance(ctrl, dict) else {}
+    return lead if isinstance(lead, dict) else {}
+
+
+def _leader_index(result) -> int:
+    """The leader agent (0-based): ``attrs["leader"]``, else the configuration's
+    ``[controller.leader].agent``, else agent 0 (the paper's agent 1)."""
+    attrs = result.dataset.attrs
+    if "leader" in attrs:
+        return int(attrs["leader"])
+    k = _agent_ref(_leader_config(result).get("agent"), result.agent_names)
+    return 0 if k is None else k
+
+
+def _body_radius(result) -> float:
+    """The omni base's arm L [m] from the configuration (``[agents].arm``), else 0.2 m."""
+    arm = result.config.get("agents", {}).get("arm") if isinstance(result.config.get("agents"), dict) else None
+    try:
+        arm = float(arm)
+    except (TypeError, ValueError):
+        return BODY_RADIUS
+    return arm if math.isfinite(arm) and arm > 0 else BODY_RADIUS
+
+
+def _leader_formation(result) -> np.ndarray | None:
+    """The desired formation of leader control (n_t, n, 2) [m], or None when the
+    configuration does not give it: the shape placed so that the leader sits at a*(t) and
+    the leader edge points at alpha* (the angle of r_L - r_j).
+    """
+    cfg = result.config
+    lead = _leader_config(result)
+    shape = cfg.get("shape", {}).get("positions") if isinstance(cfg.get("shape"), dict) else None
+    names = result.agent_names
+    L = _leader_index(result)
+    j = _agent_ref(lead.get("neighbour"), names)
+    if shape is None or j is None or "angle_deg" not in lead:
+        return None
+    try:
+        S = np.asarray(shape, dtype=float)
+        alpha = math.radians(float(lead["angle_deg"]))
+    except (TypeError, ValueError):
+        return None
+    if S.shape != (len(names), 2) or not np.all(np.isfinite(S)):
+        return None
+    d = S[L] - S[j]
+    th = alpha - math.atan2(d[1], d[0])
+    rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    rel = (S - S[L]) @ rot.T
+    return _leader_target(result)[:, None, :2] + rel[None, :, :]
+
+
+def _leader_target(result) -> np.ndarray:
+    """``a*(t)`` (n_t, 3): leader position and leader-edge angle targets, exact from ``at``."""
+    L = _leader_index(result)
+    at = result.leader_error
+    out = np.empty_like(at)
+    out[:, :2] = result.positions[:, L, :] + at[:, :2]
+    out[:, 2] = at[:, 2]  # alpha* itself is not stored; the error is
+    return out
+
+
+def _find_paper_path(node):
+    if isinstance(node, dict):
+        if node.get("type") == "paper_path":
+            return node
+        for v in node.values():
+            hit = _find_paper_path(v)
+            if hit is not None:
+                return hit
+    elif isinstance(node, list):
+        for v in node:
+            hit = _find_paper_path(v)
+            if hit is not None:
+                return hit
+    return None
+
+
+def _reference_path(result) -> np.ndarray | None:
+    """The reference path p(t) over [0, t_end] (k, 2) [m], or None.
+
+    From the run's configuration when it names the paper path; otherwise the trajectory
+    the data holds: the leader's target a*(t), or the VRS point of the first agent.
+    """
+    params = _find_paper_path(result.config)
+    t_end = float(result.dataset.attrs.get("t_end_requested", result.t[-1]))
+    if params is not None:
+        from .references import PaperPath
+
+        kw = {k: params[k] for k in ("start", "displacement", "amplitude", "duration") if k in params}
+        for k in ("start", "displacement"):
+            if k in kw:
+                kw[k] = tuple(kw[k])
+        return PaperPath(**kw)(np.linspace(0.0, t_end, 801))[0]
+    if result.controller == "leader":
+        return _leader_target(result)[:, :2]
+    if result.controller == "position":
+        return result.dataset["target_positions"].values[:, 0, :]
+    return None
+
+
+# ---------------------------------------------------------------------- time plots
+@_styled
+def plot_coordinate(result, axis: str = "x") -> Figure:
+    """``x(t)`` or ``y(t)`` [m] of every agent; the leader's reference dashed (leader control)."""
+    comps = {"x": 0, "y": 1}
+    if axis not in comps:
+        raise FormatrixValueError(f"`axis` must be 'x' or 'y', got {axis!r}{suggest(str(axis), comps)}")
+    c = comps[axis]
+    fig, ax = _figure()
+    t, r = result.t, result.positions
+    for i, name in enumerate(result.agent_names):
+        ax.plot(t, r[:, i, c], color=agent_color(i), label=f"agent {name}")
+    if result.controller == "leader":
+        L = _leader_index(result)
+        ax.plot(t, _leader_target(result)[:, c], "k--", lw=1.1,
+                label=f"leader reference ${axis}_{{{result.agent_names[L]}}}^*$")
+    _time_axis(ax, result)
+    ax.set_ylabel(f"${axis}$-coordinate [m]")
+    ax.set_title(_title(result, f"${axis}$-coordinate of the agents"))
+    _legend(fig, ax)
+    return fig
+
+
+def _edge_figure(result):
+    """Figure for per-edge lines: legend at the right for few edges, below for many."""
+    many = result.edges.shape[0] > 10
+    fig, ax = _figure((6.4, 4.9) if many else (6.4, 3.8))
+    return fig, ax, many
+
+
+def _edge_legend(fig, ax, many):
+    if many:
+        h, l = ax.get_legend_handles_labels()
+        fig.legend(h, l, loc="outside lower center", ncol=6, handlelength=1.8, columnspacing=1.2)
+    else:
+        _legend(fig, ax)
+
+
+def _edge_lines(ax, result, values):
+    t = result.t
+    for k in range(values.shape[1]):
+        ax.plot(t, values[:, k], color=EDGE_COLORS[k % len(EDGE_COLORS)],
+                ls=_EDGE_STYLES[(k // len(EDGE_COLORS)) % len(_EDGE_STYLES)], lw=1.2,
+                label=edge_label(result, k))
+
+
+@_styled
+def plot_distance_errors(result) -> Figure:
+    """Distance errors ``zt_k(t) = z_k - z*_k`` [m], one line per edge ``(i,j)``."""
+    fig, ax, many = _edge_figure(result)
+    _edge_lines(ax, result, result.distance_errors)
+    ax.axhline(0.0, color="k", lw=0.7)
+    _time_axis(ax, result)
+    ax.set_ylabel(r"distance error $\tilde z_k$ [m]")
+    ax.set_title(_title(result, r"distance errors $\tilde z$"))
+    _edge_legend(fig, ax, many)
+    return fig
+
+
+@_styled
+def plot_distances(result) -> Figure:
+    """Distances ``z_k(t)`` [m] per edge, the all-pairs minimum dashed, and its minimum level."""
+    fig, ax, many = _edge_figure(result)
+    _edge_lines(ax, result, result.distances)
+    dmin = result.pair_distance_min
+    ax.plot(result.t, dmin, "k--", lw=1.3, label="min over all pairs")
+    lo, tlo = result.min_pair_distance, result.min_pair_distance_time
+    ax.axhline(lo, color="tab:red", lw=0.9, ls=":", label=f"minimum {lo:.3g} m (t = {tlo:.3g} s)")
+    ax.plot([tlo], [lo], "o", color="tab:red", ms=4)
+    _time_axis(ax, result)
+    top = _top(result.distances)
+    ax.set_ylim(0.0, top * 1.05)
+    ax.set_ylabel("distance $z_k$ [m]")
+    ax.set_title(_title(result, "distances $z$"))
+    _edge_legend(fig, ax, many)
+    return fig
+
+
+@_styled
+def plot_leader_error(result) -> Figure:
+    """Leader error ``at = a* - a``: x, y [m] on the left axis, alpha [deg] on a twin axis."""
+    fig, ax = _figure()
+    t, at = result.t, result.leader_error
+    ax.plot(t, at[:, 0], color="k", label=r"$\tilde x$ [m]")
+    ax.plot(t, at[:, 1], color="0.5", ls="--", label=r"$\tilde y$ [m]")
+    ax.axhline(0.0, color="k", lw=0.6)
+    ax.set_ylabel(r"position error $\tilde x$, $\tilde y$ [m]")
+    tw = ax.twinx()
+    tw.grid(False)
+    tw.plot(t, np.degrees(at[:, 2]), color="tab:red", lw=1.2, ls="-.", label=r"$\tilde\alpha$ [deg]")
+    tw.set_ylabel(r"angle error $\tilde\alpha$ [deg]", color="tab:red")
+    tw.tick_params(axis="y", colors="tab:red")
+    # zero on both axes at the same height
+    for a, v in ((ax, at[:, :2]), (tw, np.degrees(at[:, 2]))):
+        m = _top(np.abs(v), 1.0) or 1.0
+        a.set_ylim(-1.1 * m, 1.1 * m)
+    _time_axis(ax, result)
+    ax.set_title(_title(result, r"leader error $\tilde a = a^* - a$"))
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = tw.get_legend_handles_labels()
+    _legend(fig, ax, handles=h1 + h2, labels=l1 + l2)
+    return fig
+
+
+@_styled
+def plot_position_error_norm(result, *, log: bool = True) -> Figure:
+    """Position error norm ``|rt|(t)`` [m] over the team (log y-axis by default)."""
+    fig, ax = _figure()
+    e = result.position_error_norm
+    ax.plot(result.t, e, color="k", label=r"$\|\tilde r\|$")
+    if log:
+        _log_floor(ax, e)
+    else:
+        ax.set_ylim(0.0, _top(e) * 1.05 or 1.0)
+    _time_axis(ax, result)
+    ax.set_ylabel(r"position error norm $\|\tilde r\|$ [m]")
+    ax.set_title(_title(result, r"position error norm $\|\tilde r\|$"))
+    _legend(fig, ax)
+    return fig
+
+
+@_styled
+def plot_omega_norm(result, t_max: float | None = 30.0, *, log: bool = False) -> Figure:
+    """Sliding control signal norm ``|omega|(t)`` [N], until ``t_max`` [s] (the paper: 30 s)."""
+    fig, ax = _figure()
+    w = result.omega_norm
+    t = result.t
+    ax.plot(t, w, color="k", label=r"$\|\omega\|$")
+    if log:
+        _log_floor(ax, w)
+    else:
+        top = _top(w, 1.0) or 1.0
+        ax.set_ylim(-0.03 * top, 1.08 * top)
+    _time_axis(ax, result, t_max)
+    ax.set_ylabel(r"control signal norm $\|\omega\|$ [N]")
+    until = "" if t_max is None else f" (until {_fmt_time(min(t_max, t[-1]))} s)"
+    ax.set_title(_title(result, r"sliding term $\|\omega\|$" + until))
+    _legend(fig, ax)
+    return fig
+
+
+@_styled
+def plot_energies(result, *, log: bool = True) -> Figure:
+    """Kinetic, spring and total energy ``W`` [J] over time (log or linear y-axis)."""
+    fig, ax = _figure()
+    t = result.t
+    W = result.total_energy
+    ax.plot(t, result.kinetic_energy, color="tab:blue", label=r"kinetic $\frac{1}{2}\dot r^T M \dot r$")
+    ax.plot(t, result.spring_energy, color="tab:green", ls="--", label=r"springs $H_c(\tilde z)$")
+    ax.plot(t, W, color="k", label="total $W$")
+    if "rotational_energy" in result.dataset:
+        ax.plot(t, result.dataset["rotational_energy"].values, color="0.55", ls=":", lw=1.2,
+                label=r"rotational $\frac{1}{2}\dot\varphi^T I \dot\varphi$")
+    if log:
+        _log_floor(ax, W)
+    else:
+        ax.set_ylim(0.0, _top(W) * 1.05 or 1.0)
+    _time_axis(ax, result)
+    ax.set_ylabel("energy [J]")
+    ax.set_title(_title(result, "energies"))
+    _legend(fig, ax)
+    return fig
+
+
+_LYAPUNOV_NAMES = {
+    "leader": (r"$V = W + \frac{1}{2}\tilde a^T K_{Ia} \tilde a$", "Lyapunov function $V$"),
+    "position": (r"$V_p = \frac{1}{2}\dot{\tilde r}^T M \dot{\tilde r} + \frac{1}{2}\tilde r^T K_{Ps} \tilde r + H_c$",
+                 "Lyapunov function $V_p$"),
+    "formation": (r"$W$ (kinetic + springs)", "Lyapunov function $W$"),
+}
+
+
+@_styled
+def plot_lyapunov(result, *, log: bool = True) -> Figure:
+    """The controller's Lyapunov function (V, V_p or W) [J], and below it the residual of
+    the power balance ``dW/dt = -zdot^T B zdot + rdot^T nu`` [W] (a check of the run)."""
+    fig = Figure(figsize=(6.4, 4.8), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax, ax2 = fig.subplots(2, 1, sharex=True, height_ratios=(2.2, 1.0))
+    label, name = _LYAPUNOV_NAMES.get(result.controller, _LYAPUNOV_NAMES["formation"])
+    V = result.lyapunov
+    ax.plot(result.t, V, color="k", label=label)
+    if log:
+        _log_floor(ax, V)
+    ax.set_ylabel(f"{name.split()[-1]} [J]")
+    ax.set_title(_title(result, name))
+    res = result.power_balance_residual
+    ax2.plot(result.t, res, color="tab:purple", lw=1.0, label="power balance residual")
+    ax2.axhline(0.0, color="k", lw=0.6)
+    ax2.set_ylabel("residual [W]")
+    ax2.ticklabel_format(axis="y", style="sci", scilimits=(-2, 3))
+    _time_axis(ax2, result)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    fig.legend(h1 + h2, l1 + l2, loc="outside lower center", ncol=2)
+    return fig
+
+
+# ---------------------------------------------------------------------- the plane
+class _Plane:
+    """The artists of one plane view; :meth:`update` moves them to sample ``k`` (reused by
+    the animation: set_data / set_offsets / set_segments, nothing recreated)."""
+
+    def __init__(self, ax, result, *, body_radius: float | None = None, limits=None):
+        self.ax, self.result = ax, result
+        if body_radius is not None:
+            self.R = float(body_radius)
+        elif "angles" in result.dataset:
+            self.R = _body_radius(result)
+        else:  # point masses: a marker scaled to the formation, at most the omni base's size
+            zs = result.z_star
+            self.R = float(min(BODY_RADIUS, 0.12 * zs.min())) if zs.size and zs.min() > 0 else BODY_RADIUS
+        self.r = result.positions
+        self.n = self.r.shape[1]
+        self.names = result.agent_names
+        self.edges = result.edges
+        self.phi = result.angles if "angles" in result.dataset else None
+        kind = result.controller
+        self.targets = result.dataset["target_positions"].values if kind == "position" else None
+        self.leader_target = _leader_target(result)[:, :2] if kind == "leader" else None
+        self.formation = _leader_formation(result) if kind == "leader" else None
+        path = _reference_path(result)
+        colors = [agent_color(i) for i in range(self.n)]
+        handles = []
+
+        # limits fixed over the run (snapshots comparable, no rescaling in the animation)
+        if limits is None:
+            limits = _plane_limits(self.r, self.targets, self.leader_target, self.formation, path)
+        (x0, x1), (y0, y1) = limits
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(y0, y1)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("$x$ [m]")
+        ax.set_ylabel("$y$ [m]")
+
+        if path is not None:
+            ax.plot(path[:, 0], path[:, 1], ls=":", color="k", lw=1.0, alpha=0.8, zorder=1)
+            handles.append((Line2D([], [], ls=":", color="k", lw=1.0), "reference path $p(t)$"))
+        self.trails = [ax.plot([], [], color=colors[i], lw=1.0, alpha=0.45, zorder=1)[0] for i in range(self.n)]
+        handles.append((Line2D([], [], color="0.4", lw=1.0, alpha=0.6), "path travelled"))
+        self.edge_lines = LineCollection([], colors="0.55", linewidths=0.8, zorder=2)
+        ax.add_collection(self.edge_lines)
+        handles.append((Line2D([], [], color="0.55", lw=0.8), "ECB edges"))
+        # hollow rings (data units, a little wider than a body: on target they circle it):
+        # the VRS points of position control, or leader control's desired formation
+        self.ring_pos = self.targets if self.targets is not None else self.formation
+        self.rings = []
+        if self.ring_pos is not None:
+            for i in range(self.n):
+                c = Circle(tuple(self.ring_pos[0, i]), 1.45 * self.R, facecolor="none", edgecolor=colors[i], lw=1.2,
+                           zorder=3)
+                ax.add_patch(c)
+                self.rings.append(c)
+            what = r"VRS points $r^*(t)$" if self.targets is not None else "desired formation (from $a^*$)"
+            handles.append((Line2D([], [], ls="", marker="o", mfc="none", mec="0.3", ms=9), what))
+        self.leader_art = None
+        if self.leader_target is not None:
+            self.leader_art = ax.plot([], [], ls="", marker="X", color="k", ms=7, mew=0.5, zorder=6)[0]
+            handles.append((Line2D([], [], ls="", marker="X", color="k", ms=7), r"leader target $a^*(t)$"))
+        self.bodies = []
+        for i in range(self.n):
+            c = Circle(tuple(self.r[0, i]), self.R, facecolor=(*colors[i], 0.35), edgecolor=colors[i], lw=1.2, zorder=4)
+            ax.add_patch(c)
+            self.bodies.append(c)
+        self.headings = LineCollection([], colors="k", linewidths=1.1, zorder=5)
+        self.wheels = LineCollection([], colors="k", linewidths=2.2, zorder=5, capstyle="butt")
+        if self.phi is not None:
+            ax.add_collection(self.headings)
+            ax.add_collection(self.wheels)
+        stroke = [patheffects.withStroke(linewidth=2.5, foreground="white")]
+        self.labels = [ax.annotate(self.names[i], tuple(self.r[0, i]), xytext=(6, 6), textcoords="offset points",
+                                   color=colors[i], fontsize=9, fontweight="bold", zorder=7, path_effects=stroke,
+                                   annotation_clip=False)
+                       for i in range(self.n)]
+        if self.n <= 10:
+            agents = [(Line2D([], [], ls="", marker="o", ms=7, mfc=(*colors[i], 0.35), mec=colors[i]),
+                       f"agent {self.names[i]}") for i in range(self.n)]
+        else:  # a long list says nothing: the robots carry their numbers
+            agents = [(Line2D([], [], ls="", marker="o", ms=7, mfc=(*colors[0], 0.35), mec=colors[0]),
+                       f"agents ({self.n}, numbered)")]
+        self.handles = agents + handles
+
+    def moving_artists(self) -> list:
+        """The artists that :meth:`update` changes (drawn per frame in the animation)."""
+        arts = [*self.trails, self.edge_lines, *self.bodies, *self.labels]
+        arts += self.rings
+        if self.leader_art is not None:
+            arts.append(self.leader_art)
+        if self.phi is not None:
+            arts += [self.headings, self.wheels]
+        return arts
+
+    def update(self, k: int) -> None:
+        r = self.r[k]
+        for i in range(self.n):
+            self.trails[i].set_data(self.r[: k + 1, i, 0], self.r[: k + 1, i, 1])
+            self.bodies[i].center = (r[i, 0], r[i, 1])
+            self.labels[i].xy = (r[i, 0], r[i, 1])
+        self.edge_lines.set_segments(np.stack([r[self.edges[:, 0]], r[self.edges[:, 1]]], axis=1))
+        for i, ring in enumerate(self.rings):
+            ring.center = (self.ring_pos[k, i, 0], self.ring_pos[k, i, 1])
+        if self.leader_art is not None:
+            self.leader_art.set_data([self.leader_target[k, 0]], [self.leader_target[k, 1]])
+        if self.phi is not None:
+            phi = self.phi[k]
+            R = self.R
+            head = np.stack([r, r + 1.35 * R * np.column_stack([np.cos(phi), np.sin(phi)])], axis=1)
+            self.headings.set_segments(head)
+            # wheel w pushes along phi + (pi/3, pi, -pi/3) (the columns of G(q)); it sits at the
+            # arm's end a quarter turn behind its drive direction (positive moment L).
+            drive = phi[:, None] + np.array([np.pi / 3, np.pi, -np.pi / 3])[None, :]
+            pos = r[:, None, :] + R * np.stack([np.cos(drive - np.pi / 2), np.sin(drive - np.pi / 2)], axis=-1)
+            half = 0.28 * R * np.stack([np.cos(drive), np.sin(drive)], axis=-1)
+            self.wheels.set_segments(np.stack([pos - half, pos + half], axis=2).reshape(-1, 2, 2))
+
+
+def _plane_limits(*series, pad: float = 0.8):
+    """``((x0, x1), (y0, y1))`` [m]: the box of every finite point of ``series`` plus ``pad``."""
+    pts = [np.asarray(v, dtype=float).reshape(-1, 2) for v in series if v is not None]
+    allp = np.concatenate(pts) if pts else np.zeros((0, 2))
+    allp = allp[np.all(np.isfinite(allp), axis=1)]
+    if not allp.size:
+        return (-1.0, 1.0), (-1.0, 1.0)
+    lo, hi = allp.min(axis=0) - pad, allp.max(axis=0) + pad
+    return (float(lo[0]), float(hi[0])), (float(lo[1]), float(hi[1]))
+
+
+# plane figure geometry [in]: margins around the axes, and the legend column at the right
+_PLANE_LEFT, _PLANE_BOTTOM, _PLANE_TOP, _PLANE_LEGEND = 0.75, 0.55, 0.42, 2.25
+_PLANE_AXES_W, _PLANE_AXES_H = (3.2, 5.5), (2.4, 5.6)  # (min, max) of the axes box
+
+
+def _plane_geometry(result, limits):
+    """Figure size and axes rectangle (fractions) whose box has the aspect of ``limits``;
+    when the box hits its size bounds the limits widen (centred) to keep equal scales."""
+    (x0, x1), (y0, y1) = limits
+    dx, dy = x1 - x0, y1 - y0
+    w = _PLANE_AXES_W[1]
+    h = w * dy / dx
+    if h > _PLANE_AXES_H[1]:  # tall: shorten, then narrow
+        h = _PLANE_AXES_H[1]
+        w = max(_PLANE_AXES_W[0], h * dx / dy)
+    elif h < _PLANE_AXES_H[0]:
+        h = _PLANE_AXES_H[0]
+    # widen whichever range is short of the box's aspect
+    if dx / dy < w / h:
+        extra = (w / h * dy - dx) / 2
+        x0, x1 = x0 - extra, x1 + extra
+    else:
+        extra = (h / w * dx - dy) / 2
+        y0, y1 = y0 - extra, y1 + extra
+    top = _PLANE_TOP + (0.2 if result.status != "success" else 0.0)
+    W = _PLANE_LEFT + w + _PLANE_LEGEND
+    H = _PLANE_BOTTOM + h + top
+    rect = (_PLANE_LEFT / W, _PLANE_BOTTOM / H, w / W, h / H)
+    return (W, H), rect, ((x0, x1), (y0, y1))
+
+
+def _plane_title(result, t, fmt=None):
+    text = _fmt_time(round(float(t), 6)) if fmt is None else format(float(t), fmt)
+    return _title(result, f"the plane at $t$ = {text} s")
+
+
+def _plane_figure(result, *, body_radius=None):
+    """Figure, axes and :class:`_Plane` with a fixed layout (no layout engine: the axes box
+    has the data's aspect, so the plane fills it; the same geometry for every frame)."""
+    kind = result.controller
+    limits = _plane_limits(result.positions,
+                           result.dataset["target_positions"].values if kind == "position" else None,
+                           _leader_target(result)[:, :2] if kind == "leader" else None,
+                           _leader_formation(result) if kind == "leader" else None,
+                           _reference_path(result))
+    size, rect, limits = _plane_geometry(result, limits)
+    fig = Figure(figsize=size)
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes(rect)
+    plane = _Plane(ax, result, body_radius=body_radius, limits=limits)
+    h, l = zip(*plane.handles)
+    fig.legend(list(h), list(l), loc="center left", bbox_to_anchor=(rect[0] + rect[2] + 0.12 / size[0], 0.5))
+    return fig, ax, plane
+
+
+@_styled
+def plot_plane(result, time: float, *, body_radius: float | None = None) -> Figure:
+    """The plane at ``time`` [s]: each robot as an oriented omni base with its number, the
+    ECB edges (thin grey), the reference (the leader's target a*(t), or each agent's VRS
+    point r*(t) as a hollow marker of its colour), the path travelled so far, and the
+    reference path p(t) over [0, t_end] dotted. Equal aspect, axes in m.
+
+    For leader control with the shape and leader edge in the run's configuration, the
+    desired formation placed at a*(t) is drawn too (hollow markers). ``body_radius`` [m]:
+    the drawn base (default: the configuration's arm L, else 0.2 m).
+    """
+    t = result.t
+    time = float(time)
+    if not (t[0] - 1e-9 <= time <= t[-1] + 1e-9):
+        raise FormatrixValueError(f"`time` must lie in the run, [{t[0]:g}, {t[-1]:g}] s, got {time:g} s")
+    fig, ax, plane = _plane_figure(result, body_radius=body_radius)
+    k = result.at(time)
+    plane.update(k)
+    ax.set_title(_plane_title(result, t[k]))
+    return fig
+
+
+# ---------------------------------------------------------------------- writing
+def _snapshot_times(result, kind):
+    raw = result.dataset.attrs.get("snapshot_times", "[]")
+    times = json.loads(raw) if isinstance(raw, str) else list(np.atleast_1d(raw))
+    if not times:
+        times = DEFAULT_SNAPSHOTS.get(kind)
+    if not times:
+        t_end = float(result.dataset.attrs.get("t_end_requested", result.t[-1]))
+        times = [t_end * f for f in (0.05, 0.25, 0.5, 1.0)]
+    return [float(s) for s in times]
+
+
+def _save(fig, path, dpi):
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    return os.fspath(path)
+
+
+_KINDS = ("leader", "position", "formation")
+
+
+def write_figures(result, folder, *, kind: str | None = None, dpi: int = 150) -> list[str]:
+    """Write the paper's figures for the controller ``kind`` (default: the run's) as PNGs
+    in ``folder``; returns their paths in a stable order.
+
+    Names: ``x.png``, ``y.png``, ``distance_errors.png``, ``leader_error.png`` (leader);
+    ``position_error_norm.png``, ``distance_errors.png``, ``distances.png``,
+    ``omega_norm.png`` (position); ``distance_errors.png``, ``distances.png`` (formation);
+    then ``plane_t=<t>s.png`` per snapshot time inside the run, ``energies.png`` and
+    ``lyapunov.png`` for every run. A stopped run gets the same set (status in the titles).
+    """
+    kind = result.controller if kind is None else kind
+    if kind not in _KINDS:
+        raise FormatrixValueError(f"`kind` must be one of {_KINDS}, got {kind!r}{suggest(str(kind), _KINDS)}")
+    if kind != result.controller and kind != "formation":
+        raise FormatrixValueError(f"`kind` {kind!r} needs a {kind}-control run; this run is {result.controller!r}")
+    folder = os.fspath(folder)
+    os.makedirs(folder, exist_ok=True)
+    jobs = []
+    if kind == "leader":
+        jobs += [("x", lambda: plot_coordinate(result, "x")), ("y", lambda: plot_coordinate(result, "y")),
+                 ("distance_errors", lambda: plot_distance_errors(result)),
+                 ("leader_error", lambda: plot_leader_error(result))]
+    elif kind == "position":
+        jobs += [("position_error_norm", lambda: plot_position_error_norm(result)),
+                 ("distance_errors", lambda: plot_distance_errors(result)),
+                 ("distances", lambda: plot_distances(result)),
+                 ("omega_norm", lambda: plot_omega_norm(result))]
+    else:
+        jobs += [("distance_errors", lambda: plot_distance_errors(result)),
+                 ("distances", lambda: plot_distances(result))]
+    t_last = float(result.t[-1])
+    for s in _snapshot_times(result, kind):
+        if s <= t_last + 1e-9 and s >= result.t[0] - 1e-9:
+            jobs.append((f"plane_t={_fmt_time(s)}s", lambda s=s: plot_plane(result, s)))
+    jobs += [("energies", lambda: plot_energies(result)), ("lyapunov", lambda: plot_lyapunov(result))]
+    paths = []
+    for name, make in jobs:
+        fig = make()
+        paths.append(_save(fig, os.path.join(folder, f"{name}.png"), dpi))
+    return paths
+

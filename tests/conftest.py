@@ -1,0 +1,85 @@
+"""Shared fixtures: short real runs of the paper's three scenarios (3 s, cached per session).
+
+The closed loops are built here from the library's parts exactly as
+``shared/paper_scenarios.md`` defines them (independently of the scenario files), with
+``t_end = 3 s`` and a 0.05 s output grid, so that plots, the animation and the report are
+tested on real results in a few seconds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from formatrix.agents import OmniRobot
+from formatrix.closedloop import ClosedLoop
+from formatrix.controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
+from formatrix.couplings import BarrierSpring
+from formatrix.graph import Graph, complete_graph
+from formatrix.references import ConstantReference, PaperPath, StackedReference
+from formatrix.simulation import InitialState, Problem, SolverOptions, simulate
+
+SHORT_T_END = 3.0  # [s]
+NAMES = ("1", "2", "3", "4", "5", "6")
+_H = 1.5 * np.sin(np.pi / 3)
+SHAPE = np.array([[0, 0], [-0.75, -_H], [0.75, -_H], [-1.5, -2 * _H], [0, -2 * _H], [1.5, -2 * _H]])
+Q0 = np.array([[-6, 5, np.pi / 6], [-7, 3, 0], [-5, 3, np.pi / 4], [-7, 2, np.pi / 2], [-6, 1, 3 * np.pi / 2],
+               [-6, 0, np.pi / 4]])
+QD0 = np.array([[1 / 4, 1 / 13, 0], [1 / 5, 1 / 5, 0], [1 / 10, 3 / 20, 0], [1 / 50, 1 / 70, 0], [1 / 7, 1 / 5, 0],
+                [1 / 4, 1 / 30, 0]])
+G1_EDGES = np.array([(1, 2), (1, 3), (2, 3), (2, 4), (2, 5), (3, 5), (3, 6), (4, 5), (5, 6)]) - 1
+
+
+def paper_problem(name: str, *, t_end: float = SHORT_T_END, snapshot_times=()) -> Problem:
+    """The paper scenario ``name`` ("paper-leader", "paper-position", "paper-position-no-omega")."""
+    robot = OmniRobot(base_mass=1.5, arm=0.2, wheel_radius=0.024, base_inertia=0.0216, wheel_inertia=12.24e-6, n=6)
+    ori = OrientationControl(robot.rotational_inertia, 16.0, 8.0)
+    config = {"agents": {"names": list(NAMES), "arm": 0.2}}
+    if name == "paper-leader":
+        g = Graph(6, G1_EDGES, names=NAMES)
+        fl = FormationLaw(g, BarrierSpring(1.5, 10.0, m=9), 20.0)
+        ref = StackedReference(PaperPath(), ConstantReference([np.pi / 3]))
+        ext = LeaderControl(g, 0, 1, 20.0, 20.0, ref, target=SHAPE)
+        config.update(shape={"positions": SHAPE.tolist()},
+                      controller={"type": "leader", "leader": {"agent": "1", "neighbour": "2", "angle_deg": 60.0,
+                                                               "reference": {"type": "paper_path"}}})
+    else:
+        rho = 50.0 if name == "paper-position" else 0.0
+        vrs = SHAPE.copy()
+        vrs[[3, 5]] = vrs[[5, 3]]
+        g = complete_graph(6, names=NAMES)
+        zs = np.linalg.norm(vrs[g.edges[:, 1]] - vrs[g.edges[:, 0]], axis=1)
+        fl = FormationLaw(g, BarrierSpring(zs, 10.0), 20.0)
+        ext = PositionControl(vrs, robot.translational_mass, PaperPath(), 5.0, 10.0, rho=rho, eps=0.1)
+        config.update(shape={"positions": vrs.tolist()},
+                      controller={"type": "position", "position": {"rho": rho, "reference": {"type": "paper_path"}}})
+    cl = ClosedLoop(robot, fl, ext, ori)
+    ini = InitialState(positions=Q0[:, :2], velocities=QD0[:, :2], angles=Q0[:, 2], angular_velocities=QD0[:, 2])
+    return Problem(closed_loop=cl, initial=ini, t_end=t_end, solver=SolverOptions(output_dt=0.05),
+                   snapshot_times=tuple(snapshot_times), name=name, config=config)
+
+
+@pytest.fixture(scope="session")
+def short_paper_results():
+    """``{name: Result}`` of 3 s runs of the paper's three scenarios.
+
+    paper-leader keeps the paper's default snapshot times (only 2.5 s lies inside 3 s);
+    the position runs ask for snapshots at 1, 2.5 and 4 s (4 s lies outside).
+    """
+    snaps = {"paper-leader": (), "paper-position": (1.0, 2.5, 4.0), "paper-position-no-omega": (1.0, 2.5, 4.0)}
+    return {name: simulate(paper_problem(name, snapshot_times=s)) for name, s in snaps.items()}
+
+
+@pytest.fixture(scope="session")
+def leader_result(short_paper_results):
+    return short_paper_results["paper-leader"]
+
+
+@pytest.fixture(scope="session")
+def position_result(short_paper_results):
+    return short_paper_results["paper-position"]
+
+
+@pytest.fixture(scope="session")
+def no_omega_result(short_paper_results):
+    return short_paper_results["paper-position-no-omega"]

@@ -1,0 +1,71 @@
+"""The animation of the plane: written (GIF or MP4), subsampled, atomic."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from matplotlib import animation as mpl_animation
+from PIL import Image
+
+from formatrix import animation
+from formatrix.exceptions import FormatrixValueError
+
+
+def test_gif_is_written_with_the_expected_frames(leader_result, tmp_path):
+    calls = []
+    path = animation.write_animation(leader_result, tmp_path / "anim.gif", fps=10,
+                                     progress=lambda done, total: calls.append((done, total)))
+    assert path == str(tmp_path / "anim.gif")
+    assert os.path.getsize(path) > 0
+    assert os.listdir(tmp_path) == ["anim.gif"]  # atomic: no temporary file left
+    n = animation.frame_indices(leader_result.t, fps=10).size
+    with Image.open(path) as im:
+        assert im.n_frames == n
+        assert im.size[0] % 2 == 0 and im.size[1] % 2 == 0
+    assert calls == [(k, n) for k in range(1, n + 1)]
+
+
+def test_extension_is_chosen_by_the_writer_available(position_result, tmp_path, monkeypatch):
+    monkeypatch.setattr(mpl_animation.writers, "is_available", lambda name: False)
+    path = animation.write_animation(position_result, tmp_path / "movie.mp4", fps=4, duration=1.0)
+    assert path == str(tmp_path / "movie.gif")
+    path = animation.write_animation(position_result, tmp_path / "plain", fps=4, duration=1.0)
+    assert path == str(tmp_path / "plain.gif")
+    assert sorted(os.listdir(tmp_path)) == ["movie.gif", "plain.gif"]
+
+
+def test_default_path_without_extension(no_omega_result, tmp_path):
+    path = animation.write_animation(no_omega_result, tmp_path / "animation", fps=4, duration=1.0)
+    want = ".mp4" if mpl_animation.writers.is_available("ffmpeg") else ".gif"
+    assert path == str(tmp_path / "animation") + want and os.path.getsize(path) > 0
+
+
+def test_a_failed_write_leaves_nothing(leader_result, tmp_path):
+    def boom(done, total):
+        if done == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        animation.write_animation(leader_result, tmp_path / "anim.gif", fps=10, progress=boom)
+    assert os.listdir(tmp_path) == []
+
+
+def test_frame_indices_subsample_evenly():
+    t = np.linspace(0.0, 80.0, 4001)
+    idx = animation.frame_indices(t)
+    assert idx.size == animation.MAX_FRAMES
+    assert idx[0] == 0 and idx[-1] == t.size - 1 and np.all(np.diff(idx) > 0)
+    assert np.allclose(np.diff(t[idx]), 80.0 / (idx.size - 1), atol=0.03)
+    assert animation.frame_indices(np.linspace(0, 3, 61), fps=20).size == 61  # never more than the samples
+
+
+def test_bad_arguments(leader_result, tmp_path):
+    with pytest.raises(FormatrixValueError, match=".mp4 or .gif"):
+        animation.write_animation(leader_result, tmp_path / "a.avi")
+    with pytest.raises(FormatrixValueError, match="`fps`"):
+        animation.write_animation(leader_result, tmp_path / "a.gif", fps=0)
+    with pytest.raises(FormatrixValueError, match="`duration`"):
+        animation.frame_indices(leader_result.t, duration=-1.0)
+    assert os.listdir(tmp_path) == []
