@@ -1,0 +1,541 @@
+"""Export a bond graph: JSON (round-trips), Graphviz DOT text, a picture, and a report.
+
+Pictures go through the ``dot`` program when ``shutil.which("dot")`` finds it, otherwise
+through matplotlib (a layered layout for the IPS: agents left, MTF in the middle, ECBs
+right; networkx's Kamada-Kawai layout for any other bond graph). Bonds are lines with a
+half arrow at the power-receiving end (the head) and a short causal stroke across the
+end that receives the effort.
+
+Every file is written atomically: to a temporary file in the same folder, then
+``os.replace``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..exceptions import FormatrixTypeError, suggest
+from .causality import CausalityReport, assign_causality
+from .model import BondGraph, BondGraphError
+
+__all__ = [
+    "to_json",
+    "from_json",
+    "to_dot",
+    "layout",
+    "draw_bond_graph",
+    "write_picture",
+    "equations_markdown",
+    "write_bondgraph_outputs",
+]
+
+_FORMAT = "formatrix.bondgraph"
+_VERSION = 1
+
+
+# --- JSON --------------------------------------------------------------------------------
+def to_json(bg: BondGraph, *, indent: int | None = 2) -> str:
+    """The bond graph as JSON text; :func:`from_json` gives back an equal model.
+
+    >>> from formatrix.bondgraph.build import mass_spring_damper
+    >>> bg = mass_spring_damper()
+    >>> from_json(to_json(bg)) == bg
+    True
+    """
+    if not isinstance(bg, BondGraph):
+        raise FormatrixTypeError(f"`bg` must be a BondGraph, got {type(bg).__name__}")
+    return json.dumps({"format": _FORMAT, "version": _VERSION, **bg.to_dict()}, indent=indent)
+
+
+def from_json(text: str) -> BondGraph:
+    """A :class:`BondGraph` from :func:`to_json` text (validated; unknown keys are errors).
+
+    >>> from_json('{"format": "formatrix.bondgraph", "version": 1, "elements": [], "bonds": []}')
+    Traceback (most recent call last):
+    ...
+    formatrix.bondgraph.model.BondGraphError: a bond graph needs at least one element
+    """
+    if not isinstance(text, (str, bytes)):
+        raise FormatrixTypeError(f"`text` must be JSON text, got {type(text).__name__}")
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise BondGraphError(f"the bond graph is not valid JSON: {exc}") from exc
+    if not isinstance(data, dict):
+        raise BondGraphError(f"the bond graph JSON must be an object, got {type(data).__name__}")
+    fmt = data.pop("format", _FORMAT)
+    if fmt != _FORMAT:
+        raise BondGraphError(f"`format` must be {_FORMAT!r}, got {fmt!r}")
+    version = data.pop("version", _VERSION)
+    if version != _VERSION:
+        raise BondGraphError(f"`version` {version!r} is not supported (this formatrix reads version {_VERSION})")
+    return BondGraph.from_dict(data)
+
+
+# --- DOT -----------------------------------------------------------------------------------
+def _q(s: str) -> str:
+    return '"' + str(s).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def to_dot(bg: BondGraph, report: CausalityReport | None = None) -> str:
+    """Graphviz DOT text: one node per element, one edge per bond (tail -> head = power).
+
+    Arrowheads: ``lvee`` (half arrow) at the head; ``tee`` (causal stroke) at the end
+    that receives the effort, so ``arrowhead="teelvee"`` or ``arrowtail="tee"``. Each
+    edge also carries ``causality="effort to <element>"`` and ``dim``.
+
+    >>> from formatrix.bondgraph.build import mass_spring_damper
+    >>> print(to_dot(mass_spring_damper()).splitlines()[5])
+      "Se" [label="Se:F", kind="Se"];
+    """
+    if not isinstance(bg, BondGraph):
+        raise FormatrixTypeError(f"`bg` must be a BondGraph, got {type(bg).__name__}")
+    if report is None:
+        report = assign_causality(bg)
+    recv = dict(report.strokes)
+    lines = [f"digraph {_q(bg.name)} {{",
+             "  // bond graph: half arrow at the power-receiving end, causal stroke (tee) where the effort is received",
+             '  graph [rankdir=LR, nodesep=0.2, ranksep=0.5, fontname="Helvetica"];',
+             '  node [shape=plaintext, fontname="Helvetica", fontsize=12];',
+             "  edge [dir=both, arrowsize=0.8];"]
+    for e in bg.elements:
+        lines.append(f"  {_q(e.name)} [label={_q(e.display)}, kind={_q(e.kind)}];")
+    for b in bg.bonds:
+        r = recv.get(b.name)
+        head = "teelvee" if r == b.head else "lvee"
+        tail = "tee" if r == b.tail else "none"
+        attrs = [f"arrowhead={_q(head)}", f"arrowtail={_q(tail)}", f"causality={_q('effort to ' + str(r))}",
+                 f"bond={_q(b.name)}"]
+        if b.dim > 1:
+            attrs += [f"dim={b.dim}", "penwidth=2"]
+        lines.append(f"  {_q(b.tail)} -> {_q(b.head)} [{', '.join(attrs)}];")
+    lines.append("}")
+    return "\n".join(lines) + "\n"
+
+
+# --- layout and matplotlib picture ------------------------------------------------------------
+def layout(bg: BondGraph) -> dict[str, tuple[float, float]]:
+    """Positions of the elements for drawing, ``{name: (x, y)}``.
+
+    A layered layout when every element carries a role (the IPS: sources and agents
+    left, the MTF in the middle, the ECBs right, rows in agent / edge order), otherwise
+    networkx's Kamada-Kawai layout.
+
+    >>> from formatrix.bondgraph.build import mass_spring_damper
+    >>> sorted(layout(mass_spring_damper()))
+    ['1', 'C', 'I', 'R', 'Se']
+    """
+    import networkx as nx
+
+    if all(e.role is not None for e in bg.elements):
+        agents = [e for e in bg.elements if e.role == "agent" and e.kind == "1"]
+        edges = [e for e in bg.elements if e.role == "ecb" and e.kind == "1"]
+        n, m = max(len(agents), 1), max(len(edges), 1)
+        height = float(max(n, m))
+        sa, se = height / n, height / m
+        pos = {}
+        for e in bg.elements:
+            k = e.index or 0
+            ya, ye = -(k + 0.5) * sa, -(k + 0.5) * se
+            if e.role == "agent":
+                pos[e.name] = (1.8, ya) if e.kind == "1" else (1.8, ya + 0.5 * min(sa, 1.5))
+            elif e.role == "input":
+                pos[e.name] = (0.0, ya)
+            elif e.role == "ecb":
+                if e.kind == "1":
+                    pos[e.name] = (6.4, ye)
+                else:
+                    pos[e.name] = (7.8, ye + (0.28 if e.kind == "C" else -0.28) * min(se, 1.5))
+            else:
+                pos[e.name] = (4.0, -height / 2)
+        return pos
+    g = nx.Graph()
+    g.add_nodes_from(e.name for e in bg.elements)
+    g.add_edges_from((b.tail, b.head) for b in bg.bonds)
+    raw = nx.kamada_kawai_layout(g) if g.number_of_nodes() > 1 else {bg.elements[0].name: np.zeros(2)}
+    span = max(np.ptp(np.array(list(raw.values())), axis=0).max(), 1e-9)
+    scale = 1.6 * np.sqrt(len(bg.elements)) / span
+    return {k: (float(v[0]) * scale, float(v[1]) * scale) for k, v in raw.items()}
+
+
+_COLOURS = {"I": "#1f4e9c", "C": "#2f7d32", "R": "#a0522d", "Se": "#7b1fa2", "Sf": "#7b1fa2",
+            "MTF": "#b71c1c", "TF": "#b71c1c", "GY": "#b71c1c", "0": "black", "1": "black"}
+
+
+def draw_bond_graph(bg: BondGraph, report: CausalityReport | None = None, *, ax=None, pos=None):
+    """Draw the bond graph with matplotlib and return the Axes.
+
+    Bonds are lines (thicker for multibonds) with a half arrow at the head and a causal
+    stroke across the end that receives the effort; elements are text labels
+    (``"I:m1"``, ``"C:H1"``, ``"R:b1"``, ``"MTF:F^T"``, ``"1"``, ``"0"``).
+
+    >>> import matplotlib; matplotlib.use("Agg")
+    >>> from formatrix.bondgraph.build import mass_spring_damper
+    >>> ax = draw_bond_graph(mass_spring_damper())
+    >>> len(ax.texts)
+    5
+    """
+    import matplotlib.pyplot as plt
+
+    if report is None:
+        report = assign_causality(bg)
+    recv = dict(report.strokes)
+    pos = layout(bg) if pos is None else pos
+    xy = np.array(list(pos.values()))
+    lo, hi = xy.min(axis=0) - 0.8, xy.max(axis=0) + 0.8
+    if ax is None:
+        w, h = hi - lo
+        s = min(1.2, 13.0 / max(w, 1e-9), 15.0 / max(h, 1e-9))
+        fig, ax = plt.subplots(figsize=(max(4.0, w * s), max(3.0, h * s + 0.4)))
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    fs = 7 if len(bg.elements) > 40 else 9
+    # clearance around a label, in data units: an ellipse sized by the label
+    inch = _data_per_inch(ax)
+    char_w, char_h = 0.6 * fs / 72 * inch, 1.2 * fs / 72 * inch
+    tick, stroke = 1.1 * char_h, 0.8 * char_h
+
+    def clearance(name, u):
+        big = 1.6 if bg.element(name).kind in ("MTF", "TF", "GY") else 1.0
+        rx = big * (0.5 * char_w * len(bg.element(name).display) + 1.1 * char_h)
+        ry = big * (0.5 * char_h + 0.9 * char_h)
+        return 1.0 / np.sqrt((u[0] / rx) ** 2 + (u[1] / ry) ** 2)
+
+    for b in bg.bonds:
+        p, q = np.array(pos[b.tail], float), np.array(pos[b.head], float)
+        d = q - p
+        L = float(np.hypot(*d))
+        if L == 0:
+            continue
+        u = d / L
+        nrm = np.array([-u[1], u[0]])
+        ct, ch = clearance(b.tail, u), clearance(b.head, u)
+        if ct + ch > 0.8 * L:
+            ct, ch = ct * 0.8 * L / (ct + ch), ch * 0.8 * L / (ct + ch)
+        a, z = p + ct * u, q - ch * u
+        lw = 1.8 if b.dim > 1 else 1.0
+        ax.plot([a[0], z[0]], [a[1], z[1]], color="0.25", lw=lw, solid_capstyle="butt", zorder=1)
+        barb = z - tick * np.cos(0.6) * u + tick * np.sin(0.6) * nrm  # half arrow at the head
+        ax.plot([z[0], barb[0]], [z[1], barb[1]], color="0.25", lw=lw, zorder=1)
+        end = z if recv.get(b.name) == b.head else a
+        s1, s2 = end + stroke * nrm, end - stroke * nrm
+        ax.plot([s1[0], s2[0]], [s1[1], s2[1]], color="#c62828", lw=lw + 0.6, zorder=2)
+    for e in bg.elements:
+        x, y = pos[e.name]
+        ax.text(x, y, e.display, ha="center", va="center", fontsize=fs, color=_COLOURS.get(e.kind, "black"),
+                bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.9), zorder=3)
+    ax.set_axis_off()
+    verdict = "all storage in integral causality" if report.ok else (
+        f"{len(report.conflicts)} conflict(s), {len(report.derivative)} derivative")
+    ax.set_title(f"{bg.name}: {len(bg.elements)} elements, {len(bg.bonds)} bonds; SCAP: {verdict}", fontsize=fs + 1)
+    return ax
+
+
+def _data_per_inch(ax) -> float:
+    """Data units per inch of the (equal-aspect) axes."""
+    fig = ax.figure
+    bbox = ax.get_window_extent().transformed(fig.dpi_scale_trans.inverted())
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    return max((x1 - x0) / max(bbox.width, 1e-9), (y1 - y0) / max(bbox.height, 1e-9))
+
+
+def _atomic(path: Path, write: Callable[[Path], None]) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)  # mkstemp creates 0600; give the file the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _atomic_text(path: Path, text: str) -> Path:
+    return _atomic(path, lambda t: t.write_text(text, encoding="utf-8"))
+
+
+def write_picture(bg: BondGraph, path, *, report: CausalityReport | None = None, engine: str = "auto") -> Path:
+    """Write a picture (format from the suffix: .png, .svg, .pdf) and return its path.
+
+    ``engine``: ``"dot"`` (Graphviz, needs the ``dot`` program), ``"matplotlib"``, or
+    ``"auto"`` (dot when ``shutil.which("dot")`` finds it).
+
+    >>> import matplotlib, tempfile, pathlib; matplotlib.use("Agg")
+    >>> from formatrix.bondgraph.build import mass_spring_damper
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     p = write_picture(mass_spring_damper(), pathlib.Path(d) / "msd.png", engine="matplotlib")
+    ...     p.stat().st_size > 0
+    True
+    """
+    path = Path(path)
+    fmt = path.suffix.lower().lstrip(".")
+    if fmt not in ("png", "svg", "pdf"):
+        raise BondGraphError(f"picture format {path.suffix!r} is not supported; use .png, .svg or .pdf")
+    if engine not in ("auto", "dot", "matplotlib"):
+        raise BondGraphError(f"`engine` must be 'auto', 'dot' or 'matplotlib', got {engine!r}"
+                             f"{suggest(engine, ['auto', 'dot', 'matplotlib'])}")
+    if report is None:
+        report = assign_causality(bg)
+    dot = shutil.which("dot")
+    if engine == "dot" and dot is None:
+        raise BondGraphError("engine='dot' needs the Graphviz `dot` program, which is not on PATH")
+    if engine == "dot" or (engine == "auto" and dot is not None):
+        text = to_dot(bg, report)
+
+        def run(tmp: Path):
+            res = subprocess.run([dot, f"-T{fmt}", "-o", str(tmp)], input=text.encode(), capture_output=True, timeout=120)
+            if res.returncode != 0:
+                raise BondGraphError(f"`dot -T{fmt}` failed ({res.returncode}): {res.stderr.decode(errors='replace')[:500]}")
+
+        return _atomic(path, run)
+    import matplotlib.pyplot as plt
+
+    ax = draw_bond_graph(bg, report)
+    fig = ax.figure
+    try:
+        _atomic(path, lambda tmp: fig.savefig(tmp, format=fmt, dpi=150, bbox_inches="tight"))
+    finally:
+        plt.close(fig)
+    return path
+
+
+# --- report -----------------------------------------------------------------------------------
+def equations_markdown(bg: BondGraph, report: CausalityReport | None = None, eqs=None, *, law=None,
+                       checks: dict | None = None, notes: list[str] | None = None) -> str:
+    """The derived state equations (LaTeX in markdown), the SCAP result and the counts.
+
+    >>> from formatrix.bondgraph.build import mass_spring_damper
+    >>> "\\\\dot{p} = " in equations_markdown(mass_spring_damper())
+    True
+    """
+    import sympy
+
+    from .equations import derive_equations, latex_symbol_names
+
+    if report is None:
+        report = assign_causality(bg)
+    out = [f"# Bond graph `{bg.name}`", ""]
+    out += notes or []
+    if notes:
+        out.append("")
+    counts = bg.counts()
+    out += ["## Elements and bonds", "", "| kind | count | meaning |", "|---|---|---|"]
+    from .model import ELEMENT_KINDS
+
+    out += [f"| {k} | {c} | {ELEMENT_KINDS[k]} |" for k, c in counts.items()]
+    out += ["", f"Bonds: {len(bg.bonds)} ({bg.scalar_bond_count()} scalar bonds; multibonds of dimension > 1 "
+            "bundle one scalar bond per axis).", ""]
+    out += ["## Causality (SCAP)", "", "```", report.summary(), "```", "", "| kind | causality | count |", "|---|---|---|"]
+    for kind, modes in report.by_kind().items():
+        for mode, c in modes.items():
+            out.append(f"| {kind} | {mode} | {c} |")
+    out += ["", "Steps:", ""] + [f"    {s}" for s in report.steps] + [""]
+    if not report.ok:
+        out += ["No state equations: the causal assignment is not complete and integral.", ""]
+        return "\n".join(out)
+    if eqs is None:
+        eqs = derive_equations(bg, report)
+    rhs, aux, extra = _compact(bg, eqs)
+    out += ["## State equations", "",
+            f"Derived from the causal bond graph ({eqs.method} evaluation of the strokes), state "
+            f"({', '.join(str(x) for x in eqs.states[:4])}{', ...' if len(eqs.states) > 4 else ''})."]
+    if eqs.energies:
+        out.append("`H_k'` stands for dH_k/dzt_k, the spring force f_r,k of ECB k.")
+    if aux:
+        out.append("`f_k` and `zeta_k` are the effort and flow on the MTF's bond to ECB k (the ECB's force and "
+                   "the rate of change of its length).")
+    out.append("")
+    out += [f"$$ {line} $$" for line in eqs.latex(rhs, extra=extra)]
+    if aux:
+        out += ["", "with the ECB bond variables", ""]
+        out += [f"$$ {lhs} = {eqs.latex_expr(x, extra=extra)} $$" for lhs, x in aux]
+    if eqs.definitions:
+        names = latex_symbol_names([str(x) for x in (*eqs.states, *eqs.parameters, *(d for d, _ in eqs.definitions))])
+        out += ["", "and the definitions (F(r) enters through them)", ""]
+        out += [f"$$ {names.get(d, sympy.latex(d))} = {sympy.latex(x, symbol_names=names)} $$" for d, x in eqs.definitions]
+    if law is not None:
+        names = {v: f"u_{{{str(v)[1:].replace('_', '')}}}" for v in law.velocities}
+        out += ["", "## Control law read off the agents' bonds", "",
+                "The effort into each I element, with its flow (the velocity rdot, here `\\dot{r}`) as input: "
+                "u = -F(r)^T (f_r(zt) + B F(r) rdot) + nu (paper eq. feedback_control_law).", ""]
+        vel_rep = _velocity_compact(bg, eqs, law)
+        for v, row in zip(law.velocities, law.u):
+            out.append(f"$$ {names[v]} = {eqs.latex_expr(row.xreplace(vel_rep[0]), extra=vel_rep[1])} $$")
+        if vel_rep[2]:
+            out += ["", "with", ""]
+            out += [f"$$ {lhs} = {eqs.latex_expr(x, extra=vel_rep[1] + [str(v) for v in law.velocities])} $$"
+                    for lhs, x in vel_rep[2]]
+    if bg.values:
+        out += ["", "## Parameter values", "", "| symbol | value |", "|---|---|"]
+        out += [f"| {k} | {v:.10g} |" for k, v in bg.values]
+    if checks:
+        out += ["", "## Checks", ""]
+        out += [f"- {k}: {v}" for k, v in checks.items()]
+    return "\n".join(out) + "\n"
+
+
+def _ecb_bonds(bg):
+    mtf = [e for e in bg.elements if e.kind == "MTF" and e.role == "interconnection"]
+    if len(mtf) != 1:
+        return []
+    return [b for b in bg.ports(mtf[0].name) if b.tail == mtf[0].name and bg.element(b.head).role == "ecb"]
+
+
+def _compact(bg, eqs):
+    """The rhs with the ECB bond variables f_k, zeta_k named (IPS only), their definitions, the new names."""
+    import sympy
+
+    bonds = _ecb_bonds(bg)
+    if not bonds:
+        return eqs.rhs, [], []
+    rep_f, rep_z, aux, extra = {}, {}, [], []
+    for b in bonds:
+        k = bg.element(b.head).index + 1
+        fk, zk = sympy.Symbol(f"f{k}"), sympy.Symbol(f"zeta{k}")
+        rep_z[eqs.flows[b.name][0]] = zk
+        rep_f[eqs.efforts[b.name][0]] = fk
+        extra += [str(fk), str(zk)]
+    for b in bonds:
+        k = bg.element(b.head).index + 1
+        aux.append((f"f_{{{k}}}", eqs.efforts[b.name][0].xreplace(rep_z)))
+    for b in bonds:
+        k = bg.element(b.head).index + 1
+        aux.append((rf"\zeta_{{{k}}}", eqs.flows[b.name][0]))
+    rhs = eqs.rhs.xreplace(rep_f).xreplace(rep_z)
+    return rhs, aux, extra
+
+
+def _velocity_compact(bg, eqs, law):
+    """As :func:`_compact`, for the control law (flows in terms of the velocities)."""
+    import sympy
+
+    from .equations import _derive
+
+    bonds = _ecb_bonds(bg)
+    if not bonds:
+        return {}, [], []
+    over = {}
+    for e, k0 in zip(law.agents, range(len(law.agents))):
+        b = bg.ports(e)[0]
+        dim = b.dim
+        over[b.name] = sympy.Matrix(law.velocities[k0 * dim:(k0 + 1) * dim])
+    _, _, _, efforts, flows, _ = _derive(bg, None, "auto", flow_overrides=over)
+    rep_f, rep_z, extra, aux = {}, {}, [], []
+    for b in bonds:
+        k = bg.element(b.head).index + 1
+        fk, zk = sympy.Symbol(f"f{k}"), sympy.Symbol(f"zeta{k}")
+        rep_z[flows[b.name][0]] = zk
+        rep_f[efforts[b.name][0]] = fk
+        extra += [str(fk), str(zk)]
+        aux.append((f"f_{{{k}}}", efforts[b.name][0].xreplace({flows[b.name][0]: zk})))
+    for b in bonds:
+        k = bg.element(b.head).index + 1
+        aux.append((rf"\zeta_{{{k}}}", flows[b.name][0]))
+    return {**rep_f}, extra, aux
+
+
+def write_bondgraph_outputs(graph, out_dir, *, coupling=None, damping=None, masses=None, with_input: bool = True,
+                            name: str = "ips") -> dict[str, Path]:
+    """Write the IPS bond graph of ``graph``: JSON, DOT, picture(s) and ``equations.md``.
+
+    Files in ``out_dir`` (created if missing): ``bondgraph.json``, ``bondgraph.dot``,
+    ``bondgraph.png`` (and ``bondgraph.svg`` when Graphviz's ``dot`` exists),
+    ``equations.md`` (state equations, SCAP result, counts; with ``coupling``,
+    ``damping`` [N s/m] and ``masses`` [kg] all given, also a numerical check of the
+    derived equations against :class:`~formatrix.porthamiltonian.IPSModel` and of the
+    read-off control law against the static law at a random state).
+
+    Returns ``{"json": path, "dot": path, "png": path, ["svg": path,] "equations": path}``.
+
+    >>> import matplotlib, tempfile; matplotlib.use("Agg")
+    >>> from formatrix.graph import Graph
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     sorted(write_bondgraph_outputs(Graph(2, [(0, 1)]), d))[:4]
+    ['dot', 'equations', 'json', 'png']
+    """
+    from ..couplings import Coupling
+    from ..graph import Graph
+    from .build import ips_bond_graph
+    from .equations import control_law, derive_equations
+
+    if not isinstance(graph, Graph):
+        raise FormatrixTypeError(f"`graph` must be a formatrix Graph, got {type(graph).__name__}")
+    if coupling is not None:
+        if not isinstance(coupling, Coupling):
+            raise FormatrixTypeError(f"`coupling` must be a formatrix Coupling, got {type(coupling).__name__}")
+        if coupling.m != graph.m:
+            raise BondGraphError(f"`coupling` is defined on {coupling.m} edges, the graph has {graph.m}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    bg = ips_bond_graph(graph, with_input=with_input, masses=masses, damping=damping, name=name)
+    report = assign_causality(bg)
+    eqs = derive_equations(bg, report)
+    law = control_law(bg, report)
+    checks = {}
+    if coupling is not None and damping is not None and masses is not None:
+        checks.update(_numeric_checks(graph, bg, eqs, law, coupling, damping, masses, with_input))
+    edges = ", ".join(f"{k + 1}: ({i + 1}, {j + 1})" for k, (i, j) in enumerate(graph.edges.tolist()))
+    notes = [f"Interconnected physical structure (paper Fig. BG_IF_2) of a formation graph with {graph.n} agents "
+             f"and {graph.m} edges (1-based, edge k = (i, j), i the positive end): {edges}.",
+             "",
+             "Port convention: power flows from each agent's 1-junction into the MTF (side 1) and from the MTF to "
+             "each ECB's 1-junction (side 2); the MTF has modulus N = F(r)^T with e_agents = N f and "
+             "zeta = N^T rdot = F(r) rdot, so the agents' junctions give pdot = nu - F(r)^T f (eq. sigma_I).",
+             "",
+             f"Counts: {graph.n} I (one per agent, {2}-dimensional multibonds), {graph.m} C, {graph.m} R, "
+             f"{bg.counts().get('MTF', 0)} MTF" + (f", {graph.n} Se (the input nu)" if with_input else "") + "."]
+    if coupling is not None:
+        notes += ["", f"Coupling: {coupling!r} ({coupling.params().get('type', type(coupling).__name__)})."]
+    paths = {}
+    paths["json"] = _atomic_text(out_dir / "bondgraph.json", to_json(bg))
+    paths["dot"] = _atomic_text(out_dir / "bondgraph.dot", to_dot(bg, report))
+    paths["png"] = write_picture(bg, out_dir / "bondgraph.png", report=report)
+    if shutil.which("dot"):
+        paths["svg"] = write_picture(bg, out_dir / "bondgraph.svg", report=report, engine="dot")
+    md = equations_markdown(bg, report, eqs, law=law, checks=checks, notes=notes)
+    paths["equations"] = _atomic_text(out_dir / "equations.md", md)
+    return paths
+
+
+def _numeric_checks(graph, bg, eqs, law, coupling, damping, masses, with_input) -> dict:
+    from ..geometry import distances, formation_matrix
+    from ..porthamiltonian import IPSModel
+    from .equations import ips_numeric
+
+    model = IPSModel(graph, coupling, damping, masses)
+    values, efforts = ips_numeric(model)
+    rng = np.random.default_rng(0)
+    n, m = graph.n, graph.m
+    r = rng.normal(scale=2.0, size=(n, 2))
+    p = rng.normal(size=(n, 2))
+    zt = distances(r, graph.edges) - coupling.z_star  # on the Casimir leaf: zt = F(r) r - z*
+    nu = rng.normal(size=2 * n) if with_input else None
+    x = model.pack(r, p, zt)
+    f = eqs.lambdify(values, efforts)
+    a, b = f(x, nu), model.vector_field(x, nu)
+    err = float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))))
+    v = (p / model.masses[:, None]).ravel()
+    F = formation_matrix(r, graph.edges)
+    static = -F.T @ (coupling.force(zt) + model.damping * (F @ v)) + (nu if nu is not None else 0.0)
+    u = law.lambdify(values, efforts)(r.ravel(), v, zt, nu)
+    err_u = float(np.max(np.abs(u - static) / np.maximum(1.0, np.abs(static))))
+    return {
+        "derived equations vs IPSModel.vector_field at a random state (max relative difference)": f"{err:.3g}",
+        "read-off control law vs static law u = -F^T (f_r + B F rdot) + nu (max relative difference)": f"{err_u:.3g}",
+    }
