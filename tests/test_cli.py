@@ -1,0 +1,85 @@
+"""The formatrix command: list, show, run, bondgraph (reproduce is exercised by test_paper.py)."""
+
+import json
+
+import formatrix as fx
+from formatrix.cli import main
+
+
+def test_list(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    for name in fx.list_scenarios():
+        assert name in out
+
+
+def test_show_prints_config_and_rigidity(capsys):
+    assert main(["show", "paper-leader"]) == 0
+    out = capsys.readouterr().out
+    assert '"controller"' in out and "minimally rigid" in out and "rank F(r) = 9" in out
+
+
+def test_run_writes_every_output(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["--quiet", "run", "paper-position", "--out", str(out), "--t-end", "4"]) == 0
+    assert capsys.readouterr().err == ""
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["scenario"] == "paper-position" and summ["t_end"] == 4.0
+    assert fx.Result.load(out / "result.nc").success
+    assert (out / "figures" / "omega_norm.png").stat().st_size > 0
+    anims = list(out.glob("animation.*"))
+    assert len(anims) == 1 and anims[0].suffix in {".gif", ".mp4"} and anims[0].stat().st_size > 0
+    # a second run into the same folder needs --force
+    assert main(["--quiet", "run", "paper-position", "--out", str(out), "--t-end", "1"]) == 2
+    assert main(["--quiet", "run", "paper-position", "--out", str(out), "--t-end", "1", "--force", "--no-animation"]) == 0
+
+
+def test_run_reports_progress_on_stderr(tmp_path, capsys):
+    assert main(["run", "paper-leader", "--out", str(tmp_path / "o"), "--t-end", "2", "--no-animation"]) == 0
+    err = capsys.readouterr().err
+    assert "paper-leader: t =" in err and "100 %" in err
+
+
+def test_collision_run_exits_1_and_keeps_partial_result(tmp_path, capsys):
+    f = tmp_path / "crash.toml"
+    f.write_text("""
+name = "crash"
+[agents]
+count = 3
+mass = 1.0
+[initial]
+positions = [[0, 0], [1, 0.001], [0.5, 2]]
+velocities = [[5, 0], [-5, 0], [0, 0]]
+[graph]
+edges = [[0, 2], [1, 2]]
+[ecb]
+hamiltonian = "quadratic"
+stiffness = 1.0
+damping = 0.0
+z_star = 2.0
+[simulation]
+t_end = 5.0
+""")
+    out = tmp_path / "out"
+    assert main(["run", str(f), "--out", str(out), "--no-animation"]) == 1
+    err = capsys.readouterr().err
+    assert "collision" in err and "result.nc" in err
+    res = fx.Result.load(out / "result.nc")
+    assert res.status == "collision" and res.events[-1]["kind"] == "collision"
+    assert (out / "figures").is_dir() and any((out / "figures").iterdir())
+
+
+def test_bondgraph_command(tmp_path):
+    out = tmp_path / "bg"
+    assert main(["--quiet", "bondgraph", "paper-leader", "--out", str(out)]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"bondgraph.json", "bondgraph.dot", "equations.md"} <= names
+    assert "bondgraph.png" in names or "bondgraph.svg" in names
+    assert "MTF" in (out / "bondgraph.dot").read_text()
+
+
+def test_scenario_cannot_name_output_paths():
+    import pytest
+
+    with pytest.raises(fx.ScenarioError, match="unknown key"):
+        fx.load_scenario("paper-leader", overrides={"outputs": {"path": "../../etc"}})
