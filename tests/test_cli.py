@@ -83,3 +83,31 @@ def test_scenario_cannot_name_output_paths():
 
     with pytest.raises(fx.ScenarioError, match="unknown key"):
         fx.load_scenario("paper-leader", overrides={"outputs": {"path": "../../etc"}})
+
+
+def test_run_3d_team(tmp_path):
+    f = tmp_path / "tetra.toml"
+    f.write_text("""
+name = "tetra"
+[agents]
+count = 4
+mass = 1.0
+dimension = 3
+[shape]
+positions = [[0, 0, 0], [1, 0, 0], [0.5, 0.866, 0], [0.5, 0.289, 0.816]]
+[initial]
+positions = [[0, 0, 0], [1.3, 0, 0], [0.5, 1.2, 0.1], [0.4, 0.2, 1.2]]
+[graph]
+generator = "complete"
+[ecb]
+mu = 5.0
+damping = 2.0
+[simulation]
+t_end = 20.0
+""")
+    out = tmp_path / "out"
+    assert main(["--quiet", "run", str(f), "--out", str(out)]) == 0
+    res = fx.Result.load(out / "result.nc")
+    assert res.positions.shape[2] == 3
+    assert abs(res.distance_errors[-1]).max() < 1e-3
+    assert (out / "figures" / "energies.png").exists()

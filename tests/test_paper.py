@@ -35,6 +35,7 @@ def test_paper_leader_acceptance(reproduced):
     assert np.degrees(abs(at[2])) < 0.1
     assert np.linalg.norm(res.velocities[-1], axis=1).max() < 1e-3
     assert summ["final_leader_position_error"] < 1e-3 and summ["final_leader_angle_error"] < np.radians(0.1)
+    assert summ["final_formation_error"] < 1e-3  # the desired shape, not a mirror image
 
 
 def test_paper_position_no_omega_acceptance(reproduced):
@@ -54,6 +55,8 @@ def test_paper_position_acceptance(reproduced):
     assert res.omega_norm[res.t >= 20.0].max() < 1e-3
     assert res.min_pair_distance >= 0.7
     assert summ["max_omega_norm_after_20s"] < 1e-3
+    # Proposition 6's hypothesis rho > |F^T f| fails during the first transient; reported, not hidden
+    assert summ["min_rho_margin"] < 0 < summ["rho_condition_violated_until_s"] < 5
 
 
 SUMMARY_KEYS = {"scenario", "t_end", "final_max_abs_distance_error", "min_pair_distance", "min_pair_distance_time",

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from formatrix import plots
+from formatrix import analysis, plots
 from formatrix.exceptions import FormatrixValueError
 from formatrix.references import PaperPath
 from formatrix.simulation import Result
@@ -85,8 +85,8 @@ def test_leader_target_in_the_plane_is_the_paper_path(leader_result):
 
 def test_leader_desired_formation_is_the_shape_at_a_star(leader_result):
     """Leader control's desired formation: rigid copy of the shape, leader at a*, edge (1,2) at alpha*."""
-    form = plots._leader_formation(leader_result)
-    a = plots._leader_target(leader_result)
+    form = analysis.leader_formation_target(leader_result)
+    a = analysis.leader_target(leader_result)
     assert form.shape == (leader_result.t.size, 6, 2)
     assert np.allclose(form[:, 0], a[:, :2])
     d = form[:, 0] - form[:, 1]

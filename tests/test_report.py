@@ -111,7 +111,7 @@ def test_report_is_valid_self_contained_html(report_entries, tmp_path):
 
 
 def test_claim_rows_per_scenario(short_paper_results):
-    counts = {"paper-leader": 4, "paper-position": 5, "paper-position-no-omega": 3}
+    counts = {"paper-leader": 5, "paper-position": 6, "paper-position-no-omega": 3}
     for name, result in short_paper_results.items():
         rows = paper_claims(name, result)
         assert len(rows) == counts[name]
@@ -134,6 +134,8 @@ def _perfect(result):
         ds[name].values[ds.sizes["time"] // 10:] = 0.0
     ds["lyapunov"].values[:] = np.linspace(10.0, 0.0, ds.sizes["time"])
     ds["pair_distance_min"].values[:] = 1.2
+    if "rho_margin" in ds:
+        ds["rho_margin"].values[:] = 1.0
     return Result(ds)
 
 

@@ -170,3 +170,17 @@ def test_ecb_override_mixes_hamiltonians():
     assert isinstance(c, fx.CompositeCoupling)
     np.testing.assert_allclose(c.force(np.array([0.5, 0.0, 0.0])), [1.5, 0.0, 0.0])
     assert fx.simulate(sc).success
+
+
+def test_override_on_a_shape_scenario():
+    sc = fx.load_scenario("paper-position", overrides={"ecb": {"override": [{"edges": [[1, 4]], "mu": 20.0}]}})
+    c = sc.problem.closed_loop.formation.coupling
+    np.testing.assert_allclose(c.z_star, fx.distances(sc.shape, sc.graph.edges))
+    k = sc.graph.edges.tolist().index([0, 3])
+    assert c.parts[0][1].mu[0] == 20.0 and list(c.parts[0][0]) == [k]
+    assert all(np.all(p[1].mu == 10.0) for p in c.parts[1:])
+
+
+def test_override_z_star_checked_against_shape():
+    with pytest.raises(ScenarioError, match="contradicts"):
+        fx.load_scenario("paper-leader", overrides={"ecb": {"override": [{"edges": [[1, 2]], "z_star": 1.0}]}})

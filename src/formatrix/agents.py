@@ -12,6 +12,7 @@ import numpy as np
 
 from . import _validate
 from .exceptions import FormatrixValueError
+from .graph import _count
 
 __all__ = ["PointMass", "OmniRobot", "omni_input_matrix", "omni_input_matrix_inverse"]
 
@@ -39,8 +40,8 @@ class PointMass:
     rigid_body = False
 
     def __init__(self, masses, *, n: int, d: int = 2):
-        object.__setattr__(self, "n", int(n))
-        object.__setattr__(self, "d", int(d))
+        object.__setattr__(self, "n", _count(n, "n", 1))
+        object.__setattr__(self, "d", _count(d, "d", 1))
         object.__setattr__(self, "masses", _validate.per_item(masses, "masses", int(n), positive=True, unit="kg"))
 
     @property
@@ -137,7 +138,7 @@ class OmniRobot:
     rigid_body = True
 
     def __init__(self, *, base_mass, arm, wheel_radius, base_inertia, wheel_inertia, n: int):
-        n = int(n)
+        n = _count(n, "n", 1)
         object.__setattr__(self, "n", n)
         for name, value, unit, pos in (
             ("base_mass", base_mass, "kg", True),

@@ -9,7 +9,71 @@ import math
 
 import numpy as np
 
-__all__ = ["summary"]
+__all__ = ["summary", "agent_ref", "leader_index", "leader_target", "leader_formation_target"]
+
+
+def agent_ref(ref, names):
+    """0-based index of an agent named in a configuration (``"1"``), or None."""
+    if isinstance(ref, bool) or ref is None:
+        return None
+    if str(ref) in names:
+        return names.index(str(ref))
+    if isinstance(ref, int) and names == [str(i) for i in range(len(names))] and 0 <= ref < len(names):
+        return ref
+    return None
+
+
+def _leader_config(result) -> dict:
+    ctrl = result.config.get("controller", {})
+    lead = ctrl.get("leader", {}) if isinstance(ctrl, dict) else {}
+    return lead if isinstance(lead, dict) else {}
+
+
+def leader_index(result) -> int:
+    """The leader agent (0-based): ``attrs["leader"]``, else the configuration's
+    ``[controller.leader].agent``, else agent 0 (the paper's agent 1)."""
+    attrs = result.dataset.attrs
+    if "leader" in attrs:
+        return int(attrs["leader"])
+    k = agent_ref(_leader_config(result).get("agent"), result.agent_names)
+    return 0 if k is None else k
+
+
+def leader_formation_target(result) -> np.ndarray | None:
+    """The desired formation of leader control (n_t, n, 2) [m], or None when the
+    configuration does not give it: the shape placed so that the leader sits at a*(t) and
+    the leader edge points at alpha* (the angle of r_L - r_j).
+    """
+    cfg = result.config
+    lead = _leader_config(result)
+    shape = cfg.get("shape", {}).get("positions") if isinstance(cfg.get("shape"), dict) else None
+    names = result.agent_names
+    L = leader_index(result)
+    j = agent_ref(lead.get("neighbour"), names)
+    if shape is None or j is None or "angle_deg" not in lead:
+        return None
+    try:
+        S = np.asarray(shape, dtype=float)
+        alpha = math.radians(float(lead["angle_deg"]))
+    except (TypeError, ValueError):
+        return None
+    if S.shape != (len(names), 2) or not np.all(np.isfinite(S)):
+        return None
+    d = S[L] - S[j]
+    th = alpha - math.atan2(d[1], d[0])
+    rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    rel = (S - S[L]) @ rot.T
+    return leader_target(result)[:, None, :2] + rel[None, :, :]
+
+
+def leader_target(result) -> np.ndarray:
+    """``a*(t)`` (n_t, 3): leader position and leader-edge angle targets, exact from ``at``."""
+    L = leader_index(result)
+    at = result.leader_error
+    out = np.empty_like(at)
+    out[:, :2] = result.positions[:, L, :] + at[:, :2]
+    out[:, 2] = at[:, 2]  # alpha* itself is not stored; the error is
+    return out
 
 
 def _finite_max(x) -> float | None:
@@ -25,7 +89,10 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
     ``min_pair_distance`` / ``min_pair_distance_time`` / ``min_pair_agents`` (all pairs),
     ``final_leader_position_error`` / ``final_leader_angle_error`` (leader control),
     ``position_error_norm_at_10s`` / ``final_position_error_norm`` / ``max_omega_norm_after_20s``
-    (position control; None otherwise), ``final_max_speed``, ``final_max_abs_angle_error``,
+    (position control; None otherwise), ``final_formation_error`` (leader control: largest
+    distance to the shape placed at a*, which catches a mirrored formation),
+    ``min_rho_margin`` and ``rho_condition_violated_until_s`` (position control: the
+    condition rho > |F^T f| of Proposition 6), ``final_max_speed``, ``final_max_abs_angle_error``,
     ``max_power_balance_residual``, ``lyapunov_max_increase``, ``events``, ``solver``
     (method, rtol, atol, nfev, nsteps) and ``wall_time_s``.
     """
@@ -62,10 +129,20 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
         at = result.leader_error[-1]
         out["final_leader_position_error"] = float(np.hypot(at[0], at[1]))
         out["final_leader_angle_error"] = float(abs(at[2]))
+        form = leader_formation_target(result)
+        # the formation may meet every z* and a* yet be a mirror image (paper Remark 7)
+        out["final_formation_error"] = (None if form is None else
+                                        float(np.max(np.linalg.norm(result.positions[-1] - form[-1], axis=1))))
     if result.controller == "position":
         nrm = result.position_error_norm
         out["position_error_norm_at_10s"] = float(nrm[result.at(10.0)]) if t[-1] >= 10.0 else None
         out["final_position_error_norm"] = float(nrm[-1])
         after = t >= 20.0
         out["max_omega_norm_after_20s"] = float(result.omega_norm[after].max()) if after.any() else None
+        if "rho_margin" in ds:
+            # Proposition 6 assumes rho > |F^T f| along the run
+            margin = result.rho_margin
+            out["min_rho_margin"] = _finite_max(-margin) and -_finite_max(-margin)
+            bad = np.flatnonzero(margin <= 0)
+            out["rho_condition_violated_until_s"] = float(t[bad[-1]]) if bad.size else None
     return out

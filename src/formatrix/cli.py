@@ -114,7 +114,9 @@ def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True):
 
         figures = write_figures(result, os.path.join(out, "figures"))
     anim = None
-    if animation and scenario.outputs.get("animation", True):
+    if animation and scenario.outputs.get("animation", True) and result.positions.shape[2] != 2:
+        rep.info(f"formatrix: no animation for {scenario.name}: it is drawn in the plane, the team moves in d = {result.positions.shape[2]}")
+    elif animation and scenario.outputs.get("animation", True):
         from .animation import write_animation
 
         rep.info(f"formatrix: writing the animation of {scenario.name}")
@@ -254,6 +256,13 @@ def main(argv=None) -> int:
     rep = _Reporter(args.quiet)
     try:
         return args.func(args, rep)
+    except BrokenPipeError:
+        # the reader of our stdout went away (`formatrix show X | head`): not an error of ours
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return EXIT_OK
     except (FormatrixError, ValueError, TypeError, OSError) as exc:
         if args.debug:
             raise

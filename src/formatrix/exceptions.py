@@ -59,5 +59,9 @@ def suggest(word: str, options) -> str:
     >>> suggest("dampin", ["damping", "mu"])
     " (did you mean 'damping'?)"
     """
-    close = difflib.get_close_matches(str(word), [str(o) for o in options], n=1, cutoff=0.6)
+    opts = [str(o) for o in options]
+    lower = {o.lower(): o for o in opts}
+    if str(word).lower() in lower and str(word) not in opts:
+        return f" (did you mean {lower[str(word).lower()]!r}?)"
+    close = difflib.get_close_matches(str(word), opts, n=1, cutoff=0.6)
     return f" (did you mean {close[0]!r}?)" if close else ""

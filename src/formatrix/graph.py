@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from .exceptions import FormatrixTypeError, GraphError
+from .exceptions import FormatrixTypeError, FormatrixValueError, GraphError
 
 __all__ = [
     "Graph",
@@ -31,7 +31,16 @@ __all__ = [
 ]
 
 
-def as_edges(edges, n: int | None = None, *, name: str = "edges") -> np.ndarray:
+def _count(value, name: str, minimum: int = 0) -> int:
+    """An integer count (not a bool, not a float), at least ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise FormatrixTypeError(f"`{name}` must be an integer, got {value!r}")
+    if value < minimum:
+        raise FormatrixValueError(f"`{name}` must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def as_edges(edges, n: int | None = None, *, name: str = "edges", names=None) -> np.ndarray:
     """Validate an edge list and return it as a read-only ``(m, 2)`` int64 array.
 
     Rejects non-integer entries, indices outside ``0..n-1``, self-loops and duplicate
@@ -55,6 +64,7 @@ def as_edges(edges, n: int | None = None, *, name: str = "edges") -> np.ndarray:
     elif arr.dtype.kind not in "iu":
         raise FormatrixTypeError(f"`{name}` must hold integer agent indices, got dtype {arr.dtype}")
     arr = np.ascontiguousarray(arr, dtype=np.int64)
+    lab = (lambda i: str(names[i])) if names is not None else str
     if arr.shape[0]:
         lo = arr.min()
         if lo < 0:
@@ -69,14 +79,14 @@ def as_edges(edges, n: int | None = None, *, name: str = "edges") -> np.ndarray:
         loops = np.flatnonzero(arr[:, 0] == arr[:, 1])
         if loops.size:
             k = int(loops[0])
-            raise GraphError(f"`{name}`[{k}] = ({arr[k, 0]}, {arr[k, 1]}) is a self-loop; an edge joins two different agents")
+            raise GraphError(f"`{name}`[{k}] = ({lab(arr[k, 0])}, {lab(arr[k, 1])}) is a self-loop; an edge joins two different agents")
         key = np.sort(arr, axis=1)
         _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
         if np.any(counts > 1):
             dup = key[np.flatnonzero(counts > 1)[0]]
             ks = np.flatnonzero(np.all(key == dup, axis=1))
             raise GraphError(
-                f"`{name}` holds the edge between agents {dup[0]} and {dup[1]} twice "
+                f"`{name}` holds the edge between agents {lab(dup[0])} and {lab(dup[1])} twice "
                 f"(at positions {int(ks[0])} and {int(ks[1])}); each pair may be coupled once"
             )
     arr.setflags(write=False)
@@ -114,14 +124,16 @@ class Graph:
         if self.n < 2:
             raise GraphError(f"a formation needs at least 2 agents, got n = {self.n}")
         object.__setattr__(self, "n", int(self.n))
-        object.__setattr__(self, "edges", as_edges(self.edges, self.n))
         if self.names is not None:
+            if isinstance(self.names, (str, bytes)):
+                raise FormatrixTypeError(f"`names` must be a sequence of agent names, got a string {self.names!r}")
             names = tuple(str(s) for s in self.names)
             if len(names) != self.n:
                 raise GraphError(f"`names` must give one name per agent ({self.n}), got {len(names)}")
             if len(set(names)) != len(names):
                 raise GraphError(f"`names` must be distinct, got {names}")
             object.__setattr__(self, "names", names)
+        object.__setattr__(self, "edges", as_edges(self.edges, self.n, names=self.names))
         if not self.allow_disconnected:
             ncomp, labels = connected_components(self.adjacency(), directed=False)
             if ncomp > 1:
@@ -185,6 +197,7 @@ def incidence_matrix(n: int, edges) -> np.ndarray:
            [ 1., -1.],
            [ 0.,  1.]])
     """
+    n = _count(n, "n")
     e = as_edges(edges, n)
     m = e.shape[0]
     D = np.zeros((n, m))
@@ -200,6 +213,7 @@ def incidence_sparse(n: int, edges) -> sp.csr_matrix:
     >>> incidence_sparse(3, [(0, 1), (1, 2)]).toarray()[:, 1]
     array([ 0., -1.,  1.])
     """
+    n = _count(n, "n")
     e = as_edges(edges, n)
     m = e.shape[0]
     k = np.arange(m)
@@ -214,8 +228,9 @@ def complete_graph(n: int, names=None) -> Graph:
     >>> complete_graph(4).edges.tolist()
     [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]
     """
-    i, j = np.triu_indices(int(n), k=1)
-    return Graph(int(n), np.column_stack([i, j]), names=names)
+    n = _count(n, "n", minimum=2)
+    i, j = np.triu_indices(n, k=1)
+    return Graph(n, np.column_stack([i, j]), names=names)
 
 
 def triangular_lattice(rows: int, cols: int, *, spacing: float = 1.0) -> tuple[Graph, np.ndarray]:
@@ -235,7 +250,7 @@ def triangular_lattice(rows: int, cols: int, *, spacing: float = 1.0) -> tuple[G
     >>> g.n, g.m
     (6, 9)
     """
-    rows, cols = int(rows), int(cols)
+    rows, cols = _count(rows, "rows"), _count(cols, "cols")
     if rows < 1 or cols < 1 or rows * cols < 2:
         raise GraphError(f"a lattice patch needs rows, cols >= 1 and at least 2 agents, got {rows} x {cols}")
     idx = np.arange(rows * cols).reshape(rows, cols)
@@ -274,9 +289,9 @@ def henneberg_graph(n: int, rng: np.random.Generator | int | None = None) -> Gra
     >>> g.m == 2 * 6 - 3
     True
     """
-    n = int(n)
-    if n < 2:
-        raise GraphError(f"a formation needs at least 2 agents, got n = {n}")
+    n = _count(n, "n", minimum=2)
+    if not (rng is None or isinstance(rng, (np.random.Generator, int, np.integer))) or isinstance(rng, bool):
+        raise FormatrixTypeError(f"`rng` must be a numpy.random.Generator or an integer seed, got {rng!r}")
     rng = np.random.default_rng(rng)
     v = np.arange(2, n)
     # two distinct earlier agents for each new v, vectorised: a in [0, v), b in [0, v-1) shifted past a

@@ -32,6 +32,7 @@ from matplotlib.patches import Circle
 
 from ._io import atomic_path
 from .exceptions import FormatrixValueError, suggest
+from .analysis import agent_ref, leader_formation_target, leader_index, leader_target
 
 __all__ = [
     "agent_color",
@@ -165,33 +166,6 @@ def _log_floor(ax, values, decades=14.0):
     ax.set_ylim(max(float(pos.min()), top * 10.0 ** (-decades)) / 2.0, top * 3.0)
 
 
-def _agent_ref(ref, names):
-    """0-based index of an agent named in a configuration (``"1"``), or None."""
-    if isinstance(ref, bool) or ref is None:
-        return None
-    if str(ref) in names:
-        return names.index(str(ref))
-    if isinstance(ref, int) and names == [str(i) for i in range(len(names))] and 0 <= ref < len(names):
-        return ref
-    return None
-
-
-def _leader_config(result) -> dict:
-    ctrl = result.config.get("controller", {})
-    lead = ctrl.get("leader", {}) if isinstance(ctrl, dict) else {}
-    return lead if isinstance(lead, dict) else {}
-
-
-def _leader_index(result) -> int:
-    """The leader agent (0-based): ``attrs["leader"]``, else the configuration's
-    ``[controller.leader].agent``, else agent 0 (the paper's agent 1)."""
-    attrs = result.dataset.attrs
-    if "leader" in attrs:
-        return int(attrs["leader"])
-    k = _agent_ref(_leader_config(result).get("agent"), result.agent_names)
-    return 0 if k is None else k
-
-
 def _body_radius(result) -> float:
     """The omni base's arm L [m] from the configuration (``[agents].arm``), else 0.2 m."""
     arm = result.config.get("agents", {}).get("arm") if isinstance(result.config.get("agents"), dict) else None
@@ -200,43 +174,6 @@ def _body_radius(result) -> float:
     except (TypeError, ValueError):
         return BODY_RADIUS
     return arm if math.isfinite(arm) and arm > 0 else BODY_RADIUS
-
-
-def _leader_formation(result) -> np.ndarray | None:
-    """The desired formation of leader control (n_t, n, 2) [m], or None when the
-    configuration does not give it: the shape placed so that the leader sits at a*(t) and
-    the leader edge points at alpha* (the angle of r_L - r_j).
-    """
-    cfg = result.config
-    lead = _leader_config(result)
-    shape = cfg.get("shape", {}).get("positions") if isinstance(cfg.get("shape"), dict) else None
-    names = result.agent_names
-    L = _leader_index(result)
-    j = _agent_ref(lead.get("neighbour"), names)
-    if shape is None or j is None or "angle_deg" not in lead:
-        return None
-    try:
-        S = np.asarray(shape, dtype=float)
-        alpha = math.radians(float(lead["angle_deg"]))
-    except (TypeError, ValueError):
-        return None
-    if S.shape != (len(names), 2) or not np.all(np.isfinite(S)):
-        return None
-    d = S[L] - S[j]
-    th = alpha - math.atan2(d[1], d[0])
-    rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
-    rel = (S - S[L]) @ rot.T
-    return _leader_target(result)[:, None, :2] + rel[None, :, :]
-
-
-def _leader_target(result) -> np.ndarray:
-    """``a*(t)`` (n_t, 3): leader position and leader-edge angle targets, exact from ``at``."""
-    L = _leader_index(result)
-    at = result.leader_error
-    out = np.empty_like(at)
-    out[:, :2] = result.positions[:, L, :] + at[:, :2]
-    out[:, 2] = at[:, 2]  # alpha* itself is not stored; the error is
-    return out
 
 
 def _find_paper_path(node):
@@ -272,7 +209,7 @@ def _reference_path(result) -> np.ndarray | None:
                 kw[k] = tuple(kw[k])
         return PaperPath(**kw)(np.linspace(0.0, t_end, 801))[0]
     if result.controller == "leader":
-        return _leader_target(result)[:, :2]
+        return leader_target(result)[:, :2]
     if result.controller == "position":
         return result.dataset["target_positions"].values[:, 0, :]
     return None
@@ -291,8 +228,8 @@ def plot_coordinate(result, axis: str = "x") -> Figure:
     for i, name in enumerate(result.agent_names):
         ax.plot(t, r[:, i, c], color=agent_color(i), label=f"agent {name}")
     if result.controller == "leader":
-        L = _leader_index(result)
-        ax.plot(t, _leader_target(result)[:, c], "k--", lw=1.1,
+        L = leader_index(result)
+        ax.plot(t, leader_target(result)[:, c], "k--", lw=1.1,
                 label=f"leader reference ${axis}_{{{result.agent_names[L]}}}^*$")
     _time_axis(ax, result)
     ax.set_ylabel(f"${axis}$-coordinate [m]")
@@ -497,8 +434,8 @@ class _Plane:
         self.phi = result.angles if "angles" in result.dataset else None
         kind = result.controller
         self.targets = result.dataset["target_positions"].values if kind == "position" else None
-        self.leader_target = _leader_target(result)[:, :2] if kind == "leader" else None
-        self.formation = _leader_formation(result) if kind == "leader" else None
+        self.leader_target = leader_target(result)[:, :2] if kind == "leader" else None
+        self.formation = leader_formation_target(result) if kind == "leader" else None
         path = _reference_path(result)
         colors = [agent_color(i) for i in range(self.n)]
         handles = []
@@ -647,8 +584,8 @@ def _plane_figure(result, *, body_radius=None):
     kind = result.controller
     limits = _plane_limits(result.positions,
                            result.dataset["target_positions"].values if kind == "position" else None,
-                           _leader_target(result)[:, :2] if kind == "leader" else None,
-                           _leader_formation(result) if kind == "leader" else None,
+                           leader_target(result)[:, :2] if kind == "leader" else None,
+                           leader_formation_target(result) if kind == "leader" else None,
                            _reference_path(result))
     size, rect, limits = _plane_geometry(result, limits)
     fig = Figure(figsize=size)
@@ -710,7 +647,7 @@ def write_figures(result, folder, *, kind: str | None = None, dpi: int = 150) ->
     Names: ``x.png``, ``y.png``, ``distance_errors.png``, ``leader_error.png`` (leader);
     ``position_error_norm.png``, ``distance_errors.png``, ``distances.png``,
     ``omega_norm.png`` (position); ``distance_errors.png``, ``distances.png`` (formation);
-    then ``plane_t=<t>s.png`` per snapshot time inside the run, ``energies.png`` and
+    then ``plane_t=<t>s.png`` per snapshot time inside the run (planar teams), ``energies.png`` and
     ``lyapunov.png`` for every run. A stopped run gets the same set (status in the titles).
     """
     kind = result.controller if kind is None else kind
@@ -734,7 +671,8 @@ def write_figures(result, folder, *, kind: str | None = None, dpi: int = 150) ->
         jobs += [("distance_errors", lambda: plot_distance_errors(result)),
                  ("distances", lambda: plot_distances(result))]
     t_last = float(result.t[-1])
-    for s in _snapshot_times(result, kind):
+    planar = result.positions.shape[2] == 2  # plane snapshots draw the x-y plane of a planar team
+    for s in (_snapshot_times(result, kind) if planar else ()):
         if s <= t_last + 1e-9 and s >= result.t[0] - 1e-9:
             jobs.append((f"plane_t={_fmt_time(s)}s", lambda s=s: plot_plane(result, s)))
     jobs += [("energies", lambda: plot_energies(result)), ("lyapunov", lambda: plot_lyapunov(result))]

@@ -11,7 +11,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import make_interp_spline
 
 from . import _validate
 from .exceptions import FormatrixValueError
@@ -115,9 +115,11 @@ class PaperPath(Reference):
 
 @dataclass(frozen=True, eq=False, init=False)
 class WaypointSpline(Reference):
-    """A C2 cubic spline through waypoints (scipy ``CubicSpline``), at rest at both ends.
+    """A C2 quintic spline through waypoints (scipy ``make_interp_spline``, k = 5), at rest at both ends.
 
-    Before the first time it holds the first point, after the last it holds the last.
+    Velocity and acceleration are zero at the first and last waypoint, so holding the
+    first point before and the last point after keeps the reference C2 everywhere
+    (the feed-forward ``M r*''`` never jumps).
 
     Parameters
     ----------
@@ -146,7 +148,8 @@ class WaypointSpline(Reference):
             raise FormatrixValueError(f"`times` must be strictly increasing, got {t[k]} then {t[k + 1]}")
         object.__setattr__(self, "times", t)
         object.__setattr__(self, "points", p)
-        object.__setattr__(self, "_spline", CubicSpline(t, p, bc_type="clamped", axis=0))
+        rest = [(1, np.zeros(p.shape[1])), (2, np.zeros(p.shape[1]))]
+        object.__setattr__(self, "_spline", make_interp_spline(t, p, k=5, bc_type=(rest, rest), axis=0))
 
     @property
     def size(self) -> int:

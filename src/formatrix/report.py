@@ -29,6 +29,7 @@ LEADER_ZT_M = 1e-3          # final max |zt| [m]
 LEADER_AT_XY_M = 1e-3       # final |at_xy| [m]
 LEADER_AT_ALPHA_DEG = 0.1   # final |alpha error| [deg]
 STOP_SPEED_M_S = 1e-3       # largest agent speed at t_end [m/s]
+LEADER_FORMATION_M = 1e-3
 ORIENTATION_DEG = 0.1       # final max |phi* - phi| [deg]
 POSITION_FINAL_M = 1e-6     # final |rt| and max |zt| [m]
 TOPOLOGY_TIME_S = 10.0      # "formed by t = 10 s"
@@ -161,6 +162,14 @@ def paper_claims(name: str, result) -> list[Claim]:
                 f"max |φ̃| = {_g(ang, 'deg')} {at_end} (need < {_g(ORIENTATION_DEG, 'deg')})", ang < ORIENTATION_DEG)
         else:
             add("the desired orientation is reached", "no angles in this run (point masses)", False)
+        from .analysis import leader_formation_target
+
+        form = leader_formation_target(result)
+        if form is not None:
+            dev = float(np.max(np.linalg.norm(result.positions[-1] - form[-1], axis=1)))
+            add("the MAS takes the desired topology and orientation (not a mirror image, Remark 7)",
+                f"largest distance to the shape placed at a* {_g(dev, 'm')} {at_end} (need < {_g(LEADER_FORMATION_M, 'm')})",
+                dev < LEADER_FORMATION_M)
     elif name == "paper-position-no-omega":
         rt = float(result.position_error_norm[-1])
         zt = float(np.max(np.abs(result.distance_errors[-1])))
@@ -205,6 +214,12 @@ def paper_claims(name: str, result) -> list[Claim]:
             dmin >= PAPER_MIN_DISTANCE_M)
         add("distances stay above 0.7 m (this reconstruction's threshold)", f"{where} (need ≥ {RECON_MIN_DISTANCE_M:g} m)",
             dmin >= RECON_MIN_DISTANCE_M)
+        if "rho_margin" in result.dataset:
+            margin = result.rho_margin
+            bad = np.flatnonzero(margin <= 0)
+            until = f"violated until t = {t[bad[-1]]:.3g} s" if bad.size else "holds at every sample"
+            add("the hypothesis ρ > ‖Fᵀf‖ of Proposition 6 holds along the run",
+                f"min (ρ − ‖Fᵀf‖) = {_g(float(np.min(margin)), 'N')}; {until}", not bad.size)
     return rows
 
 

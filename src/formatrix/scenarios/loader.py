@@ -451,15 +451,6 @@ def _build(doc, label):
         raise ScenarioError(f"[ecb].z_star must be a number, a list of {m} numbers or \"shape\", got {zs_cfg!r}")
     else:
         z_star = _per(zs_cfg, "[ecb].z_star", m)
-        if shape is not None:
-            zs_shape = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
-            bad = np.flatnonzero(np.abs(zs_shape - z_star) > 1e-9 * np.maximum(1.0, zs_shape))
-            if bad.size:
-                k = int(bad[0])
-                raise ScenarioError(
-                    f"[ecb].z_star contradicts [shape]: edge ({names[graph.edges[k, 0]]}, {names[graph.edges[k, 1]]}) "
-                    f"has z* = {z_star[k]:.6g} m but the shape puts the agents {zs_shape[k]:.6g} m apart "
-                    "(drop z_star or set it to \"shape\")")
     if np.any(z_star <= 0):
         k = int(np.argmax(z_star <= 0))
         raise ScenarioError(f"[ecb].z_star must be > 0 m, got {z_star[k]} for edge {k}")
@@ -511,12 +502,24 @@ def _build(doc, label):
             parts.append((idx, make(kind_o, merged, idx, where)))
         rest = np.flatnonzero(owner < 0)
         if rest.size:
-            base = {k: v for k, v in ecb.items() if np.ndim(v) == 0 or k not in ("mu", "stiffness")}
-            for k in ("mu", "stiffness"):
-                if k in ecb and np.ndim(ecb[k]) == 1:
-                    base[k] = list(np.asarray(_arr(ecb[k], f"[ecb].{k}"))[rest]) if len(ecb[k]) == m else ecb[k]
+            # the edges no override names keep [ecb]'s Hamiltonian, parameters and z* (restricted to them)
+            param = "mu" if hamiltonian == "barrier" else "stiffness"
+            base = {}
+            if param in ecb:
+                value = _per(ecb[param], f"[ecb].{param}", m)
+                base[param] = value[rest].tolist()
             parts.append((rest, make(hamiltonian, base, rest, "[ecb]")))
         coupling = CompositeCoupling(m, parts)
+    if shape is not None:
+        # every z* (from [ecb] or an override) must agree with the distances in [shape]
+        zs_shape = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
+        bad = np.flatnonzero(np.abs(zs_shape - coupling.z_star) > 1e-9 * np.maximum(1.0, zs_shape))
+        if bad.size:
+            k = int(bad[0])
+            raise ScenarioError(
+                f"[ecb].z_star contradicts [shape]: edge ({names[graph.edges[k, 0]]}, {names[graph.edges[k, 1]]}) "
+                f"has z* = {coupling.z_star[k]:.6g} m but the shape puts the agents {zs_shape[k]:.6g} m apart "
+                "(drop z_star or set it to \"shape\")")
     damping = _per(ecb.get("damping"), "[ecb].damping", m)
     law = ecb.get("law", "static")
     with _ctx("[ecb]"):
@@ -716,6 +719,8 @@ def load_scenario(name_or_path, overrides: dict | None = None) -> Scenario:
     """
     if not isinstance(name_or_path, (str, os.PathLike)):
         raise ScenarioError(f"load_scenario() needs a scenario name or a path, got {type(name_or_path).__name__}")
+    if overrides is not None and not isinstance(overrides, dict):
+        raise ScenarioError(f"`overrides` must be a dict of tables (like a scenario file), got {type(overrides).__name__}")
     doc, label = _resolve(name_or_path)
     if overrides:
         doc = _merge(doc, overrides)
