@@ -12,7 +12,7 @@ $(BIN)/python:
 
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[test]"
+	$(BIN)/python -m pip install --quiet -e ".[test,jax]"
 	@touch $(STAMP)
 
 test: $(STAMP)
@@ -22,6 +22,7 @@ demo: $(STAMP)
 	$(BIN)/formatrix reproduce --out out/paper --force
 
 bench: $(STAMP)
+	$(BIN)/python -m pip install --quiet -e ".[bench,jax]"
 	$(BIN)/python benchmarks/run.py
 
 clean:

@@ -66,8 +66,10 @@ def test_partial_result_is_plotted(tmp_path):
 
 def test_sigint_saves_partial_result(tmp_path):
     out = tmp_path / "out"
+    # a long horizon (1000 s simulated, ~40 s of work) so that the interrupt lands during the
+    # integration however fast the machine is; the first progress line comes at 10 %
     proc = subprocess.Popen([sys.executable, "-m", "formatrix.cli", "run", "paper-position", "--out", str(out),
-                             "--no-animation"], stderr=subprocess.PIPE, text=True)
+                             "--no-animation", "--t-end", "1000"], stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     seen = False
     while time.monotonic() < deadline:
@@ -84,5 +86,5 @@ def test_sigint_saves_partial_result(tmp_path):
     assert "interrupted" in rest and "result.nc" in rest
     res = fx.Result.load(out / "result.nc")
     assert res.status == "interrupted"
-    assert 0 < res.t[-1] < 80.0
+    assert 0 < res.t[-1] < 1000.0
     assert not [p for p in out.iterdir() if p.name.startswith(".tmp-")]

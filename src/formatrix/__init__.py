@@ -50,6 +50,7 @@ from .references import ConstantReference, PaperPath, Reference, StackedReferenc
 from .rigidity import RigidityReport, is_minimally_rigid, is_rigid, rigidity_report, trivial_motions
 from .simulation import InitialState, Problem, Result, SolverOptions, min_pair_distance, simulate
 from .scenarios import Scenario, list_scenarios, load_scenario
+from .batch import simulate_batch
 
 __version__ = "0.1.0"
 

@@ -9,11 +9,12 @@ The flat solver state is packed and unpacked here and nowhere else
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
-from .agents import OmniRobot, PointMass, check_plant
-from .controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
+from .agents import OmniRobot, PointMass, check_plant, omni_input_matrix, omni_input_matrix_inverse
+from .controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl, coupling_call
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
 __all__ = ["StateLayout", "ClosedLoop"]
@@ -37,26 +38,32 @@ class StateLayout:
         return 2 * self.n * self.d + (2 * self.n if self.rigid else 0) + self.m_dynamic
 
     def pack(self, r, v, phi=None, w=None, zt=None) -> np.ndarray:
-        parts = [np.ravel(r), np.ravel(v)]
+        """The flat state (size,); blocks with leading batch axes give (..., size)."""
+        lead = np.shape(v)[:-2]
+        parts = [np.reshape(r, lead + (-1,)), np.reshape(v, lead + (-1,))]
         if self.rigid:
-            parts += [np.ravel(phi), np.ravel(w)]
+            parts += [np.reshape(phi, lead + (-1,)), np.reshape(w, lead + (-1,))]
         if self.m_dynamic:
-            parts.append(np.ravel(zt))
-        return np.concatenate(parts).astype(float, copy=False)
+            parts.append(np.reshape(zt, lead + (-1,)))
+        return np.concatenate(parts, axis=-1).astype(float, copy=False)
 
     def unpack(self, y):
-        """``(r, v, phi, w, zt)``; absent blocks are None. Views into ``y`` (no copies)."""
+        """``(r, v, phi, w, zt)``; absent blocks are None. Views into ``y`` (no copies).
+
+        y may carry leading batch axes (..., size): every block then has them too.
+        """
         n, d = self.n, self.d
         k = n * d
-        r = y[:k].reshape(n, d)
-        v = y[k:2 * k].reshape(n, d)
+        lead = y.shape[:-1]
+        r = y[..., :k].reshape(lead + (n, d))
+        v = y[..., k:2 * k].reshape(lead + (n, d))
         o = 2 * k
         phi = w = zt = None
         if self.rigid:
-            phi, w = y[o:o + n], y[o + n:o + 2 * n]
+            phi, w = y[..., o:o + n], y[..., o + n:o + 2 * n]
             o += 2 * n
         if self.m_dynamic:
-            zt = y[o:o + self.m_dynamic]
+            zt = y[..., o:o + self.m_dynamic]
         return r, v, phi, w, zt
 
 
@@ -106,7 +113,7 @@ class ClosedLoop:
     def graph(self):
         return self.formation.graph
 
-    @property
+    @cached_property
     def layout(self) -> StateLayout:
         return StateLayout(self.graph.n, self.plant.d, self.plant.rigid_body,
                            self.graph.m if self.formation.dynamic else 0)
@@ -125,7 +132,19 @@ class ClosedLoop:
         return "formation"
 
     # ------------------------------------------------------------------ hot path
+    @cached_property
+    def _plant_constants(self):
+        """Per-robot constants of the inverse dynamics (rigid bodies): R, L, a, m, I, each (n,)."""
+        p = self.plant
+        return (p.wheel_radius, p.arm, p.coriolis_coefficient, p.translational_mass[:, None], p.rotational_inertia)
+
     def _step(self, t, y):
+        """Everything the right-hand side computes, at time t and state y.
+
+        Vectorised over edges and agents; y may also carry leading batch axes (B, size) with
+        t of shape (B,) (the time series of a run, or many runs), for which every output gains
+        the leading axis.
+        """
         lay = self.layout
         r, v, phi, w, zt = lay.unpack(y)
         fo = self.formation.evaluate(r, v, zt)
@@ -134,12 +153,20 @@ class ClosedLoop:
         out = {"formation": fo, "external": ext, "u_r": u_r}
         if self.plant.rigid_body:
             ori = self.orientation.evaluate(t, phi, w)
-            q = np.column_stack([r, phi])
-            qdot = np.column_stack([v, w])
-            wrench = np.column_stack([u_r, ori["u_phi"]]) + self.plant.coriolis_force(qdot)
-            tau = self.plant.torques(q, wrench)
-            qdd = self.plant.acceleration(q, qdot, tau)
-            acc, alpha = qdd[:, :2], qdd[:, 2]
+            # tau = G(q)^-1 (u_r + u_phi + C qdot), then the plant M_b qddot = G(q) tau - C qdot:
+            # OmniRobot.torques / .acceleration, written over a batch axis
+            R, L, a, mass, inertia = self._plant_constants
+            cw = a * w
+            cq = np.zeros(cw.shape + (3,))                         # C(q, qdot) qdot
+            cq[..., 0] = cw * v[..., 1]
+            cq[..., 1] = -cw * v[..., 0]
+            wrench = np.empty_like(cq)
+            wrench[..., :2] = u_r
+            wrench[..., 2] = ori["u_phi"]
+            wrench += cq
+            tau = np.einsum("...ij,...j->...i", omni_input_matrix_inverse(phi, R, L), wrench)
+            base = np.einsum("...ij,...j->...i", omni_input_matrix(phi, R, L), tau) - cq
+            acc, alpha = base[..., :2] / mass, base[..., 2] / inertia
             out.update(orientation=ori, torques=tau)
         else:
             acc, alpha = self.plant.acceleration(u_r), None
@@ -148,7 +175,7 @@ class ClosedLoop:
         return out
 
     def rhs(self, t, y) -> np.ndarray:
-        """``dy/dt`` at time t [s] and flat state y."""
+        """``dy/dt`` at time t [s] and flat state y (or a batch: t (B,), y (B, size))."""
         return self._step(t, y)["ydot"]
 
     # ------------------------------------------------------------------ diagnostics
@@ -162,28 +189,35 @@ class ClosedLoop:
 
     def diagnostics(self, t, y) -> dict:
         """Every named quantity at one state (energies [J], powers [W], errors, torques)."""
-        s = self._step(t, y)
-        r, v, phi, w, _ = self.layout.unpack(y)
+        d = self.diagnostics_batch(np.asarray([t], dtype=float), np.asarray(y, dtype=float)[None, :])
+        return {k: (float(v[0]) if np.ndim(v) == 1 else v[0]) for k, v in d.items()}
+
+    def diagnostics_batch(self, t, Y) -> dict:
+        """:meth:`diagnostics` for many states at once: t (B,), Y (B, size); every value gains a leading B."""
+        s = self._step(t, Y)
+        r, v, phi, w, _ = self.layout.unpack(Y)
         fo, ext = s["formation"], s["external"]
         m = self.masses
-        kinetic = float(0.5 * np.sum(m[:, None] * v**2))
-        spring = self.formation.coupling.total_energy(fo["zt"])
+        kinetic = 0.5 * np.sum(m[:, None] * v**2, axis=(-2, -1))
+        spring = np.sum(coupling_call(self.formation.coupling, "energy", fo["zt"]), axis=-1)
         W = kinetic + spring
         nu = ext["nu"] if ext is not None else np.zeros_like(v)
         b = self.formation.damping
         zdot = fo["zdot"]
         # dW/dt from the actual plant motion, and from the pH power balance
         ztdot = zdot  # static and dynamic law alike: zt' = F rdot
-        dW = float(np.sum(m[:, None] * v * s["acc"]) + fo["f_r"] @ ztdot)
-        balance = float(-zdot @ (b * zdot) + np.sum(v * nu))
+        dissipated = np.sum(zdot * (b * zdot), axis=-1)
+        supplied = np.sum(v * nu, axis=(-2, -1))
+        dW = np.sum(m[:, None] * v * s["acc"], axis=(-2, -1)) + np.sum(fo["f_r"] * ztdot, axis=-1)
+        balance = -dissipated + supplied
         d = {
             "kinetic_energy": kinetic, "spring_energy": spring, "total_energy": W,
-            "power_dissipated": float(zdot @ (b * zdot)), "power_supplied": float(np.sum(v * nu)),
+            "power_dissipated": dissipated, "power_supplied": supplied,
             "power_balance_residual": dW - balance, "distances": fo["z"], "distance_errors": fo["zt"],
             "spring_forces": fo["f_r"], "ecb_forces": fo["f"], "nu": nu,
         }
         if self.plant.rigid_body:
-            d["rotational_energy"] = float(0.5 * np.sum(self.plant.rotational_inertia * w**2))
+            d["rotational_energy"] = 0.5 * np.sum(self.plant.rotational_inertia * w**2, axis=-1)
             d["wheel_torques"] = s["torques"]
             d["angle_error"] = s["orientation"]["angle_error"]
         if self.kind == "leader":
@@ -195,7 +229,7 @@ class ClosedLoop:
             d["omega"] = ext["omega"]
             d["lyapunov"] = self.external.lyapunov(ext["position_error"], ext["position_error_rate"], spring)
             # the sliding term's stability condition rho > |F^T f| (Proposition 6)
-            FTf = np.sqrt(np.sum(fo["u"] ** 2))
+            FTf = np.sqrt(np.sum(fo["u"] ** 2, axis=(-2, -1)))
             d["rho_margin"] = self.external.rho - FTf
             d["target_positions"] = ext["target"]
         else:

@@ -15,16 +15,16 @@ Each law is evaluated at ``(t, positions, velocities)`` and vectorised over edge
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import scipy.linalg as sla
 
 from . import _validate
-from .couplings import Coupling
+from .couplings import BarrierSpring, CompositeCoupling, Coupling, QuadraticSpring
 from .exceptions import FormatrixValueError, GraphError, RigidityError
 from .geometry import (
     _units,
-    formation_product,
     formation_transpose_product,
     transformation_matrix,
     wrap_angle,
@@ -80,17 +80,45 @@ class FormationLaw:
 
         Returns a dict with ``u`` (n, d) [N] (``-F^T f``), ``z``, ``zt``, ``zdot`` (m,),
         ``f_r`` (spring force, m,), ``f`` (total ECB effort ``f_r + B zdot``), ``units`` (m, d).
-        For the dynamic law ``zt`` must be given (the controller state).
+        For the dynamic law ``zt`` must be given (the controller state). Leading batch axes
+        are allowed (positions, velocities (..., n, d); every output gains the same axes).
         """
         e = self.graph.edges
-        z, u = _units(positions[e[:, 1]] - positions[e[:, 0]], e)
-        zdot = formation_product(u, e, velocities)
+        heads, tails = self._ends
+        z, u = _units(positions[..., heads, :] - positions[..., tails, :], e)
+        zdot = np.einsum("...kd,...kd->...k", u, velocities[..., heads, :] - velocities[..., tails, :])
         if zt is None:
             zt = z - self.coupling.z_star
-        f_r = self.coupling.force(zt)
+        f_r = coupling_call(self.coupling, "force", zt)
         f = f_r + self.damping * zdot
         forces = -formation_transpose_product(u, e, f, self.graph.n)
         return {"u": forces, "z": z, "zt": zt, "zdot": zdot, "f_r": f_r, "f": f, "units": u}
+
+    @cached_property
+    def _ends(self):
+        """Contiguous copies of the edge heads j and tails i (gathers on them are faster)."""
+        e = self.graph.edges
+        return np.ascontiguousarray(e[:, 1]), np.ascontiguousarray(e[:, 0])
+
+
+def coupling_call(coupling: Coupling, method: str, zt):
+    """``coupling.<method>(zt)`` for zt (m,) or a batch (..., m).
+
+    The built-in Hamiltonians broadcast over leading axes; a :class:`CompositeCoupling` is
+    applied part by part, and any other coupling row by row.
+    """
+    zt = np.asarray(zt, dtype=float)
+    if zt.ndim == 1:
+        return getattr(coupling, method)(zt)
+    if isinstance(coupling, CompositeCoupling):
+        out = np.empty(zt.shape)
+        for idx, part in coupling.parts:
+            out[..., idx] = coupling_call(part, method, zt[..., idx])
+        return out
+    if isinstance(coupling, (BarrierSpring, QuadraticSpring)):
+        return getattr(coupling, method)(zt)
+    flat = zt.reshape(-1, zt.shape[-1])
+    return np.array([getattr(coupling, method)(row) for row in flat]).reshape(zt.shape)
 
 
 def _target_check(graph: Graph, leader: int, neighbour: int, target) -> None:
@@ -174,39 +202,50 @@ class LeaderControl:
             _target_check(g, L, j, tgt)
 
     def state(self, positions, velocities):
-        """``a`` (3,) and ``adot = A(r) rdot`` (3,), without forming A."""
+        """``a`` (3,) and ``adot = A(r) rdot`` (3,), without forming A (batches: (..., 3))."""
         L, j = self.leader, self.neighbour
-        dv = positions[L] - positions[j]
-        z2 = dv @ dv
-        if z2 == 0:
+        pL, vL = positions[..., L, :], velocities[..., L, :]
+        dv = pL - positions[..., j, :]
+        dx, dy = dv[..., 0], dv[..., 1]
+        z2 = dx * dx + dy * dy
+        if not np.all(z2):
             from .exceptions import DegenerateConfigurationError
             raise DegenerateConfigurationError(f"leader {L} and neighbour {j} coincide: the leader angle is undefined")
-        alpha = np.arctan2(dv[1], dv[0])
-        dvel = velocities[L] - velocities[j]
-        alpha_dot = (dv[0] * dvel[1] - dv[1] * dvel[0]) / z2
-        a = np.array([positions[L, 0], positions[L, 1], alpha])
-        adot = np.array([velocities[L, 0], velocities[L, 1], alpha_dot])
+        dvel = vL - velocities[..., j, :]
+        a = np.empty(dx.shape + (3,))
+        adot = np.empty(dx.shape + (3,))
+        a[..., :2] = pL
+        a[..., 2] = np.arctan2(dy, dx)
+        adot[..., :2] = vL
+        adot[..., 2] = (dx * dvel[..., 1] - dy * dvel[..., 0]) / z2
         return a, adot, dv, z2
 
     def evaluate(self, t, positions, velocities) -> dict:
-        """``nu`` (n, 2) [N], the error ``at`` (3,) and its rate ``atdot`` (3,)."""
+        """``nu`` (n, 2) [N], the error ``at`` (3,) and its rate ``atdot`` (3,).
+
+        A batch: t (B,), positions and velocities (B, n, 2) give nu (B, n, 2), at (B, 3).
+        """
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
         a, adot, dv, z2 = self.state(positions, velocities)
         at = a_ref - a
-        at[2] = wrap_angle(at[2])
+        at[..., 2] = wrap_angle(at[..., 2])
         atdot = a_ref_dot - adot
-        w = self.KPa @ atdot + self.KIa @ at
+        w = atdot @ self.KPa.T + at @ self.KIa.T
         nu = np.zeros_like(positions)
         L, j = self.leader, self.neighbour
-        nu[L] += w[:2]
-        grad = np.array([-dv[1], dv[0]]) / z2  # d alpha / d r_L; d alpha / d r_j = -grad
-        nu[L] += w[2] * grad
-        nu[j] -= w[2] * grad
+        w2 = w[..., 2] / z2
+        # w_alpha d alpha / d r_L = w_alpha (-dy, dx) / z^2; at the neighbour r_j, minus that
+        gx, gy = -dv[..., 1] * w2, dv[..., 0] * w2
+        nu[..., L, 0] = w[..., 0] + gx
+        nu[..., L, 1] = w[..., 1] + gy
+        nu[..., j, 0] = -gx
+        nu[..., j, 1] = -gy
         return {"nu": nu, "leader_error": at, "leader_error_rate": atdot}
 
-    def lyapunov_extra(self, at) -> float:
-        """``at^T K_Ia at / 2`` [J], the term that V adds to W (eq. lyap_leader)."""
-        return float(0.5 * at @ self.KIa @ at)
+    def lyapunov_extra(self, at):
+        """``at^T K_Ia at / 2`` [J], the term that V adds to W (eq. lyap_leader); per sample for a batch."""
+        v = 0.5 * np.einsum("...i,ij,...j->...", at, self.KIa, at)
+        return float(v) if np.ndim(v) == 0 else v
 
 
 def lyapunov_matrix(H, P) -> np.ndarray:
@@ -242,6 +281,15 @@ def sliding_term(lam, rho: float, eps: float) -> np.ndarray:
     return (rho / den) * lam
 
 
+def _sliding_batch(lam, rho: float, eps: float) -> np.ndarray:
+    """:func:`sliding_term` per sample of a batch lam (..., k)."""
+    norm = np.sqrt(np.einsum("...k,...k->...", lam, lam))
+    den = np.maximum(norm, eps)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(den == 0.0, 0.0, rho / den)
+    return scale[..., None] * lam
+
+
 def _as_diag_or_matrix(value, name, size):
     """Gains as a diagonal vector when diagonal (the common case, O(n)) else a dense matrix."""
     arr = _validate.float_array(value, name)
@@ -262,7 +310,7 @@ def _as_diag_or_matrix(value, name, size):
 
 
 def _apply(gain, x):
-    return gain * x if gain.ndim == 1 else gain @ x
+    return gain * x if gain.ndim == 1 else x @ gain.T
 
 
 @dataclass(frozen=True, eq=False)
@@ -388,41 +436,71 @@ class PositionControl:
         return Q
 
     def target(self, t):
-        """``r*(t)``, ``r*'(t)``, ``r*''(t)``, each (n, 2) [m, m/s, m/s^2]."""
+        """``r*(t)``, ``r*'(t)``, ``r*''(t)``, each (n, 2) [m, m/s, m/s^2] (t (B,): each (B, n, 2))."""
         p, v, acc = self.frame_position.evaluate(t)
+        S = self.shape
+        p, v, acc = p[..., None, :], v[..., None, :], acc[..., None, :]
         if self.frame_angle is None:
-            S = self.shape
-            return p + S, np.broadcast_to(v, S.shape).copy(), np.broadcast_to(acc, S.shape).copy()
-        ph, w, al = (float(x[0]) for x in self.frame_angle.evaluate(t))
+            vs, accs = np.empty(p.shape[:-2] + S.shape), np.empty(p.shape[:-2] + S.shape)
+            vs[...] = v
+            accs[...] = acc
+            return p + S, vs, accs
+        ph, w, al = (x[..., 0:1] for x in self.frame_angle.evaluate(t))   # each (..., 1)
         c, s = np.cos(ph), np.sin(ph)
-        RS = self.shape @ np.array([[c, s], [-s, c]])            # R(phi) r^S, row-wise
-        JRS = np.column_stack([-RS[:, 1], RS[:, 0]])             # d/dphi (R r^S)
+        RS = np.empty(c.shape[:-1] + S.shape)                  # R(phi) r^S, row-wise
+        RS[..., 0] = S[:, 0] * c - S[:, 1] * s
+        RS[..., 1] = S[:, 0] * s + S[:, 1] * c
+        JRS = np.empty_like(RS)                                # d/dphi (R r^S)
+        JRS[..., 0] = -RS[..., 1]
+        JRS[..., 1] = RS[..., 0]
+        w, al = w[..., None], al[..., None]
         return p + RS, v + w * JRS, acc + al * JRS - w**2 * RS
 
-    def evaluate(self, t, positions, velocities) -> dict:
-        """``nu`` (n, 2) [N] and the errors ``rt``, ``rtdot``, the sliding term ``omega``, ``lambda``."""
-        rs, vs, acc = self.target(t)
-        rt = (rs - positions).ravel()
-        rtd = (vs - velocities).ravel()
-        minv = self._minv()
+    @cached_property
+    def _coefficients(self):
+        """Per coordinate (2n,): the masses, and lambda = c_p rt + c_d rt' (diagonal Q)."""
+        m2 = np.repeat(self.masses, 2)
         kind, data = self._Q
         if kind == "diag":
-            lam = 2.0 * minv * (data[:, 1, 0] * rt + data[:, 1, 1] * rtd)
-        else:
-            k = rt.size
-            lam = 2.0 * minv * (data[k:, :k] @ rt + data[k:, k:] @ rtd)
-        omega = sliding_term(lam, self.rho, self.eps) if self.rho > 0 else np.zeros_like(lam)
-        m2 = np.repeat(self.masses, 2)
-        nu = m2 * acc.ravel() + _apply(self.KDs, rtd) + _apply(self.KPs, rt) + omega
-        n = self.n
-        return {"nu": nu.reshape(n, 2), "position_error": rt.reshape(n, 2), "position_error_rate": rtd.reshape(n, 2),
-                "omega": omega.reshape(n, 2), "lambda": lam.reshape(n, 2), "target": rs}
+            minv = self._minv()
+            return m2, 2.0 * minv * data[:, 1, 0], 2.0 * minv * data[:, 1, 1]
+        return m2, None, None
 
-    def lyapunov(self, rt, rtd, spring_energy) -> float:
-        """``V_p = rt'^T M rt' / 2 + rt^T K_Ps rt / 2 + H_c(zt)`` [J] (eq. Lyapunov_function_2)."""
-        rt, rtd = np.ravel(rt), np.ravel(rtd)
-        m2 = np.repeat(self.masses, 2)
-        return float(0.5 * rtd @ (m2 * rtd) + 0.5 * rt @ _apply(self.KPs, rt) + spring_energy)
+    def evaluate(self, t, positions, velocities) -> dict:
+        """``nu`` (n, 2) [N] and the errors ``rt``, ``rtdot``, the sliding term ``omega``, ``lambda``.
+
+        A batch: t (B,), positions and velocities (B, n, 2) give every output with a leading B.
+        """
+        rs, vs, acc = self.target(t)
+        lead = positions.shape[:-2]
+        k = 2 * self.n
+        rt = (rs - positions).reshape(lead + (k,))
+        rtd = (vs - velocities).reshape(lead + (k,))
+        m2, cp, cd = self._coefficients
+        kind, data = self._Q
+        if kind == "diag":
+            lam = cp * rt + cd * rtd
+        else:
+            lam = 2.0 * self._minv() * (rt @ data[k:, :k].T + rtd @ data[k:, k:].T)
+        if self.rho > 0:
+            omega = sliding_term(lam, self.rho, self.eps) if not lead else _sliding_batch(lam, self.rho, self.eps)
+        else:
+            omega = np.zeros_like(lam)
+        nu = m2 * acc.reshape(lead + (k,)) + _apply(self.KDs, rtd) + _apply(self.KPs, rt) + omega
+        shp = lead + (self.n, 2)
+        return {"nu": nu.reshape(shp), "position_error": rt.reshape(shp), "position_error_rate": rtd.reshape(shp),
+                "omega": omega.reshape(shp), "lambda": lam.reshape(shp), "target": rs}
+
+    def lyapunov(self, rt, rtd, spring_energy):
+        """``V_p = rt'^T M rt' / 2 + rt^T K_Ps rt / 2 + H_c(zt)`` [J] (eq. Lyapunov_function_2).
+
+        A batch (rt, rtd (B, n, 2), spring_energy (B,)) gives (B,)."""
+        rt, rtd = np.asarray(rt, dtype=float), np.asarray(rtd, dtype=float)
+        lead = rt.shape[:-2] if rt.ndim > 2 else ()
+        rt, rtd = rt.reshape(lead + (-1,)), rtd.reshape(lead + (-1,))
+        m2 = self._coefficients[0]
+        v = 0.5 * np.sum(rtd * (m2 * rtd), axis=-1) + 0.5 * np.sum(rt * _apply(self.KPs, rt), axis=-1) + spring_energy
+        return float(v) if np.ndim(v) == 0 else v
 
 
 @dataclass(frozen=True, eq=False)

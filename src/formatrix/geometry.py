@@ -67,15 +67,16 @@ def distances(positions, edges) -> np.ndarray:
 
 
 def _units(dr: np.ndarray, edges: np.ndarray, names=None):
-    z = np.linalg.norm(dr, axis=1)
-    if np.any(z == 0):
-        k = int(np.flatnonzero(z == 0)[0])
+    """Lengths (..., m) and unit vectors (..., m, d) of edge vectors dr (..., m, d)."""
+    z = np.sqrt(np.einsum("...kd,...kd->...k", dr, dr)) if dr.shape[-1] == 2 else np.linalg.norm(dr, axis=-1)
+    if not np.all(z):
+        k = int(np.flatnonzero(z == 0)[0]) % edges.shape[0]
         i, j = (int(v) for v in edges[k])
         raise DegenerateConfigurationError(
             f"agents {i} and {j} (edge {k}) coincide: the edge has length 0 and no direction; "
             "F(r) is undefined where two coupled agents meet"
         )
-    return z, dr / z[:, None]
+    return z, dr / z[..., None]
 
 
 def unit_vectors(positions, edges) -> np.ndarray:
@@ -138,6 +139,8 @@ def formation_product(units: np.ndarray, edges: np.ndarray, v: np.ndarray) -> np
     edges : (m, 2) validated edges
     v : (n, d) per-agent vectors (velocities, say)
 
+    Leading batch axes are allowed: units (..., m, d), v (..., n, d) give (..., m).
+
     Returns
     -------
     (m,) array.
@@ -146,27 +149,42 @@ def formation_product(units: np.ndarray, edges: np.ndarray, v: np.ndarray) -> np
     >>> formation_product(u, e, np.array([[0, 0], [1.0, 0]]))
     array([0.6])
     """
-    return np.einsum("kd,kd->k", units, v[edges[:, 1]] - v[edges[:, 0]])
+    return np.einsum("...kd,...kd->...k", units, v[..., edges[:, 1], :] - v[..., edges[:, 0], :])
 
 
 def formation_transpose_product(units: np.ndarray, edges: np.ndarray, f: np.ndarray, n: int) -> np.ndarray:
     """``F(r)^T f`` without forming F, as per-agent vectors, shape (n, d), O(n + m).
 
     Agent i (positive end) receives ``-u_k f_k``, agent j receives ``+u_k f_k``.
-    The ECB forces on the agents are ``-F^T f`` (eq. fuerzas_ECB).
+    The ECB forces on the agents are ``-F^T f`` (eq. fuerzas_ECB). Leading batch axes are
+    allowed: units (..., m, d) and f (..., m) give (..., n, d).
 
     >>> e = np.array([[0, 1]]); u = unit_vectors([[0, 0], [3, 4]], e)
     >>> formation_transpose_product(u, e, np.array([1.0]), 2)
     array([[-0.6, -0.8],
            [ 0.6,  0.8]])
     """
-    d = units.shape[1]
-    w = units * f[:, None]
-    out = np.empty((n, d))
-    # bincount is the fastest scatter-add numpy offers (np.add.at is several times slower)
+    d = units.shape[-1]
+    w = units * f[..., None]
+    lead = w.shape[:-2]
+    if not lead:
+        out = np.empty((n, d))
+        # bincount is the fastest scatter-add numpy offers (np.add.at is several times slower)
+        for a in range(d):
+            out[:, a] = np.bincount(edges[:, 1], w[:, a], minlength=n) - np.bincount(edges[:, 0], w[:, a], minlength=n)
+        return out
+    # a batch (..., m, d): one bincount over all samples, agent indices offset by sample; within
+    # a sample the sums run in edge order, so each sample is bit for bit the unbatched product
+    B = int(np.prod(lead))
+    m = edges.shape[0]
+    w = w.reshape(B, m, d)
+    base = (np.arange(B) * n)[:, None]
+    heads, tails = (base + edges[:, 1]).ravel(), (base + edges[:, 0]).ravel()
+    out = np.empty((B, n, d))
     for a in range(d):
-        out[:, a] = np.bincount(edges[:, 1], w[:, a], minlength=n) - np.bincount(edges[:, 0], w[:, a], minlength=n)
-    return out
+        wa = w[:, :, a].ravel()
+        out[:, :, a] = (np.bincount(heads, wa, minlength=B * n) - np.bincount(tails, wa, minlength=B * n)).reshape(B, n)
+    return out.reshape(lead + (n, d))
 
 
 def formation_operator(positions, edges) -> LinearOperator:

@@ -175,6 +175,33 @@ def _near_pairs(r, radius):
     return cKDTree(r).query_pairs(radius)
 
 
+class _ContactGuard:
+    """``gap(y)``: the smallest pair distance minus the contact distance [m], or a positive
+    lower bound of it when that suffices to show no pair is in contact.
+
+    After an exact (all-pairs) check at positions r0 with minimum d0, every pair distance at
+    positions r is at least ``d0 - 2 max_i |r_i - r0_i|`` (triangle inequality). While that bound
+    stays above the contact distance the O(n log n) check is skipped; the sign of the returned
+    value is always the sign of the exact gap, so collisions are found exactly as before.
+    """
+
+    def __init__(self, n: int, d: int, contact: float):
+        self.k, self.shape, self.contact = n * d, (n, d), float(contact)
+        self.r0 = None
+        self.d0 = 0.0
+
+    def __call__(self, y) -> float:
+        r = y[:self.k].reshape(self.shape)
+        if self.r0 is not None:
+            dr = r - self.r0
+            bound = self.d0 - 2.0 * math.sqrt(float(np.max(np.einsum("ij,ij->i", dr, dr))))
+            if bound > self.contact:
+                return bound - self.contact
+        dmin = min_pair_distance(r)[0]
+        self.r0, self.d0 = r.copy(), dmin
+        return dmin - self.contact
+
+
 class _Progress:
     def __init__(self, callback, t_end):
         self.callback, self.t_end, self.last = callback, t_end, -1.0
@@ -253,8 +280,10 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
     k = cl.graph.n * cl.plant.d
     contact = problem.collision_distance
 
-    def gap(y):
+    def exact_gap(y):
         return min_pair_distance(y[:k].reshape(cl.graph.n, cl.plant.d))[0] - contact
+
+    gap = _ContactGuard(cl.graph.n, cl.plant.d, contact)
 
     try:
         with np.errstate(divide="raise", invalid="raise", over="raise"):
@@ -285,7 +314,7 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
                     t_prev = tc
                 if hit is not None:
                     a, b = hit
-                    tc = brentq(lambda tt: gap(sol(tt)), a, b, xtol=1e-12) if gap(sol(a)) > 0 else b
+                    tc = brentq(lambda tt: exact_gap(sol(tt)), a, b, xtol=1e-12) if exact_gap(sol(a)) > 0 else b
                     keep = new_t < tc
                     ts += list(new_t[keep])
                     ys += [y for y, kk in zip(new_y, keep) if kk]
@@ -316,26 +345,87 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
 
 
 def _series(cl: ClosedLoop, t, Y):
-    """Per-sample diagnostics stacked time-first."""
-    diags = []
+    """Per-sample diagnostics stacked time-first.
+
+    Evaluated for many samples at once (:meth:`ClosedLoop.diagnostics_batch`, in chunks that
+    bound the memory); a chunk holding a degenerate state falls back to one sample at a time,
+    and the samples that fail are NaN.
+    """
+    t = np.asarray(t, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    nt = t.shape[0]
+    width = max(cl.graph.m, cl.graph.n * cl.plant.d, 1)
+    chunk = max(1, min(nt, 1_000_000 // width))
+    pieces = []
     with np.errstate(all="ignore"):
-        for ti, yi in zip(t, Y):
+        for i0 in range(0, nt, chunk):
+            sl = slice(i0, min(nt, i0 + chunk))
             try:
-                diags.append(cl.diagnostics(float(ti), yi))
+                pieces.append((sl, cl.diagnostics_batch(t[sl], Y[sl])))
+                continue
             except (FormatrixError, FloatingPointError):
-                diags.append(None)
-    template = next((d for d in diags if d is not None), None)
-    out = {}
-    if template is None:
-        return out
-    for key, val in template.items():
-        shape = np.shape(val)
-        arr = np.full((len(t),) + shape, np.nan)
-        for i, d in enumerate(diags):
-            if d is not None:
-                arr[i] = d[key]
-        out[key] = arr
+                pass
+            rows = []
+            for i in range(sl.start, sl.stop):
+                try:
+                    rows.append(cl.diagnostics(float(t[i]), Y[i]))
+                except (FormatrixError, FloatingPointError):
+                    rows.append(None)
+            tpl = next((r for r in rows if r is not None), None)
+            if tpl is not None:
+                pieces.append((sl, {k: np.array([np.full(np.shape(v), np.nan) if r is None else r[k] for r in rows])
+                                    for k, v in tpl.items()}))
+    if not pieces:
+        return {}
+    template = pieces[0][1]
+    out = {k: np.full((nt,) + np.shape(v)[1:], np.nan) for k, v in template.items()}
+    for sl, d in pieces:
+        for k in out:
+            out[k][sl] = d[k]
     return out
+
+
+#: Up to this many agents, per-sample pair distances are computed for all samples at once.
+_VECTOR_PAIRS = 64
+
+
+def _pair_table(R):
+    """All pair distances of every sample, ``(i, j, dist (n_t, pairs))``, pairs in pdist order."""
+    i, j = np.triu_indices(R.shape[1], 1)
+    diff = R[:, i] - R[:, j]
+    return i, j, np.sqrt(np.einsum("tpd,tpd->tp", diff, diff))
+
+
+def _pair_minima(R):
+    """``min_pair_distance`` of every sample of R (n_t, n, d): (n_t, 3) rows ``(d, i, j)``."""
+    nt, n = R.shape[0], R.shape[1]
+    if nt and n <= _VECTOR_PAIRS:
+        i, j, dist = _pair_table(R)
+        k = np.argmin(dist, axis=1)
+        return np.column_stack([dist[np.arange(nt), k], i[k], j[k]])
+    return np.array([min_pair_distance(r) for r in R]).reshape(nt, 3)
+
+
+def _near_miss_events(graph, t, R, radius):
+    """A ``near_miss`` event each time a pair comes closer than ``radius`` [m] (at the samples)."""
+    events = []
+    if R.shape[0] and R.shape[1] <= _VECTOR_PAIRS:
+        i, j, dist = _pair_table(R)
+        inside = dist < radius
+        entered = inside & ~np.vstack([np.zeros((1, inside.shape[1]), bool), inside[:-1]])
+        for k, p in zip(*np.nonzero(entered)):        # time-major, pairs in (a, b) order
+            a, b = int(i[p]), int(j[p])
+            events.append({"kind": "near_miss", "time": float(t[k]), "agents": [graph.label(a), graph.label(b)],
+                           "distance": float(dist[k, p])})
+        return events
+    inside = set()
+    for ti, r in zip(t, R):
+        now = _near_pairs(r, radius)
+        for (a, b) in sorted(now - inside):
+            events.append({"kind": "near_miss", "time": float(ti), "agents": [graph.label(a), graph.label(b)],
+                           "distance": float(np.linalg.norm(r[a] - r[b]))})
+        inside = now
+    return events
 
 
 class Result:
@@ -361,9 +451,10 @@ class Result:
         lay = cl.layout
         n, d = g.n, cl.plant.d
         axes = ["x", "y", "z"][:d] if d <= 3 else [f"x{i}" for i in range(d)]
-        parts = [lay.unpack(y) for y in Y]
-        R = np.array([p[0] for p in parts]).reshape(len(t), n, d)
-        V = np.array([p[1] for p in parts]).reshape(len(t), n, d)
+        t = np.asarray(t, dtype=float)
+        Y = np.asarray(Y, dtype=float).reshape(len(t), lay.size)
+        R_, V_, phi_, w_, zt_ = lay.unpack(Y)
+        R, V = np.array(R_), np.array(V_)
         coords = {"time": ("time", t, {"units": "s"}), "agent": ("agent", np.arange(n)),
                   "axis": ("axis", axes), "edge": ("edge", np.arange(g.m)),
                   "agent_name": ("agent", [g.label(i) for i in range(n)]),
@@ -371,10 +462,10 @@ class Result:
         dv = {"positions": (("time", "agent", "axis"), R, {"units": "m"}),
               "velocities": (("time", "agent", "axis"), V, {"units": "m/s"})}
         if lay.rigid:
-            dv["angles"] = (("time", "agent"), np.array([p[2] for p in parts]), {"units": "rad"})
-            dv["angular_velocities"] = (("time", "agent"), np.array([p[3] for p in parts]), {"units": "rad/s"})
+            dv["angles"] = (("time", "agent"), np.array(phi_), {"units": "rad"})
+            dv["angular_velocities"] = (("time", "agent"), np.array(w_), {"units": "rad/s"})
         if lay.m_dynamic:
-            dv["controller_zt"] = (("time", "edge"), np.array([p[4] for p in parts]), {"units": "m"})
+            dv["controller_zt"] = (("time", "edge"), np.array(zt_), {"units": "m"})
         ser = _series(cl, t, Y)
         units = {"kinetic_energy": "J", "spring_energy": "J", "total_energy": "J", "lyapunov": "J",
                  "rotational_energy": "J", "power_dissipated": "W", "power_supplied": "W",
@@ -400,18 +491,12 @@ class Result:
             dv["omega"] = (("time", "agent", "axis"), ser["omega"], {"units": "N"})
             dv["target_positions"] = (("time", "agent", "axis"), ser["target_positions"], {"units": "m"})
         # all-pairs minimum distance per sample
-        mp = np.array([min_pair_distance(r) for r in R])
+        mp = _pair_minima(R)
         dv["pair_distance_min"] = (("time",), mp[:, 0], {"units": "m"})
         dv["pair_distance_min_agents"] = (("time", "pair"), mp[:, 1:].astype(np.int64))
         events = []
         if problem.near_distance is not None:
-            inside = set()
-            for ti, r in zip(t, R):
-                now = _near_pairs(r, problem.near_distance)
-                for (a, b) in sorted(now - inside):
-                    events.append({"kind": "near_miss", "time": float(ti), "agents": [g.label(a), g.label(b)],
-                                   "distance": float(np.linalg.norm(r[a] - r[b]))})
-                inside = now
+            events = _near_miss_events(g, t, R, problem.near_distance)
         if status == "collision":
             a, b = (int(x) for x in mp[-1, 1:])
             events.append({"kind": "collision", "time": float(t[-1]), "agents": [g.label(a), g.label(b)],

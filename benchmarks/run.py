@@ -1,0 +1,436 @@
+"""formatrix benchmarks: every figure of docs/performance.md, measured side by side in one run.
+
+    python benchmarks/run.py            # everything (about 6-10 minutes on 2 cores)
+    python benchmarks/run.py --quick    # fewer repeats, a 2,000-run batch
+    python benchmarks/run.py --only single,latency
+
+Prints a table and writes benchmarks/results.json (machine, versions, every timing, the
+ratios). Times are medians of repeated runs (wall clock, ``time.perf_counter``); compilation
+is reported apart. Nothing here is asserted: the tests check correctness, this measures.
+
+Rows
+----
+single     paper-leader, 80 s, rtol 1e-6 / atol 1e-9: the literal dense baseline, python-control,
+           the numpy engine, the JAX engine (after compilation), and their trajectory agreement.
+batch      10,000 perturbed starts of paper-leader (positions + N(0, 0.3^2) m, velocities +
+           N(0, 0.1^2) m/s, seed 2024): the JAX batch against the numpy engine looped over a
+           subset (scaled to all runs).
+rhs60k     one right-hand-side evaluation, n = 60,000 point masses on a triangular lattice
+           (about 180,000 edges), position control: numpy and JAX against the memory-bandwidth
+           bound (bytes the evaluation must move at least / bandwidth of a 1 GiB array copy).
+run100k    a whole run, n = 100,000, position control, 10 s, in a subprocess: wall time and
+           peak RSS (resource.getrusage).
+latency    torques from a measured state, 6-robot paper team: the real-time law per call.
+sweep      how cost grows with n (rhs, numpy and JAX) and with the number of runs (JAX batch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+import numpy as np  # noqa: E402
+
+import formatrix as fx  # noqa: E402
+
+TOL = {"simulation": {"rtol": 1e-6, "atol": 1e-9}}
+SEED = 2024
+
+
+# ---------------------------------------------------------------------------- helpers
+def median_time(fn, repeats):
+    times = []
+    out = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times, out
+
+
+def machine():
+    info = {"python": platform.python_version(), "platform": platform.platform(), "cores": os.cpu_count()}
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    info["cpu"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        info["cpu"] = platform.processor()
+    try:
+        with open("/proc/meminfo") as fh:
+            kb = int(fh.readline().split()[1])
+        info["memory_gib"] = round(kb / 2**20, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    versions = {}
+    for mod in ("numpy", "scipy", "xarray", "jax", "jaxlib", "diffrax", "equinox", "control", "formatrix"):
+        try:
+            versions[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001 - not installed
+            versions[mod] = None
+    info["versions"] = versions
+    try:
+        from formatrix.engines import jax_engine  # noqa: F401
+        import jax
+
+        info["jax_devices"] = [str(d) for d in jax.devices()]
+    except Exception:  # noqa: BLE001
+        info["jax_devices"] = None
+    for var in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "XLA_FLAGS", "FORMATRIX_JAX_CPU_DEVICES"):
+        if os.environ.get(var):
+            info.setdefault("environment", {})[var] = os.environ[var]
+    return info
+
+
+def have_jax():
+    try:
+        from formatrix.engines import jax_engine  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def state_of(res):
+    """The flat state samples of a Result, (n_t, size)."""
+    parts = [res.positions.reshape(res.t.size, -1), res.velocities.reshape(res.t.size, -1)]
+    if "angles" in res.dataset:
+        parts += [res.angles, res.dataset["angular_velocities"].values]
+    return np.concatenate(parts, axis=1)
+
+
+# ---------------------------------------------------------------------------- rows
+def bench_single(repeats, out):
+    from literal import run_literal, run_python_control
+
+    sc = fx.load_scenario("paper-leader", overrides=TOL)
+    p = sc.problem
+    n = p.closed_loop.graph.n
+    row = {"scenario": "paper-leader", "t_end_s": p.t_end, "rtol": p.solver.rtol, "atol": p.solver.atol}
+    lit_t, lit_times, (_, tl, Yl, nfev) = median_time(lambda: run_literal(p), repeats)
+    row["literal_s"], row["literal_nfev"], row["literal_runs_s"] = lit_t, nfev, lit_times
+    try:
+        ct_t, _, (_, tc, Yc) = median_time(lambda: run_python_control(p), 1)
+        row["python_control_s"] = ct_t
+        row["python_control_vs_literal_m"] = float(np.max(np.abs(Yc[:, :2 * n] - Yl[:, :2 * n])))
+    except ImportError:
+        row["python_control_s"] = None
+    np_t, _, rn = median_time(lambda: fx.simulate(sc), repeats)
+    row["numpy_s"] = np_t
+    row["numpy_vs_literal_m"] = float(np.max(np.abs(state_of(rn)[:, :2 * n] - Yl[:, :2 * n])))
+    row["numpy_nfev"] = rn.solver_stats["nfev"]
+    if have_jax():
+        from formatrix.engines import jax_engine as je
+
+        t0 = time.perf_counter()
+        first = fx.simulate(sc, engine="jax")
+        row["jax_first_call_s"] = time.perf_counter() - t0
+        row["jax_compile_s"] = first.solver_stats["compile_time_s"]
+        jx_t, jx_times, rj = median_time(lambda: fx.simulate(sc, engine="jax"), 3 * repeats)
+        row["jax_s"], row["jax_runs_s"] = jx_t, jx_times
+        row["jax_integration_s"] = rj.solver_stats["wall_time_s"]
+        row["jax_vs_literal_m"] = float(np.max(np.abs(state_of(rj)[:, :2 * n] - Yl[:, :2 * n])))
+        row["jax_vs_numpy_m"] = float(np.max(np.abs(rj.positions - rn.positions)))
+        row["speedup_jax_vs_literal"] = lit_t / jx_t
+        try:   # diffrax's own Dopri8 (PIDController) on the same problem, for the record
+            je.simulate(p, method="Dopri8")
+            dx_t, _, rd = median_time(lambda: je.simulate(p, method="Dopri8"), 3)
+            row["jax_diffrax_dopri8_s"] = dx_t
+            row["jax_diffrax_dopri8_steps"] = rd.solver_stats["nsteps"]
+            row["jax_diffrax_dopri8_vs_literal_m"] = float(np.max(np.abs(state_of(rd)[:, :2 * n] - Yl[:, :2 * n])))
+        except Exception as exc:  # noqa: BLE001 - optional comparison
+            row["jax_diffrax_dopri8_error"] = repr(exc)
+        del je
+    row["speedup_numpy_vs_literal"] = lit_t / np_t
+    out["single"] = row
+    return row
+
+
+def perturbed(p, N, seed=SEED):
+    rng = np.random.default_rng(seed)
+    ini = p.initial
+    n = p.closed_loop.graph.n
+    return {"positions": ini.positions + 0.3 * rng.standard_normal((N, n, 2)),
+            "velocities": ini.velocities + 0.1 * rng.standard_normal((N, n, 2))}
+
+
+def bench_batch(N, subset, out):
+    sc = fx.load_scenario("paper-leader", overrides=TOL)
+    p = sc.problem
+    ics = perturbed(p, N)
+    row = {"runs": N, "t_end_s": p.t_end, "rtol": p.solver.rtol, "atol": p.solver.atol, "seed": SEED}
+    sub = {k: v[:subset] for k, v in ics.items()}
+    t0 = time.perf_counter()
+    loop = fx.simulate_batch(sc, sub)
+    loop_t = time.perf_counter() - t0
+    row["numpy_loop_subset_runs"] = subset
+    row["numpy_loop_subset_s"] = loop_t
+    row["numpy_loop_estimated_s"] = loop_t / subset * N
+    if have_jax():
+        fx.simulate_batch(sc, {k: v[:4] for k, v in ics.items()}, engine="jax", t_end=1.0)   # warm JAX itself
+        t0 = time.perf_counter()
+        b = fx.simulate_batch(sc, ics, engine="jax")
+        total = time.perf_counter() - t0
+        row["jax_total_s"] = total
+        row["jax_compile_s"] = b.compile_time_s
+        row["jax_after_compile_s"] = total - b.compile_time_s
+        row["status_counts"] = b.status_counts()
+        row["speedup_vs_numpy_loop"] = row["numpy_loop_estimated_s"] / row["jax_after_compile_s"]
+        # the subset agrees run by run with the numpy loop
+        agree = [abs(a["min_pair_distance"] - c["min_pair_distance"]) for a, c in zip(loop.summaries, b.summaries[:subset])]
+        row["subset_max_min_pair_diff_m"] = float(max(agree))
+        row["subset_max_final_position_diff_m"] = float(np.max(np.abs(loop.final["positions"] - b.final["positions"][:subset])))
+        row["mean_steps"] = float(np.mean([s["nsteps"] for s in b.summaries]))
+    out["batch"] = row
+    return row
+
+
+def lattice_problem(rows, cols, t_end=10.0, output_dt=0.5):
+    return fx.load_scenario("lattice-position", overrides={
+        "agents": {"count": rows * cols}, "shape": {"rows": rows, "cols": cols},
+        "simulation": {"t_end": t_end, "output_dt": output_dt}}).problem
+
+
+def copy_bandwidth():
+    """Bytes per second of a 1 GiB array copy (read + write counted), best of 5."""
+    a = np.ones(2**27)
+    b = np.ones_like(a)
+    best = min(median_time(lambda: np.copyto(b, a), 1)[0] for _ in range(5))
+    return 2 * a.nbytes / best
+
+
+def rhs_bytes(p):
+    """Bytes one evaluation must move at least (read the state, write dy/dt, read the edge list as int32)."""
+    cl = p.closed_loop
+    size = cl.layout.size
+    return 8 * size * 2 + 4 * 2 * cl.graph.m
+
+
+def rhs_times(p, repeats, jax_ok):
+    cl = p.closed_loop
+    y = p.y0()
+    cl.rhs(0.3, y)
+    t_np = median_time(lambda: cl.rhs(0.3, y), repeats)[0]
+    t_jx = None
+    if jax_ok:
+        import jax
+        import jax.numpy as jnp
+
+        from formatrix.engines import jax_engine as je
+
+        s, a = je.compile_model(cl)
+        f = jax.jit(lambda t, yy, arr: je.rhs(s, arr, t, yy))
+        yj = jnp.asarray(y)
+        f(0.3, yj, a).block_until_ready()
+        t_jx = median_time(lambda: f(0.3, yj, a).block_until_ready(), 3 * repeats)[0]
+    return t_np, t_jx
+
+
+def bench_rhs60k(repeats, out):
+    p = lattice_problem(200, 300)
+    g = p.closed_loop.graph
+    bw = copy_bandwidth()
+    nbytes = rhs_bytes(p)
+    bound = nbytes / bw
+    t_np, t_jx = rhs_times(p, repeats, have_jax())
+    # the parameters the law reads as per-edge / per-agent arrays (z*, mu, b; VRS, masses, gains, Q)
+    param_bytes = 8 * (3 * g.m + 2 * g.n * 6 + g.n)
+    row = {"n": g.n, "m": g.m, "copy_bandwidth_GBps": bw / 1e9, "bytes_min": nbytes, "bound_s": bound,
+           "bytes_with_parameters": nbytes + param_bytes, "bound_with_parameters_s": (nbytes + param_bytes) / bw,
+           "numpy_s": t_np, "numpy_over_bound": t_np / bound, "jax_s": t_jx,
+           "jax_over_bound": None if t_jx is None else t_jx / bound,
+           "jax_over_bound_with_parameters": None if t_jx is None else t_jx / ((nbytes + param_bytes) / bw)}
+    out["rhs60k"] = row
+    return row
+
+
+def bench_run100k(engine, out):
+    cmd = [sys.executable, os.path.abspath(__file__), "--child-run100k", engine]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
+    wall = time.perf_counter() - t0
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    row = json.loads(line[-1]) if line else {"error": proc.stderr[-2000:]}
+    row["subprocess_wall_s"] = wall
+    out.setdefault("run100k", {})[engine] = row
+    return row
+
+
+def child_run100k(engine):
+    t0 = time.perf_counter()
+    p = lattice_problem(250, 400)
+    t1 = time.perf_counter()
+    res = fx.simulate(p, engine=engine)
+    t2 = time.perf_counter()
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024   # Linux: KiB
+    # ru_maxrss keeps the parent's high-water mark across fork + exec on Linux (the row runs first,
+    # while the parent is small); VmHWM is this process's own peak, read as a cross-check
+    hwm = None
+    try:
+        with open("/proc/self/status") as fh:
+            hwm = next(int(ln.split()[1]) * 1024 for ln in fh if ln.startswith("VmHWM"))
+    except (OSError, StopIteration):
+        pass
+    print(json.dumps({"engine": engine, "n": p.closed_loop.graph.n, "m": p.closed_loop.graph.m, "t_end_s": p.t_end,
+                      "rtol": p.solver.rtol, "atol": p.solver.atol, "output_dt_s": p.solver.output_dt,
+                      "build_s": t1 - t0, "simulate_s": t2 - t1, "total_s": t2 - t0, "status": res.status,
+                      "nsteps": res.solver_stats["nsteps"], "nfev": res.solver_stats["nfev"],
+                      "integration_s": res.solver_stats["wall_time_s"],
+                      "compile_s": res.solver_stats.get("compile_time_s", 0.0), "peak_rss_bytes": rss,
+                      "vm_hwm_bytes": hwm}))
+
+
+def bench_latency(out):
+    from formatrix.engines.realtime import make_torque_law
+
+    row = {}
+    for name in ("paper-leader", "paper-position"):
+        sc = fx.load_scenario(name)
+        cl = sc.problem.closed_loop
+        law = make_torque_law(sc)
+        y = sc.problem.y0()
+        r, v, phi, w, _ = cl.layout.unpack(y)
+        q, qd = np.column_stack([r, phi]), np.column_stack([v, w])
+        calls = 5000
+        per = [median_time(lambda: [law(1.3, q, qd) for _ in range(calls)], 1)[0] / calls for _ in range(7)]
+        sim = [median_time(lambda: [cl._step(1.3, y)["torques"] for _ in range(500)], 1)[0] / 500 for _ in range(3)]
+        err = float(np.max(np.abs(law(1.3, q, qd) - cl._step(1.3, y)["torques"])))
+        row[name] = {"realtime_us": 1e6 * statistics.median(per), "closed_loop_step_us": 1e6 * statistics.median(sim),
+                     "max_abs_torque_diff_Nm": err}
+    out["latency"] = row
+    return row
+
+
+def fit_exponent(xs, ys):
+    xs, ys = np.log(np.asarray(xs, float)), np.log(np.asarray(ys, float))
+    return float(np.polyfit(xs, ys, 1)[0])
+
+
+def bench_sweep(quick, out):
+    jax_ok = have_jax()
+    sizes = [(20, 25), (40, 50), (80, 100), (160, 200)] + ([] if quick else [(250, 400)])
+    pts = []
+    for rows, cols in sizes:
+        p = lattice_problem(rows, cols)
+        t_np, t_jx = rhs_times(p, 5, jax_ok)
+        pts.append({"n": rows * cols, "m": p.closed_loop.graph.m, "numpy_s": t_np, "jax_s": t_jx})
+    row = {"rhs_vs_n": pts, "numpy_exponent": fit_exponent([q["n"] for q in pts[1:]], [q["numpy_s"] for q in pts[1:]])}
+    if jax_ok:
+        row["jax_exponent"] = fit_exponent([q["n"] for q in pts[1:]], [q["jax_s"] for q in pts[1:]])
+        sc = fx.load_scenario("paper-leader", overrides=TOL)
+        runs = [256, 1024] + ([] if quick else [4096])
+        bt = []
+        for N in runs:
+            ics = perturbed(sc.problem, N, seed=SEED + 1)
+            b = fx.simulate_batch(sc, ics, engine="jax", chunk=N)
+            b = fx.simulate_batch(sc, ics, engine="jax", chunk=N) if b.compile_time_s > 0 else b
+            bt.append({"runs": N, "s": b.wall_time_s - b.compile_time_s})
+        row["batch_vs_runs"] = bt
+        row["batch_exponent"] = fit_exponent([q["runs"] for q in bt], [q["s"] for q in bt])
+    out["sweep"] = row
+    return row
+
+
+# ---------------------------------------------------------------------------- report
+def fmt(x, unit="s"):
+    if x is None:
+        return "n/a"
+    if unit == "s":
+        return f"{x * 1e3:.1f} ms" if x < 1 else f"{x:.2f} s"
+    return f"{x:.3g}"
+
+
+def table(out):
+    lines = ["| figure | baseline | formatrix | ratio | target | met |", "|---|---|---|---|---|---|"]
+    s = out.get("single")
+    if s:
+        jx = s.get("jax_s")
+        lines.append(f"| paper-leader 80 s, rtol 1e-6 | literal dense {fmt(s['literal_s'])}; python-control "
+                     f"{fmt(s.get('python_control_s'))}; numpy engine {fmt(s['numpy_s'])} | JAX {fmt(jx)} "
+                     f"(+ {fmt(s.get('jax_compile_s'))} compile), agrees to {s.get('jax_vs_literal_m', float('nan')):.1e} m "
+                     f"| {s['literal_s'] / jx:.0f}x vs literal | >= 50x, 1e-5 m | "
+                     f"{'yes' if jx and s['literal_s'] / jx >= 50 and s['jax_vs_literal_m'] <= 1e-5 else 'no'} |"
+                     if jx else f"| paper-leader | literal {fmt(s['literal_s'])} | numpy {fmt(s['numpy_s'])} | "
+                     f"{s['speedup_numpy_vs_literal']:.1f}x | >= 50x | no (no JAX) |")
+    b = out.get("batch")
+    if b and "jax_after_compile_s" in b:
+        lines.append(f"| batch {b['runs']:,} runs | numpy loop {fmt(b['numpy_loop_estimated_s'])} (from "
+                     f"{b['numpy_loop_subset_runs']} runs) | JAX {fmt(b['jax_after_compile_s'])} (+ {fmt(b['jax_compile_s'])} "
+                     f"compile) | {b['speedup_vs_numpy_loop']:.0f}x | <= 30 s, >= 20x | "
+                     f"{'yes' if b['jax_after_compile_s'] <= 30 and b['speedup_vs_numpy_loop'] >= 20 else 'no'} |")
+    r = out.get("rhs60k")
+    if r:
+        best = min(x for x in (r["numpy_s"], r["jax_s"]) if x is not None)
+        lines.append(f"| one rhs, n = {r['n']:,}, m = {r['m']:,} | bound {fmt(r['bound_s'])} ({r['bytes_min'] / 1e6:.1f} MB at "
+                     f"{r['copy_bandwidth_GBps']:.1f} GB/s) | numpy {fmt(r['numpy_s'])}, JAX {fmt(r['jax_s'])} | "
+                     f"{best / r['bound_s']:.1f}x the bound | <= 3x | {'yes' if best / r['bound_s'] <= 3 else 'no'} |")
+    for eng, q in (out.get("run100k") or {}).items():
+        if "total_s" in q:
+            peak = max(q["peak_rss_bytes"], q.get("vm_hwm_bytes") or 0)
+            lines.append(f"| whole run n = {q['n']:,}, 10 s ({eng}) | - | {fmt(q['total_s'])}, peak RSS "
+                         f"{peak / 1e9:.2f} GB | - | < 120 s, < 4 GB | "
+                         f"{'yes' if q['total_s'] < 120 and peak < 4e9 else 'no'} |")
+    lat = out.get("latency")
+    if lat:
+        q = lat["paper-leader"]
+        lines.append(f"| torques, paper team (leader) | ClosedLoop step {q['closed_loop_step_us']:.0f} us | "
+                     f"{q['realtime_us']:.1f} us per call (diff {q['max_abs_torque_diff_Nm']:.1e} N m) | "
+                     f"{q['closed_loop_step_us'] / q['realtime_us']:.0f}x | <= 20 us | {'yes' if q['realtime_us'] <= 20 else 'no'} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and a 2,000-run batch")
+    ap.add_argument("--only", default="single,batch,rhs60k,run100k,latency,sweep")
+    ap.add_argument("--runs", type=int, default=None, help="batch size (default 10,000; 2,000 with --quick)")
+    ap.add_argument("--out", default=os.path.join(HERE, "results.json"))
+    ap.add_argument("--child-run100k", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child_run100k:
+        child_run100k(args.child_run100k)
+        return 0
+    only = set(args.only.split(","))
+    repeats = 2 if args.quick else 3
+    out = {"machine": machine(), "started": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": args.quick}
+    t0 = time.perf_counter()
+    steps = [("run100k", lambda: bench_run100k("jax" if have_jax() else "numpy", out)),   # first: small parent
+             ("single", lambda: bench_single(repeats, out)),
+             ("batch", lambda: bench_batch(args.runs or (2000 if args.quick else 10_000), 3 if args.quick else 5, out)),
+             ("rhs60k", lambda: bench_rhs60k(10 if args.quick else 20, out)),
+             ("latency", lambda: bench_latency(out)),
+             ("sweep", lambda: bench_sweep(args.quick, out))]
+    for name, fn in steps:
+        if name not in only:
+            continue
+        s0 = time.perf_counter()
+        print(f"[bench] {name} ...", file=sys.stderr, flush=True)
+        row = fn()
+        print(f"[bench] {name}: {time.perf_counter() - s0:.1f} s  {json.dumps(row, default=str)[:400]}",
+              file=sys.stderr, flush=True)
+    out["total_s"] = time.perf_counter() - t0
+    out["table"] = table(out)
+    with open(args.out, "w") as fh:
+        json.dump(out, fh, indent=2, default=str)
+    m = out["machine"]
+    print(f"formatrix benchmarks on {m.get('cpu')} ({m.get('cores')} cores, {m.get('memory_gib')} GiB), "
+          f"Python {m['python']}, numpy {m['versions']['numpy']}, scipy {m['versions']['scipy']}, "
+          f"jax {m['versions']['jax']}, devices {m.get('jax_devices')}")
+    print(out["table"])
+    print(f"(total {out['total_s']:.0f} s; details in {os.path.relpath(args.out)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

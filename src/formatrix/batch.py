@@ -1,0 +1,269 @@
+"""Many runs of one scenario from different initial states: :func:`simulate_batch`.
+
+The runs share the closed loop, horizon, tolerances and output grid; only the initial state
+differs. ``engine="numpy"`` loops :func:`formatrix.simulate`; ``engine="jax"`` integrates all
+runs at once (scipy's DOP853 algorithm compiled with JAX, the runs along a batch axis, over
+every CPU core or on the GPU). Either way each run ends as :func:`formatrix.simulate` would end
+it (t_end, agents meeting, solver failure) and gets the same summary, computed from its final
+state and its output samples by the same code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import xarray as xr
+
+from .exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError
+from .simulation import ENGINES, InitialState, Problem, Result, simulate
+
+__all__ = ["simulate_batch", "BatchResult"]
+
+_STATE_KEYS = ("positions", "velocities", "angles", "angular_velocities", "zt")
+
+
+@dataclass(frozen=True, eq=False)
+class BatchResult:
+    """The outcome of :func:`simulate_batch`.
+
+    Attributes
+    ----------
+    summaries : list of dict, one per run: ``run``, ``status``, ``message``, ``t_final`` [s],
+        ``min_pair_distance`` [m] (over the output samples) and ``min_pair_time`` [s],
+        ``max_distance_error`` [m] (largest |zt| at the end), ``kinetic_energy`` [J] at the end,
+        ``leader_error_norm`` or ``position_error_norm`` [m] at the end (by controller),
+        ``max_angle_error`` [rad] at the end (omni robots), ``nsteps``.
+    final : dict of stacked final states: ``t`` (N,), ``positions`` (N, n, d), ``velocities``,
+        and ``angles``, ``angular_velocities`` (N, n) for omni robots.
+    results : list of Result, or None (``full_results=False``).
+    engine, wall_time_s, compile_time_s : how it ran.
+    """
+
+    summaries: list
+    final: dict
+    results: list | None
+    engine: str
+    wall_time_s: float
+    compile_time_s: float = 0.0
+    problem: Problem | None = field(default=None, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.summaries)
+
+    @property
+    def status(self) -> np.ndarray:
+        """Status of every run, (N,) str."""
+        return np.array([s["status"] for s in self.summaries])
+
+    def status_counts(self) -> dict:
+        """How many runs ended each way, e.g. ``{"success": 97, "collision": 3}``."""
+        keys, counts = np.unique(self.status, return_counts=True)
+        return {str(k): int(c) for k, c in zip(keys, counts)}
+
+    def to_dataset(self) -> xr.Dataset:
+        """The summaries and final states as an ``xarray.Dataset`` over a ``run`` dimension."""
+        N = len(self)
+        dv = {}
+        for key in self.summaries[0] if N else ():
+            if key == "run":
+                continue
+            dv[key] = (("run",), np.array([s[key] for s in self.summaries]))
+        axes = ("agent", "axis")
+        dv["final_positions"] = (("run",) + axes, self.final["positions"], {"units": "m"})
+        dv["final_velocities"] = (("run",) + axes, self.final["velocities"], {"units": "m/s"})
+        if "angles" in self.final:
+            dv["final_angles"] = (("run", "agent"), self.final["angles"], {"units": "rad"})
+            dv["final_angular_velocities"] = (("run", "agent"), self.final["angular_velocities"], {"units": "rad/s"})
+        return xr.Dataset(dv, coords={"run": np.arange(N)}, attrs={"engine": self.engine,
+                                                                      "wall_time_s": self.wall_time_s})
+
+
+def _stacked_initials(problem: Problem, initial_conditions) -> list[InitialState]:
+    if isinstance(initial_conditions, dict):
+        unknown = set(initial_conditions) - set(_STATE_KEYS)
+        if unknown:
+            k = sorted(unknown)[0]
+            raise FormatrixValueError(f"`initial_conditions` has the unknown key {k!r}; keys: {', '.join(_STATE_KEYS)}")
+        if "positions" not in initial_conditions:
+            raise FormatrixValueError("`initial_conditions` as a dict needs `positions` (N, n, d)")
+        arrs = {k: np.asarray(v, dtype=float) for k, v in initial_conditions.items()}
+        N = arrs["positions"].shape[0]
+        for k, v in arrs.items():
+            if v.shape[0] != N:
+                raise FormatrixValueError(f"`initial_conditions[{k!r}]` holds {v.shape[0]} runs, `positions` holds {N}")
+        base = problem.initial
+        out = []
+        for q in range(N):
+            kw = {k: getattr(base, k) for k in _STATE_KEYS}
+            kw.update({k: v[q] for k, v in arrs.items()})
+            if "velocities" not in arrs and kw["velocities"] is None:
+                kw["velocities"] = np.zeros_like(arrs["positions"][q])
+            out.append(InitialState(**kw))
+        return out
+    try:
+        items = list(initial_conditions)
+    except TypeError:
+        raise FormatrixTypeError("`initial_conditions` must be a sequence of InitialState or a dict of stacked "
+                                 f"arrays, got {type(initial_conditions).__name__}") from None
+    for k, it in enumerate(items):
+        if not isinstance(it, InitialState):
+            raise FormatrixTypeError(f"`initial_conditions[{k}]` must be an InitialState, got {type(it).__name__}")
+    return items
+
+
+def _summaries(problem: Problem, t_final, Y_final, status, message, mp, mpt, nsteps):
+    """Per-run summary dicts from the final states (vectorised diagnostics)."""
+    cl = problem.closed_loop
+    N = len(status)
+    out = [{"run": q, "status": str(status[q]), "message": str(message[q]), "t_final": float(t_final[q]),
+            "min_pair_distance": float(mp[q]), "min_pair_time": float(mpt[q]), "nsteps": int(nsteps[q])}
+           for q in range(N)]
+    ok = [q for q in range(N) if np.all(np.isfinite(Y_final[q]))]
+    diag = {}
+    if ok:
+        with np.errstate(all="ignore"):
+            try:
+                diag = cl.diagnostics_batch(np.asarray(t_final)[ok], np.asarray(Y_final)[ok])
+            except FormatrixError:
+                diag = {}
+    nan = float("nan")
+    for p, q in enumerate(ok if diag else ()):
+        s = out[q]
+        s["max_distance_error"] = float(np.max(np.abs(diag["distance_errors"][p])))
+        s["kinetic_energy"] = float(diag["kinetic_energy"][p])
+        if "leader_error" in diag:
+            s["leader_error_norm"] = float(np.linalg.norm(diag["leader_error"][p][:2]))
+        if "position_error" in diag:
+            s["position_error_norm"] = float(np.linalg.norm(diag["position_error"][p]))
+        if "angle_error" in diag:
+            s["max_angle_error"] = float(np.max(np.abs(diag["angle_error"][p])))
+    keys = {"max_distance_error", "kinetic_energy"} | {k for s in out for k in s}
+    for s in out:
+        for k in keys:
+            s.setdefault(k, nan)
+    return out
+
+
+def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_results: bool = False,
+                   progress=None, chunk: int | None = None, **overrides) -> BatchResult:
+    """Run one scenario from many initial states.
+
+    Parameters
+    ----------
+    scenario : Scenario or Problem
+        The model, horizon, tolerances and output grid shared by every run.
+    initial_conditions : sequence of InitialState, or dict of stacked arrays
+        ``positions`` (N, n, d) [m], ``velocities`` (N, n, d) [m/s], for omni robots ``angles`` and
+        ``angular_velocities`` (N, n); keys left out take the scenario's initial values.
+    engine : "numpy" (a loop over :func:`formatrix.simulate`) or "jax" (all runs at once).
+    full_results : bool
+        Also keep every run's full :class:`~formatrix.simulation.Result` (memory grows with N).
+    progress : callable ``(done, total)``, optional (numpy engine: after each run).
+    chunk : int, optional
+        jax engine: runs per compiled call (default 4096).
+    **overrides
+        Fields of the Problem to replace (e.g. ``t_end=10``).
+
+    Returns
+    -------
+    BatchResult
+
+    A run whose initial state is invalid (agents in contact, wrong shapes) is reported with
+    status ``"invalid"`` and not integrated.
+
+    >>> import formatrix as fx
+    >>> sc = fx.load_scenario("paper-leader")
+    >>> ini = sc.problem.initial
+    >>> shifted = fx.InitialState(positions=ini.positions + 0.1, velocities=ini.velocities,
+    ...                           angles=ini.angles, angular_velocities=ini.angular_velocities)
+    >>> out = fx.simulate_batch(sc, [ini, shifted], t_end=0.5)
+    >>> len(out), out.status_counts()
+    (2, {'success': 2})
+    """
+    problem = scenario.to_problem() if hasattr(scenario, "to_problem") and not isinstance(scenario, Problem) else scenario
+    if not isinstance(problem, Problem):
+        raise FormatrixTypeError(f"simulate_batch() needs a Problem or a scenario, got {type(scenario).__name__}")
+    if overrides:
+        try:
+            problem = dataclasses.replace(problem, **overrides)
+        except TypeError as exc:
+            raise FormatrixTypeError(f"unknown simulate_batch() option: {exc}") from None
+    if engine not in ENGINES:
+        from .exceptions import suggest
+        raise FormatrixValueError(f"`engine` must be one of {', '.join(repr(e) for e in ENGINES)}, got {engine!r}"
+                                  f"{suggest(engine, ENGINES)}")
+    initials = _stacked_initials(problem, initial_conditions)
+    N = len(initials)
+    cl = problem.closed_loop
+    lay = cl.layout
+    size = lay.size
+    Y0 = np.full((N, size), np.nan)
+    valid = np.zeros(N, bool)
+    bad_msg = {}
+    for q, ini in enumerate(initials):
+        try:
+            Y0[q] = dataclasses.replace(problem, initial=ini).y0()
+            valid[q] = True
+        except FormatrixError as exc:
+            bad_msg[q] = f"invalid initial state: {exc}"
+    status = np.array(["invalid"] * N, dtype=object)
+    message = np.array([bad_msg.get(q, "") for q in range(N)], dtype=object)
+    t_final = np.zeros(N)
+    Y_final = Y0.copy()
+    mp = np.full(N, np.nan)
+    mpt = np.full(N, np.nan)
+    nsteps = np.zeros(N, np.int64)
+    results = [None] * N if full_results else None
+    compile_s = 0.0
+    wall0 = time.perf_counter()
+    idx = np.flatnonzero(valid)
+    if engine == "numpy":
+        for c, q in enumerate(idx):
+            res = simulate(dataclasses.replace(problem, initial=initials[q]))
+            status[q], message[q] = res.status, res.message
+            t_final[q] = res.t[-1]
+            Y_final[q] = lay.pack(res.positions[-1], res.velocities[-1],
+                                  res.angles[-1] if lay.rigid else None,
+                                  res.angular_velocities[-1] if lay.rigid else None,
+                                  res.dataset["controller_zt"].values[-1] if lay.m_dynamic else None)
+            mp[q], mpt[q] = res.min_pair_distance, res.min_pair_distance_time
+            nsteps[q] = res.solver_stats["nsteps"]
+            if full_results:
+                results[q] = res
+            if progress is not None:
+                progress(c + 1, idx.size)
+    else:
+        import importlib
+
+        try:
+            mod = importlib.import_module(ENGINES[engine])
+        except ImportError as exc:
+            raise FormatrixValueError(f"engine {engine!r} is not installed ({exc}); install it with "
+                                      f"`pip install formatrix[{engine}]`") from None
+        if idx.size:
+            out = mod.simulate_many(problem, Y0[idx], full=full_results, chunk=chunk)
+            compile_s = float(out["compile_time_s"])
+            status[idx], message[idx] = out["status"], out["message"]
+            t_final[idx], Y_final[idx] = out["t_final"], out["y_final"]
+            mp[idx], mpt[idx], nsteps[idx] = out["min_pair_distance"], out["min_pair_time"], out["nsteps"]
+            if full_results:
+                for p, q in enumerate(idx):
+                    k = int(out["n_samples"][p])
+                    t = out["t"][:k].copy()
+                    if status[q] == "collision":
+                        t[-1] = out["t_final"][p]
+                    stats = {"method": problem.solver.method, "engine": engine, "rtol": problem.solver.rtol,
+                             "atol": problem.solver.atol, "nsteps": int(out["nsteps"][p])}
+                    results[q] = Result.from_run(dataclasses.replace(problem, initial=initials[q]), t,
+                                                 out["ys"][p, :k], str(status[q]), str(message[q]), stats)
+    wall = time.perf_counter() - wall0
+    summaries = _summaries(problem, t_final, Y_final, status, message, mp, mpt, nsteps)
+    r, v, phi, w, _ = lay.unpack(Y_final)
+    final = {"t": t_final, "positions": np.array(r), "velocities": np.array(v)}
+    if lay.rigid:
+        final["angles"], final["angular_velocities"] = np.array(phi), np.array(w)
+    return BatchResult(summaries=summaries, final=final, results=results, engine=engine, wall_time_s=wall,
+                       compile_time_s=compile_s, problem=problem)

@@ -1,0 +1,32 @@
+"""Simulation engines behind :func:`formatrix.simulate` (``engine=...``) and
+:func:`formatrix.simulate_batch`.
+
+* ``"numpy"`` (always installed) lives in :mod:`formatrix.simulation`: scipy's integrators
+  over the vectorised closed loop of :mod:`formatrix.closedloop`.
+* ``"jax"`` (:mod:`formatrix.engines.jax_engine`, the optional extra ``formatrix[jax]``):
+  the same closed loops compiled with ``jax.jit`` and integrated with diffrax, ``jax.vmap``
+  over the runs of a batch, on a GPU when JAX finds one.
+* :mod:`formatrix.engines.realtime`: the controller alone, as a lean function from a measured
+  state to wheel torques (for a control loop, not a simulation).
+
+An engine module provides ``simulate(problem, progress=None) -> Result``; batched engines
+also provide ``simulate_many``.
+"""
+
+__all__ = ["available"]
+
+
+def available() -> list[str]:
+    """The engines that can run here (``"numpy"`` always; ``"jax"`` when JAX and diffrax import).
+
+    >>> "numpy" in available()
+    True
+    """
+    out = ["numpy"]
+    try:
+        import diffrax  # noqa: F401
+        import jax  # noqa: F401
+    except ImportError:
+        return out
+    out.append("jax")
+    return out

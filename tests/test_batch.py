@@ -1,0 +1,79 @@
+"""simulate_batch: many initial states of one scenario, per-run summaries and final states, the
+numpy loop and the JAX batch agreeing run by run."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import formatrix as fx
+
+T_END = 3.0
+
+
+def _scenario():
+    return fx.load_scenario("paper-leader", overrides={"simulation": {"rtol": 1e-6, "atol": 1e-9}})
+
+
+def _perturbed(sc, N, seed=3):
+    ini = sc.problem.initial
+    rng = np.random.default_rng(seed)
+    return {"positions": ini.positions + 0.3 * rng.standard_normal((N, 6, 2)),
+            "velocities": ini.velocities + 0.1 * rng.standard_normal((N, 6, 2))}
+
+
+def test_numpy_batch_summaries_match_single_runs():
+    sc = _scenario()
+    ics = _perturbed(sc, 3)
+    out = fx.simulate_batch(sc, ics, t_end=T_END, full_results=True)
+    assert len(out) == 3 and out.engine == "numpy"
+    for q in range(3):
+        ini = dataclasses.replace(sc.problem.initial, positions=ics["positions"][q], velocities=ics["velocities"][q])
+        one = fx.simulate(dataclasses.replace(sc.problem, initial=ini, t_end=T_END))
+        s = out.summaries[q]
+        assert s["status"] == one.status
+        assert s["min_pair_distance"] == one.min_pair_distance
+        np.testing.assert_allclose(out.final["positions"][q], one.positions[-1])
+        np.testing.assert_allclose(s["max_distance_error"], np.max(np.abs(one.distance_errors[-1])), rtol=1e-12)
+        np.testing.assert_allclose(s["leader_error_norm"], np.linalg.norm(one.leader_error[-1][:2]), rtol=1e-12)
+        assert out.results[q].positions.shape == one.positions.shape
+
+
+def test_batch_accepts_a_sequence_and_reports_invalid_starts():
+    sc = _scenario()
+    ini = sc.problem.initial
+    bad = dataclasses.replace(ini, positions=np.repeat(ini.positions[:1], 6, axis=0))   # all agents at one point
+    out = fx.simulate_batch(sc, [ini, bad], t_end=0.5)
+    assert out.status.tolist() == ["success", "invalid"]
+    assert "initial state" in out.summaries[1]["message"]
+    ds = out.to_dataset()
+    assert ds.sizes["run"] == 2 and "final_positions" in ds
+
+
+def test_batch_rejects_unknown_keys_and_engines():
+    sc = _scenario()
+    with pytest.raises(fx.FormatrixValueError, match="unknown key"):
+        fx.simulate_batch(sc, {"positions": np.zeros((1, 6, 2)), "speed": 1})
+    with pytest.raises(fx.FormatrixValueError, match="engine"):
+        fx.simulate_batch(sc, [sc.problem.initial], engine="gpu")
+    with pytest.raises(fx.FormatrixTypeError):
+        fx.simulate_batch(sc, 3)
+
+
+def test_jax_batch_equals_numpy_loop():
+    pytest.importorskip("jax")
+    pytest.importorskip("diffrax")
+    sc = _scenario()
+    ics = _perturbed(sc, 6)            # run 5 has two agents meeting at 2.53 s
+    a = fx.simulate_batch(sc, ics, t_end=T_END)
+    b = fx.simulate_batch(sc, ics, t_end=T_END, engine="jax", full_results=True)
+    assert a.status.tolist() == b.status.tolist()
+    assert "collision" in a.status.tolist()
+    for sa, sb in zip(a.summaries, b.summaries):
+        assert sa["nsteps"] == sb["nsteps"]
+        assert abs(sa["t_final"] - sb["t_final"]) < 1e-9
+        assert abs(sa["min_pair_distance"] - sb["min_pair_distance"]) < 1e-9
+        assert abs(sa["max_distance_error"] - sb["max_distance_error"]) < 1e-9
+    np.testing.assert_allclose(b.final["positions"], a.final["positions"], atol=1e-9)
+    res = b.results[5]
+    assert res.status == "collision" and abs(res.t[-1] - a.summaries[5]["t_final"]) < 1e-9

@@ -1,0 +1,218 @@
+"""The engines compute the same model: the literal dense equations of the paper (oracle), the
+vectorised numpy closed loop (batched or not), the real-time torque law and the JAX engine.
+
+JAX tests skip cleanly when the optional extra is not installed; they are kept short (a few
+seconds simulated, few compiled programs) because compilation counts."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import formatrix as fx
+from formatrix._literal import LiteralModel
+from formatrix.engines.realtime import make_torque_law
+
+SCENARIOS = ["paper-leader", "paper-position", "paper-position-no-omega", "lattice-position"]
+
+
+def _variants():
+    """The built-in scenarios plus point-mass, dynamic-law and rotating-frame variants."""
+    out = {name: fx.load_scenario(name) for name in SCENARIOS}
+    out["leader-point-mass"] = fx.load_scenario("paper-leader", overrides={
+        "agents": {"model": "point_mass", "mass": 1.531875, "base_mass": None}})
+    return out
+
+
+def _loops():
+    loops = {}
+    for name in SCENARIOS:
+        loops[name] = fx.load_scenario(name).problem
+    sc = fx.load_scenario("paper-leader")
+    cl = sc.problem.closed_loop
+    fl = dataclasses.replace(cl.formation, dynamic=True)
+    loops["leader-dynamic-law"] = dataclasses.replace(sc.problem, closed_loop=fx.ClosedLoop(cl.plant, fl, cl.external, cl.orientation))
+    pm = fx.PointMass(cl.plant.translational_mass, n=6)
+    loops["leader-point-mass"] = dataclasses.replace(sc.problem, closed_loop=fx.ClosedLoop(pm, cl.formation, cl.external))
+    sp = fx.load_scenario("paper-position")
+    ext = dataclasses.replace(sp.problem.closed_loop.external, frame_angle=fx.WaypointSpline([0, 10, 30], [[0.0], [0.5], [1.0]]))
+    cl2 = sp.problem.closed_loop
+    loops["position-rotating-frame"] = dataclasses.replace(sp.problem, closed_loop=fx.ClosedLoop(cl2.plant, cl2.formation, ext, cl2.orientation))
+    g = cl.graph
+    comp = fx.CompositeCoupling(g.m, [(list(range(5)), fx.BarrierSpring(1.5, 10.0, m=5)),
+                                      (list(range(5, 9)), fx.QuadraticSpring(1.5, 7.0, m=4))])
+    fl2 = fx.FormationLaw(g, comp, 20.0)
+    loops["leader-composite-springs"] = dataclasses.replace(sc.problem, closed_loop=fx.ClosedLoop(cl.plant, fl2, cl.external, cl.orientation))
+    return loops
+
+
+LOOPS = _loops()
+
+
+def _states(problem, k, rng, spread=0.3):
+    y0 = problem.y0()
+    cl = problem.closed_loop
+    out = []
+    while len(out) < k:
+        y = y0 + spread * rng.standard_normal(y0.shape)
+        r = cl.layout.unpack(y)[0]
+        if fx.min_pair_distance(r)[0] > 0.2:
+            out.append((float(rng.uniform(0, 80)), y))
+    return out
+
+
+def _close(a, b, rtol):
+    scale = max(np.max(np.abs(b)), 1e-300)
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * scale)
+
+
+@pytest.mark.parametrize("name", sorted(LOOPS))
+def test_rhs_matches_literal_oracle(name):
+    """The vectorised right-hand side is the paper's dense equations, at random states."""
+    problem = LOOPS[name]
+    cl = problem.closed_loop
+    lit = LiteralModel(cl)
+    rng = np.random.default_rng(11)
+    for t, y in _states(problem, 8, rng):
+        _close(cl.rhs(t, y), lit.rhs(t, y), 1e-10)
+
+
+@pytest.mark.parametrize("name", ["paper-leader", "paper-position", "leader-dynamic-law", "leader-composite-springs",
+                                  "position-rotating-frame"])
+def test_batched_step_equals_one_state_at_a_time(name):
+    """ClosedLoop.rhs / diagnostics over a batch of states (B, size) equal the per-state values."""
+    problem = LOOPS[name]
+    cl = problem.closed_loop
+    rng = np.random.default_rng(5)
+    states = _states(problem, 5, rng)
+    t = np.array([s[0] for s in states])
+    Y = np.array([s[1] for s in states])
+    batch = cl.rhs(t, Y)
+    diag = cl.diagnostics_batch(t, Y)
+    for k, (tk, yk) in enumerate(states):
+        _close(batch[k], cl.rhs(tk, yk), 1e-13)
+        one = cl.diagnostics(tk, yk)
+        for key, val in one.items():
+            if key == "power_balance_residual":      # a rounding-level quantity: compare absolutely
+                assert abs(diag[key][k] - val) < 1e-9
+            else:
+                _close(np.asarray(diag[key][k]), np.asarray(val), 1e-12)
+
+
+def test_closed_loop_torques_are_the_plant_methods():
+    """The closed loop's batched inverse dynamics is OmniRobot.torques / .acceleration."""
+    problem = LOOPS["paper-leader"]
+    cl = problem.closed_loop
+    rng = np.random.default_rng(2)
+    for t, y in _states(problem, 4, rng):
+        s = cl._step(t, y)
+        r, v, phi, w, _ = cl.layout.unpack(y)
+        q, qd = np.column_stack([r, phi]), np.column_stack([v, w])
+        wrench = np.column_stack([s["u_r"], s["orientation"]["u_phi"]]) + cl.plant.coriolis_force(qd)
+        tau = cl.plant.torques(q, wrench)
+        _close(s["torques"], tau, 1e-14)
+        _close(s["acc"], cl.plant.acceleration(q, qd, tau)[:, :2], 1e-14)
+
+
+@pytest.mark.parametrize("name", ["paper-leader", "paper-position", "paper-position-no-omega", "leader-composite-springs",
+                                  "position-rotating-frame"])
+def test_realtime_torque_law_matches_simulator(name):
+    problem = LOOPS[name]
+    cl = problem.closed_loop
+    law = make_torque_law(problem)
+    rng = np.random.default_rng(8)
+    for t, y in _states(problem, 10, rng):
+        r, v, phi, w, _ = cl.layout.unpack(y)
+        tau = law(t, np.column_stack([r, phi]), np.column_stack([v, w]))
+        _close(tau, cl._step(t, y)["torques"], 1e-12)
+
+
+def test_realtime_torque_law_rejects_point_masses():
+    with pytest.raises(fx.FormatrixValueError, match="omni"):
+        make_torque_law(LOOPS["lattice-position"])
+
+
+def test_unknown_engine_is_an_error():
+    with pytest.raises(fx.FormatrixValueError, match="engine"):
+        fx.simulate(fx.load_scenario("paper-leader"), engine="numba")
+
+
+# ------------------------------------------------------------------------------ JAX
+@pytest.fixture(scope="module")
+def je():
+    pytest.importorskip("jax")
+    pytest.importorskip("diffrax")
+    from formatrix.engines import jax_engine
+
+    return jax_engine
+
+
+@pytest.mark.parametrize("name", sorted(LOOPS))
+def test_jax_rhs_matches_literal_oracle(je, name):
+    import jax.numpy as jnp
+
+    problem = LOOPS[name]
+    structure, arrays = je.compile_model(problem.closed_loop)
+    lit = LiteralModel(problem.closed_loop)
+    rng = np.random.default_rng(3)
+    states = _states(problem, 4, rng)
+    for t, y in states:
+        _close(np.asarray(je.rhs(structure, arrays, t, jnp.asarray(y))), lit.rhs(t, y), 1e-10)
+    # batch-last: many states, each with its own time
+    T = np.array([s[0] for s in states])
+    Y = np.array([s[1] for s in states])
+    out = np.asarray(je.rhs(structure, arrays, jnp.asarray(T), jnp.asarray(Y.T))).T
+    for k, (t, y) in enumerate(states):
+        _close(out[k], problem.closed_loop.rhs(t, y), 1e-10)
+
+
+def test_jax_torques_match_simulator(je):
+    import jax.numpy as jnp
+
+    problem = LOOPS["paper-leader"]
+    structure, arrays = je.compile_model(problem.closed_loop)
+    for t, y in _states(problem, 3, np.random.default_rng(4)):
+        _, tau = je.rhs(structure, arrays, t, jnp.asarray(y), parts=True)
+        _close(np.asarray(tau), problem.closed_loop._step(t, y)["torques"], 1e-12)
+
+
+def test_jax_engine_reproduces_numpy_engine(je):
+    """Same DOP853 algorithm: same steps, trajectories to rounding, identical diagnostics layout."""
+    sc = fx.load_scenario("paper-leader", overrides={"simulation": {"rtol": 1e-6, "atol": 1e-9}})
+    a = fx.simulate(sc, t_end=4.0)
+    b = fx.simulate(sc, t_end=4.0, engine="jax")
+    assert b.status == a.status == "success"
+    assert b.solver_stats["nsteps"] == a.solver_stats["nsteps"]
+    assert b.solver_stats["nfev"] == a.solver_stats["nfev"]
+    np.testing.assert_allclose(b.t, a.t)
+    np.testing.assert_allclose(b.positions, a.positions, atol=1e-9)
+    np.testing.assert_allclose(b.wheel_torques, a.wheel_torques, rtol=1e-6, atol=1e-8)
+    assert set(b.dataset.data_vars) == set(a.dataset.data_vars)
+
+
+def test_jax_engine_stops_where_agents_meet(je):
+    sc = fx.load_scenario("paper-leader", overrides={"simulation": {"rtol": 1e-6, "atol": 1e-9}})
+    ini = sc.problem.initial
+    rng = np.random.default_rng(3)
+    dp, dv = 0.3 * rng.standard_normal((6, 6, 2)), 0.1 * rng.standard_normal((6, 6, 2))
+    start = dataclasses.replace(ini, positions=ini.positions + dp[5], velocities=ini.velocities + dv[5])
+    problem = dataclasses.replace(sc.problem, initial=start, t_end=4.0)   # two agents meet at 2.53 s
+    a = fx.simulate(problem)
+    b = fx.simulate(problem, engine="jax")
+    assert a.status == b.status == "collision"
+    assert abs(a.t[-1] - b.t[-1]) < 1e-9
+    assert b.message.split(" met at")[0] == a.message.split(" met at")[0]
+
+
+def test_jax_diffrax_solver_agrees(je):
+    sc = fx.load_scenario("paper-leader", overrides={"simulation": {"rtol": 1e-8, "atol": 1e-10, "method": "RK45"}})
+    a = fx.simulate(sc, t_end=3.0)
+    b = fx.simulate(sc, t_end=3.0, engine="jax")
+    assert b.success and "diffrax" in b.solver_stats["solver"]
+    np.testing.assert_allclose(b.positions, a.positions, atol=1e-6)
+
+
+def test_jax_engine_refuses_what_it_cannot_run(je):
+    sc = fx.load_scenario("paper-leader", overrides={"simulation": {"method": "Radau"}})
+    with pytest.raises(fx.FormatrixValueError, match="methods"):
+        fx.simulate(sc, engine="jax")
