@@ -66,6 +66,8 @@ class FormationLaw:
     dynamic: bool = False
 
     def __post_init__(self):
+        _require(self.graph, Graph, "graph")
+        _require(self.coupling, Coupling, "coupling")
         if self.coupling.m != self.graph.m:
             raise FormatrixValueError(f"`coupling` is defined on {self.coupling.m} edges, the graph has {self.graph.m}")
         object.__setattr__(self, "damping", _validate.per_item(self.damping, "damping", self.graph.m,
@@ -170,6 +172,8 @@ class LeaderControl:
     target: np.ndarray | None = None
 
     def __post_init__(self):
+        _require(self.graph, Graph, "graph")
+        _require(self.reference, Reference, "reference")
         g = self.graph
         for name in ("leader", "neighbour"):
             v = getattr(self, name)
@@ -248,6 +252,13 @@ class LeaderControl:
         return float(v) if np.ndim(v) == 0 else v
 
 
+def _require(value, cls, name):
+    if not isinstance(value, cls):
+        from .exceptions import FormatrixTypeError
+
+        raise FormatrixTypeError(f"`{name}` must be a {cls.__name__}, got {type(value).__name__} {value!r}"[:160])
+
+
 def lyapunov_matrix(H, P) -> np.ndarray:
     """Solve ``H^T Q + Q H = -P`` for Q with scipy's Bartels-Stewart solver.
 
@@ -256,7 +267,10 @@ def lyapunov_matrix(H, P) -> np.ndarray:
     >>> bool(np.allclose(H.T @ Q + Q @ H, -np.eye(2)))
     True
     """
-    H = np.asarray(H, dtype=float)
+    H = _validate.float_array(H, "H", ndim=2)
+    if H.shape[0] != H.shape[1]:
+        raise FormatrixValueError(f"`H` must be square, got shape {H.shape}")
+    P = _validate.float_array(P, "P", shape=H.shape)
     eig = np.linalg.eigvals(H)
     if np.any(eig.real >= 0):
         raise FormatrixValueError(f"H must be Hurwitz for the Lyapunov equation to have a PD solution; max Re(eig) = {eig.real.max():.3g}")
@@ -274,6 +288,8 @@ def sliding_term(lam, rho: float, eps: float) -> np.ndarray:
     >>> sliding_term(np.array([0.03, 0.04]), 10.0, 0.1)
     array([3., 4.])
     """
+    if rho < 0 or eps < 0:
+        raise FormatrixValueError(f"`rho` and `eps` must be >= 0, got rho = {rho}, eps = {eps}")
     norm = float(np.sqrt(lam.ravel() @ lam.ravel()))
     den = max(norm, eps)
     if den == 0.0:
@@ -357,6 +373,9 @@ class PositionControl:
     _Q: tuple = field(init=False, repr=False)
 
     def __post_init__(self):
+        _require(self.frame_position, Reference, "frame_position")
+        if self.frame_angle is not None:
+            _require(self.frame_angle, Reference, "frame_angle")
         shape = _validate.positions(self.shape, "shape")
         if shape.shape[1] != 2:
             raise FormatrixValueError(f"the VRS `shape` must be (n, 2), got {shape.shape}")
