@@ -18,7 +18,7 @@ import numpy as np
 import xarray as xr
 
 from .exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError
-from .simulation import ENGINES, InitialState, Problem, Result, simulate
+from .simulation import ENGINES, InitialState, Problem, Result, resolve_problem, simulate
 
 __all__ = ["simulate_batch", "BatchResult"]
 
@@ -183,18 +183,7 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
     >>> len(out), out.status_counts()
     (2, {'success': 2})
     """
-    problem = scenario.to_problem() if hasattr(scenario, "to_problem") and not isinstance(scenario, Problem) else scenario
-    if not isinstance(problem, Problem):
-        raise FormatrixTypeError(f"simulate_batch() needs a Problem or a scenario, got {type(scenario).__name__}")
-    if overrides:
-        try:
-            problem = dataclasses.replace(problem, **overrides)
-        except TypeError as exc:
-            raise FormatrixTypeError(f"unknown simulate_batch() option: {exc}") from None
-    if engine not in ENGINES:
-        from .exceptions import suggest
-        raise FormatrixValueError(f"`engine` must be one of {', '.join(repr(e) for e in ENGINES)}, got {engine!r}"
-                                  f"{suggest(engine, ENGINES)}")
+    problem = resolve_problem(scenario, overrides, engine, "simulate_batch")
     initials = _stacked_initials(problem, initial_conditions)
     N = len(initials)
     cl = problem.closed_loop

@@ -215,6 +215,26 @@ class _Progress:
             self.callback(t, self.t_end)
 
 
+def resolve_problem(problem, overrides: dict, engine: str, caller: str) -> Problem:
+    """The :class:`Problem` behind ``problem`` (a Problem or a scenario) with ``overrides``
+    applied, after checking the engine name; shared by :func:`simulate` and ``simulate_batch``."""
+    if hasattr(problem, "to_problem") and not isinstance(problem, Problem):
+        problem = problem.to_problem()
+    if not isinstance(problem, Problem):
+        raise FormatrixTypeError(f"{caller}() needs a Problem or a scenario, got {type(problem).__name__}")
+    if overrides:
+        import dataclasses
+        try:
+            problem = dataclasses.replace(problem, **overrides)
+        except TypeError as exc:
+            raise FormatrixTypeError(f"unknown {caller}() option: {exc}") from None
+    if engine not in ENGINES:
+        from .exceptions import suggest
+        raise FormatrixValueError(f"`engine` must be one of {', '.join(repr(e) for e in ENGINES)}, got {engine!r}"
+                                  f"{suggest(engine, ENGINES)}")
+    return problem
+
+
 def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
     """Integrate a closed loop and return its :class:`Result`.
 
@@ -233,19 +253,7 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
     fails, the state becomes non-finite or degenerate, or on KeyboardInterrupt; the result
     then holds everything up to that moment.
     """
-    if hasattr(problem, "to_problem") and not isinstance(problem, Problem):
-        problem = problem.to_problem()
-    if not isinstance(problem, Problem):
-        raise FormatrixTypeError(f"simulate() needs a Problem or a scenario, got {type(problem).__name__}")
-    if overrides:
-        import dataclasses
-        try:
-            problem = dataclasses.replace(problem, **overrides)
-        except TypeError as exc:
-            raise FormatrixTypeError(f"unknown simulate() option: {exc}") from None
-    if engine not in ENGINES:
-        from .exceptions import suggest
-        raise FormatrixValueError(f"`engine` must be one of {', '.join(repr(e) for e in ENGINES)}, got {engine!r}{suggest(engine, ENGINES)}")
+    problem = resolve_problem(problem, overrides, engine, "simulate")
     if engine != "numpy":
         import importlib
 
