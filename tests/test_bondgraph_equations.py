@@ -24,22 +24,7 @@ from formatrix.graph import Graph, complete_graph, henneberg_graph
 from formatrix.porthamiltonian import IPSModel
 
 
-def _build(elements, bonds, name="test"):
-    b = BondGraphBuilder(name)
-    for kind, nm, kw in elements:
-        b.add(kind, nm, **kw)
-    for t, h in bonds:
-        b.bond(t, h)
-    return b.build()
-
-
-def two_mass_chain():
-    """F -> m1 -- spring -- m2 -- friction: Se, 1a(I1), 0(C), 1b(I2, R)."""
-    return _build(
-        [("Se", "Se", dict(inputs=("F",))), ("1", "1a", {}), ("I", "I1", dict(parameter="m1", state=("p1",))),
-         ("0", "0", {}), ("C", "C", dict(parameter="Ck", state=("q",))), ("1", "1b", {}),
-         ("I", "I2", dict(parameter="m2", state=("p2",))), ("R", "R", dict(parameter="b"))],
-        [("Se", "1a"), ("1a", "I1"), ("1a", "0"), ("0", "C"), ("0", "1b"), ("1b", "I2"), ("1b", "R")])
+from bondgraph_examples import build as _build, two_mass_chain  # noqa: E402
 
 G1 = Graph(6, [(0, 1), (0, 2), (1, 2), (1, 3), (1, 4), (2, 4), (2, 5), (3, 4), (4, 5)])
 G2 = complete_graph(6)
