@@ -2,6 +2,16 @@
 
 Models never integrate themselves: they give accelerations from inputs, and the
 simulator integrates. All parameters are per robot, shape (n,), SI units.
+
+A robot model provides two pure functions (array API, batch-first), the only places the
+closed loop, every engine and the controller alone take them from:
+
+* ``inverse_dynamics(angles, velocities, angular_velocities, u_r, u_phi) -> commands``: the
+  actuator commands that realise the translational efforts ``u_r`` (..., n, d) [N] and the
+  rotational ones ``u_phi`` (..., n) [N m] (point masses: the forces themselves; omni bases:
+  wheel torques ``tau = G(q)^-1 (u_r + u_phi + C qdot)``);
+* ``dynamics(angles, velocities, angular_velocities, commands) -> (acc, alpha)``: the
+  accelerations the plant answers with (``alpha`` None without an angle).
 """
 
 from __future__ import annotations
@@ -11,12 +21,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _validate
+from ._backend import as_float, matrix, matvec, namespace, pytree, stack
 from .exceptions import FormatrixValueError
 from .graph import _count
 
 __all__ = ["PointMass", "OmniRobot", "omni_input_matrix", "omni_input_matrix_inverse"]
 
 
+@pytree(data=("masses",), static=("n", "d"))
 @dataclass(frozen=True, eq=False, init=False)
 class PointMass:
     """n point masses in d dimensions (paper eq. pto_mat_din): ``rdot = M^-1 p``, ``pdot = u``.
@@ -50,15 +62,27 @@ class PointMass:
         return self.masses
 
     def acceleration(self, forces) -> np.ndarray:
-        """``rddot = M^-1 u`` for forces (n, d) [N] -> (n, d) [m/s^2]."""
+        """``rddot = M^-1 u`` for forces (..., n, d) [N] -> (..., n, d) [m/s^2]."""
         return forces / self.masses[:, None]
+
+    def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi=None):
+        """The commands are the forces ``u_r`` (..., n, d) [N] themselves."""
+        return u_r
+
+    def dynamics(self, angles, velocities, angular_velocities, commands):
+        """``(M^-1 u, None)``."""
+        return self.acceleration(commands), None
 
     def params(self) -> dict:
         return {"model": "point_mass", "masses": self.masses.tolist(), "d": self.d}
 
 
+def _floats(*xs):
+    return tuple(as_float(x) for x in xs)
+
+
 def omni_input_matrix(phi, wheel_radius, arm) -> np.ndarray:
-    """``G_i(q_i)`` of the paper, stacked, shape (n, 3, 3): wheel torques -> base wrench.
+    """``G_i(q_i)`` of the paper, stacked, shape (..., n, 3, 3): wheel torques -> base wrench.
 
     ``G = (1/R) [[c(phi+pi/3), -c(phi), c(phi-pi/3)], [s(phi+pi/3), -s(phi), -c(phi+pi/6)], [L, L, L]]``.
     (``-c(phi + pi/6) = s(phi - pi/3)``: the wheels push along unit vectors 120 deg apart.)
@@ -69,22 +93,16 @@ def omni_input_matrix(phi, wheel_radius, arm) -> np.ndarray:
            [ 1.732051, -0.      , -1.732051],
            [ 2.      ,  2.      ,  2.      ]])
     """
-    phi = np.asarray(phi, dtype=float)
-    R = np.asarray(wheel_radius, dtype=float)
-    L = np.asarray(arm, dtype=float)
-    G = np.empty(phi.shape + (3, 3))
-    G[..., 0, 0] = np.cos(phi + np.pi / 3)
-    G[..., 0, 1] = -np.cos(phi)
-    G[..., 0, 2] = np.cos(phi - np.pi / 3)
-    G[..., 1, 0] = np.sin(phi + np.pi / 3)
-    G[..., 1, 1] = -np.sin(phi)
-    G[..., 1, 2] = -np.cos(phi + np.pi / 6)
-    G[..., 2, :] = L[..., None]
+    phi, R, L = _floats(phi, wheel_radius, arm)
+    xp = namespace(phi)
+    G = matrix([[xp.cos(phi + np.pi / 3), -xp.cos(phi), xp.cos(phi - np.pi / 3)],
+                [xp.sin(phi + np.pi / 3), -xp.sin(phi), -xp.cos(phi + np.pi / 6)],
+                [L, L, L]])
     return G / R[..., None, None]
 
 
 def omni_input_matrix_inverse(phi, wheel_radius, arm) -> np.ndarray:
-    """``G_i(q_i)^-1`` in closed form, shape (n, 3, 3).
+    """``G_i(q_i)^-1`` in closed form, shape (..., n, 3, 3).
 
     The columns of G are ``(e_w / R, L / R)`` with unit vectors e_w 120 deg apart, for which
     ``sum_w e_w = 0`` and ``sum_w e_w e_w^T = (3/2) I``. Hence row w of the inverse is
@@ -94,17 +112,16 @@ def omni_input_matrix_inverse(phi, wheel_radius, arm) -> np.ndarray:
     >>> np.allclose(omni_input_matrix(phi, R, L) @ omni_input_matrix_inverse(phi, R, L), np.eye(3))
     True
     """
-    phi = np.asarray(phi, dtype=float)
-    R = np.asarray(wheel_radius, dtype=float)
-    L = np.asarray(arm, dtype=float)
-    ang = np.stack([phi + np.pi / 3, phi + np.pi, phi - np.pi / 3], axis=-1)  # wheel directions
-    Gi = np.empty(phi.shape + (3, 3))
-    Gi[..., :, 0] = (2.0 / 3.0) * np.cos(ang)
-    Gi[..., :, 1] = (2.0 / 3.0) * np.sin(ang)
-    Gi[..., :, 2] = (1.0 / (3.0 * L))[..., None]
+    phi, R, L = _floats(phi, wheel_radius, arm)
+    xp = namespace(phi)
+    ang = stack([phi + np.pi / 3, phi + np.pi, phi - np.pi / 3])  # the wheel directions (..., n, 3)
+    third = (1.0 / (3.0 * L))[..., None] + 0.0 * ang
+    Gi = stack([(2.0 / 3.0) * xp.cos(ang), (2.0 / 3.0) * xp.sin(ang), third])
     return Gi * R[..., None, None]
 
 
+@pytree(data=("base_mass", "arm", "wheel_radius", "base_inertia", "wheel_inertia", "coriolis_coefficient",
+              "translational_mass", "rotational_inertia"), static=("n",))
 @dataclass(frozen=True, eq=False, init=False)
 class OmniRobot:
     """Omnidirectional bases with three omni-wheels at 120 deg (paper eq. MB_dynamic_equation).
@@ -149,21 +166,18 @@ class OmniRobot:
         ):
             arr = _validate.per_item(value, name, n, positive=pos, nonnegative=not pos, unit=unit)
             object.__setattr__(self, name, arr)
+        # the lumped constants of the model, computed once (every evaluation uses them)
+        a = 1.5 * self.wheel_inertia / self.wheel_radius**2
+        object.__setattr__(self, "coriolis_coefficient", a)
+        object.__setattr__(self, "translational_mass", self.base_mass + a)
+        object.__setattr__(self, "rotational_inertia", self.base_inertia + a * self.arm**2)
 
-    @property
-    def coriolis_coefficient(self) -> np.ndarray:
-        """``a = 3 J_r / (2 R^2)`` [kg], (n,)."""
-        return 1.5 * self.wheel_inertia / self.wheel_radius**2
-
-    @property
-    def translational_mass(self) -> np.ndarray:
-        """``m = m_b + 3 J_r / (2 R^2)`` [kg], (n,)."""
-        return self.base_mass + self.coriolis_coefficient
-
-    @property
-    def rotational_inertia(self) -> np.ndarray:
-        """``I = I_b + 3 J_r L^2 / (2 R^2)`` [kg m^2], (n,)."""
-        return self.base_inertia + self.coriolis_coefficient * self.arm**2
+    #: ``a = 3 J_r / (2 R^2)`` [kg], (n,).
+    coriolis_coefficient: np.ndarray
+    #: ``m = m_b + 3 J_r / (2 R^2)`` [kg], (n,).
+    translational_mass: np.ndarray
+    #: ``I = I_b + 3 J_r L^2 / (2 R^2)`` [kg m^2], (n,).
+    rotational_inertia: np.ndarray
 
     def mass_matrix(self) -> np.ndarray:
         """``M_b`` per robot, (n, 3, 3) [kg, kg m^2]."""
@@ -182,32 +196,47 @@ class OmniRobot:
         return C
 
     def coriolis_force(self, qdot) -> np.ndarray:
-        """``C(q, qdot) qdot`` per robot, (n, 3) [N, N m], without forming C."""
-        w = self.coriolis_coefficient * qdot[:, 2]
-        out = np.zeros((self.n, 3))
-        out[:, 0] = w * qdot[:, 1]
-        out[:, 1] = -w * qdot[:, 0]
-        return out
+        """``C(q, qdot) qdot`` per robot, (..., n, 3) [N, N m], without forming C."""
+        (qdot,) = _floats(qdot)
+        w = self.coriolis_coefficient * qdot[..., 2]
+        return stack([w * qdot[..., 1], -w * qdot[..., 0], 0.0 * w])
 
     def input_matrix(self, q) -> np.ndarray:
-        """``G_i(q_i)`` per robot, (n, 3, 3) [1/m]."""
-        return omni_input_matrix(np.asarray(q, dtype=float)[:, 2], self.wheel_radius, self.arm)
+        """``G_i(q_i)`` per robot, (..., n, 3, 3) [1/m]."""
+        (q,) = _floats(q)
+        return omni_input_matrix(q[..., 2], self.wheel_radius, self.arm)
 
     def input_matrix_inverse(self, q) -> np.ndarray:
-        """``G_i(q_i)^-1`` per robot, (n, 3, 3) [m], in closed form."""
-        return omni_input_matrix_inverse(np.asarray(q, dtype=float)[:, 2], self.wheel_radius, self.arm)
+        """``G_i(q_i)^-1`` per robot, (..., n, 3, 3) [m], in closed form."""
+        (q,) = _floats(q)
+        return omni_input_matrix_inverse(q[..., 2], self.wheel_radius, self.arm)
 
     def torques(self, q, wrench) -> np.ndarray:
-        """Wheel torques ``tau = G^-1 w`` for base wrenches w (n, 3) [N, N, N m] -> (n, 3) [N m]."""
-        return np.einsum("nij,nj->ni", self.input_matrix_inverse(q), wrench)
+        """Wheel torques ``tau = G^-1 w`` for base wrenches w (..., n, 3) [N, N, N m] -> (..., n, 3) [N m]."""
+        (wrench,) = _floats(wrench)
+        return matvec(self.input_matrix_inverse(q), wrench)
 
     def acceleration(self, q, qdot, tau) -> np.ndarray:
-        """``qddot = M_b^-1 (G(q) tau - C(q, qdot) qdot)``, (n, 3)."""
-        w = np.einsum("nij,nj->ni", self.input_matrix(q), tau) - self.coriolis_force(qdot)
-        out = np.empty_like(w)
-        out[:, :2] = w[:, :2] / self.translational_mass[:, None]
-        out[:, 2] = w[:, 2] / self.rotational_inertia
-        return out
+        """``qddot = M_b^-1 (G(q) tau - C(q, qdot) qdot)``, (..., n, 3)."""
+        (tau,) = _floats(tau)
+        w = matvec(self.input_matrix(q), tau) - self.coriolis_force(qdot)
+        xp = namespace(w)
+        return xp.concat([w[..., :2] / self.translational_mass[:, None],
+                          w[..., 2:] / self.rotational_inertia[:, None]], axis=-1)
+
+    def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi):
+        """The paper's inverse-dynamics law ``tau = G(q)^-1 (u_r + u_phi + C(q, qdot) qdot)``,
+        (..., n, 3) [N m], for efforts u_r (..., n, 2) [N] and u_phi (..., n) [N m]."""
+        cw = self.coriolis_coefficient * angular_velocities        # C(q, qdot) qdot = (cw vy, -cw vx, 0)
+        wrench = stack([u_r[..., 0] + cw * velocities[..., 1], u_r[..., 1] - cw * velocities[..., 0], u_phi])
+        return matvec(omni_input_matrix_inverse(angles, self.wheel_radius, self.arm), wrench)
+
+    def dynamics(self, angles, velocities, angular_velocities, commands):
+        """The plant ``M_b qddot = G(q) tau - C(q, qdot) qdot``: ``(acc (..., n, 2), alpha (..., n))``."""
+        cw = self.coriolis_coefficient * angular_velocities
+        w = matvec(omni_input_matrix(angles, self.wheel_radius, self.arm), commands)
+        acc = stack([w[..., 0] - cw * velocities[..., 1], w[..., 1] + cw * velocities[..., 0]])
+        return acc / self.translational_mass[:, None], w[..., 2] / self.rotational_inertia
 
     def params(self) -> dict:
         return {"model": "omni", "base_mass": self.base_mass.tolist(), "arm": self.arm.tolist(),

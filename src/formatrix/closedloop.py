@@ -4,6 +4,11 @@ orientation PD through the inverse-dynamics torque law.
 
 The flat solver state is packed and unpacked here and nowhere else
 (:class:`StateLayout`): ``y = (r, rdot[, phi, phidot][, zt])``.
+
+:meth:`ClosedLoop.rhs` is the one vector field of formatrix: written against the array API
+and batch-first, it is what the numpy engine integrates, what the JAX engine compiles (a
+closed loop is a JAX pytree) and, through :meth:`ClosedLoop.commands`, what the controller
+alone evaluates.
 """
 
 from __future__ import annotations
@@ -13,8 +18,9 @@ from functools import cached_property
 
 import numpy as np
 
-from .agents import OmniRobot, PointMass, check_plant, omni_input_matrix, omni_input_matrix_inverse
-from .controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl, coupling_call
+from ._backend import is_numpy, namespace, pytree
+from .agents import OmniRobot, PointMass, check_plant
+from .controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
 __all__ = ["StateLayout", "ClosedLoop"]
@@ -39,24 +45,24 @@ class StateLayout:
 
     def pack(self, r, v, phi=None, w=None, zt=None) -> np.ndarray:
         """The flat state (size,); blocks with leading batch axes give (..., size)."""
-        lead = np.shape(v)[:-2]
-        parts = [np.reshape(r, lead + (-1,)), np.reshape(v, lead + (-1,))]
-        if self.rigid:
-            parts += [np.reshape(phi, lead + (-1,)), np.reshape(w, lead + (-1,))]
-        if self.m_dynamic:
-            parts.append(np.reshape(zt, lead + (-1,)))
-        return np.concatenate(parts, axis=-1).astype(float, copy=False)
+        blocks = [r, v] + ([phi, w] if self.rigid else []) + ([zt] if self.m_dynamic else [])
+        blocks = [np.asarray(b, dtype=float) if isinstance(b, (list, tuple, int, float)) else b for b in blocks]
+        xp = namespace(*blocks)
+        lead = tuple(blocks[1].shape[:-2])
+        out = xp.concat([xp.reshape(b, lead + (-1,)) for b in blocks], axis=-1)
+        return out.astype(float, copy=False) if is_numpy(out) else out
 
     def unpack(self, y):
-        """``(r, v, phi, w, zt)``; absent blocks are None. Views into ``y`` (no copies).
+        """``(r, v, phi, w, zt)``; absent blocks are None. Views into ``y`` (no copies, numpy).
 
         y may carry leading batch axes (..., size): every block then has them too.
         """
+        xp = namespace(y)
         n, d = self.n, self.d
         k = n * d
-        lead = y.shape[:-1]
-        r = y[..., :k].reshape(lead + (n, d))
-        v = y[..., k:2 * k].reshape(lead + (n, d))
+        lead = tuple(y.shape[:-1])
+        r = xp.reshape(y[..., :k], lead + (n, d))
+        v = xp.reshape(y[..., k:2 * k], lead + (n, d))
         o = 2 * k
         phi = w = zt = None
         if self.rigid:
@@ -67,6 +73,7 @@ class StateLayout:
         return r, v, phi, w, zt
 
 
+@pytree(data=("plant", "formation", "external", "orientation"))
 @dataclass(frozen=True, eq=False)
 class ClosedLoop:
     """Plant + controllers, giving the right-hand side and every diagnostic of a state.
@@ -132,18 +139,12 @@ class ClosedLoop:
         return "formation"
 
     # ------------------------------------------------------------------ hot path
-    @cached_property
-    def _plant_constants(self):
-        """Per-robot constants of the inverse dynamics (rigid bodies): R, L, a, m, I, each (n,)."""
-        p = self.plant
-        return (p.wheel_radius, p.arm, p.coriolis_coefficient, p.translational_mass[:, None], p.rotational_inertia)
-
     def _step(self, t, y):
         """Everything the right-hand side computes, at time t and state y.
 
         Vectorised over edges and agents; y may also carry leading batch axes (B, size) with
         t of shape (B,) (the time series of a run, or many runs), for which every output gains
-        the leading axis.
+        the leading axis. Array API: numpy or JAX arrays alike.
         """
         lay = self.layout
         r, v, phi, w, zt = lay.unpack(y)
@@ -151,28 +152,21 @@ class ClosedLoop:
         ext = self.external.evaluate(t, r, v) if self.external is not None else None
         u_r = fo["u"] if ext is None else fo["u"] + ext["nu"]
         out = {"formation": fo, "external": ext, "u_r": u_r}
-        if self.plant.rigid_body:
-            ori = self.orientation.evaluate(t, phi, w)
-            # tau = G(q)^-1 (u_r + u_phi + C qdot), then the plant M_b qddot = G(q) tau - C qdot:
-            # OmniRobot.torques / .acceleration, written over a batch axis
-            R, L, a, mass, inertia = self._plant_constants
-            cw = a * w
-            cq = np.zeros(cw.shape + (3,))                         # C(q, qdot) qdot
-            cq[..., 0] = cw * v[..., 1]
-            cq[..., 1] = -cw * v[..., 0]
-            wrench = np.empty_like(cq)
-            wrench[..., :2] = u_r
-            wrench[..., 2] = ori["u_phi"]
-            wrench += cq
-            tau = np.einsum("...ij,...j->...i", omni_input_matrix_inverse(phi, R, L), wrench)
-            base = np.einsum("...ij,...j->...i", omni_input_matrix(phi, R, L), tau) - cq
-            acc, alpha = base[..., :2] / mass, base[..., 2] / inertia
-            out.update(orientation=ori, torques=tau)
-        else:
-            acc, alpha = self.plant.acceleration(u_r), None
+        ori = self.orientation.evaluate(t, phi, w) if self.orientation is not None else None
+        commands = self.plant.inverse_dynamics(phi, v, w, u_r, None if ori is None else ori["u_phi"])
+        acc, alpha = self.plant.dynamics(phi, v, w, commands)
+        if ori is not None:
+            out.update(orientation=ori, torques=commands)
+        out["commands"] = commands
         out["ydot"] = lay.pack(v, acc, w, alpha, fo["zdot"] if self.formation.dynamic else None)
         out["acc"] = acc
         return out
+
+    def commands(self, t, y):
+        """The controller alone: the actuator commands at time t and state y (forces (..., n, d)
+        [N] for point masses, wheel torques (..., n, 3) [N m] for omni bases), the very ones
+        :meth:`rhs` feeds the plant."""
+        return self._step(t, y)["commands"]
 
     def rhs(self, t, y) -> np.ndarray:
         """``dy/dt`` at time t [s] and flat state y (or a batch: t (B,), y (B, size))."""
@@ -199,7 +193,7 @@ class ClosedLoop:
         fo, ext = s["formation"], s["external"]
         m = self.masses
         kinetic = 0.5 * np.sum(m[:, None] * v**2, axis=(-2, -1))
-        spring = np.sum(coupling_call(self.formation.coupling, "energy", fo["zt"]), axis=-1)
+        spring = np.sum(self.formation.coupling.energy(fo["zt"]), axis=-1)
         W = kinetic + spring
         nu = ext["nu"] if ext is not None else np.zeros_like(v)
         b = self.formation.damping

@@ -9,26 +9,24 @@
 * inverse dynamics ``tau = G(q)^-1 (u_r + u_phi + C qdot)`` is
   :meth:`formatrix.agents.OmniRobot.torques` applied by the closed loop.
 
-Each law is evaluated at ``(t, positions, velocities)`` and vectorised over edges/agents.
+Each law is evaluated at ``(t, positions, velocities)``, vectorised over edges and agents,
+batch-first (leading batch axes on every state array, a time per sample), and written once
+against the array API: the numpy engine, the JAX engine (the objects are pytrees) and the
+controller alone all call these methods.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import numpy as np
 import scipy.linalg as sla
 
 from . import _validate
-from .couplings import BarrierSpring, CompositeCoupling, Coupling, QuadraticSpring
-from .exceptions import FormatrixValueError, GraphError, RigidityError
-from .geometry import (
-    _units,
-    formation_transpose_product,
-    transformation_matrix,
-    wrap_angle,
-)
+from ._backend import agent_rows, edge_difference, is_numpy, namespace, pytree, scatter_edges, stack
+from .couplings import Coupling
+from .exceptions import DegenerateConfigurationError, FormatrixValueError, GraphError, RigidityError
+from .geometry import _units, transformation_matrix, wrap_angle
 from .graph import Graph
 from .references import Reference
 from .rigidity import is_minimally_rigid, rigidity_report
@@ -43,6 +41,7 @@ __all__ = [
 ]
 
 
+@pytree(data=("coupling", "damping"), static=("graph", "dynamic"))
 @dataclass(frozen=True, eq=False)
 class FormationLaw:
     """The CbI formation law on a graph with ECBs (spring ``coupling``, dampers ``damping``).
@@ -85,42 +84,17 @@ class FormationLaw:
         For the dynamic law ``zt`` must be given (the controller state). Leading batch axes
         are allowed (positions, velocities (..., n, d); every output gains the same axes).
         """
-        e = self.graph.edges
-        heads, tails = self._ends
-        z, u = _units(positions[..., heads, :] - positions[..., tails, :], e)
-        zdot = np.einsum("...kd,...kd->...k", u, velocities[..., heads, :] - velocities[..., tails, :])
+        g = self.graph
+        heads, tails = g.heads, g.tails
+        z, u = _units(edge_difference(positions, heads, tails), g.edges)
+        xp = namespace(u)
+        zdot = xp.sum(u * edge_difference(velocities, heads, tails), axis=-1)
         if zt is None:
             zt = z - self.coupling.z_star
-        f_r = coupling_call(self.coupling, "force", zt)
+        f_r = self.coupling.force(zt)
         f = f_r + self.damping * zdot
-        forces = -formation_transpose_product(u, e, f, self.graph.n)
+        forces = -scatter_edges(u * f[..., None], heads, tails, g.n)
         return {"u": forces, "z": z, "zt": zt, "zdot": zdot, "f_r": f_r, "f": f, "units": u}
-
-    @cached_property
-    def _ends(self):
-        """Contiguous copies of the edge heads j and tails i (gathers on them are faster)."""
-        e = self.graph.edges
-        return np.ascontiguousarray(e[:, 1]), np.ascontiguousarray(e[:, 0])
-
-
-def coupling_call(coupling: Coupling, method: str, zt):
-    """``coupling.<method>(zt)`` for zt (m,) or a batch (..., m).
-
-    The built-in Hamiltonians broadcast over leading axes; a :class:`CompositeCoupling` is
-    applied part by part, and any other coupling row by row.
-    """
-    zt = np.asarray(zt, dtype=float)
-    if zt.ndim == 1:
-        return getattr(coupling, method)(zt)
-    if isinstance(coupling, CompositeCoupling):
-        out = np.empty(zt.shape)
-        for idx, part in coupling.parts:
-            out[..., idx] = coupling_call(part, method, zt[..., idx])
-        return out
-    if isinstance(coupling, (BarrierSpring, QuadraticSpring)):
-        return getattr(coupling, method)(zt)
-    flat = zt.reshape(-1, zt.shape[-1])
-    return np.array([getattr(coupling, method)(row) for row in flat]).reshape(zt.shape)
 
 
 def _target_check(graph: Graph, leader: int, neighbour: int, target) -> None:
@@ -142,6 +116,7 @@ def _target_check(graph: Graph, leader: int, neighbour: int, target) -> None:
         )
 
 
+@pytree(data=("KPa", "KIa", "reference"), static=("graph", "leader", "neighbour", "target"))
 @dataclass(frozen=True, eq=False)
 class LeaderControl:
     """Leader-agent control (Section VII): place the formation by its leader and one leader edge.
@@ -206,44 +181,38 @@ class LeaderControl:
             _target_check(g, L, j, tgt)
 
     def state(self, positions, velocities):
-        """``a`` (3,) and ``adot = A(r) rdot`` (3,), without forming A (batches: (..., 3))."""
+        """``a`` (..., 3) and ``adot = A(r) rdot`` (..., 3), without forming A, and the leader
+        edge vector ``r_L - r_j`` (..., 2) with its squared length (...)."""
         L, j = self.leader, self.neighbour
+        xp = namespace(positions)
         pL, vL = positions[..., L, :], velocities[..., L, :]
         dv = pL - positions[..., j, :]
         dx, dy = dv[..., 0], dv[..., 1]
         z2 = dx * dx + dy * dy
-        if not np.all(z2):
-            from .exceptions import DegenerateConfigurationError
+        if is_numpy(z2) and not np.all(z2):
             raise DegenerateConfigurationError(f"leader {L} and neighbour {j} coincide: the leader angle is undefined")
         dvel = vL - velocities[..., j, :]
-        a = np.empty(dx.shape + (3,))
-        adot = np.empty(dx.shape + (3,))
-        a[..., :2] = pL
-        a[..., 2] = np.arctan2(dy, dx)
-        adot[..., :2] = vL
-        adot[..., 2] = (dx * dvel[..., 1] - dy * dvel[..., 0]) / z2
+        a = stack([pL[..., 0], pL[..., 1], xp.atan2(dy, dx)])
+        adot = stack([vL[..., 0], vL[..., 1], (dx * dvel[..., 1] - dy * dvel[..., 0]) / z2])
         return a, adot, dv, z2
 
     def evaluate(self, t, positions, velocities) -> dict:
-        """``nu`` (n, 2) [N], the error ``at`` (3,) and its rate ``atdot`` (3,).
+        """``nu`` (..., n, 2) [N], the error ``at`` (..., 3) and its rate ``atdot`` (..., 3).
 
         A batch: t (B,), positions and velocities (B, n, 2) give nu (B, n, 2), at (B, 3).
         """
+        xp = namespace(positions)
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
         a, adot, dv, z2 = self.state(positions, velocities)
         at = a_ref - a
-        at[..., 2] = wrap_angle(at[..., 2])
+        at = xp.concat([at[..., :2], wrap_angle(at[..., 2:])], axis=-1)
         atdot = a_ref_dot - adot
         w = atdot @ self.KPa.T + at @ self.KIa.T
-        nu = np.zeros_like(positions)
-        L, j = self.leader, self.neighbour
         w2 = w[..., 2] / z2
         # w_alpha d alpha / d r_L = w_alpha (-dy, dx) / z^2; at the neighbour r_j, minus that
         gx, gy = -dv[..., 1] * w2, dv[..., 0] * w2
-        nu[..., L, 0] = w[..., 0] + gx
-        nu[..., L, 1] = w[..., 1] + gy
-        nu[..., j, 0] = -gx
-        nu[..., j, 1] = -gy
+        nu = agent_rows(self.graph.n, [(self.leader, stack([w[..., 0] + gx, w[..., 1] + gy])),
+                                       (self.neighbour, stack([-gx, -gy]))])
         return {"nu": nu, "leader_error": at, "leader_error_rate": atdot}
 
     def lyapunov_extra(self, at):
@@ -281,7 +250,8 @@ def lyapunov_matrix(H, P) -> np.ndarray:
 def sliding_term(lam, rho: float, eps: float) -> np.ndarray:
     """``omega = rho lambda / max(|lambda|, eps)`` (eq. omega with a boundary layer eps >= 0).
 
-    eps = 0 is the paper's discontinuous law (omega = 0 at lambda = 0).
+    eps = 0 is the paper's discontinuous law (omega = 0 at lambda = 0). The norm is over
+    all entries of ``lam``.
 
     >>> sliding_term(np.array([3.0, 4.0]), 10.0, 0.0)
     array([6., 8.])
@@ -290,20 +260,16 @@ def sliding_term(lam, rho: float, eps: float) -> np.ndarray:
     """
     if rho < 0 or eps < 0:
         raise FormatrixValueError(f"`rho` and `eps` must be >= 0, got rho = {rho}, eps = {eps}")
-    norm = float(np.sqrt(lam.ravel() @ lam.ravel()))
-    den = max(norm, eps)
-    if den == 0.0:
-        return np.zeros_like(lam)
-    return (rho / den) * lam
+    lam = np.asarray(lam, dtype=float)
+    return _sliding(lam.ravel(), rho, eps).reshape(lam.shape)
 
 
-def _sliding_batch(lam, rho: float, eps: float) -> np.ndarray:
-    """:func:`sliding_term` per sample of a batch lam (..., k)."""
-    norm = np.sqrt(np.einsum("...k,...k->...", lam, lam))
-    den = np.maximum(norm, eps)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        scale = np.where(den == 0.0, 0.0, rho / den)
-    return scale[..., None] * lam
+def _sliding(lam, rho, eps):
+    """The sliding term per sample, lam (..., k): the norm is over the last axis."""
+    xp = namespace(lam)
+    den = xp.maximum(xp.sqrt(xp.vecdot(lam, lam, axis=-1)), eps)
+    safe = xp.where(den == 0.0, 1.0, den)
+    return xp.where(den == 0.0, 0.0, rho / safe)[..., None] * lam
 
 
 def _as_diag_or_matrix(value, name, size):
@@ -329,6 +295,8 @@ def _apply(gain, x):
     return gain * x if gain.ndim == 1 else x @ gain.T
 
 
+@pytree(data=("shape", "masses", "frame_position", "KPs", "KDs", "rho", "eps", "frame_angle", "P",
+              "_Q_data", "_m2", "_cp", "_cd"), static=("_Q_kind",))
 @dataclass(frozen=True, eq=False)
 class PositionControl:
     """Position control against a Virtual Reference Structure (Section VIII).
@@ -370,7 +338,11 @@ class PositionControl:
     eps: float = 0.0
     frame_angle: Reference | None = None
     P: np.ndarray | float | None = None
-    _Q: tuple = field(init=False, repr=False)
+    _Q_kind: str = field(init=False, repr=False)
+    _Q_data: np.ndarray = field(init=False, repr=False)
+    _m2: np.ndarray = field(init=False, repr=False)
+    _cp: np.ndarray = field(init=False, repr=False)
+    _cd: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
         _require(self.frame_position, Reference, "frame_position")
@@ -390,7 +362,20 @@ class PositionControl:
             raise FormatrixValueError(f"`frame_position` r_S(t) must have 2 components, got {self.frame_position.size}")
         if self.frame_angle is not None and self.frame_angle.size != 1:
             raise FormatrixValueError(f"`frame_angle` phi_S(t) must have 1 component, got {self.frame_angle.size}")
-        object.__setattr__(self, "_Q", self._solve_Q())
+        kind, data = self._solve_Q()
+        object.__setattr__(self, "_Q_kind", kind)
+        object.__setattr__(self, "_Q_data", data)
+        # lambda = 2 D^T Q xi = 2 M^-1 (Q21 rt + Q22 rt') as lambda = c_p rt + c_d rt' per
+        # coordinate (diagonal Q) or two dense (2n, 2n) products
+        minv = self._minv()
+        object.__setattr__(self, "_m2", np.repeat(self.masses, 2))
+        if kind == "diag":
+            object.__setattr__(self, "_cp", 2.0 * minv * data[:, 1, 0])
+            object.__setattr__(self, "_cd", 2.0 * minv * data[:, 1, 1])
+        else:
+            k = 2 * n
+            object.__setattr__(self, "_cp", 2.0 * minv[:, None] * data[k:, :k])
+            object.__setattr__(self, "_cd", 2.0 * minv[:, None] * data[k:, k:])
 
     @property
     def n(self) -> int:
@@ -440,6 +425,11 @@ class PositionControl:
         Q = lyapunov_matrix(self.H_matrix(), self._P_dense())
         return ("dense", Q)
 
+    @property
+    def _Q(self) -> tuple:
+        """``(kind, data)``: ``("diag", blocks (2n, 2, 2))`` or ``("dense", Q (4n, 4n))``."""
+        return self._Q_kind, self._Q_data
+
     def Q_matrix(self) -> np.ndarray:
         """The dense Lyapunov solution Q, (4n, 4n)."""
         kind, data = self._Q
@@ -455,60 +445,49 @@ class PositionControl:
         return Q
 
     def target(self, t):
-        """``r*(t)``, ``r*'(t)``, ``r*''(t)``, each (n, 2) [m, m/s, m/s^2] (t (B,): each (B, n, 2))."""
+        """``r*(t)``, ``r*'(t)``, ``r*''(t)``, each (..., n, 2) [m, m/s, m/s^2] for t (...)."""
         p, v, acc = self.frame_position.evaluate(t)
+        xp = namespace(p)
         S = self.shape
         p, v, acc = p[..., None, :], v[..., None, :], acc[..., None, :]
         if self.frame_angle is None:
-            vs, accs = np.empty(p.shape[:-2] + S.shape), np.empty(p.shape[:-2] + S.shape)
-            vs[...] = v
-            accs[...] = acc
-            return p + S, vs, accs
+            full = tuple(p.shape[:-2]) + tuple(S.shape)
+            return p + S, xp.broadcast_to(v, full), xp.broadcast_to(acc, full)
         ph, w, al = (x[..., 0:1] for x in self.frame_angle.evaluate(t))   # each (..., 1)
-        c, s = np.cos(ph), np.sin(ph)
-        RS = np.empty(c.shape[:-1] + S.shape)                  # R(phi) r^S, row-wise
-        RS[..., 0] = S[:, 0] * c - S[:, 1] * s
-        RS[..., 1] = S[:, 0] * s + S[:, 1] * c
-        JRS = np.empty_like(RS)                                # d/dphi (R r^S)
-        JRS[..., 0] = -RS[..., 1]
-        JRS[..., 1] = RS[..., 0]
+        c, s = xp.cos(ph), xp.sin(ph)
+        RS = stack([S[:, 0] * c - S[:, 1] * s, S[:, 0] * s + S[:, 1] * c])   # R(phi) r^S
+        JRS = stack([-RS[..., 1], RS[..., 0]])                               # d/dphi (R r^S)
         w, al = w[..., None], al[..., None]
         return p + RS, v + w * JRS, acc + al * JRS - w**2 * RS
 
-    @cached_property
+    @property
     def _coefficients(self):
         """Per coordinate (2n,): the masses, and lambda = c_p rt + c_d rt' (diagonal Q)."""
-        m2 = np.repeat(self.masses, 2)
-        kind, data = self._Q
-        if kind == "diag":
-            minv = self._minv()
-            return m2, 2.0 * minv * data[:, 1, 0], 2.0 * minv * data[:, 1, 1]
-        return m2, None, None
+        if self._Q_kind == "diag":
+            return self._m2, self._cp, self._cd
+        return self._m2, None, None
 
     def evaluate(self, t, positions, velocities) -> dict:
-        """``nu`` (n, 2) [N] and the errors ``rt``, ``rtdot``, the sliding term ``omega``, ``lambda``.
+        """``nu`` (..., n, 2) [N] and the errors ``rt``, ``rtdot``, the sliding term ``omega``, ``lambda``.
 
         A batch: t (B,), positions and velocities (B, n, 2) give every output with a leading B.
         """
+        xp = namespace(positions)
         rs, vs, acc = self.target(t)
-        lead = positions.shape[:-2]
+        lead = tuple(positions.shape[:-2])
         k = 2 * self.n
-        rt = (rs - positions).reshape(lead + (k,))
-        rtd = (vs - velocities).reshape(lead + (k,))
-        m2, cp, cd = self._coefficients
-        kind, data = self._Q
-        if kind == "diag":
-            lam = cp * rt + cd * rtd
+        rt = xp.reshape(rs - positions, lead + (k,))
+        rtd = xp.reshape(vs - velocities, lead + (k,))
+        if self._Q_kind == "diag":
+            lam = self._cp * rt + self._cd * rtd
         else:
-            lam = 2.0 * self._minv() * (rt @ data[k:, :k].T + rtd @ data[k:, k:].T)
-        if self.rho > 0:
-            omega = sliding_term(lam, self.rho, self.eps) if not lead else _sliding_batch(lam, self.rho, self.eps)
-        else:
-            omega = np.zeros_like(lam)
-        nu = m2 * acc.reshape(lead + (k,)) + _apply(self.KDs, rtd) + _apply(self.KPs, rt) + omega
+            lam = rt @ self._cp.T + rtd @ self._cd.T
+        omega = _sliding(lam, self.rho, self.eps)
+        nu = self._m2 * xp.reshape(acc, lead + (k,)) + _apply(self.KDs, rtd) + _apply(self.KPs, rt) + omega
         shp = lead + (self.n, 2)
-        return {"nu": nu.reshape(shp), "position_error": rt.reshape(shp), "position_error_rate": rtd.reshape(shp),
-                "omega": omega.reshape(shp), "lambda": lam.reshape(shp), "target": rs}
+        return {"nu": xp.reshape(nu, shp), "position_error": xp.reshape(rt, shp),
+                "position_error_rate": xp.reshape(rtd, shp), "omega": xp.reshape(omega, shp),
+                "lambda": xp.reshape(lam, shp), "target": rs}
 
     def lyapunov(self, rt, rtd, spring_energy):
         """``V_p = rt'^T M rt' / 2 + rt^T K_Ps rt / 2 + H_c(zt)`` [J] (eq. Lyapunov_function_2).
@@ -517,11 +496,12 @@ class PositionControl:
         rt, rtd = np.asarray(rt, dtype=float), np.asarray(rtd, dtype=float)
         lead = rt.shape[:-2] if rt.ndim > 2 else ()
         rt, rtd = rt.reshape(lead + (-1,)), rtd.reshape(lead + (-1,))
-        m2 = self._coefficients[0]
+        m2 = self._m2
         v = 0.5 * np.sum(rtd * (m2 * rtd), axis=-1) + 0.5 * np.sum(rt * _apply(self.KPs, rt), axis=-1) + spring_energy
         return float(v) if np.ndim(v) == 0 else v
 
 
+@pytree(data=("inertia", "KP", "KD", "reference"), static=("wrap",))
 @dataclass(frozen=True, eq=False)
 class OrientationControl:
     """Orientation PD per robot: ``u_phi = I (phi*'' + K_Dphi phit' + K_Pphi phit)``, ``phit = phi* - phi``.
@@ -554,7 +534,7 @@ class OrientationControl:
             raise FormatrixValueError(f"the orientation reference must have {n} components (one per robot), got {self.reference.size}")
 
     def evaluate(self, t, angles, angular_velocities) -> dict:
-        """``u_phi`` (n,) [N m] and the error ``phit`` (n,) [rad]."""
+        """``u_phi`` (..., n) [N m] and the error ``phit`` (..., n) [rad]."""
         if self.reference is None:
             ref, dref, ddref = 0.0, 0.0, 0.0
         else:

@@ -5,8 +5,11 @@ A coupling is the spring part of an ECB: an energy ``H(zt)`` of the length error
 stiffness ``d2H/dzt2``. The damper is the per-edge coefficient ``b_k`` [N s/m] kept
 beside it by the controllers (paper eq. model_ECBk: ``f = dH/dzt + b zeta``).
 
-To add a Hamiltonian, subclass :class:`Coupling` and provide ``energy``, ``force`` and
-``stiffness`` (vectorised: arrays of shape (m,) in and out).
+To add a Hamiltonian, subclass :class:`Coupling` in one place and provide ``energy``,
+``force`` and ``stiffness``: pure functions of ``zt`` (..., m) written against the array API
+(``xp = namespace(zt)``), batch-first, so that the numpy engine, the JAX engine and the
+controller alone all evaluate the same definition; decorate it with
+:func:`formatrix._backend.pytree` naming its array parameters (``docs/architecture.md``).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _validate
+from ._backend import as_float, namespace, pytree
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
 __all__ = ["Coupling", "BarrierSpring", "QuadraticSpring", "CompositeCoupling"]
@@ -25,11 +29,12 @@ __all__ = ["Coupling", "BarrierSpring", "QuadraticSpring", "CompositeCoupling"]
 class Coupling(ABC):
     """Interface of a spring Hamiltonian on m edges.
 
-    Subclasses hold ``z_star`` (shape (m,), [m]) and implement
+    Subclasses hold ``z_star`` (shape (m,), [m]) and implement, for ``zt`` of shape (..., m)
+    (leading batch axes broadcast) in any array-API namespace:
 
-    * ``energy(zt) -> (m,)`` [J], with minimum 0 at ``zt = 0``;
-    * ``force(zt) -> (m,)`` [N], ``dH/dzt``;
-    * ``stiffness(zt) -> (m,)`` [N/m], ``d2H/dzt2``.
+    * ``energy(zt) -> (..., m)`` [J], with minimum 0 at ``zt = 0``;
+    * ``force(zt) -> (..., m)`` [N], ``dH/dzt``;
+    * ``stiffness(zt) -> (..., m)`` [N/m], ``d2H/dzt2``.
     """
 
     z_star: np.ndarray
@@ -50,7 +55,7 @@ class Coupling(ABC):
 
     def total_energy(self, zt) -> float:
         """``H_s(zt) = sum_k H_k(zt_k)`` [J]."""
-        return float(np.sum(self.energy(zt)))
+        return float(np.sum(self.energy(as_float(zt))))
 
     def params(self) -> dict:
         """The parameters as plain lists (for saving a configuration)."""
@@ -61,6 +66,7 @@ def _zstar(z_star, m):
     return _validate.per_item(z_star, "z_star", m if m is not None else np.size(z_star), positive=True, unit="m")
 
 
+@pytree(data=("z_star", "mu"))
 @dataclass(frozen=True, eq=False, init=False)
 class BarrierSpring(Coupling):
     """The paper's barrier Hamiltonian (Section IX):
@@ -98,31 +104,34 @@ class BarrierSpring(Coupling):
         object.__setattr__(self, "mu", _validate.per_item(mu, "mu", m, positive=True, unit="N"))
 
     def energy(self, zt):
-        zt = np.asarray(zt, dtype=float)
+        zt = as_float(zt)
+        xp = namespace(zt)
         zs, mu = self.z_star, self.mu
         z = zt + zs
         # mu (zt + z*^3 / (2 z^2) - z*/2) over a common denominator: mu zt^2 (3 z* + 2 zt) / (2 z^2).
         # Same function, but free of the cancellation that made H slightly negative for small |zt|.
         with np.errstate(all="ignore"):
             comp = mu * zt**2 * (3.0 * zs + 2.0 * zt) / (2.0 * z**2)
-        return np.where(zt < 0, np.where(z > 0, comp, np.inf), 1.5 * mu * zt**2 / zs)
+        return xp.where(zt < 0, xp.where(z > 0, comp, np.inf), 1.5 * mu * zt**2 / zs)
 
     def force(self, zt):
-        zt = np.asarray(zt, dtype=float)
+        zt = as_float(zt)
+        xp = namespace(zt)
         zs, mu = self.z_star, self.mu
         z = zt + zs
         # mu (1 - z*^3 / z^3) written as mu zt (z^2 + z z* + z*^2) / z^3 (no cancellation near zt = 0)
         with np.errstate(all="ignore"):
             comp = mu * zt * (z**2 + z * zs + zs**2) / z**3
-        return np.where(zt < 0, np.where(z > 0, comp, -np.inf), 3.0 * mu * zt / zs)
+        return xp.where(zt < 0, xp.where(z > 0, comp, -np.inf), 3.0 * mu * zt / zs)
 
     def stiffness(self, zt):
-        zt = np.asarray(zt, dtype=float)
+        zt = as_float(zt)
+        xp = namespace(zt)
         zs, mu = self.z_star, self.mu
         z = zt + zs
         with np.errstate(all="ignore"):
             comp = 3.0 * mu * zs**3 / z**4
-        return np.where(zt < 0, np.where(z > 0, comp, np.inf), 3.0 * mu / zs + 0.0 * zt)
+        return xp.where(zt < 0, xp.where(z > 0, comp, np.inf), 3.0 * mu / zs + 0.0 * zt)
 
     def params(self) -> dict:
         return {"type": "barrier", "z_star": self.z_star.tolist(), "mu": self.mu.tolist()}
@@ -131,6 +140,7 @@ class BarrierSpring(Coupling):
         return f"BarrierSpring(m={self.m})"
 
 
+@pytree(data=("z_star", "k"))
 @dataclass(frozen=True, eq=False, init=False)
 class QuadraticSpring(Coupling):
     """A linear spring ``H(zt) = k zt^2 / 2`` (no collision barrier).
@@ -154,13 +164,13 @@ class QuadraticSpring(Coupling):
         object.__setattr__(self, "k", _validate.per_item(k, "k", m, positive=True, unit="N/m"))
 
     def energy(self, zt):
-        return 0.5 * self.k * np.asarray(zt, dtype=float) ** 2
+        return 0.5 * self.k * as_float(zt) ** 2
 
     def force(self, zt):
-        return self.k * np.asarray(zt, dtype=float)
+        return self.k * as_float(zt)
 
     def stiffness(self, zt):
-        return self.k + 0.0 * np.asarray(zt, dtype=float)
+        return self.k + 0.0 * as_float(zt)
 
     def params(self) -> dict:
         return {"type": "quadratic", "z_star": self.z_star.tolist(), "k": self.k.tolist()}
@@ -169,6 +179,7 @@ class QuadraticSpring(Coupling):
         return f"QuadraticSpring(m={self.m})"
 
 
+@pytree(data=("z_star", "couplings"), static=("_index", "_inverse"))
 @dataclass(frozen=True, eq=False, init=False)
 class CompositeCoupling(Coupling):
     """Different Hamiltonians on different edges: ``parts`` is a list of ``(edge_indices, coupling)``.
@@ -181,7 +192,7 @@ class CompositeCoupling(Coupling):
     """
 
     z_star: np.ndarray
-    parts: tuple
+    couplings: tuple
 
     def __init__(self, m: int, parts):
         owner = np.full(int(m), -1)
@@ -205,14 +216,21 @@ class CompositeCoupling(Coupling):
         for idx, c in clean:
             zs[idx] = c.z_star
         object.__setattr__(self, "z_star", zs)
-        object.__setattr__(self, "parts", tuple(clean))
+        object.__setattr__(self, "couplings", tuple(c for _, c in clean))
+        # the edges of each part, and the permutation that puts the parts' outputs back in edge order
+        object.__setattr__(self, "_index", tuple(idx for idx, _ in clean))
+        object.__setattr__(self, "_inverse", np.argsort(np.concatenate([idx for idx, _ in clean]), kind="stable"))
+
+    @property
+    def parts(self) -> tuple:
+        """``((edge_indices, coupling), ...)``, one pair per part."""
+        return tuple(zip(self._index, self.couplings))
 
     def _map(self, method, zt):
-        zt = np.asarray(zt, dtype=float)
-        out = np.empty(self.m)
-        for idx, c in self.parts:
-            out[idx] = getattr(c, method)(zt[idx])
-        return out
+        zt = as_float(zt)
+        xp = namespace(zt)
+        outs = [getattr(c, method)(xp.take(zt, idx, axis=-1)) for idx, c in zip(self._index, self.couplings)]
+        return xp.take(xp.concat(outs, axis=-1), self._inverse, axis=-1)
 
     def energy(self, zt):
         return self._map("energy", zt)

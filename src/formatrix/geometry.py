@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import LinearOperator
 
-from . import _validate
+from . import _backend, _validate
 from .exceptions import DegenerateConfigurationError, FormatrixValueError, GraphError
 from .graph import as_edges, incidence_matrix
 
@@ -66,10 +66,16 @@ def distances(positions, edges) -> np.ndarray:
     return np.linalg.norm(edge_vectors(positions, edges), axis=1)
 
 
-def _units(dr: np.ndarray, edges: np.ndarray, names=None):
-    """Lengths (..., m) and unit vectors (..., m, d) of edge vectors dr (..., m, d)."""
-    z = np.sqrt(np.einsum("...kd,...kd->...k", dr, dr)) if dr.shape[-1] == 2 else np.linalg.norm(dr, axis=-1)
-    if not np.all(z):
+def _units(dr, edges: np.ndarray, names=None):
+    """Lengths (..., m) and unit vectors (..., m, d) of edge vectors dr (..., m, d).
+
+    Any array namespace (numpy, jax.numpy); coincident coupled agents raise
+    :class:`DegenerateConfigurationError` where the values can be inspected (numpy), and give
+    non-finite unit vectors under tracing (the engines stop on non-finite states).
+    """
+    xp = _backend.namespace(dr)
+    z = xp.sqrt(xp.sum(dr * dr, axis=-1))
+    if _backend.is_numpy(z) and not np.all(z):
         k = int(np.flatnonzero(z == 0)[0]) % edges.shape[0]
         i, j = (int(v) for v in edges[k])
         raise DegenerateConfigurationError(
@@ -164,27 +170,7 @@ def formation_transpose_product(units: np.ndarray, edges: np.ndarray, f: np.ndar
     array([[-0.6, -0.8],
            [ 0.6,  0.8]])
     """
-    d = units.shape[-1]
-    w = units * f[..., None]
-    lead = w.shape[:-2]
-    if not lead:
-        out = np.empty((n, d))
-        # bincount is the fastest scatter-add numpy offers (np.add.at is several times slower)
-        for a in range(d):
-            out[:, a] = np.bincount(edges[:, 1], w[:, a], minlength=n) - np.bincount(edges[:, 0], w[:, a], minlength=n)
-        return out
-    # a batch (..., m, d): one bincount over all samples, agent indices offset by sample; within
-    # a sample the sums run in edge order, so each sample is bit for bit the unbatched product
-    B = int(np.prod(lead))
-    m = edges.shape[0]
-    w = w.reshape(B, m, d)
-    base = (np.arange(B) * n)[:, None]
-    heads, tails = (base + edges[:, 1]).ravel(), (base + edges[:, 0]).ravel()
-    out = np.empty((B, n, d))
-    for a in range(d):
-        wa = w[:, :, a].ravel()
-        out[:, :, a] = (np.bincount(heads, wa, minlength=B * n) - np.bincount(tails, wa, minlength=B * n)).reshape(B, n)
-    return out.reshape(lead + (n, d))
+    return _backend.scatter_edges(units * f[..., None], edges[:, 1], edges[:, 0], n)
 
 
 def formation_operator(positions, edges) -> LinearOperator:
@@ -232,8 +218,10 @@ def wrap_angle(a):
     >>> float(wrap_angle(np.pi))
     3.141592653589793
     """
-    w = np.mod(np.asarray(a, dtype=float) + np.pi, 2 * np.pi) - np.pi
-    return np.where(w == -np.pi, np.pi, w)
+    a = _backend.as_float(a)
+    xp = _backend.namespace(a)
+    w = (a + np.pi) % (2 * np.pi) - np.pi
+    return xp.where(w == -np.pi, np.pi, w)
 
 
 def _leader_pair(r: np.ndarray, leader, neighbour):

@@ -134,6 +134,9 @@ class Graph:
                 raise GraphError(f"`names` must be distinct, got {names}")
             object.__setattr__(self, "names", names)
         object.__setattr__(self, "edges", as_edges(self.edges, self.n, names=self.names))
+        # contiguous copies of the two ends: gathers and bincounts on them are faster
+        object.__setattr__(self, "_tails", np.ascontiguousarray(self.edges[:, 0]))
+        object.__setattr__(self, "_heads", np.ascontiguousarray(self.edges[:, 1]))
         if not self.allow_disconnected:
             ncomp, labels = connected_components(self.adjacency(), directed=False)
             if ncomp > 1:
@@ -149,12 +152,17 @@ class Graph:
     @property
     def tails(self) -> np.ndarray:
         """Positive ends ``i`` of the edges, shape (m,)."""
-        return self.edges[:, 0]
+        return self._tails
 
     @property
     def heads(self) -> np.ndarray:
         """Negative ends ``j`` of the edges, shape (m,)."""
-        return self.edges[:, 1]
+        return self._heads
+
+    def static_key(self) -> tuple:
+        """A hashable value identifying the graph (agents, edges, names): compiled programs are
+        shared between closed loops on equal graphs."""
+        return (self.n, self.edges.tobytes(), self.names)
 
     def label(self, i: int) -> str:
         """Display name of agent ``i``."""

@@ -1,8 +1,10 @@
 """Reference signals with exact first and second time derivatives.
 
 A reference is a callable ``ref(t) -> (value, velocity, acceleration)``, each of shape
-``(k,)`` for a scalar t (or ``(n_t, k)`` for an array of times). Built from data only:
-no user text is ever evaluated.
+``(k,)`` for a scalar t (or ``(..., k)`` for an array of times (...)). Built from data only:
+no user text is ever evaluated. Each reference is written once, against the array API
+(``t`` may be a float, a numpy array or a JAX array), and registered as a pytree so that
+every engine evaluates the same definition.
 """
 
 from __future__ import annotations
@@ -11,16 +13,20 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import make_interp_spline
+from scipy.interpolate import PPoly, make_interp_spline
 
 from . import _validate
+from ._backend import as_float, namespace, pytree, stack
 from .exceptions import FormatrixValueError
 
 __all__ = ["Reference", "ConstantReference", "PaperPath", "WaypointSpline", "StackedReference"]
 
 
 class Reference(ABC):
-    """Interface: ``size`` (k) and ``evaluate(t) -> (value, d/dt, d2/dt2)``."""
+    """Interface: ``size`` (k) and ``evaluate(t) -> (value, d/dt, d2/dt2)``, each (..., k) for t (...).
+
+    ``evaluate`` must be written against the array API (``xp = namespace(t)``), and the class
+    registered with :func:`formatrix._backend.pytree`."""
 
     size: int
 
@@ -34,6 +40,7 @@ class Reference(ABC):
         return {"type": type(self).__name__}
 
 
+@pytree(data=("value",))
 @dataclass(frozen=True, eq=False, init=False)
 class ConstantReference(Reference):
     """A constant value; derivatives are zero.
@@ -45,23 +52,26 @@ class ConstantReference(Reference):
     value: np.ndarray
 
     def __init__(self, value):
-        v = _validate.float_array(value, "value")
-        object.__setattr__(self, "value", np.atleast_1d(v).astype(float))
+        v = np.atleast_1d(_validate.float_array(value, "value")).astype(float)
+        v.flags.writeable = False
+        object.__setattr__(self, "value", v)
 
     @property
     def size(self) -> int:
         return int(self.value.shape[0])
 
     def evaluate(self, t):
-        t = np.asarray(t, dtype=float)
-        v = np.broadcast_to(self.value, t.shape + self.value.shape).copy()
-        z = np.zeros_like(v)
-        return v, z, z.copy()
+        t = as_float(t)
+        xp = namespace(t, self.value)
+        v = self.value if t.ndim == 0 else xp.broadcast_to(self.value, tuple(t.shape) + tuple(self.value.shape))
+        z = xp.zeros_like(v)
+        return v, z, z
 
     def params(self) -> dict:
         return {"type": "constant", "value": self.value.tolist()}
 
 
+@pytree(data=(), static=("start", "displacement", "amplitude", "duration"))
 @dataclass(frozen=True, eq=False)
 class PaperPath(Reference):
     """The reconstructed reference path of the paper's scenarios (``paper_scenarios.md``).
@@ -89,23 +99,25 @@ class PaperPath(Reference):
         _validate.scalar(self.duration, "duration", positive=True, unit="s")
 
     def evaluate(self, t):
-        t = np.asarray(t, dtype=float)
+        t = as_float(t)
+        xp = namespace(t)
         T = float(self.duration)
-        tau = np.clip(t / T, 0.0, 1.0)
+        tau = xp.minimum(xp.maximum(t / T, 0.0), 1.0)
         inside = (t > 0) & (t < T)
         s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-        ds = np.where(inside, (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T, 0.0)
-        dds = np.where(inside, (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2, 0.0)
+        ds = xp.where(inside, (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T, 0.0)
+        dds = xp.where(inside, (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2, 0.0)
         x0, y0 = (float(v) for v in self.start)
         dx, dy = (float(v) for v in self.displacement)
         A, w = float(self.amplitude), 2 * np.pi
+        sn, cs = xp.sin(w * s), xp.cos(w * s)
         x = x0 + dx * s
-        y = y0 + dy * s + A * np.sin(w * s)
+        y = y0 + dy * s + A * sn
         vx = dx * ds
-        vy = (dy + A * w * np.cos(w * s)) * ds
+        vy = (dy + A * w * cs) * ds
         ax = dx * dds
-        ay = (dy + A * w * np.cos(w * s)) * dds - A * w**2 * np.sin(w * s) * ds**2
-        st = lambda a, b: np.stack([a, b], axis=-1)  # noqa: E731
+        ay = (dy + A * w * cs) * dds - A * w**2 * sn * ds**2
+        st = lambda a, b: stack([a, b])  # noqa: E731
         return st(x, y), st(vx, vy), st(ax, ay)
 
     def params(self) -> dict:
@@ -113,6 +125,7 @@ class PaperPath(Reference):
                 "amplitude": self.amplitude, "duration": self.duration}
 
 
+@pytree(data=("_breaks", "_coefficients"), static=("times", "points"))
 @dataclass(frozen=True, eq=False, init=False)
 class WaypointSpline(Reference):
     """A C2 quintic spline through waypoints (scipy ``make_interp_spline``, k = 5), at rest at both ends.
@@ -149,23 +162,42 @@ class WaypointSpline(Reference):
         object.__setattr__(self, "times", t)
         object.__setattr__(self, "points", p)
         rest = [(1, np.zeros(p.shape[1])), (2, np.zeros(p.shape[1]))]
-        object.__setattr__(self, "_spline", make_interp_spline(t, p, k=5, bc_type=(rest, rest), axis=0))
+        spline = make_interp_spline(t, p, k=5, bc_type=(rest, rest), axis=0)
+        breaks, coef = _power_basis(spline)
+        object.__setattr__(self, "_breaks", breaks)
+        object.__setattr__(self, "_coefficients", coef)
 
     @property
     def size(self) -> int:
         return int(self.points.shape[1])
 
     def evaluate(self, t):
-        t = np.asarray(t, dtype=float)
-        tc = np.clip(t, self.times[0], self.times[-1])
-        inside = ((t >= self.times[0]) & (t <= self.times[-1]))[..., None]
-        sp = self._spline
-        return sp(tc), np.where(inside, sp(tc, 1), 0.0), np.where(inside, sp(tc, 2), 0.0)
+        """The spline and its first two derivatives by Horner's rule on its power-basis pieces
+        (scipy fits it; the evaluation is array-API code, the same in every engine)."""
+        t = as_float(t)
+        xp = namespace(t, self._breaks)
+        x, C = self._breaks, self._coefficients              # (w,), (3, k+1, w-1, comp)
+        shape = tuple(t.shape)
+        tf = xp.reshape(t, (-1,))
+        tc = xp.minimum(xp.maximum(tf, self.times[0]), self.times[-1])
+        i = xp.minimum(xp.maximum(xp.searchsorted(x, tc, side="right") - 1, 0), x.shape[0] - 2)
+        h = (tc - xp.take(x, i, axis=0))[:, None]
+        # at and beyond the end waypoints the spline is at rest: its derivatives are exactly 0
+        inside = ((tf > self.times[0]) & (tf < self.times[-1]))[:, None]
+        outs = []
+        for q in range(3):
+            acc = xp.take(C[q, 0], i, axis=0)
+            for p in range(1, C.shape[1]):
+                acc = acc * h + xp.take(C[q, p], i, axis=0)             # (B, comp)
+            acc = acc if q == 0 else xp.where(inside, acc, 0.0)
+            outs.append(xp.reshape(acc, shape + (C.shape[-1],)))
+        return tuple(outs)
 
     def params(self) -> dict:
         return {"type": "waypoints", "times": self.times.tolist(), "points": self.points.tolist()}
 
 
+@pytree(data=("parts",))
 @dataclass(frozen=True, eq=False, init=False)
 class StackedReference(Reference):
     """Concatenate references component-wise (e.g. a path (x, y) and a constant angle).
@@ -186,7 +218,24 @@ class StackedReference(Reference):
 
     def evaluate(self, t):
         outs = [p.evaluate(t) for p in self.parts]
-        return tuple(np.concatenate([o[i] for o in outs], axis=-1) for i in range(3))
+        xp = namespace(*outs[0])
+        return tuple(xp.concat([o[i] for o in outs], axis=-1) for i in range(3))
 
     def params(self) -> dict:
         return {"type": "stacked", "parts": [p.params() for p in self.parts]}
+
+
+def _power_basis(spline):
+    """A scipy BSpline (values along axis 0) as breakpoints x (w,) and the power-basis
+    coefficients of its value, first and second derivative, C (3, k+1, w-1, comp)."""
+    c = spline.c.reshape(spline.c.shape[0], -1)
+    parts = [PPoly.from_spline((spline.t, c[:, j], spline.k)) for j in range(c.shape[1])]
+    x = parts[0].x
+    keep = np.flatnonzero(np.diff(x) > 0)                  # drop the zero-length end intervals
+    k1 = parts[0].c.shape[0]
+    C = np.zeros((3, k1, keep.size, len(parts)))
+    for q in range(3):
+        for j, pp in enumerate(parts):
+            dq = pp.derivative(q) if q else pp
+            C[q, k1 - dq.c.shape[0]:, :, j] = dq.c[:, keep]
+    return np.append(x[keep], x[keep[-1] + 1]), C
