@@ -114,12 +114,20 @@ def test_closed_loop_torques_are_the_plant_methods():
         _close(s["acc"], cl.plant.acceleration(q, qd, tau)[:, :2], 1e-14)
 
 
+def _engines():
+    from formatrix.engines import available
+
+    return available()
+
+
+@pytest.mark.parametrize("engine", _engines())
 @pytest.mark.parametrize("name", ["paper-leader", "paper-position", "paper-position-no-omega", "leader-composite-springs",
                                   "position-rotating-frame"])
-def test_realtime_torque_law_matches_simulator(name):
+def test_realtime_torque_law_matches_simulator(name, engine):
+    """The controller alone is ClosedLoop.commands: the simulator's torques, numpy or compiled."""
     problem = LOOPS[name]
     cl = problem.closed_loop
-    law = make_torque_law(problem)
+    law = make_torque_law(problem, engine=engine)
     rng = np.random.default_rng(8)
     for t, y in _states(problem, 10, rng):
         r, v, phi, w, _ = cl.layout.unpack(y)
@@ -149,31 +157,35 @@ def je():
 
 @pytest.mark.parametrize("name", sorted(LOOPS))
 def test_jax_rhs_matches_literal_oracle(je, name):
+    """The closed loop traced by JAX (a pytree argument of the compiled program) is the paper's
+    dense equations, one state at a time and batch-first with a time per state."""
+    import jax
     import jax.numpy as jnp
 
     problem = LOOPS[name]
-    structure, arrays = je.compile_model(problem.closed_loop)
-    lit = LiteralModel(problem.closed_loop)
+    cl = problem.closed_loop
+    rhs = jax.jit(je.vector_field)
+    lit = LiteralModel(cl)
     rng = np.random.default_rng(3)
     states = _states(problem, 4, rng)
     for t, y in states:
-        _close(np.asarray(je.rhs(structure, arrays, t, jnp.asarray(y))), lit.rhs(t, y), 1e-10)
-    # batch-last: many states, each with its own time
+        _close(np.asarray(rhs(cl, t, jnp.asarray(y))), lit.rhs(t, y), 1e-10)
     T = np.array([s[0] for s in states])
     Y = np.array([s[1] for s in states])
-    out = np.asarray(je.rhs(structure, arrays, jnp.asarray(T), jnp.asarray(Y.T))).T
+    out = np.asarray(rhs(cl, jnp.asarray(T), jnp.asarray(Y)))
     for k, (t, y) in enumerate(states):
-        _close(out[k], problem.closed_loop.rhs(t, y), 1e-10)
+        _close(out[k], cl.rhs(t, y), 1e-10)
 
 
 def test_jax_torques_match_simulator(je):
+    import jax
     import jax.numpy as jnp
 
     problem = LOOPS["paper-leader"]
-    structure, arrays = je.compile_model(problem.closed_loop)
+    cl = problem.closed_loop
+    commands = jax.jit(lambda c, t, y: c.commands(t, y))
     for t, y in _states(problem, 3, np.random.default_rng(4)):
-        _, tau = je.rhs(structure, arrays, t, jnp.asarray(y), parts=True)
-        _close(np.asarray(tau), problem.closed_loop._step(t, y)["torques"], 1e-12)
+        _close(np.asarray(commands(cl, t, jnp.asarray(y))), cl._step(t, y)["torques"], 1e-12)
 
 
 def test_jax_engine_reproduces_numpy_engine(je):

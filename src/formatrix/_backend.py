@@ -17,12 +17,13 @@ never pay for it.
 
 from __future__ import annotations
 
+import math
 import sys
 
 import array_api_compat
 import numpy as np
 
-__all__ = ["namespace", "is_numpy", "as_float", "stack", "matrix", "matvec", "edge_difference", "scatter_edges", "agent_rows", "pytree", "Static",
+__all__ = ["namespace", "is_numpy", "as_float", "cos_sin", "remainder", "stack", "sum_last", "matrix", "matvec", "linear", "edge_difference", "scatter_edges", "agent_rows", "pytree", "Static",
            "register_all"]
 
 #: Up to this many edges the JAX branch writes edge sums out edge by edge with static indices
@@ -41,7 +42,8 @@ _FAST_TYPES = frozenset({np.ndarray, np.float64, float, int})
 def namespace(*xs):
     """The array namespace of the arrays among ``xs`` (Python scalars and None are ignored):
     ``numpy`` for numpy arrays (numpy 2 implements the standard in its main namespace),
-    ``jax.numpy`` for JAX arrays and tracers, through ``array_api_compat``.
+    ``jax.numpy`` for JAX arrays and tracers, through ``array_api_compat`` (numpy arrays beside
+    JAX ones are constants of a JAX program: the namespace is then JAX's).
 
     numpy when there is no array at all (a law evaluated at a float time, say). The numpy
     case is decided by a type check first: laws call this on every evaluation.
@@ -52,14 +54,55 @@ def namespace(*xs):
     for x in xs:
         if x is None or type(x) in _FAST_TYPES or isinstance(x, _FAST):
             continue
-        arrays = [x for x in xs if x is not None and not isinstance(x, _SCALARS)]
-        return array_api_compat.array_namespace(*arrays, use_compat=False)
+        # numpy arrays among JAX ones are constants of the JAX program: the namespace is JAX's
+        others = [x for x in xs if x is not None and not isinstance(x, _FAST)]
+        return array_api_compat.array_namespace(*others, use_compat=False)
     return np
+
+
+def _all_numpy(xs) -> bool:
+    for x in xs:
+        if type(x) not in _FAST_TYPES and not isinstance(x, _FAST):
+            return False
+    return True
 
 
 def is_numpy(x) -> bool:
     """True for numpy arrays and scalars (values one can inspect), False for JAX arrays and tracers."""
     return type(x) in _FAST_TYPES or isinstance(x, (np.ndarray, np.generic, float, int))
+
+
+def cos_sin(phi, offsets):
+    """``[(cos(phi + o), sin(phi + o)) for o in offsets]`` for static offsets o [rad].
+
+    numpy evaluates each; JAX evaluates cos(phi) and sin(phi) once and the rest by the
+    angle-sum formulas (XLA's trigonometric functions are the most expensive operations of a
+    right-hand side; the two agree to rounding).
+
+    >>> [(round(float(c), 6), round(float(s), 6)) for c, s in cos_sin(np.array(0.0), (0.0, np.pi / 2))]
+    [(1.0, 0.0), (0.0, 1.0)]
+    """
+    if is_numpy(phi):
+        return [(np.cos(phi + o), np.sin(phi + o)) for o in offsets]
+    xp = namespace(phi)
+    c, s = xp.cos(phi), xp.sin(phi)
+    out = []
+    for o in offsets:
+        co, so = math.cos(o), math.sin(o)
+        out.append((c * co - s * so, s * co + c * so))
+    return out
+
+
+def remainder(a, b: float):
+    """``a mod b`` with the sign of b (numpy's ``np.mod``); JAX as ``a - b floor(a / b)`` (jnp's
+    remainder adds sign corrections that cost as much as the rest of a small law).
+
+    >>> float(remainder(np.array(-1.0), 3.0))
+    2.0
+    """
+    if is_numpy(a):
+        return np.mod(a, b)
+    return a - b * namespace(a).floor(a / b)
 
 
 def as_float(x):
@@ -80,13 +123,35 @@ def stack(xs, axis: int = -1):
     array([[1., 3.],
            [2., 4.]])
     """
-    # the arrays of one law come from one state: the first tells the namespace
-    if axis == -1 and isinstance(xs[0], _NUMPY_TYPES):
+    if axis == -1 and _all_numpy(xs):
         out = np.empty(np.broadcast(*xs).shape + (len(xs),))
         for i, x in enumerate(xs):
             out[..., i] = x
         return out
     return namespace(*xs).stack(xs, axis=axis)
+
+
+#: Sums over a last axis up to this long are written out as additions in the JAX branch.
+UNROLL_SUM = 16
+
+
+def sum_last(x):
+    """``sum(x, axis=-1)``: numpy's sum; for JAX, a short last axis (d = 2 or 3 coordinates) as
+    explicit additions (XLA on CPU runs a reduction over a minor axis of 2 as a separate,
+    unvectorised loop: 3x slower than the additions, which fuse with their neighbours).
+
+    >>> sum_last(np.array([[1.0, 2.0], [3.0, 4.0]]))
+    array([3., 7.])
+    """
+    if isinstance(x, _NUMPY_TYPES):
+        return np.sum(x, axis=-1)
+    k = x.shape[-1]
+    if k > UNROLL_SUM:
+        return namespace(x).sum(x, axis=-1)
+    out = x[..., 0]
+    for j in range(1, k):
+        out = out + x[..., j]
+    return out
 
 
 def matrix(rows):
@@ -99,7 +164,7 @@ def matrix(rows):
            [3., 4.]])
     """
     flat = [x for row in rows for x in row]
-    if isinstance(flat[0], _NUMPY_TYPES):
+    if _all_numpy(flat):
         out = np.empty(np.broadcast(*flat).shape + (len(rows), len(rows[0])))
         i = 0
         for row in rows:
@@ -115,30 +180,61 @@ def matrix(rows):
 
 
 def matvec(A, x):
-    """``A x`` over the last two axes, A (..., k, k), x (..., k) -> (..., k) (an einsum in both
-    namespaces: the standard's ``matmul`` would need a trailing unit axis, and einsum keeps
-    numpy's summation order).
+    """``A x`` over the last axes: A (..., k, l) or its entries ``A[i][j]`` (...) as nested lists,
+    x (..., l) or its components ``x[j]`` (...) as a list; returns (..., k).
+
+    numpy: one einsum over the assembled arrays (its summation order is the library's).
+    JAX: the products summed entry by entry, so that nothing is assembled (XLA turns a batched
+    dot of tiny matrices into a slow library call, and stacks into select chains; the sums
+    fuse with their neighbours).
 
     >>> matvec(np.eye(2)[None], np.array([[1.0, 2.0]]))
     array([[1., 2.]])
+    >>> matvec([[np.array(2.0), np.array(0.0)], [np.array(0.0), np.array(3.0)]], [np.array(1.0), np.array(1.0)])
+    array([2., 3.])
     """
-    return namespace(A, x).einsum("...ij,...j->...i", A, x)
+    if _all_numpy([x for row in A for x in row] if isinstance(A, list) else [A]) and \
+            _all_numpy(x if isinstance(x, list) else [x]):
+        A = matrix(A) if isinstance(A, list) else A
+        x = stack(x) if isinstance(x, list) else x
+        return np.einsum("...ij,...j->...i", A, x)
+    rows = A if isinstance(A, list) else [[A[..., i, j] for j in range(A.shape[-1])] for i in range(A.shape[-2])]
+    comps = x if isinstance(x, list) else [x[..., j] for j in range(x.shape[-1])]
+    out = []
+    for row in rows:
+        acc = row[0] * comps[0]
+        for a, c in zip(row[1:], comps[1:]):
+            acc = acc + a * c
+        out.append(acc)
+    return stack(out)
 
 
-def _jax_branch(x) -> bool:
-    return not is_numpy(x)
+def linear(x, K):
+    """``x K^T``: a gain matrix K (k, l) applied to x (..., l) -> (..., k).
+
+    numpy: matmul. JAX: for small K the products summed entry by entry (a batched product with a
+    3 x 3 matrix is otherwise a library call that does not fuse).
+
+    >>> linear(np.array([[1.0, 2.0]]), np.array([[1.0, 0.0], [1.0, 1.0]]))
+    array([[1., 3.]])
+    """
+    if _all_numpy((x, K)):
+        return x @ K.T
+    if K.shape[0] * K.shape[1] > UNROLL_SUM * UNROLL_SUM:
+        return x @ K.T
+    return matvec([[K[i, j] for j in range(K.shape[1])] for i in range(K.shape[0])],
+                  [x[..., j] for j in range(K.shape[1])])
 
 
 def edge_difference(x, heads: np.ndarray, tails: np.ndarray):
     """``x_j - x_i`` on every edge: x (..., n, d) -> (..., m, d) (heads j, tails i, static numpy indices).
 
+    Two gathers in both namespaces (under XLA each is one fused kernel; per-edge slices
+    stacked together would be 2m + 1 kernels).
+
     >>> edge_difference(np.array([[0.0, 0], [3, 4]]), np.array([1]), np.array([0]))
     array([[3., 4.]])
     """
-    if _jax_branch(x) and heads.shape[0] <= UNROLL_EDGES:
-        import jax.numpy as jnp
-
-        return jnp.stack([x[..., int(a), :] - x[..., int(b), :] for a, b in zip(heads, tails)], axis=-2)
     xp = namespace(x)
     return xp.take(x, heads, axis=-2) - xp.take(x, tails, axis=-2)
 
@@ -157,7 +253,7 @@ def scatter_edges(w, heads: np.ndarray, tails: np.ndarray, n: int):
            [ 0.6,  0.8]])
     """
     m = heads.shape[0]
-    if _jax_branch(w):
+    if not is_numpy(w):
         return _scatter_jax(w, heads, tails, n)
     d = w.shape[-1]
     lead = w.shape[:-2]
@@ -213,7 +309,7 @@ def agent_rows(n: int, rows):
            [0., 0.]])
     """
     values = [v for _, v in rows]
-    if all(isinstance(v, np.ndarray) for v in values):
+    if _all_numpy(values):
         lead = np.broadcast_shapes(*(v.shape[:-1] for v in values))
         out = np.zeros(lead + (n, values[0].shape[-1]))
         for i, v in rows:

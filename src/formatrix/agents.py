@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _validate
-from ._backend import as_float, matrix, matvec, namespace, pytree, stack
+from ._backend import as_float, cos_sin, matrix, matvec, namespace, pytree, stack
 from .exceptions import FormatrixValueError
 from .graph import _count
 
@@ -81,6 +81,22 @@ def _floats(*xs):
     return tuple(as_float(x) for x in xs)
 
 
+def _input_rows(phi, R, L):
+    """The entries of ``G(q)`` (each (..., n)), row i, column j, as the paper writes them."""
+    (c1, s1), (c, s), (c3, _), (c6, _) = cos_sin(phi, (np.pi / 3, 0.0, -np.pi / 3, np.pi / 6))
+    LR = L / R + 0.0 * phi
+    return [[c1 / R, -c / R, c3 / R], [s1 / R, -s / R, -c6 / R], [LR, LR, LR]]
+
+
+def _inverse_rows(phi, R, L):
+    """The entries of ``G(q)^-1`` in closed form (each (..., n)): row w is
+    ``R (2/3 cos(a_w), 2/3 sin(a_w), 1 / (3 L))`` with the wheel directions
+    ``a = (phi + pi/3, phi + pi, phi - pi/3)``."""
+    third = (1.0 / (3.0 * L)) * R + 0.0 * phi
+    return [[((2.0 / 3.0) * c) * R, ((2.0 / 3.0) * s) * R, third]
+            for c, s in cos_sin(phi, (np.pi / 3, np.pi, -np.pi / 3))]
+
+
 def omni_input_matrix(phi, wheel_radius, arm) -> np.ndarray:
     """``G_i(q_i)`` of the paper, stacked, shape (..., n, 3, 3): wheel torques -> base wrench.
 
@@ -93,12 +109,7 @@ def omni_input_matrix(phi, wheel_radius, arm) -> np.ndarray:
            [ 1.732051, -0.      , -1.732051],
            [ 2.      ,  2.      ,  2.      ]])
     """
-    phi, R, L = _floats(phi, wheel_radius, arm)
-    xp = namespace(phi)
-    G = matrix([[xp.cos(phi + np.pi / 3), -xp.cos(phi), xp.cos(phi - np.pi / 3)],
-                [xp.sin(phi + np.pi / 3), -xp.sin(phi), -xp.cos(phi + np.pi / 6)],
-                [L, L, L]])
-    return G / R[..., None, None]
+    return matrix(_input_rows(*_floats(phi, wheel_radius, arm)))
 
 
 def omni_input_matrix_inverse(phi, wheel_radius, arm) -> np.ndarray:
@@ -112,12 +123,7 @@ def omni_input_matrix_inverse(phi, wheel_radius, arm) -> np.ndarray:
     >>> np.allclose(omni_input_matrix(phi, R, L) @ omni_input_matrix_inverse(phi, R, L), np.eye(3))
     True
     """
-    phi, R, L = _floats(phi, wheel_radius, arm)
-    xp = namespace(phi)
-    ang = stack([phi + np.pi / 3, phi + np.pi, phi - np.pi / 3])  # the wheel directions (..., n, 3)
-    third = (1.0 / (3.0 * L))[..., None] + 0.0 * ang
-    Gi = stack([(2.0 / 3.0) * xp.cos(ang), (2.0 / 3.0) * xp.sin(ang), third])
-    return Gi * R[..., None, None]
+    return matrix(_inverse_rows(*_floats(phi, wheel_radius, arm)))
 
 
 @pytree(data=("base_mass", "arm", "wheel_radius", "base_inertia", "wheel_inertia", "coriolis_coefficient",
@@ -228,13 +234,13 @@ class OmniRobot:
         """The paper's inverse-dynamics law ``tau = G(q)^-1 (u_r + u_phi + C(q, qdot) qdot)``,
         (..., n, 3) [N m], for efforts u_r (..., n, 2) [N] and u_phi (..., n) [N m]."""
         cw = self.coriolis_coefficient * angular_velocities        # C(q, qdot) qdot = (cw vy, -cw vx, 0)
-        wrench = stack([u_r[..., 0] + cw * velocities[..., 1], u_r[..., 1] - cw * velocities[..., 0], u_phi])
-        return matvec(omni_input_matrix_inverse(angles, self.wheel_radius, self.arm), wrench)
+        wrench = [u_r[..., 0] + cw * velocities[..., 1], u_r[..., 1] - cw * velocities[..., 0], u_phi]
+        return matvec(_inverse_rows(angles, self.wheel_radius, self.arm), wrench)
 
     def dynamics(self, angles, velocities, angular_velocities, commands):
         """The plant ``M_b qddot = G(q) tau - C(q, qdot) qdot``: ``(acc (..., n, 2), alpha (..., n))``."""
         cw = self.coriolis_coefficient * angular_velocities
-        w = matvec(omni_input_matrix(angles, self.wheel_radius, self.arm), commands)
+        w = matvec(_input_rows(angles, self.wheel_radius, self.arm), commands)
         acc = stack([w[..., 0] - cw * velocities[..., 1], w[..., 1] + cw * velocities[..., 0]])
         return acc / self.translational_mass[:, None], w[..., 2] / self.rotational_inertia
 

@@ -23,7 +23,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _validate
-from ._backend import agent_rows, edge_difference, is_numpy, namespace, pytree, scatter_edges, stack
+from ._backend import agent_rows, edge_difference, is_numpy, linear, namespace, pytree, scatter_edges, stack, sum_last
 from .couplings import Coupling
 from .exceptions import DegenerateConfigurationError, FormatrixValueError, GraphError, RigidityError
 from .geometry import _units, transformation_matrix, wrap_angle
@@ -88,7 +88,7 @@ class FormationLaw:
         heads, tails = g.heads, g.tails
         z, u = _units(edge_difference(positions, heads, tails), g.edges)
         xp = namespace(u)
-        zdot = xp.sum(u * edge_difference(velocities, heads, tails), axis=-1)
+        zdot = sum_last(u * edge_difference(velocities, heads, tails))
         if zt is None:
             zt = z - self.coupling.z_star
         f_r = self.coupling.force(zt)
@@ -207,7 +207,7 @@ class LeaderControl:
         at = a_ref - a
         at = xp.concat([at[..., :2], wrap_angle(at[..., 2:])], axis=-1)
         atdot = a_ref_dot - adot
-        w = atdot @ self.KPa.T + at @ self.KIa.T
+        w = linear(atdot, self.KPa) + linear(at, self.KIa)
         w2 = w[..., 2] / z2
         # w_alpha d alpha / d r_L = w_alpha (-dy, dx) / z^2; at the neighbour r_j, minus that
         gx, gy = -dv[..., 1] * w2, dv[..., 0] * w2
@@ -267,7 +267,8 @@ def sliding_term(lam, rho: float, eps: float) -> np.ndarray:
 def _sliding(lam, rho, eps):
     """The sliding term per sample, lam (..., k): the norm is over the last axis."""
     xp = namespace(lam)
-    den = xp.maximum(xp.sqrt(xp.vecdot(lam, lam, axis=-1)), eps)
+    # numpy: vecdot is the old single-state dot, bit for bit; JAX: additions that fuse
+    den = xp.maximum(xp.sqrt(xp.vecdot(lam, lam, axis=-1) if is_numpy(lam) else sum_last(lam * lam)), eps)
     safe = xp.where(den == 0.0, 1.0, den)
     return xp.where(den == 0.0, 0.0, rho / safe)[..., None] * lam
 
@@ -292,7 +293,7 @@ def _as_diag_or_matrix(value, name, size):
 
 
 def _apply(gain, x):
-    return gain * x if gain.ndim == 1 else x @ gain.T
+    return gain * x if gain.ndim == 1 else linear(x, gain)
 
 
 @pytree(data=("shape", "masses", "frame_position", "KPs", "KDs", "rho", "eps", "frame_angle", "P",
@@ -481,7 +482,7 @@ class PositionControl:
         if self._Q_kind == "diag":
             lam = self._cp * rt + self._cd * rtd
         else:
-            lam = rt @ self._cp.T + rtd @ self._cd.T
+            lam = linear(rt, self._cp) + linear(rtd, self._cd)
         omega = _sliding(lam, self.rho, self.eps)
         nu = self._m2 * xp.reshape(acc, lead + (k,)) + _apply(self.KDs, rtd) + _apply(self.KPs, rt) + omega
         shp = lead + (self.n, 2)

@@ -74,7 +74,7 @@ def _units(dr, edges: np.ndarray, names=None):
     non-finite unit vectors under tracing (the engines stop on non-finite states).
     """
     xp = _backend.namespace(dr)
-    z = xp.sqrt(xp.sum(dr * dr, axis=-1))
+    z = xp.sqrt(_backend.sum_last(dr * dr))
     if _backend.is_numpy(z) and not np.all(z):
         k = int(np.flatnonzero(z == 0)[0]) % edges.shape[0]
         i, j = (int(v) for v in edges[k])
@@ -220,7 +220,7 @@ def wrap_angle(a):
     """
     a = _backend.as_float(a)
     xp = _backend.namespace(a)
-    w = (a + np.pi) % (2 * np.pi) - np.pi
+    w = _backend.remainder(a + np.pi, 2 * np.pi) - np.pi
     return xp.where(w == -np.pi, np.pi, w)
 
 

@@ -175,6 +175,48 @@ def _near_pairs(r, radius):
     return cKDTree(r).query_pairs(radius)
 
 
+# ---------------------------------------------------------------------------- shared by every engine
+def output_grid(problem: "Problem") -> np.ndarray:
+    """The output samples of a run [s]: every ``output_dt``, the snapshot times and t_end."""
+    opts = problem.solver
+    t_end = float(problem.t_end)
+    grid = np.arange(0.0, t_end + 0.5 * opts.output_dt, opts.output_dt)
+    return np.union1d(grid[grid <= t_end], [t for t in problem.snapshot_times if 0 <= t <= t_end] + [t_end])
+
+
+def contact_gap(problem: "Problem", y) -> float:
+    """The smallest pair distance minus the collision distance [m] at the flat state y."""
+    cl = problem.closed_loop
+    n, d = cl.graph.n, cl.plant.d
+    return min_pair_distance(np.asarray(y)[:n * d].reshape(n, d))[0] - problem.collision_distance
+
+
+def locate_contact(problem: "Problem", sol, a: float, b: float) -> float:
+    """The time in [a, b] [s] at which agents meet on the dense output ``sol`` (brentq to 1e-12 s;
+    b when they are already in contact at a)."""
+    gap = lambda tt: contact_gap(problem, sol(tt))  # noqa: E731
+    return brentq(gap, a, b, xtol=1e-12) if gap(a) > 0 else b
+
+
+def collision_message(problem: "Problem", y, t: float, *, on_samples: bool = False) -> str:
+    """The message of a run that stopped because two agents met at time t [s], state y."""
+    cl = problem.closed_loop
+    n, d = cl.graph.n, cl.plant.d
+    dmin, i, j = min_pair_distance(np.asarray(y)[:n * d].reshape(n, d))
+    where = f"by t = {t:.6g} s" if on_samples else f"at t = {t:.6g} s"
+    return (f"agents {cl.graph.label(i)} and {cl.graph.label(j)} met {where} (distance {dmin:.4g} m <= collision "
+            f"distance {problem.collision_distance} m" + (", found on the output samples)" if on_samples else ")"))
+
+
+def failure_message(method: str, t: float, reason: str) -> str:
+    """The message of a run whose solver failed at time t [s]."""
+    return f"the {method} solver failed at t = {t:.6g} s: {reason}"
+
+
+def non_finite_message(t: float) -> str:
+    return f"the state became non-finite at t = {t:.6g} s"
+
+
 class _ContactGuard:
     """``gap(y)``: the smallest pair distance minus the contact distance [m], or a positive
     lower bound of it when that suffices to show no pair is in contact.
@@ -266,8 +308,7 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
     opts = problem.solver
     y0 = problem.y0()
     t_end = float(problem.t_end)
-    grid = np.arange(0.0, t_end + 0.5 * opts.output_dt, opts.output_dt)
-    grid = np.union1d(grid[grid <= t_end], [t for t in problem.snapshot_times if 0 <= t <= t_end] + [t_end])
+    grid = output_grid(problem)
     prog = _Progress(progress, t_end)
 
     nfev = [0]
@@ -285,12 +326,7 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
     nsteps = 0
     solver = None
     lay = cl.layout
-    k = cl.graph.n * cl.plant.d
     contact = problem.collision_distance
-
-    def exact_gap(y):
-        return min_pair_distance(y[:k].reshape(cl.graph.n, cl.plant.d))[0] - contact
-
     gap = _ContactGuard(cl.graph.n, cl.plant.d, contact)
 
     try:
@@ -301,7 +337,7 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
                 msg = solver.step()
                 nsteps += 1
                 if solver.status == "failed":
-                    status, message = "solver_failure", f"the {opts.method} solver failed at t = {solver.t:.6g} s: {msg}"
+                    status, message = "solver_failure", failure_message(opts.method, solver.t, msg)
                     break
                 t_old, t_new = solver.t_old, solver.t
                 sol = solver.dense_output()
@@ -309,7 +345,7 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
                 new_t = grid[idx:j]
                 new_y = [sol(t) for t in new_t]
                 if not np.all(np.isfinite(solver.y)) or any(not np.all(np.isfinite(y)) for y in new_y):
-                    status, message = "non_finite", f"the state became non-finite at t = {t_new:.6g} s"
+                    status, message = "non_finite", non_finite_message(t_new)
                     break
                 # agents meeting: check at the samples and at the step end
                 checks = list(zip(new_t, new_y)) + [(t_new, solver.y)]
@@ -321,17 +357,13 @@ def simulate(problem, *, engine: str = "numpy", progress=None, **overrides):
                         break
                     t_prev = tc
                 if hit is not None:
-                    a, b = hit
-                    tc = brentq(lambda tt: exact_gap(sol(tt)), a, b, xtol=1e-12) if exact_gap(sol(a)) > 0 else b
+                    tc = locate_contact(problem, sol, *hit)
                     keep = new_t < tc
                     ts += list(new_t[keep])
                     ys += [y for y, kk in zip(new_y, keep) if kk]
                     ts.append(float(tc))
                     ys.append(sol(tc))
-                    dmin, i, jj = min_pair_distance(ys[-1][:k].reshape(cl.graph.n, cl.plant.d))
-                    status = "collision"
-                    message = (f"agents {cl.graph.label(i)} and {cl.graph.label(jj)} met at t = {tc:.6g} s "
-                               f"(distance {dmin:.4g} m <= collision distance {contact} m)")
+                    status, message = "collision", collision_message(problem, ys[-1], tc)
                     break
                 ts += list(new_t)
                 ys += new_y

@@ -1,0 +1,244 @@
+"""scipy's DOP853 algorithm as a batched JAX loop: a standalone solver, given the vector field.
+
+Why a port of DOP853 next to diffrax: for formatrix's non-stiff closed loops its 7th-order
+error estimator (scipy's ``DOP853``: the 5th/3rd-order combination of Hairer's DOP853) takes
+fewer steps at the same tolerances than diffrax's ``Dopri8`` with a ``PIDController``, and a
+single run then takes exactly the numpy engine's steps (same tableau, error norm, step-size
+control, initial step, dense output), so the two engines agree to rounding. The measurement
+that justifies keeping it is in ``docs/performance.md``; ``tests/test_dop853.py`` checks it
+against ``scipy.integrate.DOP853`` step count by step count on the Arenstorf orbit, a Kepler
+orbit and the Van der Pol oscillator.
+
+The solver knows nothing of formations: :func:`program` takes
+
+* ``fun(args, t, Y) -> Ydot``: the vector field, ``t`` (N,) [s] and ``Y`` (N, S) (runs along
+  the first axis, batch-first like every law of formatrix, each run with its own time);
+* ``event(args, Y) -> g`` (N,): a function whose sign change to ``<= 0`` stops a run (agents in
+  contact, for formatrix) or None.
+
+The Butcher tableau is read from scipy's public ``scipy.integrate.DOP853`` class attributes.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.integrate import DOP853
+
+__all__ = ["program", "dense_output", "RUNNING", "DONE", "EVENT", "STEP_TOO_SMALL", "NON_FINITE"]
+
+#: Run status codes of the loop.
+RUNNING, DONE, EVENT, STEP_TOO_SMALL, NON_FINITE = 0, 1, 2, 3, 4
+
+_NS = DOP853.n_stages                                   # 12
+_A = np.vstack([np.pad(DOP853.A, ((0, 0), (0, DOP853.A_EXTRA.shape[1] - _NS))),
+                np.zeros((1, DOP853.A_EXTRA.shape[1])), DOP853.A_EXTRA])   # (16, 16): stages 0..15
+_C = np.concatenate([DOP853.C, [1.0], DOP853.C_EXTRA])  # node of every stage
+_B, _E3, _E5, _D = DOP853.B, DOP853.E3, DOP853.E5, DOP853.D
+_N_EXTENDED = _A.shape[0]                               # 16: 12 stages, f(t+h), 3 extra for dense output
+_EXPONENT = -1.0 / (DOP853.error_estimator_order + 1)   # -1/8
+
+
+def _rms(x):
+    return jnp.sqrt(jnp.sum(x * x, axis=-1) / x.shape[-1])
+
+
+def _c(v):
+    """A per-run value (N,) as a column against states (N, S)."""
+    return v[:, None]
+
+
+def _combine(K, coef):
+    """``sum_j coef_j K_j`` over the nonzero coefficients (static), K a list of (S, N)."""
+    out = None
+    for kj, cj in zip(K, coef):
+        if cj == 0.0:
+            continue
+        term = kj * float(cj)
+        out = term if out is None else out + term
+    return out if out is not None else jnp.zeros_like(K[0])
+
+
+def _interpolate(F, y_old, x):
+    """scipy's ``Dop853DenseOutput`` at the fraction x of the step (F: the 7 coefficient arrays)."""
+    yv = jnp.zeros_like(y_old)
+    for i, Fi in enumerate(reversed(F)):
+        yv = (yv + Fi) * (x if i % 2 == 0 else 1 - x)
+    return yv + y_old
+
+
+def dense_output(t_old: float, h: float, y_old: np.ndarray, F: np.ndarray):
+    """The dense output of one kept step as a numpy function of t (scipy's Dop853DenseOutput)."""
+    def sol(tt):
+        x = (tt - t_old) / h
+        yv = np.zeros_like(y_old)
+        for i, Fi in enumerate(reversed(F)):
+            yv += Fi
+            yv *= x if i % 2 == 0 else 1 - x
+        return yv + y_old
+    return sol
+
+
+@functools.lru_cache(maxsize=64)
+def program(fun, event, mode: str):
+    """The batched DOP853 loop ``run(args, Y0 (N, S), grid (G,), t_end, rtol, atol) -> carry``.
+
+    Every run keeps its own time, step size and status (:data:`RUNNING`, :data:`DONE`,
+    :data:`EVENT`, :data:`STEP_TOO_SMALL`, :data:`NON_FINITE`); the loop ends when none is
+    running. Output samples come from DOP853's own dense output. ``mode`` "full" stores every
+    sample in ``carry["out"]`` (G, N, S); "summary" keeps the smallest event value over the
+    samples (``carry["gmin"]``, ``carry["gmin_index"]``). With an ``event``, it is tested at the
+    samples and the step ends, and the step holding its first zero is kept (``hit_*``: times,
+    state and dense-output coefficients) for an exact root search on the host.
+    """
+    check = event is not None
+
+    def run(args, Y0, grid, t_end, rtol, atol):
+        N, S = Y0.shape
+        G = grid.shape[0]
+        t_end = jnp.asarray(t_end, dtype=Y0.dtype)
+        t0 = jnp.zeros(N)
+        f0 = fun(args, t0, Y0)
+        # scipy.integrate._ivp.common.select_initial_step, with the error estimator order 7
+        scale = atol + jnp.abs(Y0) * rtol
+        d0, d1 = _rms(Y0 / scale), _rms(f0 / scale)
+        h0 = jnp.where((d0 < 1e-5) | (d1 < 1e-5), 1e-6, 0.01 * d0 / jnp.where(d1 == 0, 1.0, d1))
+        h0 = jnp.minimum(h0, t_end)
+        f1 = fun(args, t0 + h0, Y0 + _c(h0) * f0)
+        d2 = _rms((f1 - f0) / scale) / h0
+        h1 = jnp.where((d1 <= 1e-15) & (d2 <= 1e-15), jnp.maximum(1e-6, h0 * 1e-3),
+                       (0.01 / jnp.maximum(jnp.maximum(d1, d2), 1e-300)) ** (1.0 / 8.0))
+        h_abs = jnp.minimum(jnp.minimum(100 * h0, h1), t_end)
+        c = {"t": t0, "y": Y0, "f": f0, "h": h_abs, "rej": jnp.zeros(N, bool), "status": jnp.zeros(N, jnp.int32),
+             "gi": jnp.ones(N, jnp.int32), "nacc": jnp.zeros(N, jnp.int32), "natt": jnp.zeros(N, jnp.int32),
+             "hit_a": jnp.zeros(N), "hit_b": jnp.zeros(N), "hit_t": jnp.zeros(N), "hit_h": jnp.ones(N),
+             "hit_y": jnp.zeros_like(Y0), "hit_F": jnp.zeros((7,) + Y0.shape)}      # (7, N, S)
+        if mode == "full":
+            c["out"] = jnp.zeros((G,) + Y0.shape).at[0].set(Y0)
+        else:
+            c["gmin"] = event(args, Y0) if check else jnp.full(N, jnp.inf)
+            c["gmin_index"] = jnp.zeros(N, jnp.int32)
+
+        def body(c):
+            running = c["status"] == RUNNING
+            t, y, f = c["t"], c["y"], c["f"]
+            min_step = 10.0 * jnp.abs(jnp.nextafter(t, jnp.inf) - t)
+            too_small = running & c["rej"] & (c["h"] < min_step)
+            h_abs = jnp.where(c["rej"], c["h"], jnp.maximum(c["h"], min_step))
+            t_new = jnp.minimum(t + h_abs, t_end)
+            h = t_new - t
+            h_abs = jnp.abs(h)
+            hc = _c(h)
+            K = [f]
+            for st in range(1, _NS):
+                K.append(fun(args, t + _C[st] * h, y + _combine(K, _A[st, :st]) * hc))
+            y_new = y + hc * _combine(K, _B)
+            f_new = fun(args, t + h, y_new)
+            K.append(f_new)
+            sc_ = atol + jnp.maximum(jnp.abs(y), jnp.abs(y_new)) * rtol
+            e5 = jnp.sum((_combine(K, _E5) / sc_) ** 2, axis=-1)
+            e3 = jnp.sum((_combine(K, _E3) / sc_) ** 2, axis=-1)
+            den = jnp.sqrt((e5 + 0.01 * e3) * S)
+            err = jnp.where((e5 == 0) & (e3 == 0), 0.0, h_abs * e5 / jnp.where(den == 0, 1.0, den))
+            err = jnp.where(jnp.isfinite(err), err, jnp.inf)
+            ok = err < 1
+            powe = jnp.where(err > 0, err, 1.0) ** _EXPONENT
+            fac_ok = jnp.where(err == 0, 10.0, jnp.minimum(10.0, 0.9 * powe))
+            fac_ok = jnp.where(c["rej"], jnp.minimum(1.0, fac_ok), fac_ok)
+            fac_bad = jnp.maximum(0.2, 0.9 * jnp.where(jnp.isfinite(err), powe, 0.0))
+            h_next = h_abs * jnp.where(ok, fac_ok, fac_bad)
+            acc = running & ~too_small & ok
+            # the dense output of the step (scipy's Dop853DenseOutput)
+            for st in range(_NS + 1, _N_EXTENDED):
+                K.append(fun(args, t + _C[st] * h, y + _combine(K, _A[st, :st]) * hc))
+            dy = y_new - y
+            F = [dy, hc * f - dy, 2 * dy - hc * (f_new + f)] + [hc * _combine(K, _D[i]) for i in range(_D.shape[0])]
+            finite = jnp.all(jnp.isfinite(y_new), axis=-1)
+            for Fi in F:
+                finite &= jnp.all(jnp.isfinite(Fi), axis=-1)
+            nonfin = acc & ~finite
+            acc = acc & finite
+            new = dict(c)
+            hs = jnp.where(h == 0, 1.0, h)
+
+            # the output samples inside the step, one per run per inner iteration
+            def pending(s):
+                gi = s["gi"]
+                return acc & ~s["hit"] & (gi < G) & (grid[jnp.minimum(gi, G - 1)] <= t_new)
+
+            def inner_body(s):
+                pend = pending(s)
+                gi = s["gi"]
+                tk = grid[jnp.minimum(gi, G - 1)]
+                yk = _interpolate(F, y, _c((tk - t) / hs))
+                s = dict(s)
+                if check:
+                    g = event(args, yk)
+                    hit = pend & (g <= 0)
+                    s["hit"] = s["hit"] | hit
+                    s["a"] = jnp.where(hit, s["tprev"], s["a"])
+                    s["b"] = jnp.where(hit, tk, s["b"])
+                    keep = pend & ~hit
+                else:
+                    keep = pend
+                if mode == "full":
+                    cur = s["out"][jnp.minimum(gi, G - 1), jnp.arange(N)]             # (N, S)
+                    s["out"] = s["out"].at[jnp.minimum(gi, G - 1), jnp.arange(N)].set(jnp.where(_c(keep), yk, cur))
+                elif check:
+                    better = keep & (g < s["gmin"])
+                    s["gmin"] = jnp.where(better, g, s["gmin"])
+                    s["gmin_index"] = jnp.where(better, gi, s["gmin_index"])
+                s["gi"] = gi + keep.astype(jnp.int32)
+                s["tprev"] = jnp.where(keep, tk, s["tprev"])
+                return s
+
+            s0 = {"gi": c["gi"], "hit": jnp.zeros(N, bool), "a": jnp.zeros(N), "b": jnp.zeros(N), "tprev": t}
+            if mode == "full":
+                s0["out"] = c["out"]
+            else:
+                s0["gmin"], s0["gmin_index"] = c["gmin"], c["gmin_index"]
+            s1 = jax.lax.while_loop(lambda s: jnp.any(pending(s)), inner_body, s0)
+            hit = s1["hit"]
+            if check:      # the step end (scipy's solver.y) is checked too
+                end_hit = acc & ~hit & (event(args, y_new) <= 0)
+                s1["a"] = jnp.where(end_hit, s1["tprev"], s1["a"])
+                s1["b"] = jnp.where(end_hit, t_new, s1["b"])
+                hit = hit | end_hit
+            new["gi"] = s1["gi"]
+            if mode == "full":
+                new["out"] = s1["out"]
+            else:
+                new["gmin"], new["gmin_index"] = s1["gmin"], s1["gmin_index"]
+            new["hit_a"] = jnp.where(hit, s1["a"], c["hit_a"])
+            new["hit_b"] = jnp.where(hit, s1["b"], c["hit_b"])
+            new["hit_t"] = jnp.where(hit, t, c["hit_t"])
+            new["hit_h"] = jnp.where(hit, h, c["hit_h"])
+            new["hit_y"] = jnp.where(_c(hit), y, c["hit_y"])
+            new["hit_F"] = jnp.where(_c(hit)[None], jnp.stack(F), c["hit_F"])
+            new["t"] = jnp.where(acc, t_new, t)
+            new["y"] = jnp.where(_c(acc), y_new, y)
+            new["f"] = jnp.where(_c(acc), f_new, f)
+            new["h"] = jnp.where(running, h_next, c["h"])
+            new["rej"] = jnp.where(running, ~ok, c["rej"])
+            new["nacc"] = c["nacc"] + acc.astype(jnp.int32)
+            new["natt"] = c["natt"] + running.astype(jnp.int32)
+            status = c["status"]
+            status = jnp.where(too_small, STEP_TOO_SMALL, status)
+            status = jnp.where(nonfin, NON_FINITE, status)
+            status = jnp.where(acc & (t_new >= t_end), DONE, status)
+            status = jnp.where(hit, EVENT, status)
+            new["status"] = status
+            return new
+
+        return jax.lax.while_loop(lambda c: jnp.any(c["status"] == RUNNING), body, c)
+
+    return run
+
+
+def nfev(n_accepted: int, n_attempted: int) -> int:
+    """Right-hand-side evaluations of a run, counted as scipy counts them: 2 for the initial
+    step, 12 per attempted step and 3 per accepted one (its dense output)."""
+    return 2 + 12 * n_attempted + 3 * n_accepted
