@@ -1,0 +1,105 @@
+"""The JAX port of DOP853 (formatrix.engines.dop853) is scipy's DOP853, step for step.
+
+On three standard non-stiff problems (the Arenstorf orbit, a Kepler orbit of eccentricity 0.5,
+the Van der Pol oscillator with mu = 1) the loop takes exactly scipy's accepted and rejected
+steps, ends at scipy's state to rounding and its dense output is scipy's. Several runs in one
+batch are integrated independently (each its own steps).
+
+The tolerances are the project's defaults (rtol 1e-8, atol 1e-10). The two implementations sum
+the stages in different orders, so an error estimate that lands within rounding of 1 can be
+accepted by one and rejected by the other: with atol = 1e-12 and state components starting at
+exactly 0 (both orbits), that happens once in the first steps and the counts differ by one
+accepted and three rejected steps, the trajectories by 1e-9."""
+
+import numpy as np
+import pytest
+import scipy.integrate as si
+
+jax = pytest.importorskip("jax")
+pytest.importorskip("diffrax")
+
+from formatrix.engines import dop853, jax_engine  # noqa: E402,F401  (the engine enables float64)
+import jax.numpy as jnp  # noqa: E402
+
+MU_A = 0.012277471
+
+
+def arenstorf(t, y, xp):
+    mu, nu = MU_A, 1.0 - MU_A
+    y1, y2, v1, v2 = (y[..., i] for i in range(4))
+    d1 = ((y1 + mu) ** 2 + y2**2) ** 1.5
+    d2 = ((y1 - nu) ** 2 + y2**2) ** 1.5
+    a1 = y1 + 2 * v2 - nu * (y1 + mu) / d1 - mu * (y1 - nu) / d2
+    a2 = y2 - 2 * v1 - nu * y2 / d1 - mu * y2 / d2
+    return xp.stack([v1, v2, a1, a2], axis=-1)
+
+
+def kepler(t, y, xp):
+    q1, q2, p1, p2 = (y[..., i] for i in range(4))
+    r3 = (q1**2 + q2**2) ** 1.5
+    return xp.stack([p1, p2, -q1 / r3, -q2 / r3], axis=-1)
+
+
+def van_der_pol(t, y, xp):
+    x, v = y[..., 0], y[..., 1]
+    return xp.stack([v, (1.0 - x**2) * v - x], axis=-1)
+
+
+E = 0.5
+PROBLEMS = {
+    "arenstorf": (arenstorf, [[0.994, 0.0, 0.0, -2.00158510637908252240537862224]], 17.0652165601579625588917206249,
+                  1e-8, 1e-10),
+    "kepler": (kepler, [[1 - E, 0.0, 0.0, np.sqrt((1 + E) / (1 - E))]], 4 * np.pi, 1e-8, 1e-10),
+    "van-der-pol": (van_der_pol, [[2.0, 0.0], [0.5, 1.0], [-1.0, 3.0]], 20.0, 1e-8, 1e-10),
+}
+
+
+def _field(f):
+    return lambda args, t, Y: f(t, Y, jnp)
+
+
+def _scipy(f, y0, t_end, rtol, atol, grid):
+    solver = si.DOP853(lambda t, y: f(t, y, np), 0.0, np.array(y0), t_end, rtol=rtol, atol=atol)
+    accepted, dense = 0, []
+    while solver.status == "running":
+        solver.step()
+        accepted += 1
+        sol = solver.dense_output()
+        dense += [sol(t) for t in grid if solver.t_old < t <= solver.t]
+    return solver, accepted, np.array(dense)
+
+
+@pytest.mark.parametrize("name", sorted(PROBLEMS))
+def test_dop853_takes_scipys_steps(name):
+    f, starts, t_end, rtol, atol = PROBLEMS[name]
+    grid = np.linspace(0.0, t_end, 41)
+    run = jax.jit(dop853.program(_field(f), None, "full"))
+    c = run(None, jnp.asarray(np.array(starts, dtype=float)), jnp.asarray(grid), t_end, rtol, atol)
+    c = jax.tree_util.tree_map(np.asarray, c)
+    for k, y0 in enumerate(starts):
+        solver, accepted, dense = _scipy(f, y0, t_end, rtol, atol, grid)
+        assert int(c["status"][k]) == dop853.DONE
+        assert int(c["nacc"][k]) == accepted                         # accepted steps, one by one
+        # and the rejected ones: scipy counts 2 + 12 per attempted step + 3 per dense output
+        assert dop853.nfev(accepted, int(c["natt"][k])) == solver.nfev
+        assert int(c["natt"][k]) > accepted or name == "kepler"
+        # the Arenstorf orbit amplifies rounding (its close approaches to the Moon): 1e-8 there
+        tol = 1e-8 if name == "arenstorf" else 1e-11
+        np.testing.assert_allclose(c["y"][k], solver.y, rtol=0, atol=tol)
+        np.testing.assert_allclose(c["out"][1:, k], dense, rtol=0, atol=tol)
+
+
+def test_dop853_event_stops_at_the_first_zero():
+    """An event function stops a run at the step holding its first zero (x of Van der Pol < 0)."""
+    f, starts, t_end, rtol, atol = PROBLEMS["van-der-pol"]
+    grid = np.linspace(0.0, t_end, 201)
+    run = jax.jit(dop853.program(_field(f), lambda args, Y: Y[..., 0], "summary"))
+    c = jax.tree_util.tree_map(np.asarray, run(None, jnp.asarray([[2.0, 0.0]]), jnp.asarray(grid), t_end, rtol, atol))
+    assert int(c["status"][0]) == dop853.EVENT
+    sol = dop853.dense_output(float(c["hit_t"][0]), float(c["hit_h"][0]), c["hit_y"][0], c["hit_F"][:, 0])
+    from scipy.optimize import brentq
+
+    t0 = brentq(lambda t: sol(t)[0], float(c["hit_a"][0]), float(c["hit_b"][0]), xtol=1e-12)
+    ref = si.solve_ivp(lambda t, y: f(t, y, np), (0, t_end), [2.0, 0.0], method="DOP853", rtol=rtol, atol=atol,
+                       events=lambda t, y: y[0])
+    assert abs(t0 - ref.t_events[0][0]) < 1e-7
