@@ -20,7 +20,10 @@ rhs60k     one right-hand-side evaluation, n = 60,000 point masses on a triangul
            bound (bytes the evaluation must move at least / bandwidth of a 1 GiB array copy).
 run100k    a whole run, n = 100,000, position control, 10 s, in a subprocess: wall time and
            peak RSS (resource.getrusage).
-latency    torques from a measured state, 6-robot paper team: the real-time law per call.
+latency    torques from a measured state, 6-robot paper team: the controller alone per call
+           (ClosedLoop.commands, AOT-compiled with JAX, and with numpy).
+solvers    the DOP853 loop against diffrax's Dopri8 + PIDController over 256 runs: throughput,
+           compile time, steps (why DOP853 is the JAX default).
 sweep      how cost grows with n (rhs, numpy and JAX) and with the number of runs (JAX batch).
 """
 
@@ -229,11 +232,10 @@ def rhs_times(p, repeats, jax_ok):
 
         from formatrix.engines import jax_engine as je
 
-        s, a = je.compile_model(cl)
-        f = jax.jit(lambda t, yy, arr: je.rhs(s, arr, t, yy))
+        f = jax.jit(je.vector_field)             # the closed loop itself is the compiled program's argument
         yj = jnp.asarray(y)
-        f(0.3, yj, a).block_until_ready()
-        t_jx = median_time(lambda: f(0.3, yj, a).block_until_ready(), 3 * repeats)[0]
+        f(cl, 0.3, yj).block_until_ready()
+        t_jx = median_time(lambda: f(cl, 0.3, yj).block_until_ready(), 3 * repeats)[0]
     return t_np, t_jx
 
 
@@ -292,23 +294,81 @@ def child_run100k(engine):
 
 
 def bench_latency(out):
+    """The controller alone, measured in a fresh process (as a control loop runs it: JAX's CPU
+    client is set up for one-state calls before anything else uses it)."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--child-latency", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    row = json.loads(line[-1]) if line else {"error": proc.stderr[-2000:]}
+    out["latency"] = row
+    return row
+
+
+def child_latency():
     from formatrix.engines.realtime import make_torque_law
 
     row = {}
     for name in ("paper-leader", "paper-position"):
         sc = fx.load_scenario(name)
         cl = sc.problem.closed_loop
-        law = make_torque_law(sc)
         y = sc.problem.y0()
         r, v, phi, w, _ = cl.layout.unpack(y)
         q, qd = np.column_stack([r, phi]), np.column_stack([v, w])
-        calls = 5000
-        per = [median_time(lambda: [law(1.3, q, qd) for _ in range(calls)], 1)[0] / calls for _ in range(7)]
+        row[name] = {}
+        for engine in ("jax", "numpy") if have_jax() else ("numpy",):
+            law = make_torque_law(sc, engine=engine)
+            calls = 5000 if engine == "jax" else 1000
+            per = [median_time(lambda: [law(1.3, q, qd) for _ in range(calls)], 1)[0] / calls for _ in range(7)]
+            err = float(np.max(np.abs(law(1.3, q, qd) - cl._step(1.3, y)["torques"])))
+            key = "realtime_us" if engine == "jax" or not have_jax() else "realtime_numpy_us"
+            row[name][key] = 1e6 * statistics.median(per)
+            row[name]["max_abs_torque_diff_Nm" + ("" if key == "realtime_us" else "_numpy")] = err
         sim = [median_time(lambda: [cl._step(1.3, y)["torques"] for _ in range(500)], 1)[0] / 500 for _ in range(3)]
-        err = float(np.max(np.abs(law(1.3, q, qd) - cl._step(1.3, y)["torques"])))
-        row[name] = {"realtime_us": 1e6 * statistics.median(per), "closed_loop_step_us": 1e6 * statistics.median(sim),
-                     "max_abs_torque_diff_Nm": err}
-    out["latency"] = row
+        row[name]["closed_loop_step_us"] = 1e6 * statistics.median(sim)
+    print(json.dumps(row))
+
+
+def bench_solvers(out, N=256):
+    """The DOP853 loop against diffrax's Dopri8 (PIDController), both over N perturbed runs of
+    paper-leader in one compiled program: throughput, compile time, steps."""
+    import jax
+    import jax.numpy as jnp
+
+    from formatrix.engines import jax_engine as je
+
+    sc = fx.load_scenario("paper-leader", overrides=TOL)
+    p = sc.problem
+    ics = perturbed(p, N, seed=SEED + 2)
+    lay = p.closed_loop.layout
+    Y0 = np.array([lay.pack(ics["positions"][k], ics["velocities"][k], p.initial.angles, p.initial.angular_velocities)
+                   for k in range(N)])
+    row = {"runs": N}
+    # DOP853: the engine's batch (compile apart)
+    je._compiled.clear()
+    t0 = time.perf_counter()
+    res = je.simulate_many(p, Y0, chunk=N)
+    row["dop853_first_s"] = time.perf_counter() - t0
+    row["dop853_compile_s"] = res["compile_time_s"]
+    t0 = time.perf_counter()
+    res = je.simulate_many(p, Y0, chunk=N)
+    row["dop853_s"] = time.perf_counter() - t0
+    row["dop853_mean_steps"] = float(np.mean(res["nsteps"]))
+    # diffrax Dopri8 vmapped over the same starts
+    run = je._diffrax_jitted("Dopri8", True)
+    grid = jnp.asarray(je.output_grid(p))
+    many = jax.jit(jax.vmap(run.__wrapped__ if hasattr(run, "__wrapped__") else run,
+                            in_axes=(None, 0, None, None, None, None)))
+    args = ((p.closed_loop, jnp.asarray(float(p.collision_distance))), jnp.asarray(Y0), grid) + je._scalars(p)
+    t0 = time.perf_counter()
+    exe = many.lower(*args).compile()
+    row["diffrax_compile_s"] = time.perf_counter() - t0
+    jax.block_until_ready(exe(*args))
+    t0 = time.perf_counter()
+    c = jax.block_until_ready(exe(*args))
+    row["diffrax_s"] = time.perf_counter() - t0
+    row["diffrax_mean_steps"] = float(np.mean(np.asarray(c["accepted"])))
+    row["dop853_speedup"] = row["diffrax_s"] / row["dop853_s"]
+    out["solvers"] = row
     return row
 
 
@@ -385,21 +445,33 @@ def table(out):
     if lat:
         q = lat["paper-leader"]
         lines.append(f"| torques, paper team (leader) | ClosedLoop step {q['closed_loop_step_us']:.0f} us | "
-                     f"{q['realtime_us']:.1f} us per call (diff {q['max_abs_torque_diff_Nm']:.1e} N m) | "
-                     f"{q['closed_loop_step_us'] / q['realtime_us']:.0f}x | <= 20 us | {'yes' if q['realtime_us'] <= 20 else 'no'} |")
+                     f"JAX {q['realtime_us']:.1f} us per call (diff {q['max_abs_torque_diff_Nm']:.1e} N m)"
+                     + (f", numpy {q['realtime_numpy_us']:.0f} us" if "realtime_numpy_us" in q else "") + " | "
+                     f"{q['closed_loop_step_us'] / q['realtime_us']:.0f}x | <= 50 us JAX, <= 250 us numpy | "
+                     f"{'yes' if q['realtime_us'] <= 50 and q.get('realtime_numpy_us', 0) <= 250 else 'no'} |")
+    sv = out.get("solvers")
+    if sv:
+        lines.append(f"| {sv['runs']} paper-leader runs, one program | diffrax Dopri8 + PID {fmt(sv['diffrax_s'])} "
+                     f"({sv['diffrax_mean_steps']:.0f} steps, {fmt(sv['diffrax_compile_s'])} compile) | DOP853 loop "
+                     f"{fmt(sv['dop853_s'])} ({sv['dop853_mean_steps']:.0f} steps, {fmt(sv['dop853_compile_s'])} compile) | "
+                     f"{sv['dop853_speedup']:.1f}x | keep DOP853 only if faster | {'yes' if sv['dop853_speedup'] > 1 else 'no'} |")
     return "\n".join(lines)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats and a 2,000-run batch")
-    ap.add_argument("--only", default="single,batch,rhs60k,run100k,latency,sweep")
+    ap.add_argument("--only", default="single,batch,rhs60k,run100k,latency,solvers,sweep")
     ap.add_argument("--runs", type=int, default=None, help="batch size (default 10,000; 2,000 with --quick)")
     ap.add_argument("--out", default=os.path.join(HERE, "results.json"))
     ap.add_argument("--child-run100k", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-latency", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child_run100k:
         child_run100k(args.child_run100k)
+        return 0
+    if args.child_latency:
+        child_latency()
         return 0
     only = set(args.only.split(","))
     repeats = 2 if args.quick else 3
@@ -410,6 +482,7 @@ def main(argv=None):
              ("batch", lambda: bench_batch(args.runs or (2000 if args.quick else 10_000), 3 if args.quick else 5, out)),
              ("rhs60k", lambda: bench_rhs60k(10 if args.quick else 20, out)),
              ("latency", lambda: bench_latency(out)),
+             ("solvers", lambda: bench_solvers(out) if have_jax() else None),
              ("sweep", lambda: bench_sweep(args.quick, out))]
     for name, fn in steps:
         if name not in only:

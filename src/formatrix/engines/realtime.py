@@ -11,7 +11,9 @@ the simulator feeds its plant with. Two ways to evaluate it:
 
 * ``engine="jax"`` (the default when the JAX extra is installed): the closed loop's commands
   compiled ahead of time by XLA for one state, with the parameters as constants; a call costs
-  the executable's dispatch and two small array transfers;
+  the executable's dispatch and two small array transfers. Building one turns off JAX's
+  asynchronous CPU dispatch for the process (``jax_cpu_enable_async_dispatch``): a control
+  loop wants its answer on the calling thread;
 * ``engine="numpy"``: the numpy laws at one state.
 """
 
@@ -92,12 +94,16 @@ def _jax_law(cl: ClosedLoop):
     import jax.numpy as jnp
 
     n = cl.graph.n
+    # a law of a few hundred flops: run it on the calling thread (asynchronous dispatch hands it
+    # to a worker thread whose wake-up costs 3-5x the computation) and single-threaded
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
 
     def commands(t, q, qdot):
         return cl.commands(t, _state(cl, q, qdot))
 
     spec = jax.ShapeDtypeStruct((n, 3), jnp.float64)
-    exe = jax.jit(commands).lower(jax.ShapeDtypeStruct((), jnp.float64), spec, spec).compile()
+    exe = jax.jit(commands).lower(jax.ShapeDtypeStruct((), jnp.float64), spec, spec).compile(
+        {"xla_cpu_multi_thread_eigen": False})
 
     def law(t, q, qdot):
         # numpy arguments straight to the executable: an explicit device_put costs more than the law
