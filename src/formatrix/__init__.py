@@ -1,12 +1,21 @@
 """formatrix: energy-based formation control of multi-robot systems.
 
 Built on Crespo, Junco and Nacusse, "Formation Matrix and Energy-based Control of
-Multi-Agent Systems". Layers (a lower one never imports a higher one)::
+Multi-Agent Systems". Layers (a lower one never imports a higher one; a test checks it)::
 
-    graph -> geometry / rigidity -> couplings / agents -> controllers
-          -> closedloop -> simulation -> scenarios -> plots / report -> cli
+    exceptions / _validate / _backend
+      -> graph -> geometry / rigidity
+        -> couplings / agents / references / porthamiltonian
+          -> controllers -> closedloop
+            -> simulation / engines / batch -> scenarios
+              -> analysis / plots / animation / report / bondgraph -> cli
+
+Every law, robot model and reference is written once, against the array API, and every
+engine (numpy, JAX) and the controller alone evaluate that one definition; see
+``docs/architecture.md``.
 """
 
+from ._backend import namespace, pytree
 from .agents import OmniRobot, PointMass
 from .closedloop import ClosedLoop, StateLayout
 from .controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl, lyapunov_matrix, sliding_term

@@ -97,19 +97,30 @@ def _runs(args, t, Y):
     return args[0].rhs(t, Y)
 
 
+#: Up to this many pairs the all-pairs distance is written out pair by pair (fused, no gathers).
+UNROLL_PAIRS = 256
+
+
 def _min_pair(closed_loop, Y):
-    """Smallest distance over all pairs of agents, Y (N, S) -> (N,) [m]."""
+    """Smallest distance over all pairs of agents, Y (N, S) -> (N,) [m].
+
+    The event function of every run, evaluated at every output sample and step end: for small
+    teams written out pair by pair on the state's coordinates (one fused loop; gathers of agent
+    pairs and a reduction over a short minor axis are each slower than the whole law)."""
     n, d = closed_loop.graph.n, closed_loop.plant.d
-    r = Y[..., :n * d].reshape(Y.shape[:-1] + (n, d))
     i, j = np.triu_indices(n, 1)
+    if i.size <= UNROLL_PAIRS:
+        out = None
+        for a, b in zip(i.tolist(), j.tolist()):
+            d2 = None
+            for k in range(d):
+                diff = Y[..., d * a + k] - Y[..., d * b + k]
+                d2 = diff * diff if d2 is None else d2 + diff * diff
+            out = d2 if out is None else jnp.minimum(out, d2)
+        return jnp.sqrt(out)
+    r = Y[..., :n * d].reshape(Y.shape[:-1] + (n, d))
     diff = jnp.take(r, i, axis=-2) - jnp.take(r, j, axis=-2)
-    d2 = _backend.sum_last(diff * diff)                         # (N, pairs)
-    if d2.shape[-1] > 64:
-        return jnp.sqrt(jnp.min(d2, axis=-1))
-    out = d2[..., 0]                     # a minimum over a short minor axis, as a fused chain
-    for k in range(1, d2.shape[-1]):
-        out = jnp.minimum(out, d2[..., k])
-    return jnp.sqrt(out)
+    return jnp.sqrt(jnp.min(_backend.sum_last(diff * diff), axis=-1))
 
 
 def _contact(args, Y):
