@@ -201,3 +201,28 @@ def test_min_pair_distance_over_all_pairs():
     full = np.linalg.norm(r[:, None] - r[None], axis=2) + np.eye(40) * 1e9
     assert d == pytest.approx(full.min())
     assert full[i, j] == pytest.approx(d)
+
+
+# ------------------------------------------------------------------------------ the public call
+def test_simulate_takes_a_hand_built_closed_loop_and_solver_options():
+    """simulate(closed_loop, initial, t_end=...) as the README builds it; solver options directly."""
+    sc = fx.load_scenario("paper-leader")
+    p = sc.problem
+    a = fx.simulate(p.closed_loop, p.initial, t_end=1.0, method="RK45", rtol=1e-7)
+    b = fx.simulate(sc, t_end=1.0, method="RK45", rtol=1e-7)
+    assert a.solver_stats["method"] == "RK45" and a.solver_stats["rtol"] == 1e-7
+    np.testing.assert_array_equal(a.positions, b.positions)
+
+
+def test_simulate_rejects_what_it_does_not_know():
+    sc = fx.load_scenario("paper-leader")
+    with pytest.raises(fx.FormatrixTypeError, match="unknown simulate\\(\\) option 'rtoll'.*rtol"):
+        fx.simulate(sc, rtoll=1e-6)
+    with pytest.raises(fx.FormatrixTypeError, match="initial state"):
+        fx.simulate(sc.problem.closed_loop, t_end=1.0)
+    with pytest.raises(fx.FormatrixTypeError, match="t_end"):
+        fx.simulate(sc.problem.closed_loop, sc.problem.initial)
+    with pytest.raises(fx.FormatrixValueError, match="method"):
+        fx.simulate(sc, method="Euler")
+    with pytest.raises(fx.FormatrixValueError, match="chunk"):
+        fx.simulate_batch(sc, [sc.problem.initial], chunk=8)

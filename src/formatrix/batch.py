@@ -161,7 +161,8 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
     engine : "numpy" (a loop over :func:`formatrix.simulate`) or "jax" (all runs at once).
     full_results : bool
         Also keep every run's full :class:`~formatrix.simulation.Result` (memory grows with N).
-    progress : callable ``(done, total)``, optional (numpy engine: after each run).
+    progress : callable ``(done, total)``, optional: after each run (numpy) or each compiled
+        chunk of runs (jax).
     chunk : int, optional
         jax engine: runs per compiled call (default 4096).
     **overrides
@@ -184,6 +185,9 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
     (2, {'success': 2})
     """
     problem = resolve_problem(scenario, overrides, engine, "simulate_batch")
+    if engine == "numpy" and chunk is not None:
+        raise FormatrixValueError("`chunk` (runs per compiled call) applies to engine='jax'; the numpy engine "
+                                  "runs one start at a time")
     initials = _stacked_initials(problem, initial_conditions)
     N = len(initials)
     cl = problem.closed_loop
@@ -233,7 +237,7 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
             raise FormatrixValueError(f"engine {engine!r} is not installed ({exc}); install it with "
                                       f"`pip install formatrix[{engine}]`") from None
         if idx.size:
-            out = mod.simulate_many(problem, Y0[idx], full=full_results, chunk=chunk)
+            out = mod.simulate_many(problem, Y0[idx], full=full_results, chunk=chunk, progress=progress)
             compile_s = float(out["compile_time_s"])
             status[idx], message[idx] = out["status"], out["message"]
             t_final[idx], Y_final[idx] = out["t_final"], out["y_final"]

@@ -110,9 +110,9 @@ class BarrierSpring(Coupling):
         z = zt + zs
         # mu (zt + z*^3 / (2 z^2) - z*/2) over a common denominator: mu zt^2 (3 z* + 2 zt) / (2 z^2).
         # Same function, but free of the cancellation that made H slightly negative for small |zt|.
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"):      # overflow to inf is the answer for huge stretches
             comp = mu * zt**2 * (3.0 * zs + 2.0 * zt) / (2.0 * z**2)
-        return xp.where(zt < 0, xp.where(z > 0, comp, np.inf), 1.5 * mu * zt**2 / zs)
+            return xp.where(zt < 0, xp.where(z > 0, comp, np.inf), 1.5 * mu * zt**2 / zs)
 
     def force(self, zt):
         zt = as_float(zt)
@@ -122,7 +122,7 @@ class BarrierSpring(Coupling):
         # mu (1 - z*^3 / z^3) written as mu zt (z^2 + z z* + z*^2) / z^3 (no cancellation near zt = 0)
         with np.errstate(all="ignore"):
             comp = mu * zt * (z**2 + z * zs + zs**2) / z**3
-        return xp.where(zt < 0, xp.where(z > 0, comp, -np.inf), 3.0 * mu * zt / zs)
+            return xp.where(zt < 0, xp.where(z > 0, comp, -np.inf), 3.0 * mu * zt / zs)
 
     def stiffness(self, zt):
         zt = as_float(zt)
@@ -131,7 +131,7 @@ class BarrierSpring(Coupling):
         z = zt + zs
         with np.errstate(all="ignore"):
             comp = 3.0 * mu * zs**3 / z**4
-        return xp.where(zt < 0, xp.where(z > 0, comp, np.inf), 3.0 * mu / zs + 0.0 * zt)
+            return xp.where(zt < 0, xp.where(z > 0, comp, np.inf), 3.0 * mu / zs + 0.0 * zt)
 
     def params(self) -> dict:
         return {"type": "barrier", "z_star": self.z_star.tolist(), "mu": self.mu.tolist()}

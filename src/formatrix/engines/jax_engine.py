@@ -313,7 +313,7 @@ def simulate(problem: Problem, progress=None, *, method: str | None = None) -> R
 _STAGES = {"Dopri8": 13, "Tsit5": 6, "Dopri5": 6, "RK45": 6}
 
 
-def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None = None):
+def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None = None, progress=None):
     """Integrate many initial states of one problem at once (DOP853, runs along a batch axis).
 
     Parameters
@@ -325,6 +325,8 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
         True: also return every sampled trajectory (memory N x n_t x size; for small N).
     chunk : int, optional
         Runs per compiled call (default min(N, 4096)), split evenly over the JAX devices.
+    progress : callable ``(done, total)``, optional
+        Called after each chunk.
 
     Returns
     -------
@@ -399,6 +401,8 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
                     if dend < mp:
                         mp, tk = dend, end[0]
                 res["min_pair_distance"][q], res["min_pair_time"][q] = mp, tk
+        if progress is not None:
+            progress(min(i0 + per, N), N)
     res["compile_time_s"], res["wall_time_s"] = comp, wall
     return res
 
