@@ -226,3 +226,32 @@ def test_simulate_rejects_what_it_does_not_know():
         fx.simulate(sc, method="Euler")
     with pytest.raises(fx.FormatrixValueError, match="chunk"):
         fx.simulate_batch(sc, [sc.problem.initial], chunk=8)
+
+
+def test_summary_from_the_model_not_the_configuration():
+    """The same leader team, loaded from TOML and built in Python, with the leader at index 1:
+    identical summaries (the result carries its own typed metadata; nothing reads the TOML)."""
+    from formatrix.analysis import summary
+
+    sc = fx.load_scenario("paper-leader", overrides={
+        "controller": {"leader": {"agent": "2", "neighbour": "3", "angle_deg": 0.0}},
+        "simulation": {"t_end": 3.0, "rtol": 1e-6, "atol": 1e-9}})
+    p = sc.problem
+    cl = p.closed_loop
+    assert cl.external.leader == 1 and cl.external.neighbour == 2
+    g = fx.Graph(6, cl.graph.edges, names=[str(k) for k in range(1, 7)])
+    shape = p.closed_loop.external.target
+    law = fx.FormationLaw(g, fx.BarrierSpring(1.5, 10.0, m=g.m), damping=20.0)
+    leader = fx.LeaderControl(g, 1, 2, KPa=20.0, KIa=20.0, target=shape,
+                              reference=fx.StackedReference(fx.PaperPath(), fx.ConstantReference([0.0])))
+    robot = fx.OmniRobot(base_mass=1.5, arm=0.2, wheel_radius=0.024, base_inertia=0.0216, wheel_inertia=12.24e-6, n=6)
+    loop = fx.ClosedLoop(robot, law, leader, fx.OrientationControl(robot.rotational_inertia, 16.0, 8.0))
+    by_hand = fx.simulate(loop, p.initial, t_end=3.0, rtol=1e-6, atol=1e-9, near_distance=0.5)
+    from_toml = fx.simulate(sc)
+    a, b = summary(from_toml), summary(by_hand)
+    for s in (a, b):
+        s.pop("scenario"), s.pop("wall_time_s")
+    assert a["final_formation_error"] is not None
+    assert a == b
+    np.testing.assert_array_equal(from_toml.dataset["leader_reference"].values, by_hand.dataset["leader_reference"].values)
+    assert from_toml.dataset.attrs["leader"] == by_hand.dataset.attrs["leader"] == 1

@@ -9,70 +9,45 @@ import math
 
 import numpy as np
 
-__all__ = ["summary", "agent_ref", "leader_index", "leader_target", "leader_formation_target"]
-
-
-def agent_ref(ref, names):
-    """0-based index of an agent named in a configuration (``"1"``), or None."""
-    if isinstance(ref, bool) or ref is None:
-        return None
-    if str(ref) in names:
-        return names.index(str(ref))
-    if isinstance(ref, int) and names == [str(i) for i in range(len(names))] and 0 <= ref < len(names):
-        return ref
-    return None
-
-
-def _leader_config(result) -> dict:
-    ctrl = result.config.get("controller", {})
-    lead = ctrl.get("leader", {}) if isinstance(ctrl, dict) else {}
-    return lead if isinstance(lead, dict) else {}
+__all__ = ["summary", "leader_index", "leader_target", "leader_formation_target"]
 
 
 def leader_index(result) -> int:
-    """The leader agent (0-based): ``attrs["leader"]``, else the configuration's
-    ``[controller.leader].agent``, else agent 0 (the paper's agent 1)."""
-    attrs = result.dataset.attrs
-    if "leader" in attrs:
-        return int(attrs["leader"])
-    k = agent_ref(_leader_config(result).get("agent"), result.agent_names)
-    return 0 if k is None else k
+    """The leader agent (0-based), from the result's own metadata (``attrs["leader"]``); agent 0
+    (the paper's agent 1) for results written before the metadata existed."""
+    return int(result.dataset.attrs.get("leader", 0))
 
 
 def leader_formation_target(result) -> np.ndarray | None:
-    """The desired formation of leader control (n_t, n, 2) [m], or None when the
-    configuration does not give it: the shape placed so that the leader sits at a*(t) and
-    the leader edge points at alpha* (the angle of r_L - r_j).
+    """The desired formation of leader control (n_t, n, 2) [m], or None when the run has no
+    target shape: the shape placed so that the leader sits at a*(t) and the leader edge
+    points at alpha*(t) (the angle of r_L - r_j), from the result's metadata.
     """
-    cfg = result.config
-    lead = _leader_config(result)
-    shape = cfg.get("shape", {}).get("positions") if isinstance(cfg.get("shape"), dict) else None
-    names = result.agent_names
-    L = leader_index(result)
-    j = agent_ref(lead.get("neighbour"), names)
-    if shape is None or j is None or "angle_deg" not in lead:
+    ds = result.dataset
+    if "shape" not in ds or "neighbour" not in ds.attrs or "leader_reference" not in ds:
         return None
-    try:
-        S = np.asarray(shape, dtype=float)
-        alpha = math.radians(float(lead["angle_deg"]))
-    except (TypeError, ValueError):
-        return None
-    if S.shape != (len(names), 2) or not np.all(np.isfinite(S)):
-        return None
+    S = ds["shape"].values
+    L, j = leader_index(result), int(ds.attrs["neighbour"])
+    ref = ds["leader_reference"].values                     # (n_t, 3)
     d = S[L] - S[j]
-    th = alpha - math.atan2(d[1], d[0])
-    rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
-    rel = (S - S[L]) @ rot.T
-    return leader_target(result)[:, None, :2] + rel[None, :, :]
+    th = ref[:, 2] - math.atan2(d[1], d[0])                 # rotation of the shape at every sample
+    c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+    rel = S - S[L]                                          # (n, 2)
+    placed = np.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], axis=-1)
+    return ref[:, None, :2] + placed
 
 
 def leader_target(result) -> np.ndarray:
-    """``a*(t)`` (n_t, 3): leader position and leader-edge angle targets, exact from ``at``."""
+    """``a*(t)`` (n_t, 3): leader position and leader-edge angle targets (the stored reference;
+    reconstructed from the error ``at`` for older result files)."""
+    ds = result.dataset
+    if "leader_reference" in ds:
+        return ds["leader_reference"].values
     L = leader_index(result)
     at = result.leader_error
     out = np.empty_like(at)
     out[:, :2] = result.positions[:, L, :] + at[:, :2]
-    out[:, 2] = at[:, 2]  # alpha* itself is not stored; the error is
+    out[:, 2] = at[:, 2]  # alpha* itself is not stored in older files; the error is
     return out
 
 

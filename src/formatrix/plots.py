@@ -32,7 +32,7 @@ from matplotlib.patches import Circle
 
 from ._io import atomic_path
 from .exceptions import FormatrixValueError, suggest
-from .analysis import agent_ref, leader_formation_target, leader_index, leader_target
+from .analysis import leader_formation_target, leader_index, leader_target
 
 __all__ = [
     "agent_color",
@@ -167,51 +167,26 @@ def _log_floor(ax, values, decades=14.0):
 
 
 def _body_radius(result) -> float:
-    """The omni base's arm L [m] from the configuration (``[agents].arm``), else 0.2 m."""
-    arm = result.config.get("agents", {}).get("arm") if isinstance(result.config.get("agents"), dict) else None
-    try:
-        arm = float(arm)
-    except (TypeError, ValueError):
-        return BODY_RADIUS
-    return arm if math.isfinite(arm) and arm > 0 else BODY_RADIUS
-
-
-def _find_paper_path(node):
-    if isinstance(node, dict):
-        if node.get("type") == "paper_path":
-            return node
-        for v in node.values():
-            hit = _find_paper_path(v)
-            if hit is not None:
-                return hit
-    elif isinstance(node, list):
-        for v in node:
-            hit = _find_paper_path(v)
-            if hit is not None:
-                return hit
-    return None
+    """The robots' size [m]: the omni base's arm L from the result's metadata, else 0.2 m."""
+    ds = result.dataset
+    if "body_radius" in ds:
+        arm = float(np.max(ds["body_radius"].values))
+        if math.isfinite(arm) and arm > 0:
+            return arm
+    return BODY_RADIUS
 
 
 def _reference_path(result) -> np.ndarray | None:
-    """The reference path p(t) over [0, t_end] (k, 2) [m], or None.
-
-    From the run's configuration when it names the paper path; otherwise the trajectory
-    the data holds: the leader's target a*(t), or the VRS point of the first agent.
-    """
-    params = _find_paper_path(result.config)
-    t_end = float(result.dataset.attrs.get("t_end_requested", result.t[-1]))
-    if params is not None:
-        from .references import PaperPath
-
-        kw = {k: params[k] for k in ("start", "displacement", "amplitude", "duration") if k in params}
-        for k in ("start", "displacement"):
-            if k in kw:
-                kw[k] = tuple(kw[k])
-        return PaperPath(**kw)(np.linspace(0.0, t_end, 801))[0]
+    """The reference path (k, 2) [m], or None: the path the result keeps (the leader's a*(t)
+    or the VRS frame origin r_S(t) over [0, t_end]); for older files, the trajectory the data
+    holds (the leader's target, or the VRS point of the first agent)."""
+    ds = result.dataset
+    if "reference_path" in ds:
+        return ds["reference_path"].values
     if result.controller == "leader":
         return leader_target(result)[:, :2]
     if result.controller == "position":
-        return result.dataset["target_positions"].values[:, 0, :]
+        return ds["target_positions"].values[:, 0, :]
     return None
 
 

@@ -566,6 +566,7 @@ class Result:
             dv["position_error"] = (("time", "agent", "axis"), ser["position_error"], {"units": "m"})
             dv["omega"] = (("time", "agent", "axis"), ser["omega"], {"units": "N"})
             dv["target_positions"] = (("time", "agent", "axis"), ser["target_positions"], {"units": "m"})
+        meta = _typed_metadata(cl, t, float(problem.t_end), coords, dv)
         # all-pairs minimum distance per sample
         mp = _pair_minima(R)
         dv["pair_distance_min"] = (("time",), mp[:, 0], {"units": "m"})
@@ -586,6 +587,7 @@ class Result:
             "snapshot_times": json.dumps([float(s) for s in problem.snapshot_times]),
             "z_star": json.dumps(cl.formation.z_star.tolist()),
             "formatrix_version": __import__("formatrix").__version__,
+            **meta,
         }
         ds = xr.Dataset(dv, coords=coords, attrs=attrs)
         return cls(ds)
@@ -713,6 +715,48 @@ class Result:
         if "status" not in ds.attrs or "positions" not in ds:
             raise FormatrixValueError(f"{path!r} is a NetCDF file but not a formatrix result")
         return cls(ds)
+
+
+#: Samples of the reference path kept with a result (for its figures), over [0, t_end].
+PATH_SAMPLES = 801
+
+
+def _typed_metadata(cl: ClosedLoop, t, t_end: float, coords: dict, dv: dict) -> dict:
+    """What analysis, figures and the report need to know of the model, from the model itself
+    (never from a configuration): adds data variables to ``dv`` and returns the attributes.
+
+    * ``leader``, ``neighbour`` (attributes, 0-based) and ``leader_reference`` a*(t) (time, 3)
+      for leader control; ``shape`` (agent, axis) [m]: the leader control's target shape, or the
+      VRS of position control;
+    * ``reference_path`` (path_sample, axis) [m]: the leader's a*(t) or the VRS frame origin
+      r_S(t) on ``PATH_SAMPLES`` times over [0, t_end] (coordinate ``path_time``);
+    * ``body_radius`` (agent,) [m]: the omni base's arm L (the robot's size in the figures).
+    """
+    from .controllers import LeaderControl, PositionControl
+
+    attrs = {"plant_d": int(cl.plant.d)}
+    ext = cl.external
+    ts = np.linspace(0.0, t_end, PATH_SAMPLES)
+    plane = ["x", "y", "z"][:cl.plant.d]
+    if isinstance(ext, LeaderControl):
+        attrs["leader"], attrs["neighbour"] = int(ext.leader), int(ext.neighbour)
+        dv["leader_reference"] = (("time", "leader_component"), np.asarray(ext.reference.evaluate(t)[0]),
+                                  {"units": "m, m, rad"})
+        path = np.asarray(ext.reference.evaluate(ts)[0])[:, :2]
+        if ext.target is not None:
+            dv["shape"] = (("agent", "axis"), np.asarray(ext.target, dtype=float), {"units": "m"})
+    elif isinstance(ext, PositionControl):
+        dv["shape"] = (("agent", "axis"), np.asarray(ext.shape, dtype=float), {"units": "m"})
+        path = np.asarray(ext.frame_position.evaluate(ts)[0])
+    else:
+        path = None
+    if path is not None:
+        coords["path_time"] = ("path_time", ts, {"units": "s"})
+        dv["reference_path"] = (("path_time", "plane"), path, {"units": "m"})
+        coords["plane"] = ("plane", plane[:path.shape[1]])
+    if cl.plant.rigid_body:
+        dv["body_radius"] = (("agent",), np.asarray(cl.plant.arm, dtype=float), {"units": "m"})
+    return attrs
 
 
 def _json_default(o):
