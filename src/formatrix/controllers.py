@@ -87,7 +87,6 @@ class FormationLaw:
         g = self.graph
         heads, tails = g.heads, g.tails
         z, u = _units(edge_difference(positions, heads, tails), g.edges)
-        xp = namespace(u)
         zdot = sum_last(u * edge_difference(velocities, heads, tails))
         if zt is None:
             zt = z - self.coupling.z_star

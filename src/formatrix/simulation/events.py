@@ -1,0 +1,151 @@
+"""What every engine shares about how a run goes: the output grid, contact between agents
+(the exact root search, a cheap guard, near misses), the stop messages and progress."""
+
+from __future__ import annotations
+
+import math
+import time as _time
+
+import numpy as np
+from scipy.optimize import brentq
+from scipy.spatial import cKDTree
+
+from .problem import PAIRWISE_LIMIT, Problem, min_pair_distance
+
+__all__ = ["output_grid", "contact_gap", "locate_contact", "collision_message", "failure_message",
+           "non_finite_message"]
+
+def _near_pairs(r, radius):
+    n = r.shape[0]
+    if n <= PAIRWISE_LIMIT:
+        i, j = np.triu_indices(n, 1)
+        dist = np.linalg.norm(r[i] - r[j], axis=1)
+        sel = dist < radius
+        return set(zip(i[sel].tolist(), j[sel].tolist()))
+    return cKDTree(r).query_pairs(radius)
+
+
+# ---------------------------------------------------------------------------- shared by every engine
+def output_grid(problem: "Problem") -> np.ndarray:
+    """The output samples of a run [s]: every ``output_dt``, the snapshot times and t_end."""
+    opts = problem.solver
+    t_end = float(problem.t_end)
+    grid = np.arange(0.0, t_end + 0.5 * opts.output_dt, opts.output_dt)
+    return np.union1d(grid[grid <= t_end], [t for t in problem.snapshot_times if 0 <= t <= t_end] + [t_end])
+
+
+def contact_gap(problem: "Problem", y) -> float:
+    """The smallest pair distance minus the collision distance [m] at the flat state y."""
+    cl = problem.closed_loop
+    n, d = cl.graph.n, cl.plant.d
+    return min_pair_distance(np.asarray(y)[:n * d].reshape(n, d))[0] - problem.collision_distance
+
+
+def locate_contact(problem: "Problem", sol, a: float, b: float) -> float:
+    """The time in [a, b] [s] at which agents meet on the dense output ``sol`` (brentq to 1e-12 s;
+    b when they are already in contact at a)."""
+    gap = lambda tt: contact_gap(problem, sol(tt))  # noqa: E731
+    return brentq(gap, a, b, xtol=1e-12) if gap(a) > 0 else b
+
+
+def collision_message(problem: "Problem", y, t: float, *, on_samples: bool = False) -> str:
+    """The message of a run that stopped because two agents met at time t [s], state y."""
+    cl = problem.closed_loop
+    n, d = cl.graph.n, cl.plant.d
+    dmin, i, j = min_pair_distance(np.asarray(y)[:n * d].reshape(n, d))
+    where = f"by t = {t:.6g} s" if on_samples else f"at t = {t:.6g} s"
+    return (f"agents {cl.graph.label(i)} and {cl.graph.label(j)} met {where} (distance {dmin:.4g} m <= collision "
+            f"distance {problem.collision_distance} m" + (", found on the output samples)" if on_samples else ")"))
+
+
+def failure_message(method: str, t: float, reason: str) -> str:
+    """The message of a run whose solver failed at time t [s]."""
+    return f"the {method} solver failed at t = {t:.6g} s: {reason}"
+
+
+def non_finite_message(t: float) -> str:
+    return f"the state became non-finite at t = {t:.6g} s"
+
+
+class _ContactGuard:
+    """``gap(y)``: the smallest pair distance minus the contact distance [m], or a positive
+    lower bound of it when that suffices to show no pair is in contact.
+
+    After an exact (all-pairs) check at positions r0 with minimum d0, every pair distance at
+    positions r is at least ``d0 - 2 max_i |r_i - r0_i|`` (triangle inequality). While that bound
+    stays above the contact distance the O(n log n) check is skipped; the sign of the returned
+    value is always the sign of the exact gap, so collisions are found exactly as before.
+    """
+
+    def __init__(self, n: int, d: int, contact: float):
+        self.k, self.shape, self.contact = n * d, (n, d), float(contact)
+        self.r0 = None
+        self.d0 = 0.0
+
+    def __call__(self, y) -> float:
+        r = y[:self.k].reshape(self.shape)
+        if self.r0 is not None:
+            dr = r - self.r0
+            bound = self.d0 - 2.0 * math.sqrt(float(np.max(np.einsum("ij,ij->i", dr, dr))))
+            if bound > self.contact:
+                return bound - self.contact
+        dmin = min_pair_distance(r)[0]
+        self.r0, self.d0 = r.copy(), dmin
+        return dmin - self.contact
+
+
+class _Progress:
+    def __init__(self, callback, t_end):
+        self.callback, self.t_end, self.last = callback, t_end, -1.0
+
+    def __call__(self, t, final=False):
+        if self.callback is None:
+            return
+        now = _time.monotonic()
+        if final or now - self.last >= 0.5:
+            self.last = now
+            self.callback(t, self.t_end)
+
+
+#: Up to this many agents, per-sample pair distances are computed for all samples at once.
+_VECTOR_PAIRS = 64
+
+
+def _pair_table(R):
+    """All pair distances of every sample, ``(i, j, dist (n_t, pairs))``, pairs in pdist order."""
+    i, j = np.triu_indices(R.shape[1], 1)
+    diff = R[:, i] - R[:, j]
+    return i, j, np.sqrt(np.einsum("tpd,tpd->tp", diff, diff))
+
+
+def _pair_minima(R):
+    """``min_pair_distance`` of every sample of R (n_t, n, d): (n_t, 3) rows ``(d, i, j)``."""
+    nt, n = R.shape[0], R.shape[1]
+    if nt and n <= _VECTOR_PAIRS:
+        i, j, dist = _pair_table(R)
+        k = np.argmin(dist, axis=1)
+        return np.column_stack([dist[np.arange(nt), k], i[k], j[k]])
+    return np.array([min_pair_distance(r) for r in R]).reshape(nt, 3)
+
+
+def _near_miss_events(graph, t, R, radius):
+    """A ``near_miss`` event each time a pair comes closer than ``radius`` [m] (at the samples)."""
+    events = []
+    if R.shape[0] and R.shape[1] <= _VECTOR_PAIRS:
+        i, j, dist = _pair_table(R)
+        inside = dist < radius
+        entered = inside & ~np.vstack([np.zeros((1, inside.shape[1]), bool), inside[:-1]])
+        for k, p in zip(*np.nonzero(entered)):        # time-major, pairs in (a, b) order
+            a, b = int(i[p]), int(j[p])
+            events.append({"kind": "near_miss", "time": float(t[k]), "agents": [graph.label(a), graph.label(b)],
+                           "distance": float(dist[k, p])})
+        return events
+    inside = set()
+    for ti, r in zip(t, R):
+        now = _near_pairs(r, radius)
+        for (a, b) in sorted(now - inside):
+            events.append({"kind": "near_miss", "time": float(ti), "agents": [graph.label(a), graph.label(b)],
+                           "distance": float(np.linalg.norm(r[a] - r[b]))})
+        inside = now
+    return events
+

@@ -1,0 +1,324 @@
+"""The outcome of a run: :class:`Result`, named time-first views over an ``xarray.Dataset``
+(NetCDF on disk), built the same way by every engine from the sampled states."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import xarray as xr
+
+from ..closedloop import ClosedLoop
+from ..exceptions import FormatrixError, FormatrixValueError
+from .events import _near_miss_events, _pair_minima
+from .problem import Problem
+
+__all__ = ["Result"]
+
+def _series(cl: ClosedLoop, t, Y):
+    """Per-sample diagnostics stacked time-first.
+
+    Evaluated for many samples at once (:meth:`ClosedLoop.diagnostics_batch`, in chunks that
+    bound the memory); a chunk holding a degenerate state falls back to one sample at a time,
+    and the samples that fail are NaN.
+    """
+    t = np.asarray(t, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    nt = t.shape[0]
+    width = max(cl.graph.m, cl.graph.n * cl.plant.d, 1)
+    chunk = max(1, min(nt, 1_000_000 // width))
+    pieces = []
+    with np.errstate(all="ignore"):
+        for i0 in range(0, nt, chunk):
+            sl = slice(i0, min(nt, i0 + chunk))
+            try:
+                pieces.append((sl, cl.diagnostics_batch(t[sl], Y[sl])))
+                continue
+            except (FormatrixError, FloatingPointError):
+                pass
+            rows = []
+            for i in range(sl.start, sl.stop):
+                try:
+                    rows.append(cl.diagnostics(float(t[i]), Y[i]))
+                except (FormatrixError, FloatingPointError):
+                    rows.append(None)
+            tpl = next((r for r in rows if r is not None), None)
+            if tpl is not None:
+                pieces.append((sl, {k: np.array([np.full(np.shape(v), np.nan) if r is None else r[k] for r in rows])
+                                    for k, v in tpl.items()}))
+    if not pieces:
+        return {}
+    template = pieces[0][1]
+    out = {k: np.full((nt,) + np.shape(v)[1:], np.nan) for k, v in template.items()}
+    for sl, d in pieces:
+        for k in out:
+            out[k][sl] = d[k]
+    return out
+
+
+
+class Result:
+    """The outcome of a run, with named, time-first views over an ``xarray.Dataset``.
+
+    Views: ``t`` (n_t,), ``positions``/``velocities`` (n_t, n, d), ``angles``
+    (n_t, n), ``distances``/``distance_errors`` (n_t, m), ``min_pair_distance`` (float,
+    over all pairs) and ``min_pair_distance_time``, ``leader_error`` (n_t, 3) or
+    ``position_error`` (n_t, n, 2) and ``position_error_norm``, ``omega`` and
+    ``omega_norm``, ``wheel_torques`` (n_t, n, 3), ``kinetic_energy``, ``spring_energy``,
+    ``total_energy`` (W), ``lyapunov``, ``power_balance_residual``, ``events``,
+    ``status``/``message``, ``solver_stats`` and ``config``.
+    """
+
+    def __init__(self, dataset: xr.Dataset):
+        self.dataset = dataset
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def from_run(cls, problem: Problem, t, Y, status, message, stats) -> "Result":
+        cl = problem.closed_loop
+        g = cl.graph
+        lay = cl.layout
+        n, d = g.n, cl.plant.d
+        axes = ["x", "y", "z"][:d] if d <= 3 else [f"x{i}" for i in range(d)]
+        t = np.asarray(t, dtype=float)
+        Y = np.asarray(Y, dtype=float).reshape(len(t), lay.size)
+        R_, V_, phi_, w_, zt_ = lay.unpack(Y)
+        R, V = np.array(R_), np.array(V_)
+        coords = {"time": ("time", t, {"units": "s"}), "agent": ("agent", np.arange(n)),
+                  "axis": ("axis", axes), "edge": ("edge", np.arange(g.m)),
+                  "agent_name": ("agent", [g.label(i) for i in range(n)]),
+                  "edge_tail": ("edge", g.edges[:, 0]), "edge_head": ("edge", g.edges[:, 1])}
+        dv = {"positions": (("time", "agent", "axis"), R, {"units": "m"}),
+              "velocities": (("time", "agent", "axis"), V, {"units": "m/s"})}
+        if lay.rigid:
+            dv["angles"] = (("time", "agent"), np.array(phi_), {"units": "rad"})
+            dv["angular_velocities"] = (("time", "agent"), np.array(w_), {"units": "rad/s"})
+        if lay.m_dynamic:
+            dv["controller_zt"] = (("time", "edge"), np.array(zt_), {"units": "m"})
+        ser = _series(cl, t, Y)
+        units = {"kinetic_energy": "J", "spring_energy": "J", "total_energy": "J", "lyapunov": "J",
+                 "rotational_energy": "J", "power_dissipated": "W", "power_supplied": "W",
+                 "power_balance_residual": "W", "rho_margin": "N"}
+        for key in ("kinetic_energy", "spring_energy", "total_energy", "lyapunov", "rotational_energy",
+                    "power_dissipated", "power_supplied", "power_balance_residual", "rho_margin"):
+            if key in ser:
+                dv[key] = (("time",), ser[key], {"units": units[key]})
+        for key, u in (("distances", "m"), ("distance_errors", "m"), ("spring_forces", "N"), ("ecb_forces", "N")):
+            if key in ser:
+                dv[key] = (("time", "edge"), ser[key], {"units": u})
+        if "nu" in ser:
+            dv["nu"] = (("time", "agent", "axis"), ser["nu"], {"units": "N"})
+        if "wheel_torques" in ser:
+            coords["wheel"] = ("wheel", [1, 2, 3])
+            dv["wheel_torques"] = (("time", "agent", "wheel"), ser["wheel_torques"], {"units": "N m"})
+            dv["angle_error"] = (("time", "agent"), ser["angle_error"], {"units": "rad"})
+        if "leader_error" in ser:
+            coords["leader_component"] = ("leader_component", ["x", "y", "alpha"])
+            dv["leader_error"] = (("time", "leader_component"), ser["leader_error"], {"units": "m, m, rad"})
+        if "position_error" in ser:
+            dv["position_error"] = (("time", "agent", "axis"), ser["position_error"], {"units": "m"})
+            dv["omega"] = (("time", "agent", "axis"), ser["omega"], {"units": "N"})
+            dv["target_positions"] = (("time", "agent", "axis"), ser["target_positions"], {"units": "m"})
+        meta = _typed_metadata(cl, t, float(problem.t_end), coords, dv)
+        # all-pairs minimum distance per sample
+        mp = _pair_minima(R)
+        dv["pair_distance_min"] = (("time",), mp[:, 0], {"units": "m"})
+        dv["pair_distance_min_agents"] = (("time", "pair"), mp[:, 1:].astype(np.int64))
+        events = []
+        if problem.near_distance is not None:
+            events = _near_miss_events(g, t, R, problem.near_distance)
+        if status == "collision":
+            a, b = (int(x) for x in mp[-1, 1:])
+            events.append({"kind": "collision", "time": float(t[-1]), "agents": [g.label(a), g.label(b)],
+                           "distance": float(mp[-1, 0])})
+        attrs = {
+            "name": problem.name, "status": status, "message": message, "controller": cl.kind,
+            "plant": "omni" if lay.rigid else "point_mass", "dynamic_formation_law": int(bool(lay.m_dynamic)),
+            "t_end_requested": float(problem.t_end), "collision_distance": float(problem.collision_distance),
+            "events": json.dumps(events), "solver_stats": json.dumps(stats),
+            "config": json.dumps(problem.config, default=_json_default),
+            "snapshot_times": json.dumps([float(s) for s in problem.snapshot_times]),
+            "z_star": json.dumps(cl.formation.z_star.tolist()),
+            "formatrix_version": __import__("formatrix").__version__,
+            **meta,
+        }
+        ds = xr.Dataset(dv, coords=coords, attrs=attrs)
+        return cls(ds)
+
+    # ------------------------------------------------------------------ views
+    def _get(self, name):
+        if name not in self.dataset:
+            raise AttributeError(f"this result has no `{name}` (controller: {self.dataset.attrs['controller']}, "
+                                 f"plant: {self.dataset.attrs['plant']})")
+        return self.dataset[name].values
+
+    t = property(lambda self: self.dataset["time"].values)
+    positions = property(lambda self: self._get("positions"))
+    velocities = property(lambda self: self._get("velocities"))
+    angles = property(lambda self: self._get("angles"))
+    angular_velocities = property(lambda self: self._get("angular_velocities"))
+    distances = property(lambda self: self._get("distances"))
+    distance_errors = property(lambda self: self._get("distance_errors"))
+    leader_error = property(lambda self: self._get("leader_error"))
+    position_error = property(lambda self: self._get("position_error"))
+    omega = property(lambda self: self._get("omega"))
+    wheel_torques = property(lambda self: self._get("wheel_torques"))
+    kinetic_energy = property(lambda self: self._get("kinetic_energy"))
+    spring_energy = property(lambda self: self._get("spring_energy"))
+    total_energy = property(lambda self: self._get("total_energy"))
+    lyapunov = property(lambda self: self._get("lyapunov"))
+    power_balance_residual = property(lambda self: self._get("power_balance_residual"))
+    rho_margin = property(lambda self: self._get("rho_margin"))
+    pair_distance_min = property(lambda self: self._get("pair_distance_min"))
+
+    @property
+    def position_error_norm(self) -> np.ndarray:
+        """``|rt|`` over the whole team, (n_t,) [m]."""
+        e = self.position_error
+        return np.sqrt(np.sum(e.reshape(e.shape[0], -1) ** 2, axis=1))
+
+    @property
+    def omega_norm(self) -> np.ndarray:
+        """``|omega|``, (n_t,) [N]."""
+        w = self.omega
+        return np.sqrt(np.sum(w.reshape(w.shape[0], -1) ** 2, axis=1))
+
+    @property
+    def min_pair_distance(self) -> float:
+        """Smallest distance between any two agents over the run [m]."""
+        return float(np.min(self.pair_distance_min))
+
+    @property
+    def min_pair_distance_time(self) -> float:
+        """When :attr:`min_pair_distance` happened [s]."""
+        return float(self.t[int(np.argmin(self.pair_distance_min))])
+
+    @property
+    def min_pair_agents(self) -> tuple[int, int]:
+        k = int(np.argmin(self.pair_distance_min))
+        return tuple(int(v) for v in self.dataset["pair_distance_min_agents"].values[k])
+
+    @property
+    def status(self) -> str:
+        return self.dataset.attrs["status"]
+
+    @property
+    def success(self) -> bool:
+        return self.status == "success"
+
+    @property
+    def message(self) -> str:
+        return self.dataset.attrs["message"]
+
+    @property
+    def events(self) -> list:
+        return json.loads(self.dataset.attrs["events"])
+
+    @property
+    def solver_stats(self) -> dict:
+        return json.loads(self.dataset.attrs["solver_stats"])
+
+    @property
+    def config(self) -> dict:
+        return json.loads(self.dataset.attrs["config"])
+
+    @property
+    def controller(self) -> str:
+        return self.dataset.attrs["controller"]
+
+    @property
+    def z_star(self) -> np.ndarray:
+        return np.array(json.loads(self.dataset.attrs["z_star"]))
+
+    @property
+    def edges(self) -> np.ndarray:
+        return np.column_stack([self.dataset["edge_tail"].values, self.dataset["edge_head"].values])
+
+    @property
+    def agent_names(self) -> list[str]:
+        return [str(s) for s in self.dataset["agent_name"].values]
+
+    def at(self, time: float) -> int:
+        """Index of the sample nearest to ``time`` [s]."""
+        return int(np.argmin(np.abs(self.t - time)))
+
+    def __repr__(self) -> str:
+        return (f"Result({self.dataset.attrs['name']!r}, status={self.status!r}, t=[0, {self.t[-1]:.4g}] s, "
+                f"{self.t.size} samples)")
+
+    # ------------------------------------------------------------------ I/O
+    def save(self, path) -> str:
+        """Write NetCDF (h5netcdf engine) atomically: a temporary file, then rename."""
+        from .._io import atomic_path
+
+        with atomic_path(path, suffix=".nc") as tmp:
+            self.dataset.to_netcdf(tmp, engine="h5netcdf")
+        return os.fspath(path)
+
+    @classmethod
+    def load(cls, path) -> "Result":
+        """Read a result written by :meth:`save` (bit for bit)."""
+        path = os.fspath(path)
+        if not os.path.isfile(path):
+            raise FormatrixValueError(f"no result file at {path!r}")
+        try:
+            ds = xr.load_dataset(path, engine="h5netcdf")
+        except Exception as exc:  # noqa: BLE001 - any reader failure means "not a result file"
+            raise FormatrixValueError(f"{path!r} is not a formatrix result (NetCDF): {exc}") from None
+        if "status" not in ds.attrs or "positions" not in ds:
+            raise FormatrixValueError(f"{path!r} is a NetCDF file but not a formatrix result")
+        return cls(ds)
+
+
+#: Samples of the reference path kept with a result (for its figures), over [0, t_end].
+PATH_SAMPLES = 801
+
+
+def _typed_metadata(cl: ClosedLoop, t, t_end: float, coords: dict, dv: dict) -> dict:
+    """What analysis, figures and the report need to know of the model, from the model itself
+    (never from a configuration): adds data variables to ``dv`` and returns the attributes.
+
+    * ``leader``, ``neighbour`` (attributes, 0-based) and ``leader_reference`` a*(t) (time, 3)
+      for leader control; ``shape`` (agent, axis) [m]: the leader control's target shape, or the
+      VRS of position control;
+    * ``reference_path`` (path_sample, axis) [m]: the leader's a*(t) or the VRS frame origin
+      r_S(t) on ``PATH_SAMPLES`` times over [0, t_end] (coordinate ``path_time``);
+    * ``body_radius`` (agent,) [m]: the omni base's arm L (the robot's size in the figures).
+    """
+    from ..controllers import LeaderControl, PositionControl
+
+    attrs = {"plant_d": int(cl.plant.d)}
+    ext = cl.external
+    ts = np.linspace(0.0, t_end, PATH_SAMPLES)
+    plane = ["x", "y", "z"][:cl.plant.d]
+    if isinstance(ext, LeaderControl):
+        attrs["leader"], attrs["neighbour"] = int(ext.leader), int(ext.neighbour)
+        dv["leader_reference"] = (("time", "leader_component"), np.asarray(ext.reference.evaluate(t)[0]),
+                                  {"units": "m, m, rad"})
+        path = np.asarray(ext.reference.evaluate(ts)[0])[:, :2]
+        if ext.target is not None:
+            dv["shape"] = (("agent", "axis"), np.asarray(ext.target, dtype=float), {"units": "m"})
+    elif isinstance(ext, PositionControl):
+        dv["shape"] = (("agent", "axis"), np.asarray(ext.shape, dtype=float), {"units": "m"})
+        path = np.asarray(ext.frame_position.evaluate(ts)[0])
+    else:
+        path = None
+    if path is not None:
+        coords["path_time"] = ("path_time", ts, {"units": "s"})
+        dv["reference_path"] = (("path_time", "plane"), path, {"units": "m"})
+        coords["plane"] = ("plane", plane[:path.shape[1]])
+    if cl.plant.rigid_body:
+        dv["body_radius"] = (("agent",), np.asarray(cl.plant.arm, dtype=float), {"units": "m"})
+    return attrs
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, tuple):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
