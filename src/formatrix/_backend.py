@@ -229,12 +229,17 @@ def linear(x, K):
 def edge_difference(x, heads: np.ndarray, tails: np.ndarray):
     """``x_j - x_i`` on every edge: x (..., n, d) -> (..., m, d) (heads j, tails i, static numpy indices).
 
-    Two gathers in both namespaces (under XLA each is one fused kernel; per-edge slices
-    stacked together would be 2m + 1 kernels).
+    numpy: two gathers. JAX: for small graphs the m differences of static slices, stacked (XLA
+    fuses them into its consumers; a gather with a batch axis in front comes out transposed and
+    is copied back, three kernels per gather inside the solver loop); gathers for large ones.
 
     >>> edge_difference(np.array([[0.0, 0], [3, 4]]), np.array([1]), np.array([0]))
     array([[3., 4.]])
     """
+    if not is_numpy(x) and heads.shape[0] <= UNROLL_EDGES:
+        import jax.numpy as jnp
+
+        return jnp.stack([x[..., int(a), :] - x[..., int(b), :] for a, b in zip(heads, tails)], axis=-2)
     xp = namespace(x)
     return xp.take(x, heads, axis=-2) - xp.take(x, tails, axis=-2)
 
