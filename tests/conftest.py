@@ -19,20 +19,14 @@ from formatrix.graph import Graph, complete_graph
 from formatrix.references import ConstantReference, PaperPath, StackedReference
 from formatrix.simulation import InitialState, Problem, SolverOptions, simulate
 
+from paper_data import G1_EDGES, NAMES, Q0, QD0, ROBOT, SHAPE, VRS
+
 SHORT_T_END = 3.0  # [s]
-NAMES = ("1", "2", "3", "4", "5", "6")
-_H = 1.5 * np.sin(np.pi / 3)
-SHAPE = np.array([[0, 0], [-0.75, -_H], [0.75, -_H], [-1.5, -2 * _H], [0, -2 * _H], [1.5, -2 * _H]])
-Q0 = np.array([[-6, 5, np.pi / 6], [-7, 3, 0], [-5, 3, np.pi / 4], [-7, 2, np.pi / 2], [-6, 1, 3 * np.pi / 2],
-               [-6, 0, np.pi / 4]])
-QD0 = np.array([[1 / 4, 1 / 13, 0], [1 / 5, 1 / 5, 0], [1 / 10, 3 / 20, 0], [1 / 50, 1 / 70, 0], [1 / 7, 1 / 5, 0],
-                [1 / 4, 1 / 30, 0]])
-G1_EDGES = np.array([(1, 2), (1, 3), (2, 3), (2, 4), (2, 5), (3, 5), (3, 6), (4, 5), (5, 6)]) - 1
 
 
 def paper_problem(name: str, *, t_end: float = SHORT_T_END, snapshot_times=()) -> Problem:
     """The paper scenario ``name`` ("paper-leader", "paper-position", "paper-position-no-omega")."""
-    robot = OmniRobot(base_mass=1.5, arm=0.2, wheel_radius=0.024, base_inertia=0.0216, wheel_inertia=12.24e-6, n=6)
+    robot = OmniRobot(**ROBOT, n=6)
     ori = OrientationControl(robot.rotational_inertia, 16.0, 8.0)
     config = {"agents": {"names": list(NAMES), "arm": 0.2}}
     if name == "paper-leader":
@@ -45,8 +39,7 @@ def paper_problem(name: str, *, t_end: float = SHORT_T_END, snapshot_times=()) -
                                                                "reference": {"type": "paper_path"}}})
     else:
         rho = 50.0 if name == "paper-position" else 0.0
-        vrs = SHAPE.copy()
-        vrs[[3, 5]] = vrs[[5, 3]]
+        vrs = VRS
         g = complete_graph(6, names=NAMES)
         zs = np.linalg.norm(vrs[g.edges[:, 1]] - vrs[g.edges[:, 0]], axis=1)
         fl = FormationLaw(g, BarrierSpring(zs, 10.0), 20.0)

@@ -16,6 +16,7 @@ import numpy as np
 import formatrix as fx
 from formatrix import exceptions as E
 from formatrix.scenarios import scenario_from_dict
+from paper_data import G1_EDGES_1BASED
 
 TINY = {
     "name": "tiny", "agents": {"count": 3, "model": "point_mass", "mass": 1.0},
@@ -46,7 +47,7 @@ def position(**overrides):
 
 
 H = 1.5 * math.sin(math.radians(60))
-G1 = [[1, 2], [1, 3], [2, 3], [2, 4], [2, 5], [3, 5], [3, 6], [4, 5], [5, 6]]
+G1 = G1_EDGES_1BASED
 
 # (bad input, how it is provoked, thunk, exception type)
 CASES = [

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from hypothesis import settings
 from hypothesis import strategies as st
+from paper_data import G1_EDGES, SHAPE
 
 import formatrix as fx
 
@@ -160,10 +161,9 @@ def numerical_gradient(fun, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
 
 def g1_graph() -> fx.Graph:
     """The paper's graph G1 (0-based): minimally rigid, 6 agents, 9 edges."""
-    return fx.Graph(6, [(0, 1), (0, 2), (1, 2), (1, 3), (1, 4), (2, 4), (2, 5), (3, 4), (4, 5)])
+    return fx.Graph(6, G1_EDGES)
 
 
 def desired_shape() -> np.ndarray:
     """The desired shape of paper_scenarios.md, (6, 2) [m]: side-1.5 m triangles, apex up."""
-    h = 1.5 * np.sin(np.radians(60.0))
-    return np.array([[0.0, 0.0], [-0.75, -h], [0.75, -h], [-1.5, -2 * h], [0.0, -2 * h], [1.5, -2 * h]])
+    return SHAPE.copy()

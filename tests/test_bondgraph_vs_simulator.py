@@ -6,8 +6,9 @@ import pytest
 
 import formatrix as fx
 from formatrix.bondgraph import control_law, derive_equations, ips_bond_graph, ips_numeric
+from paper_data import G1_EDGES
 
-G1 = fx.Graph(6, np.array([(1, 2), (1, 3), (2, 3), (2, 4), (2, 5), (3, 5), (3, 6), (4, 5), (5, 6)]) - 1)
+G1 = fx.Graph(6, G1_EDGES)
 G2 = fx.complete_graph(6)
 
 

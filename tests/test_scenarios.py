@@ -8,6 +8,7 @@ import pytest
 import formatrix as fx
 from formatrix.exceptions import ScenarioError
 from formatrix.scenarios import scenario_from_dict
+from paper_data import G1_EDGES, Q0
 
 H = 1.5 * math.sin(math.radians(60))
 SHAPE = np.array([[0, 0], [-0.75, -H], [0.75, -H], [-1.5, -2 * H], [0, -2 * H], [1.5, -2 * H]])
@@ -34,7 +35,7 @@ def test_paper_leader_encodes_the_page():
     pb = sc.problem
     cl = pb.closed_loop
     assert sc.graph.names == tuple("123456")
-    assert sc.graph.edges.tolist() == (np.array([(1, 2), (1, 3), (2, 3), (2, 4), (2, 5), (3, 5), (3, 6), (4, 5), (5, 6)]) - 1).tolist()
+    assert sc.graph.edges.tolist() == G1_EDGES.tolist()
     np.testing.assert_allclose(cl.formation.z_star, 1.5)
     np.testing.assert_allclose(cl.formation.coupling.mu, 10.0)
     np.testing.assert_allclose(cl.formation.damping, 20.0)
@@ -43,7 +44,7 @@ def test_paper_leader_encodes_the_page():
     assert robot.rotational_inertia[0] == pytest.approx(0.0216 + 3 * 12.24e-6 * 0.04 / (2 * 0.024**2))
     np.testing.assert_allclose(sc.shape, SHAPE, atol=1e-15)
     ini = pb.initial
-    np.testing.assert_array_equal(ini.positions, [[-6, 5], [-7, 3], [-5, 3], [-7, 2], [-6, 1], [-6, 0]])
+    np.testing.assert_array_equal(ini.positions, Q0[:, :2])
     np.testing.assert_allclose(ini.angles, [np.pi / 6, 0, np.pi / 4, np.pi / 2, 3 * np.pi / 2, np.pi / 4], rtol=1e-15)
     np.testing.assert_array_equal(ini.velocities, [[1 / 4, 1 / 13], [1 / 5, 1 / 5], [1 / 10, 3 / 20], [1 / 50, 1 / 70], [1 / 7, 1 / 5], [1 / 4, 1 / 30]])
     ext = cl.external

@@ -8,12 +8,7 @@ import xarray as xr
 import formatrix as fx
 from formatrix.agents import omni_input_matrix, omni_input_matrix_inverse
 
-H = 1.5 * np.sin(np.pi / 3)
-SHAPE = np.array([[0, 0], [-0.75, -H], [0.75, -H], [-1.5, -2 * H], [0, -2 * H], [1.5, -2 * H]])
-G1 = np.array([(1, 2), (1, 3), (2, 3), (2, 4), (2, 5), (3, 5), (3, 6), (4, 5), (5, 6)]) - 1
-Q0 = np.array([[-6, 5, np.pi / 6], [-7, 3, 0], [-5, 3, np.pi / 4], [-7, 2, np.pi / 2], [-6, 1, 3 * np.pi / 2], [-6, 0, np.pi / 4]])
-QD0 = np.array([[1 / 4, 1 / 13, 0], [1 / 5, 1 / 5, 0], [1 / 10, 3 / 20, 0], [1 / 50, 1 / 70, 0], [1 / 7, 1 / 5, 0], [1 / 4, 1 / 30, 0]])
-ROBOT = dict(base_mass=1.5, arm=0.2, wheel_radius=0.024, base_inertia=0.0216, wheel_inertia=12.24e-6)
+from paper_data import G1_EDGES as G1, H, Q0, QD0, ROBOT, SHAPE  # noqa: F401
 FAST = fx.SolverOptions(output_dt=0.05)
 
 
