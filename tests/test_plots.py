@@ -117,7 +117,7 @@ def test_wheels_sit_on_the_arm_and_push_tangentially(leader_result):
     assert np.allclose(np.sum(arm * along, axis=-1), 0.0, atol=1e-12)
 
 
-def test_reference_path_from_the_config_covers_t_end(leader_result):
+def test_reference_path_from_the_model_covers_t_end(leader_result):
     path = plots._reference_path(leader_result)
     assert np.allclose(path[0], [-6, 5]) and np.allclose(path[-1], PaperPath()(3.0)[0])
 
@@ -165,10 +165,29 @@ def test_bad_options_are_errors(leader_result, tmp_path):
         plots.write_figures(leader_result, tmp_path, kind="position")
 
 
+@pytest.mark.parametrize("values,scale,bottom", [
+    (np.array([1.0, 1e-3, 1e-9]), "log", 5e-10),              # nine decades: log, down to the smallest / 2
+    (np.array([1.0, 1e-20]), "log", 0.5e-14),                  # the floor stops 14 decades below the peak
+    (np.array([1.0, 0.5, 0.02]), "linear", 0.0),               # under two decades: linear, from 0
+    (np.array([0.0, -1.0, np.nan]), "linear", None),           # nothing positive: left alone
+])
+def test_log_axis_rule(values, scale, bottom):
+    """The rule for log error axes, on values whose answer is known."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    lim = ax.get_ylim()
+    plots._log_floor(ax, values)
+    assert ax.get_yscale() == scale
+    if bottom is None:
+        assert ax.get_ylim() == lim
+    else:
+        assert ax.get_ylim()[0] == pytest.approx(bottom)
+    plt.close(fig)
+
+
 def test_log_and_linear_options(position_result, no_omega_result):
-    e = position_result.position_error_norm
-    want = "log" if e.max() >= 100 * e[e > 0].min() else "linear"
-    assert plots.plot_position_error_norm(position_result, log=True).axes[0].get_yscale() == want
+    # the rule itself is test_log_axis_rule; here: log=False is always linear
     assert plots.plot_position_error_norm(position_result, log=False).axes[0].get_yscale() == "linear"
     # under two decades a log axis shows nothing: it stays linear, from 0
     ax = plots.plot_position_error_norm(no_omega_result, log=True).axes[0]
