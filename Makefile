@@ -10,9 +10,9 @@ $(BIN)/python:
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found; set PYTHON=/path/to/python3.11" >&2; exit 2; }
 	$(PYTHON) -m venv $(VENV)
 
-$(STAMP): $(BIN)/python pyproject.toml
+$(STAMP): $(BIN)/python pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[test,jax]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test,jax]"
 	@touch $(STAMP)
 
 test: $(STAMP)
@@ -22,7 +22,7 @@ demo: $(STAMP)
 	$(BIN)/formatrix reproduce --out out/paper --force
 
 bench: $(STAMP)
-	$(BIN)/python -m pip install --quiet -e ".[bench,jax]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[bench,jax]"
 	$(BIN)/python benchmarks/run.py
 
 clean:
