@@ -10,8 +10,9 @@ closed loop, every engine and the controller alone take them from:
   actuator commands that realise the translational efforts ``u_r`` (..., n, d) [N] and the
   rotational ones ``u_phi`` (..., n) [N m] (point masses: the forces themselves; omni bases:
   wheel torques ``tau = G(q)^-1 (u_r + u_phi + C qdot)``);
-* ``dynamics(angles, velocities, angular_velocities, commands) -> (acc, alpha)``: the
-  accelerations the plant answers with (``alpha`` None without an angle).
+* ``dynamics(angles, velocities, angular_velocities, commands, external_forces=None) -> (acc, alpha)``:
+  the accelerations the plant answers with (``alpha`` None without an angle), external forces on
+  the bodies (..., n, d) [N] added to the commands' effect.
 """
 
 from __future__ import annotations
@@ -69,9 +70,10 @@ class PointMass:
         """The commands are the forces ``u_r`` (..., n, d) [N] themselves."""
         return u_r
 
-    def dynamics(self, angles, velocities, angular_velocities, commands):
-        """``(M^-1 u, None)``."""
-        return self.acceleration(commands), None
+    def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None):
+        """``(M^-1 (u + f_ext), None)``; ``external_forces`` (..., n, d) [N] act on the masses
+        besides the commands (disturbances, the inputs of :func:`formatrix.linearize`)."""
+        return self.acceleration(commands if external_forces is None else commands + external_forces), None
 
     def params(self) -> dict:
         return {"model": "point_mass", "masses": self.masses.tolist(), "d": self.d}
@@ -237,11 +239,14 @@ class OmniRobot:
         wrench = [u_r[..., 0] + cw * velocities[..., 1], u_r[..., 1] - cw * velocities[..., 0], u_phi]
         return matvec(_inverse_rows(angles, self.wheel_radius, self.arm), wrench)
 
-    def dynamics(self, angles, velocities, angular_velocities, commands):
-        """The plant ``M_b qddot = G(q) tau - C(q, qdot) qdot``: ``(acc (..., n, 2), alpha (..., n))``."""
+    def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None):
+        """The plant ``M_b qddot = G(q) tau - C(q, qdot) qdot + (f_ext, 0)``: ``(acc (..., n, 2),
+        alpha (..., n))``; ``external_forces`` (..., n, 2) [N] act on the bases' centres of mass."""
         cw = self.coriolis_coefficient * angular_velocities
         w = matvec(_input_rows(angles, self.wheel_radius, self.arm), commands)
         acc = stack([w[..., 0] - cw * velocities[..., 1], w[..., 1] + cw * velocities[..., 0]])
+        if external_forces is not None:
+            acc = acc + external_forces
         return acc / self.translational_mass[:, None], w[..., 2] / self.rotational_inertia
 
     def params(self) -> dict:

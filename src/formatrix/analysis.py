@@ -9,6 +9,8 @@ import math
 
 import numpy as np
 
+from .geometry import place_shape
+
 __all__ = ["summary", "leader_index", "leader_target", "leader_formation_target"]
 
 
@@ -26,15 +28,8 @@ def leader_formation_target(result) -> np.ndarray | None:
     ds = result.dataset
     if "shape" not in ds or "neighbour" not in ds.attrs or "leader_reference" not in ds:
         return None
-    S = ds["shape"].values
-    L, j = leader_index(result), int(ds.attrs["neighbour"])
-    ref = ds["leader_reference"].values                     # (n_t, 3)
-    d = S[L] - S[j]
-    th = ref[:, 2] - math.atan2(d[1], d[0])                 # rotation of the shape at every sample
-    c, s = np.cos(th)[:, None], np.sin(th)[:, None]
-    rel = S - S[L]                                          # (n, 2)
-    placed = np.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], axis=-1)
-    return ref[:, None, :2] + placed
+    return place_shape(ds["shape"].values, leader_index(result), int(ds.attrs["neighbour"]),
+                       ds["leader_reference"].values)
 
 
 def leader_target(result) -> np.ndarray:

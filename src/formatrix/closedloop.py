@@ -139,8 +139,9 @@ class ClosedLoop:
         return "formation"
 
     # ------------------------------------------------------------------ hot path
-    def _step(self, t, y):
-        """Everything the right-hand side computes, at time t and state y.
+    def _step(self, t, y, external_forces=None):
+        """Everything the right-hand side computes, at time t and state y (external forces on
+        the agents (..., n, d) [N] optional: disturbances, the inputs of a linearisation).
 
         Vectorised over edges and agents; y may also carry leading batch axes (B, size) with
         t of shape (B,) (the time series of a run, or many runs), for which every output gains
@@ -154,7 +155,7 @@ class ClosedLoop:
         out = {"formation": fo, "external": ext, "u_r": u_r}
         ori = self.orientation.evaluate(t, phi, w) if self.orientation is not None else None
         commands = self.plant.inverse_dynamics(phi, v, w, u_r, None if ori is None else ori["u_phi"])
-        acc, alpha = self.plant.dynamics(phi, v, w, commands)
+        acc, alpha = self.plant.dynamics(phi, v, w, commands, external_forces)
         if ori is not None:
             out.update(orientation=ori, torques=commands)
         out["commands"] = commands
@@ -168,9 +169,10 @@ class ClosedLoop:
         :meth:`rhs` feeds the plant."""
         return self._step(t, y)["commands"]
 
-    def rhs(self, t, y) -> np.ndarray:
-        """``dy/dt`` at time t [s] and flat state y (or a batch: t (B,), y (B, size))."""
-        return self._step(t, y)["ydot"]
+    def rhs(self, t, y, external_forces=None) -> np.ndarray:
+        """``dy/dt`` at time t [s] and flat state y (or a batch: t (B,), y (B, size)); optional
+        external forces on the agents (..., n, d) [N]."""
+        return self._step(t, y, external_forces)["ydot"]
 
     # ------------------------------------------------------------------ diagnostics
     def initial_state(self, positions, velocities, angles=None, angular_velocities=None, zt=None) -> np.ndarray:

@@ -267,7 +267,10 @@ def _sliding(lam, rho, eps):
     """The sliding term per sample, lam (..., k): the norm is over the last axis."""
     xp = namespace(lam)
     # numpy: vecdot is the old single-state dot, bit for bit; JAX: additions that fuse
-    den = xp.maximum(xp.sqrt(xp.vecdot(lam, lam, axis=-1) if is_numpy(lam) else sum_last(lam * lam)), eps)
+    sq = xp.vecdot(lam, lam, axis=-1) if is_numpy(lam) else sum_last(lam * lam)
+    # |lambda| through a safe sqrt: the same values, and a finite derivative at lambda = 0
+    # (the linearisation differentiates the law there; d sqrt(s) at s = 0 would give 0 * inf)
+    den = xp.maximum(xp.where(sq > 0.0, xp.sqrt(xp.where(sq > 0.0, sq, 1.0)), 0.0), eps)
     safe = xp.where(den == 0.0, 1.0, den)
     return xp.where(den == 0.0, 0.0, rho / safe)[..., None] * lam
 

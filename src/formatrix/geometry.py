@@ -36,6 +36,7 @@ __all__ = [
     "formation_sparse",
     "leader_angle",
     "leader_matrix",
+    "place_shape",
     "transformation_matrix",
     "wrap_angle",
 ]
@@ -276,6 +277,35 @@ def leader_matrix(positions, leader: int, neighbour: int) -> np.ndarray:
     A[2, 2 * L : 2 * L + 2] = (-s / z, c / z)
     A[2, 2 * j : 2 * j + 2] = (s / z, -c / z)
     return A
+
+
+def place_shape(shape, leader: int, neighbour: int, a, adot=None):
+    """The shape placed by leader coordinates: the leader at ``a[:2]`` and the leader edge
+    ``r_L - r_j`` at the angle ``a[2]`` (the desired formation of leader control).
+
+    shape (n, 2) [m]; a (..., 3) [m, m, rad] gives positions (..., n, 2) [m]. With ``adot``
+    (..., 3) [m/s, m/s, rad/s] it returns ``(positions, velocities)``: the placed shape's
+    rigid motion, ``v_i = adot[:2] + adot[2] J (r_i - r_L)``.
+
+    >>> S = [[0.0, 0.0], [-1.0, 0.0]]
+    >>> np.round(place_shape(S, 0, 1, [2.0, 1.0, np.pi / 2]), 12) + 0.0
+    array([[2., 1.],
+           [2., 0.]])
+    """
+    S = _validate.positions(shape)
+    L, j, dv, _ = _leader_pair(S, leader, neighbour)
+    a = np.asarray(a, dtype=float)
+    th = a[..., 2] - np.arctan2(dv[1], dv[0])                  # rotation of the shape
+    c, s = np.cos(th)[..., None], np.sin(th)[..., None]
+    rel = S - S[L]
+    turned = np.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], axis=-1)
+    placed = a[..., None, :2] + turned
+    if adot is None:
+        return placed
+    adot = np.asarray(adot, dtype=float)
+    w = adot[..., 2][..., None]
+    vel = adot[..., None, :2] + w[..., None] * np.stack([-turned[..., 1], turned[..., 0]], axis=-1)
+    return placed, vel
 
 
 def transformation_matrix(positions, edges, leader: int, neighbour: int) -> np.ndarray:
