@@ -17,6 +17,7 @@ def test_show_prints_config_and_rigidity(capsys):
     assert main(["show", "paper-leader"]) == 0
     out = capsys.readouterr().out
     assert '"controller"' in out and "minimally rigid" in out and "rank F(r) = 9" in out
+    assert "slowest decay rate 0.1298 1/s" in out and "predicted settling time (2 %): 30.15 s" in out
 
 
 def test_run_writes_every_output(tmp_path, capsys):
@@ -27,6 +28,10 @@ def test_run_writes_every_output(tmp_path, capsys):
     assert summ["scenario"] == "paper-position" and summ["t_end"] == 4.0
     assert fx.Result.load(out / "result.nc").success
     assert (out / "figures" / "omega_norm.png").stat().st_size > 0
+    assert (out / "figures" / "slowest_mode.png").stat().st_size > 0
+    conv = summ["convergence"]
+    assert conv["predicted_decay_rate"] > 0 and conv["jacobian"] == "jax"
+    assert {"measured_decay_rate", "measured_settling_time_s", "predicted_settling_time_s"} <= set(conv)
     anims = list(out.glob("animation.*"))
     assert len(anims) == 1 and anims[0].suffix in {".gif", ".mp4"} and anims[0].stat().st_size > 0
     # a second run into the same folder needs --force

@@ -96,9 +96,22 @@ def _bondgraph(scenario, folder):
                                    name=scenario.name)
 
 
+def _prediction(scenario, rep):
+    """The linearisation's convergence prediction at the target, or None (with a note) when the
+    scenario has no isolated target to linearise about."""
+    from .linearization import predict_convergence
+
+    try:
+        return predict_convergence(scenario)
+    except FormatrixError as exc:
+        rep.info(f"formatrix: no convergence prediction for {scenario.name}: {exc}")
+        return None
+
+
 def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True):
     """Simulate a scenario and write result.nc, summary.json, figures/ and the animation."""
     from .analysis import summary
+    from .linearization import convergence_summary
     from .simulation import simulate
 
     rep.info(f"formatrix: running {scenario.name} ({scenario.problem.t_end:g} s simulated) -> {out}")
@@ -107,12 +120,19 @@ def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True):
     wall = time.perf_counter() - t0
     result.save(os.path.join(out, "result.nc"))
     summ = summary(result, wall_time_s=wall)
+    prediction = _prediction(scenario, rep)
+    summ["convergence"] = convergence_summary(prediction, result)
     _write_json(os.path.join(out, "summary.json"), summ)
     figures = []
     if scenario.outputs.get("figures", True):
-        from .plots import write_figures
+        from .plots import plot_slowest_mode, write_figures
 
         figures = write_figures(result, os.path.join(out, "figures"))
+        if prediction is not None and result.positions.shape[2] == 2:
+            from .plots import _save
+
+            fig = plot_slowest_mode(prediction, name=scenario.name)
+            figures.append(_save(fig, os.path.join(out, "figures", "slowest_mode.png"), 150))
     anim = None
     if animation and scenario.outputs.get("animation", True) and result.positions.shape[2] != 2:
         rep.info(f"formatrix: no animation for {scenario.name}: it is drawn in the plane, the team moves in d = {result.positions.shape[2]}")
@@ -147,6 +167,10 @@ def _cmd_show(args, rep):
         print(rigidity_report(sc.shape, sc.graph))
     print("\n# rigidity at the initial positions r(0)")
     print(rigidity_report(ini.positions, sc.graph))
+    pred = _prediction(sc, rep)
+    if pred is not None:
+        print("\n# convergence predicted by the linearisation at the target (fx.predict_convergence)")
+        print(pred.describe())
     return EXIT_OK
 
 

@@ -46,6 +46,7 @@ __all__ = [
     "plot_energies",
     "plot_lyapunov",
     "plot_plane",
+    "plot_slowest_mode",
     "write_figures",
     "DEFAULT_SNAPSHOTS",
 ]
@@ -591,6 +592,52 @@ def plot_plane(result, time: float, *, body_radius: float | None = None) -> Figu
     k = result.at(time)
     plane.update(k)
     ax.set_title(_plane_title(result, t[k]))
+    return fig
+
+
+@_styled
+def plot_slowest_mode(prediction, *, name: str = "") -> Figure:
+    """The slowest mode of the linearised closed loop as arrows on the formation.
+
+    ``prediction`` is a :class:`~formatrix.ConvergencePrediction`; the formation is drawn at
+    its operating point (agents numbered, ECB edges grey) and each agent's share of the mode
+    as an arrow (the largest a fifth of the formation's size; a mode is defined up to sign and
+    scale). The title gives the eigenvalue [1/s], the decay rate and the predicted settling
+    time; planar teams only (axes in m).
+    """
+    lin = prediction.linearization
+    cl = lin.closed_loop
+    r = np.asarray(cl.layout.unpack(lin.state)[0])
+    if r.shape[1] != 2:
+        raise FormatrixValueError(f"the slowest mode is drawn in the plane; the team moves in d = {r.shape[1]}")
+    g = cl.graph
+    mode = np.asarray(prediction.mode)
+    size = float(np.max(np.ptp(r, axis=0))) or 1.0
+    arrows = mode * (0.2 * size)
+    fig, ax = _figure((6.4, 5.2))
+    segs = np.stack([r[g.edges[:, 0]], r[g.edges[:, 1]]], axis=1)
+    ax.add_collection(LineCollection(segs, colors="0.6", linewidths=1.0, zorder=1, label="ECB edges"))
+    for i in range(g.n):
+        ax.plot(*r[i], "o", color=agent_color(i), ms=9, zorder=3)
+        ax.annotate(g.label(i), r[i], xytext=(-10, 6), textcoords="offset points", fontsize=9)
+    ax.quiver(r[:, 0], r[:, 1], arrows[:, 0], arrows[:, 1], angles="xy", scale_units="xy", scale=1.0,
+              color="tab:red", width=0.006, zorder=4, label="slowest mode (positions)")
+    lo = np.minimum(r, r + arrows).min(axis=0) - 0.15 * size
+    hi = np.maximum(r, r + arrows).max(axis=0) + 0.15 * size
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("$x$ [m]")
+    ax.set_ylabel("$y$ [m]")
+    lam = prediction.slowest_eigenvalue
+    eig = f"$\\lambda$ = {lam.real:.3g} {'+' if lam.imag >= 0 else '-'} {abs(lam.imag):.3g}j 1/s"
+    if prediction.decay_rate > 0:
+        tail = f"decay {prediction.decay_rate:.3g} 1/s, settles (2 %) in {prediction.settling_time:.3g} s"
+    else:
+        tail = "not asymptotically stable"
+    head = f"{name}: " if name else ""
+    ax.set_title(f"{head}slowest mode at the target (t = {lin.t:g} s)\n{eig}; {tail}")
+    ax.legend(loc="best")
     return fig
 
 
