@@ -24,6 +24,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[bench,jax]"
 	$(BIN)/python benchmarks/run.py
+	$(BIN)/python benchmarks/discrete_gradient.py
 
 clean:
 	rm -rf $(VENV) out build src/*.egg-info .pytest_cache .hypothesis

@@ -13,10 +13,12 @@ from scipy.spatial.distance import pdist
 from .. import _validate
 from ..closedloop import ClosedLoop
 from ..exceptions import DegenerateConfigurationError, FormatrixValueError
+from .discrete_gradient import DiscreteGradient
 
 __all__ = ["SolverOptions", "InitialState", "Problem", "min_pair_distance", "METHODS"]
 
-METHODS = {"DOP853": si.DOP853, "RK45": si.RK45, "RK23": si.RK23, "Radau": si.Radau, "BDF": si.BDF, "LSODA": si.LSODA}
+METHODS = {"DOP853": si.DOP853, "RK45": si.RK45, "RK23": si.RK23, "Radau": si.Radau, "BDF": si.BDF, "LSODA": si.LSODA,
+           "discrete-gradient": DiscreteGradient}
 
 #: Largest number of output samples and of forced solver steps one run may ask for.
 MAX_SAMPLES = 1e6
@@ -31,7 +33,8 @@ class SolverOptions:
     """Integrator settings.
 
     method : one of DOP853 (default: explicit 8th order, the loops are non-stiff), RK45,
-        RK23, Radau, BDF, LSODA.
+        RK23, Radau, BDF, LSODA (scipy's), or "discrete-gradient" (the energy-preserving
+        scheme of :mod:`formatrix.simulation.discrete_gradient`, numpy engine).
     rtol, atol : tolerances (defaults 1e-8, 1e-10: final errors of 1e-6 m need atol << 1e-6).
     max_step : float [s], largest step (default inf).
     output_dt : float [s], spacing of the sampled output (default 0.02 s).

@@ -13,6 +13,7 @@ import numpy as np
 from ..exceptions import DegenerateConfigurationError
 from .events import (_ContactGuard, _Progress, collision_message, failure_message, locate_contact,
                      non_finite_message, output_grid)
+from .discrete_gradient import DiscreteGradient
 from .problem import METHODS, Problem
 from .result import Result
 
@@ -47,7 +48,9 @@ def simulate(problem: Problem, progress=None) -> Result:
 
     try:
         with np.errstate(divide="raise", invalid="raise", over="raise"):
-            solver = METHODS[opts.method](fun, 0.0, y0, t_end, rtol=opts.rtol, atol=opts.atol, max_step=opts.max_step)
+            cls = METHODS[opts.method]
+            extra = {"closed_loop": cl} if cls is DiscreteGradient else {}
+            solver = cls(fun, 0.0, y0, t_end, rtol=opts.rtol, atol=opts.atol, max_step=opts.max_step, **extra)
             idx = 1
             while solver.status == "running":
                 msg = solver.step()
@@ -97,5 +100,8 @@ def simulate(problem: Problem, progress=None) -> Result:
         "nfev": int(nfev[0]), "njev": int(getattr(solver, "njev", 0) or 0), "nlu": int(getattr(solver, "nlu", 0) or 0),
         "nsteps": int(nsteps), "wall_time_s": float(wall),
     }
+    if isinstance(solver, DiscreteGradient):
+        # the energy balance of every step, W+ - W - h (supplied - dissipated) [J]
+        stats["energy_residual_max"] = float(solver.energy_residual_max)
     return Result.from_run(problem, np.array(ts), np.array(ys), status, message, stats)
 

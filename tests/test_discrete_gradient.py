@@ -1,0 +1,89 @@
+"""The discrete-gradient integrator: the energy balance of every step, its order, agreement with
+DOP853, and what it refuses."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import formatrix as fx
+from formatrix.simulation.discrete_gradient import DiscreteGradient
+
+
+def _point_masses(name, t_end):
+    """A paper scenario with its robots replaced by point masses of the same translational mass."""
+    pr = fx.load_scenario(name).problem
+    cl = pr.closed_loop
+    loop = dataclasses.replace(cl, plant=fx.PointMass(cl.masses, n=cl.graph.n), orientation=None)
+    ini = dataclasses.replace(pr.initial, angles=None, angular_velocities=None)
+    return dataclasses.replace(pr, closed_loop=loop, initial=ini, t_end=t_end)
+
+
+def _solver(problem, **kw):
+    cl = problem.closed_loop
+    y0 = problem.y0()
+    return DiscreteGradient(lambda t, y: cl.rhs(t, y), 0.0, y0, problem.t_end, closed_loop=cl, **kw)
+
+
+@pytest.mark.parametrize("name", ["paper-leader", "paper-position", "paper-position-no-omega"])
+def test_energy_change_of_every_step_is_dissipation_plus_supply(name):
+    problem = _point_masses(name, 2.0)
+    s = _solver(problem, rtol=1e-6, atol=1e-8)
+    W0 = s._energy(s.y)
+    while s.status == "running":
+        s.step()
+    assert s.status == "finished" and len(s.energy_residuals) > 50
+    # W moves by joules over the run (dissipation and supply are real) ...
+    assert abs(s._energy(s.y) - W0) > 1.0
+    # ... and every step's change equals h (supplied - dissipated) to rounding
+    assert s.energy_residual_max <= 1e-10
+
+
+def test_runs_through_simulate_and_agrees_with_dop853():
+    problem = _point_masses("paper-leader", 2.5)
+    ref = fx.simulate(problem, method="DOP853", rtol=1e-11, atol=1e-12)
+    dg = fx.simulate(problem, method="discrete-gradient", rtol=1e-7, atol=1e-9)
+    assert dg.success and dg.solver_stats["method"] == "discrete-gradient"
+    assert dg.solver_stats["energy_residual_max"] <= 1e-10
+    assert np.max(np.abs(dg.positions - ref.positions)) < 1e-5
+    # the run's own pH power balance diagnostic is unaffected by the integrator
+    assert np.max(np.abs(dg.power_balance_residual)) < 1e-8
+
+
+def test_second_order_at_fixed_steps():
+    # a pair of point masses, quadratic ECB and damper: halving h divides the error by 4
+    g = fx.Graph(2, [(0, 1)])
+    law = fx.FormationLaw(graph=g, coupling=fx.QuadraticSpring(z_star=1.0, k=4.0), damping=0.5)
+    loop = fx.ClosedLoop(plant=fx.PointMass(1.0, n=2), formation=law)
+    start = fx.InitialState(positions=[[0.0, 0.0], [1.6, 0.3]], velocities=[[0.1, 0.0], [0.0, -0.2]])
+    problem = fx.Problem(closed_loop=loop, initial=start, t_end=2.0)
+    exact = fx.simulate(problem, rtol=1e-12, atol=1e-13).positions[-1]
+    errs = []
+    for h in (0.02, 0.01, 0.005):
+        s = _solver(problem, rtol=1e3, atol=1e3, max_step=h, first_step=h)
+        while s.status == "running":
+            s.step()
+        errs.append(np.max(np.abs(s.y[:4].reshape(2, 2) - exact)))
+    ratios = np.array(errs[:-1]) / np.array(errs[1:])
+    assert np.all((3.6 < ratios) & (ratios < 4.4)), (errs, ratios)
+
+
+def test_omni_robots_keep_the_translational_balance():
+    pr = fx.load_scenario("paper-leader").problem
+    problem = dataclasses.replace(pr, t_end=1.0)
+    s = _solver(problem, rtol=1e-6, atol=1e-8)
+    while s.status == "running":
+        s.step()
+    assert s.status == "finished" and s.energy_residual_max <= 1e-10
+
+
+def test_refuses_what_it_does_not_cover():
+    pr = _point_masses("paper-leader", 1.0)
+    cl = pr.closed_loop
+    dyn = dataclasses.replace(cl, formation=dataclasses.replace(cl.formation, dynamic=True))
+    with pytest.raises(fx.FormatrixValueError, match="static formation law"):
+        _solver(dataclasses.replace(pr, closed_loop=dyn))
+    with pytest.raises(fx.FormatrixValueError, match="takes no options"):
+        _solver(pr, jac=None)
+    with pytest.raises(fx.FormatrixValueError, match="discrete-gradient"):
+        fx.SolverOptions(method="discrete-gradien")
