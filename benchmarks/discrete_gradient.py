@@ -13,7 +13,6 @@ two runs; nothing is asserted (the tests check correctness).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import time
@@ -28,11 +27,8 @@ CASES = [("DOP853", 1e-6), ("DOP853", 1e-8), ("discrete-gradient", 1e-4), ("disc
 
 
 def point_masses(name, t_end):
-    pr = fx.load_scenario(name).problem
-    cl = pr.closed_loop
-    loop = dataclasses.replace(cl, plant=fx.PointMass(cl.masses, n=cl.graph.n), orientation=None)
-    ini = dataclasses.replace(pr.initial, angles=None, angular_velocities=None)
-    return dataclasses.replace(pr, closed_loop=loop, initial=ini, t_end=t_end)
+    """A paper scenario with its robots replaced by point masses of the same translational mass."""
+    return fx.load_scenario(name).problem.as_point_masses(t_end=t_end)
 
 
 def main(argv=None):

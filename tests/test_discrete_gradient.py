@@ -12,11 +12,7 @@ from formatrix.simulation.discrete_gradient import DiscreteGradient
 
 def _point_masses(name, t_end):
     """A paper scenario with its robots replaced by point masses of the same translational mass."""
-    pr = fx.load_scenario(name).problem
-    cl = pr.closed_loop
-    loop = dataclasses.replace(cl, plant=fx.PointMass(cl.masses, n=cl.graph.n), orientation=None)
-    ini = dataclasses.replace(pr.initial, angles=None, angular_velocities=None)
-    return dataclasses.replace(pr, closed_loop=loop, initial=ini, t_end=t_end)
+    return fx.load_scenario(name).problem.as_point_masses(t_end=t_end)
 
 
 def _solver(problem, **kw):
@@ -87,3 +83,12 @@ def test_refuses_what_it_does_not_cover():
         _solver(pr, jac=None)
     with pytest.raises(fx.FormatrixValueError, match="discrete-gradient"):
         fx.SolverOptions(method="discrete-gradien")
+
+
+def test_as_point_masses_keeps_the_translational_motion():
+    # omni bases under inverse dynamics move their centres exactly as point masses of mass m
+    pr = dataclasses.replace(fx.load_scenario("paper-leader").problem, t_end=2.0)
+    omni = fx.simulate(pr, rtol=1e-10, atol=1e-12)
+    pm = fx.simulate(pr.as_point_masses(), rtol=1e-10, atol=1e-12)
+    assert pm.dataset.attrs["plant"] == "point_mass"
+    assert np.max(np.abs(omni.positions - pm.positions)) < 1e-7

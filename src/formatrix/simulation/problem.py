@@ -108,6 +108,19 @@ class Problem:
             raise FormatrixValueError(
                 f"`max_step` = {self.solver.max_step} s needs more than {MAX_STEPS:.0e} steps over t_end = {self.t_end} s")
 
+    def as_point_masses(self, **changes) -> "Problem":
+        """The same problem with its robots replaced by point masses of their translational mass
+        (no headings, no orientation control); ``changes`` replace further fields (``t_end=...``).
+        For omni bases under inverse dynamics the positions then follow the same law."""
+        import dataclasses
+
+        from ..agents import PointMass
+
+        cl = self.closed_loop
+        loop = dataclasses.replace(cl, plant=PointMass(cl.masses, n=cl.graph.n, d=cl.plant.d), orientation=None)
+        ini = dataclasses.replace(self.initial, angles=None, angular_velocities=None)
+        return dataclasses.replace(self, closed_loop=loop, initial=ini, **changes)
+
     def y0(self) -> np.ndarray:
         cl = self.closed_loop
         n, d = cl.graph.n, cl.plant.d
