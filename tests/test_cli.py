@@ -116,3 +116,57 @@ t_end = 20.0
     assert res.positions.shape[2] == 3
     assert abs(res.distance_errors[-1]).max() < 1e-3
     assert (out / "figures" / "energies.png").exists()
+
+
+def test_force_replaces_formatrix_outputs_and_keeps_the_users_files(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["--quiet", "run", "paper-position", "--out", str(out), "--t-end", "11", "--no-animation"]) == 0
+    assert (out / "figures" / "plane_t=10s.png").exists()
+    (out / "notes.txt").write_text("mine")
+    (out / "figures" / "my-sketch.png").write_bytes(b"not formatrix's")
+    assert main(["--quiet", "run", "paper-position", "--out", str(out), "--t-end", "5", "--no-animation",
+                 "--force"]) == 0
+    # the 11 s run's snapshot is gone with the rest of its outputs; the user's files stay
+    assert not (out / "figures" / "plane_t=10s.png").exists()
+    assert (out / "figures" / "plane_t=4s.png").exists()
+    assert (out / "notes.txt").read_text() == "mine" and (out / "figures" / "my-sketch.png").exists()
+    assert json.loads((out / "summary.json").read_text())["t_end"] == 5.0
+    assert not [p for p in out.iterdir() if p.name.startswith(".formatrix-staging")]
+
+
+def test_a_failed_command_leaves_the_folder_as_it_was(tmp_path):
+    from formatrix._io import OutputFolder, write_text
+
+    out = tmp_path / "o"
+    with OutputFolder(out) as o:
+        write_text(f"{o.staging}/summary.json", "old")
+    try:
+        with OutputFolder(out) as o:
+            write_text(f"{o.staging}/summary.json", "new, half done")
+            raise RuntimeError("the run broke")
+    except RuntimeError:
+        pass
+    assert (out / "summary.json").read_text() == "old"
+    assert sorted(p.name for p in out.iterdir()) == [".formatrix-outputs.json", "summary.json"]
+
+
+def test_plot_and_report_from_saved_runs(tmp_path, capsys):
+    run = tmp_path / "leader"
+    assert main(["--quiet", "run", "paper-leader", "--out", str(run), "--t-end", "3", "--no-animation"]) == 0
+    figs = tmp_path / "figs"
+    assert main(["--quiet", "plot", str(run / "result.nc"), "--out", str(figs)]) == 0
+    assert (figs / "figures" / "leader_error.png").stat().st_size > 0
+    assert main(["--quiet", "plot", str(run / "result.nc"), "--out", str(run), "--force"]) == 2
+    assert "holds the result itself" in capsys.readouterr().err
+    page = tmp_path / "report.html"
+    assert main(["--quiet", "report", str(run), "--out", str(page), "--title", "my runs"]) == 0
+    text = page.read_text()
+    assert "my runs" in text and "paper-leader" in text and text.count("data:image/png;base64") >= 5
+    assert main(["--quiet", "report", str(run), "--out", str(page)]) == 2          # exists: needs --force
+    assert main(["--quiet", "report", str(tmp_path / "nothing"), "--out", str(tmp_path / "r2.html")]) == 2
+
+
+def test_run_reports_honest_timings(tmp_path, capsys):
+    assert main(["run", "paper-position", "--out", str(tmp_path / "t"), "--t-end", "1", "--no-animation"]) == 0
+    err = capsys.readouterr().err
+    assert "done in" in err and "(simulation" in err and "figures" in err

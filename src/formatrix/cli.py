@@ -5,6 +5,8 @@
     formatrix run SCENARIO|FILE --out DIR [--force] [--no-animation] [--t-end T]
     formatrix reproduce --out DIR [--force]
     formatrix bondgraph SCENARIO|FILE --out DIR [--force]
+    formatrix plot RESULT.nc --out DIR [--force] [--animation]
+    formatrix report DIR... --out FILE.html [--force] [--title TITLE]
 
 Exit codes: 0 success, 1 a run that did not complete (collision, solver failure,
 interrupt: the partial result is still written), 2 bad input. Errors are one line on
@@ -61,14 +63,18 @@ class _UsageError(FormatrixError, ValueError):
     pass
 
 
-def _prepare_out(path: str, force: bool) -> str:
+def _prepare_out(path: str, force: bool):
+    """The output folder (an :class:`~formatrix._io.OutputFolder`: outputs are staged and swapped
+    in as a whole at the end; with --force the previous formatrix outputs are replaced)."""
+    from ._io import MANIFEST, OutputFolder
+
     path = os.path.abspath(path)
     if os.path.exists(path) and not os.path.isdir(path):
         raise _UsageError(f"--out {path!r} exists and is not a folder")
-    if os.path.isdir(path) and os.listdir(path) and not force:
-        raise _UsageError(f"the output folder {path!r} exists and is not empty; use --force to write into it")
-    os.makedirs(path, exist_ok=True)
-    return path
+    if os.path.isdir(path) and [f for f in os.listdir(path) if f != MANIFEST] and not force:
+        raise _UsageError(f"the output folder {path!r} exists and is not empty; use --force to replace "
+                          "formatrix's outputs in it (other files are kept)")
+    return OutputFolder(path)
 
 
 def _write_json(path, obj):
@@ -108,16 +114,23 @@ def _prediction(scenario, rep):
         return None
 
 
-def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True):
-    """Simulate a scenario and write result.nc, summary.json, figures/ and the animation."""
+def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True, shown_as: str | None = None):
+    """Simulate a scenario and write result.nc, summary.json, figures/ and the animation into
+    ``out`` (``shown_as``: the folder to name in messages, when ``out`` is a staging folder).
+
+    Returns ``(result, summary, figures, animation, timings)``; timings [s] are ``simulation``,
+    ``figures``, ``animation`` and ``total``, the wall-clock time of each part."""
     from .analysis import summary
     from .linearization import convergence_summary
     from .simulation import simulate
 
-    rep.info(f"formatrix: running {scenario.name} ({scenario.problem.t_end:g} s simulated) -> {out}")
+    t_start = time.perf_counter()
+    timings = {"simulation": 0.0, "figures": 0.0, "animation": 0.0}
+    rep.info(f"formatrix: running {scenario.name} ({scenario.problem.t_end:g} s simulated) -> {shown_as or out}")
     t0 = time.perf_counter()
     result = simulate(scenario, progress=rep.progress(scenario.name))
     wall = time.perf_counter() - t0
+    timings["simulation"] = wall
     result.save(os.path.join(out, "result.nc"))
     summ = summary(result, wall_time_s=wall)
     prediction = _prediction(scenario, rep)
@@ -127,12 +140,14 @@ def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True):
     if scenario.outputs.get("figures", True):
         from .plots import plot_slowest_mode, write_figures
 
+        t0 = time.perf_counter()
         figures = write_figures(result, os.path.join(out, "figures"))
         if prediction is not None and result.positions.shape[2] == 2:
             from .plots import _save
 
             fig = plot_slowest_mode(prediction, name=scenario.name)
             figures.append(_save(fig, os.path.join(out, "figures", "slowest_mode.png"), 150))
+        timings["figures"] = time.perf_counter() - t0
     anim = None
     if animation and scenario.outputs.get("animation", True) and result.positions.shape[2] != 2:
         rep.info(f"formatrix: no animation for {scenario.name}: it is drawn in the plane, the team moves in d = {result.positions.shape[2]}")
@@ -140,8 +155,16 @@ def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True):
         from .animation import write_animation
 
         rep.info(f"formatrix: writing the animation of {scenario.name}")
+        t0 = time.perf_counter()
         anim = write_animation(result, os.path.join(out, "animation"), fps=int(scenario.outputs.get("animation_fps", 20)))
-    return result, summ, figures, anim
+        timings["animation"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+    return result, summ, figures, anim, timings
+
+
+def _timing_text(timings) -> str:
+    parts = [f"{k} {timings[k]:.1f} s" for k in ("simulation", "figures", "animation") if timings.get(k)]
+    return f"{timings['total']:.1f} s" + (f" ({', '.join(parts)})" if parts else "")
 
 
 def _cmd_list(args, rep):
@@ -177,16 +200,19 @@ def _cmd_show(args, rep):
 def _cmd_run(args, rep):
     from .scenarios import load_scenario
 
+    t_start = time.perf_counter()
     overrides = {"simulation": {"t_end": args.t_end}} if args.t_end is not None else None
     sc = load_scenario(args.scenario, overrides=overrides)
-    out = _prepare_out(args.out, args.force)
-    result, summ, figures, anim = run_scenario(sc, out, rep, animation=not args.no_animation)
+    with _prepare_out(args.out, args.force) as out:
+        result, summ, figures, anim, timings = run_scenario(sc, out.staging, rep, animation=not args.no_animation,
+                                                            shown_as=out.path)
+    timings["total"] = time.perf_counter() - t_start
     if not result.success:
         print(f"formatrix: run {sc.name} stopped early ({result.status}): {result.message}; "
-              f"partial result in {os.path.join(out, 'result.nc')}", file=sys.stderr)
+              f"partial result in {os.path.join(out.path, 'result.nc')}", file=sys.stderr)
         return EXIT_FAILED
-    rep.info(f"formatrix: {sc.name} done in {summ['wall_time_s']:.1f} s: {len(figures)} figures"
-             + (f", animation {os.path.basename(anim)}" if anim else "") + f" in {out}")
+    rep.info(f"formatrix: {sc.name} done in {_timing_text(timings)}: {len(figures)} figures"
+             + (f", animation {os.path.basename(anim)}" if anim else "") + f" in {out.path}")
     return EXIT_OK
 
 
@@ -194,10 +220,10 @@ def _cmd_bondgraph(args, rep):
     from .scenarios import load_scenario
 
     sc = load_scenario(args.scenario)
-    out = _prepare_out(args.out, args.force)
-    paths = _bondgraph(sc, out)
+    with _prepare_out(args.out, args.force) as out:
+        paths = _bondgraph(sc, out.staging)
     for p in (paths.values() if isinstance(paths, dict) else paths):
-        rep.info(f"formatrix: wrote {p}")
+        rep.info(f"formatrix: wrote {out.final(p)}")
     return EXIT_OK
 
 
@@ -205,32 +231,78 @@ def _cmd_reproduce(args, rep):
     from .report import ReportEntry, paper_claims, write_report
     from .scenarios import load_scenario
 
-    out = _prepare_out(args.out, args.force)
+    t_start = time.perf_counter()
     entries, failed = [], []
-    for name in PAPER_SCENARIOS:
-        sc = load_scenario(name)
-        folder = os.path.join(out, name)
-        os.makedirs(folder, exist_ok=True)
-        result, summ, figures, anim = run_scenario(sc, folder, rep, animation=not args.no_animation)
-        if not result.success:
-            failed.append(name)
-        links = [("result.nc", f"{name}/result.nc"), ("summary.json", f"{name}/summary.json")]
-        if anim:
-            links.append((os.path.basename(anim), f"{name}/{os.path.basename(anim)}"))
-        try:
-            bg = _bondgraph(sc, os.path.join(folder, "bondgraph"))
-            for p in (bg.values() if isinstance(bg, dict) else bg):
-                links.append((f"bond graph: {os.path.basename(p)}", os.path.relpath(p, out)))
-        except ImportError:
-            pass
-        entries.append(ReportEntry(name=name, title=sc.description or name, description=sc.description,
-                                   figures=figures, claims=paper_claims(name, result), summary=summ, links=links))
-    path = write_report(entries, os.path.join(out, "report.html"),
-                        title="formatrix: the paper's scenarios reproduced")
-    rep.info(f"formatrix: report written to {path}")
+    with _prepare_out(args.out, args.force) as folder_out:
+        out = folder_out.staging
+        for name in PAPER_SCENARIOS:
+            sc = load_scenario(name)
+            folder = os.path.join(out, name)
+            os.makedirs(folder, exist_ok=True)
+            result, summ, figures, anim, _ = run_scenario(sc, folder, rep, animation=not args.no_animation,
+                                                          shown_as=os.path.join(folder_out.path, name))
+            if not result.success:
+                failed.append(name)
+            links = [("result.nc", f"{name}/result.nc"), ("summary.json", f"{name}/summary.json")]
+            if anim:
+                links.append((os.path.basename(anim), f"{name}/{os.path.basename(anim)}"))
+            try:
+                bg = _bondgraph(sc, os.path.join(folder, "bondgraph"))
+                for p in (bg.values() if isinstance(bg, dict) else bg):
+                    links.append((f"bond graph: {os.path.basename(p)}", os.path.relpath(p, out)))
+            except ImportError:
+                pass
+            entries.append(ReportEntry(name=name, title=sc.description or name, description=sc.description,
+                                       figures=figures, claims=paper_claims(name, result), summary=summ, links=links))
+        staged = write_report(entries, os.path.join(out, "report.html"),
+                              title="formatrix: the paper's scenarios reproduced")
+    path = folder_out.final(staged)
+    rep.info(f"formatrix: report written to {path} in {time.perf_counter() - t_start:.1f} s")
     if failed:
         print(f"formatrix: {len(failed)} run(s) stopped early: {', '.join(failed)}; see {path}", file=sys.stderr)
         return EXIT_FAILED
+    return EXIT_OK
+
+
+def _cmd_plot(args, rep):
+    from .plots import write_figures
+    from .simulation import Result
+
+    t_start = time.perf_counter()
+    if not os.path.isfile(args.result):
+        raise _UsageError(f"no result file {args.result!r} (a result.nc that `formatrix run` wrote)")
+    inside = os.path.commonpath([os.path.abspath(args.out), os.path.abspath(args.result)]) == os.path.abspath(args.out)
+    if inside:
+        raise _UsageError(f"--out {args.out!r} holds the result itself; give another folder (replacing its outputs "
+                          "would remove the result)")
+    result = Result.load(args.result)
+    anim = None
+    with _prepare_out(args.out, args.force) as out:
+        figures = write_figures(result, os.path.join(out.staging, "figures"))
+        if args.animation:
+            from .animation import write_animation
+
+            anim = write_animation(result, os.path.join(out.staging, "animation"))
+    rep.info(f"formatrix: {len(figures)} figures" + (f" and {os.path.basename(anim)}" if anim else "")
+             + f" in {out.path} ({time.perf_counter() - t_start:.1f} s)")
+    return EXIT_OK
+
+
+def _cmd_report(args, rep):
+    from .report import entry_from_folder, write_report
+
+    target = os.path.abspath(args.out)
+    if os.path.isdir(target):
+        raise _UsageError(f"--out {target!r} is a folder; give the report's file name (e.g. report.html)")
+    if os.path.exists(target) and not args.force:
+        raise _UsageError(f"{target!r} exists; use --force to replace it")
+    entries = [entry_from_folder(d, report_dir=os.path.dirname(target)) for d in args.folders]
+    names = [e.name for e in entries]
+    if len(set(names)) != len(names):
+        raise _UsageError(f"two folders have the same name {next(n for n in names if names.count(n) > 1)!r}; "
+                          "the report's sections need distinct ones")
+    path = write_report(entries, target, title=args.title)
+    rep.info(f"formatrix: report of {len(entries)} run(s) written to {path}")
     return EXIT_OK
 
 
@@ -257,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("run", parents=[common], help="simulate a scenario; write result.nc, summary.json, figures, animation")
     s.add_argument("scenario", metavar="SCENARIO|FILE")
     s.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    s.add_argument("--force", action="store_true", help="write into an existing, non-empty output folder")
+    s.add_argument("--force", action="store_true", help="replace the formatrix outputs of an existing folder (other files are kept)")
     s.add_argument("--no-animation", action="store_true", help="skip the animation")
     s.add_argument("--t-end", type=float, default=None, metavar="T", help="override the horizon [s]")
     s.set_defaults(func=_cmd_run)
@@ -266,6 +338,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true")
     s.add_argument("--no-animation", action="store_true")
     s.set_defaults(func=_cmd_reproduce)
+    s = sub.add_parser("plot", parents=[common], help="draw the figures (and optionally the animation) of a saved result")
+    s.add_argument("result", metavar="RESULT.nc")
+    s.add_argument("--out", required=True, metavar="DIR", help="output folder (figures/ and the animation)")
+    s.add_argument("--force", action="store_true", help="replace the formatrix outputs of an existing folder")
+    s.add_argument("--animation", action="store_true", help="also write the animation")
+    s.set_defaults(func=_cmd_plot)
+    s = sub.add_parser("report", parents=[common], help="one HTML report from the output folders of saved runs")
+    s.add_argument("folders", nargs="+", metavar="DIR", help="folders written by `formatrix run` (or `plot`)")
+    s.add_argument("--out", required=True, metavar="FILE", help="the report's file, e.g. report.html")
+    s.add_argument("--force", action="store_true", help="replace an existing report file")
+    s.add_argument("--title", default="formatrix: runs", help="the page's title")
+    s.set_defaults(func=_cmd_report)
     s = sub.add_parser("bondgraph", parents=[common], help="write the IPS bond graph (JSON, DOT, picture, equations)")
     s.add_argument("scenario", metavar="SCENARIO|FILE")
     s.add_argument("--out", required=True, metavar="DIR")

@@ -19,7 +19,7 @@ import numpy as np
 from ._io import write_text
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
-__all__ = ["Claim", "ReportEntry", "paper_claims", "write_report", "PAPER_SCENARIOS"]
+__all__ = ["Claim", "ReportEntry", "paper_claims", "write_report", "entry_from_folder", "PAPER_SCENARIOS"]
 
 #: The scenarios :func:`paper_claims` knows.
 PAPER_SCENARIOS = ("paper-leader", "paper-position", "paper-position-no-omega")
@@ -311,6 +311,40 @@ def _summary_value_text(v) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_summary_value_text(x) for x in v) + "]"
     return str(v)
+
+
+def entry_from_folder(folder, *, report_dir=None) -> ReportEntry:
+    """A report section from a run's output folder alone (``formatrix run`` / ``plot`` wrote it):
+    its ``result.nc``, ``summary.json`` (recomputed from the result when absent), the PNG
+    figures in ``figures/`` and the paper's claims when the run is one of the paper's scenarios.
+    ``report_dir``: where the report will be written (links are relative to it)."""
+    import glob
+    import json
+
+    from .analysis import summary
+    from .simulation import Result
+
+    folder = os.fspath(folder)
+    path = os.path.join(folder, "result.nc")
+    if not os.path.isfile(path):
+        raise FormatrixValueError(f"{folder!r} holds no result.nc; give folders that `formatrix run` or "
+                                  "`formatrix plot` wrote")
+    result = Result.load(path)
+    name = str(result.dataset.attrs.get("name", os.path.basename(os.path.abspath(folder))))
+    spath = os.path.join(folder, "summary.json")
+    if os.path.isfile(spath):
+        with open(spath, encoding="utf-8") as fh:
+            summ = json.load(fh)
+    else:
+        summ = summary(result)
+    figures = sorted(glob.glob(os.path.join(folder, "figures", "*.png")))
+    base = os.path.abspath(report_dir or folder)
+    links = [(f, os.path.relpath(os.path.join(folder, f), base)) for f in ("result.nc", "summary.json")
+             if os.path.isfile(os.path.join(folder, f))]
+    anchor = os.path.basename(os.path.abspath(folder)) or name
+    return ReportEntry(name=anchor, title=name, description=f"{result.status}: {result.message}",
+                       figures=tuple(figures), claims=tuple(paper_claims(name, result)), summary=summ,
+                       links=tuple(links))
 
 
 def write_report(entries, path, *, title: str = "formatrix: the paper's simulations reproduced") -> str:
