@@ -88,6 +88,12 @@ CASES = [
     ("unknown scenario", "load_scenario(\"paper-leadr\")", lambda: fx.load_scenario("paper-leadr"), E.ScenarioError),
     ("unknown solver", "`method = \"RK99\"` in [simulation]", tiny(simulation={"method": "RK99"}), E.ScenarioError),
     ("extends cycle", "a.toml extends b.toml extends a.toml", None, E.ScenarioError),
+    ("topology change: no such edge", "`remove_edges = [[\"1\", \"4\"]]` in [[events]] of paper-leader",
+     leader(events=[{"at": 1.0, "remove_edges": [["1", "4"]]}]), E.ScenarioError),
+    ("topology change: no time", "an [[events]] entry without `at`",
+     leader(events=[{"remove_edges": [["2", "3"]]}]), E.ScenarioError),
+    ("topology change: after t_end", "`at = 90` in [[events]] of paper-leader (t_end = 80 s)",
+     leader(events=[{"at": 90.0, "remove_edges": [["2", "3"]]}]), E.ScenarioError),
 ]
 
 

@@ -56,8 +56,8 @@ from .graph import (
 )
 from .porthamiltonian import IPSModel, casimir
 from .references import ConstantReference, PaperPath, Reference, StackedReference, WaypointSpline
-from .rigidity import RigidityReport, is_minimally_rigid, is_rigid, rigidity_report, trivial_motions
-from .simulation import InitialState, Problem, Result, SolverOptions, min_pair_distance, simulate
+from .rigidity import RigidityReport, is_minimally_rigid, is_rigid, rigidity_repair, rigidity_report, trivial_motions
+from .simulation import InitialState, Problem, Result, SolverOptions, TopologyChange, min_pair_distance, simulate
 from .linearization import ConvergencePrediction, Linearization, linearization, linearize, predict_convergence
 from .scenarios import Scenario, list_scenarios, load_scenario
 from .batch import simulate_batch

@@ -63,7 +63,8 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
     distance to the shape placed at a*, which catches a mirrored formation),
     ``min_rho_margin`` and ``rho_condition_violated_until_s`` (position control: the
     condition rho > |F^T f| of Proposition 6), ``final_max_speed``, ``final_max_abs_angle_error``,
-    ``max_power_balance_residual``, ``lyapunov_max_increase``, ``events``, ``solver``
+    ``max_power_balance_residual``, ``lyapunov_max_increase``, ``events``, ``topology_changes`` (time [s],
+    change, needed, rigid, minimally_rigid, ok, repair: agent pairs or None, reason), ``solver``
     (method, rtol, atol, nfev, nsteps) and ``wall_time_s``.
     """
     t = result.t
@@ -77,7 +78,7 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
         "message": result.message,
         "controller": result.controller,
         "t_end": float(t[-1]),
-        "final_max_abs_distance_error": float(np.max(np.abs(result.distance_errors[-1]))),
+        "final_max_abs_distance_error": _finite_max(np.abs(result.distance_errors[-1])),   # edges present at the end
         "min_pair_distance": result.min_pair_distance,
         "min_pair_distance_time": result.min_pair_distance_time,
         "min_pair_agents": [names[i], names[j]],
@@ -90,6 +91,7 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
         "max_power_balance_residual": _finite_max(np.abs(result.power_balance_residual)),
         "lyapunov_max_increase": _finite_max(np.diff(result.lyapunov)) if t.size > 1 else 0.0,
         "events": result.events,
+        "topology_changes": result.topology_changes,
         "solver": {k: stats.get(k) for k in ("method", "rtol", "atol", "nfev", "nsteps")},
         "wall_time_s": float(stats.get("wall_time_s", math.nan)) if wall_time_s is None else float(wall_time_s),
     }

@@ -73,7 +73,7 @@ class StateLayout:
         return r, v, phi, w, zt
 
 
-@pytree(data=("plant", "formation", "external", "orientation"))
+@pytree(data=("plant", "formation", "external", "orientation"), static=("stopped",))
 @dataclass(frozen=True, eq=False)
 class ClosedLoop:
     """Plant + controllers, giving the right-hand side and every diagnostic of a state.
@@ -87,12 +87,15 @@ class ClosedLoop:
         The signal nu (None: the formation law alone).
     orientation : OrientationControl, optional
         Required for an OmniRobot plant; its torques go through ``tau = G^-1 (u_r + u_phi + C qdot)``.
+    stopped : tuple of int
+        Agents that failed and stand still (a topology change): their state does not move.
     """
 
     plant: PointMass | OmniRobot
     formation: FormationLaw
     external: LeaderControl | PositionControl | None = None
     orientation: OrientationControl | None = None
+    stopped: tuple = ()
 
     def __post_init__(self):
         if not isinstance(self.plant, (PointMass, OmniRobot)):
@@ -119,6 +122,21 @@ class ClosedLoop:
     @property
     def graph(self):
         return self.formation.graph
+
+    def with_topology(self, graph, keep, z_star_new, *, stopped=(), require_rigidity=True) -> "ClosedLoop":
+        """The closed loop after a topology change: the formation law on ``graph`` (new edge k is
+        old edge ``keep[k]``, or an added one, -1, with rest length ``z_star_new[k]`` [m]), leader
+        control on the new graph (its rigidity hypotheses checked unless ``require_rigidity`` is
+        False: the checks raise :class:`~formatrix.RigidityError` / GraphError), ``stopped`` the
+        agents that failed so far."""
+        import dataclasses
+
+        formation = self.formation.on_graph(graph, keep, z_star_new)
+        external = self.external
+        if isinstance(external, LeaderControl):
+            external = dataclasses.replace(external, graph=graph, require_rigidity=require_rigidity)
+        return dataclasses.replace(self, formation=formation, external=external,
+                                   stopped=tuple(sorted(set(self.stopped) | {int(i) for i in stopped})))
 
     @cached_property
     def layout(self) -> StateLayout:
@@ -159,6 +177,13 @@ class ClosedLoop:
         if ori is not None:
             out.update(orientation=ori, torques=commands)
         out["commands"] = commands
+        if self.stopped:
+            # failed agents stand still: no motion of their positions or headings
+            still = np.ones(lay.n)
+            still[list(self.stopped)] = 0.0
+            v, acc = v * still[:, None], acc * still[:, None]
+            if w is not None:
+                w, alpha = w * still, alpha * still
         out["ydot"] = lay.pack(v, acc, w, alpha, fo["zdot"] if self.formation.dynamic else None)
         out["acc"] = acc
         return out

@@ -72,6 +72,15 @@ class FormationLaw:
         object.__setattr__(self, "damping", _validate.per_item(self.damping, "damping", self.graph.m,
                                                                  nonnegative=True, unit="N s/m"))
 
+    def on_graph(self, graph: Graph, keep, z_star_new) -> "FormationLaw":
+        """The law on another graph of the same agents (a topology change): new edge k is old
+        edge ``keep[k]`` or an added one (-1) with rest length ``z_star_new[k]`` [m]; the springs
+        and dampers of kept edges are unchanged, added ones take the values the old edges share."""
+        from .graph import remap_edge_values
+
+        return FormationLaw(graph, self.coupling.on_edges(keep, z_star_new),
+                            remap_edge_values(self.damping, keep, "damping"), self.dynamic)
+
     @property
     def z_star(self) -> np.ndarray:
         return self.coupling.z_star
@@ -115,7 +124,7 @@ def _target_check(graph: Graph, leader: int, neighbour: int, target) -> None:
         )
 
 
-@pytree(data=("KPa", "KIa", "reference"), static=("graph", "leader", "neighbour", "target"))
+@pytree(data=("KPa", "KIa", "reference"), static=("graph", "leader", "neighbour", "target", "require_rigidity"))
 @dataclass(frozen=True, eq=False)
 class LeaderControl:
     """Leader-agent control (Section VII): place the formation by its leader and one leader edge.
@@ -135,6 +144,10 @@ class LeaderControl:
         ``a*(t)`` with exact derivatives.
     target : (n, 2) array, optional [m]
         The desired configuration r*; if given, T(r*) must be nonsingular.
+    require_rigidity : bool
+        True (default): the graph must be minimally rigid, the leader edge one of its edges and
+        T(r*) nonsingular (Proposition 3's hypotheses). False: the law is built without them,
+        for a run that goes on after a topology change broke them (``on_loss = "continue"``).
     """
 
     graph: Graph
@@ -144,6 +157,7 @@ class LeaderControl:
     KIa: np.ndarray
     reference: Reference
     target: np.ndarray | None = None
+    require_rigidity: bool = True
 
     def __post_init__(self):
         _require(self.graph, Graph, "graph")
@@ -157,13 +171,15 @@ class LeaderControl:
                 raise GraphError(f"`{name}` = {v} is out of range; agents are 0..{g.n - 1}")
         L, j = int(self.leader), int(self.neighbour)
         pair = {(L, j), (j, L)}
-        if not any(tuple(e) in pair for e in g.edges.tolist()):
+        if not self.require_rigidity:
+            pass
+        elif not any(tuple(e) in pair for e in g.edges.tolist()):
             inc = [tuple(e) for e in g.edges.tolist() if L in e]
             raise GraphError(
                 f"the leader edge ({g.label(L)}, {g.label(j)}) is not an edge of the graph; "
                 f"edges incident to the leader {g.label(L)}: {[(g.label(a), g.label(b)) for a, b in inc]}"
             )
-        if not is_minimally_rigid(g):
+        if self.require_rigidity and not is_minimally_rigid(g):
             raise RigidityError(
                 f"leader control needs a minimally rigid graph (m = 2n - 3 = {2 * g.n - 3} edges, Laman), "
                 f"got n = {g.n}, m = {g.m}, which is "
@@ -177,7 +193,8 @@ class LeaderControl:
         if self.target is not None:
             tgt = _validate.positions(self.target, "target", n=g.n)
             object.__setattr__(self, "target", tgt)
-            _target_check(g, L, j, tgt)
+            if self.require_rigidity:
+                _target_check(g, L, j, tgt)
 
     def state(self, positions, velocities):
         """``a`` (..., 3) and ``adot = A(r) rdot`` (..., 3), without forming A, and the leader

@@ -61,6 +61,24 @@ class Coupling(ABC):
         """The parameters as plain lists (for saving a configuration)."""
         return {"type": type(self).__name__}
 
+    def on_edges(self, keep, z_star_new):
+        """The same coupling on another edge list (a topology change): new edge k is old edge
+        ``keep[k]``, or an added one (``keep[k] = -1``) with rest length ``z_star_new[k]`` [m] and
+        the per-edge parameters the old edges share. Generic over the subclass's per-edge fields
+        (those of shape (m,)), which its constructor must accept by name."""
+        from dataclasses import fields
+
+        from .graph import remap_edge_values
+
+        kw = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray) and v.shape == (self.m,):
+                kw[f.name] = remap_edge_values(v, keep, f.name, z_star_new if f.name == "z_star" else None)
+            else:
+                kw[f.name] = v
+        return type(self)(**kw)
+
 
 def _zstar(z_star, m):
     return _validate.per_item(z_star, "z_star", m if m is not None else np.size(z_star), positive=True, unit="m")
@@ -193,6 +211,11 @@ class CompositeCoupling(Coupling):
 
     z_star: np.ndarray
     couplings: tuple
+
+    def on_edges(self, keep, z_star_new):
+        """Not supported: which part's Hamiltonian an added edge gets would be a guess."""
+        raise FormatrixValueError("a topology change on a per-edge mix of Hamiltonians (CompositeCoupling) is not "
+                                  "supported; give every edge the same [ecb] Hamiltonian")
 
     def __init__(self, m: int, parts):
         owner = np.full(int(m), -1)

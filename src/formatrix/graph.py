@@ -20,6 +20,7 @@ from scipy.sparse.csgraph import connected_components
 from .exceptions import FormatrixTypeError, FormatrixValueError, GraphError
 
 __all__ = [
+    "remap_edge_values",
     "Graph",
     "as_edges",
     "incidence_matrix",
@@ -344,3 +345,30 @@ def from_networkx(g: nx.Graph, *, names_attr: str = "name") -> Graph:
     else:
         names = None
     return Graph(len(nodes), np.array(edges, dtype=np.int64).reshape(-1, 2), names=names)
+
+
+def remap_edge_values(values, keep, name: str, fill=None) -> np.ndarray:
+    """Per-edge values carried over to another edge list (a topology change).
+
+    ``keep[k]`` is the old index of new edge k, or -1 for an added edge, which takes ``fill[k]``
+    when given, else the value every old edge shares (an error when they differ: the value of an
+    added edge would be a guess).
+
+    >>> remap_edge_values(np.array([5.0, 5.0, 5.0]), np.array([2, -1]), "mu").tolist()
+    [5.0, 5.0]
+    """
+    values = np.asarray(values, dtype=float)
+    keep = np.asarray(keep, dtype=np.int64)
+    out = np.empty(keep.shape[0])
+    old = keep >= 0
+    out[old] = values[keep[old]]
+    if np.any(~old):
+        if fill is not None:
+            out[~old] = np.asarray(fill, dtype=float)[~old]
+        elif values.size and np.all(values == values[0]):
+            out[~old] = values[0]
+        else:
+            raise GraphError(f"an added edge needs its `{name}`: the existing edges have different values "
+                             f"({values.min():g} .. {values.max():g})")
+    return out
+

@@ -139,10 +139,18 @@ def _legend(fig, ax, *, ncol=1, handles=None, labels=None):
 
 
 def _time_axis(ax, result, t_max=None):
+    """Time limits and label; every topology change of the run marked by a dashed line and its
+    description (every time plot calls this)."""
     t = result.t
     hi = float(t[-1]) if t_max is None else min(float(t_max), float(t[-1]))
     ax.set_xlim(float(t[0]), hi if hi > t[0] else float(t[0]) + 1.0)
     ax.set_xlabel(_TIME_LABEL)
+    for ch in result.topology_changes:
+        if float(t[0]) <= ch["time"] <= hi:
+            ax.axvline(ch["time"], color="0.3", ls=(0, (4, 3)), lw=0.9, zorder=0.5)
+            ax.annotate(f"{ch['change']}" + ("" if ch["ok"] else " (breaks the graph)"), (ch["time"], 0.98),
+                        xycoords=("data", "axes fraction"), rotation=90, va="top", ha="right", fontsize=7,
+                        color="0.3")
 
 
 def _top(values, default: float = 1.0) -> float:

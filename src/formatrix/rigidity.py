@@ -17,11 +17,17 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _validate
+from .exceptions import RigidityError
 from .geometry import formation_matrix
 from .graph import Graph, as_edges
 
 __all__ = ["RigidityReport", "rigidity_report", "is_minimally_rigid", "is_rigid", "expected_rank",
-           "trivial_motions"]
+           "trivial_motions", "rigidity_repair", "NEEDS"]
+
+#: What each controller needs of its graph: leader control a minimally rigid one (T(r) square and
+#: invertible, Proposition 3), the formation law alone a rigid one (a unique shape up to rigid
+#: motion), position control nothing (each agent is pinned to its VRS point).
+NEEDS = {"leader": "minimally rigid", "formation": "rigid", "position": None}
 
 #: Largest ``d n`` for which the report computes the rank of a dense F(r) by SVD.
 DENSE_RANK_LIMIT = 6000
@@ -83,6 +89,84 @@ def is_minimally_rigid(graph_or_n, edges=None, *, d: int = 2) -> bool:
     """
     n, e = _key(graph_or_n, edges)
     return _combinatorial(n, np.ascontiguousarray(e).tobytes(), d)[1]
+
+
+def rigidity_repair(positions, edges, *, active=None, needed: str | None = "rigid",
+                    sensing_range: float = np.inf, exclude=(), seed: int = 0) -> dict:
+    """Is the graph on the ``active`` agents (default all) what a controller ``needed``
+    ("minimally rigid", "rigid" or None), and which smallest set of edges restores it?
+
+    Candidates are the missing pairs of active agents within ``sensing_range`` [m] of each other
+    at ``positions`` (n, d) [m], nearest first, except the pairs in ``exclude`` (e.g. the links
+    that just failed). Generic rigidity is a matroid (the rows of F at
+    generic positions), so adding, greedily, every candidate that raises the generic rank of F
+    reaches full rank with the fewest edges there are (any two maximal independent extensions
+    have the same size); the result is checked with PyRigi's pebble game (d = 2) or randomized
+    test. Returns ``rigid``, ``minimally_rigid``, ``ok`` (the need is met), ``repair`` (a list of
+    agent pairs, [] when ok, None when no set of candidates restores it) and ``reason``.
+
+    >>> square = [[0, 0], [1, 0], [1, 1], [0, 1]]
+    >>> rigidity_repair(square, [(0, 1), (1, 2), (2, 3), (3, 0)], needed="minimally rigid")["repair"]
+    [(0, 2)]
+    """
+    r = _validate.positions(positions)
+    n, d = r.shape
+    act = np.arange(n) if active is None else np.unique(np.asarray(active, dtype=np.int64))
+    e = as_edges(edges, n) if len(edges) else np.zeros((0, 2), dtype=np.int64)
+    inside = np.isin(e[:, 0], act) & np.isin(e[:, 1], act)
+    e = e[inside]
+    relabel = {int(a): k for k, a in enumerate(act)}
+    sub = np.array([[relabel[int(a)], relabel[int(b)]] for a, b in e], dtype=np.int64).reshape(-1, 2)
+    n_act = act.size
+
+    def flags(ed):
+        if n_act < 2:
+            return False, False
+        return is_rigid(n_act, ed, d=d), is_minimally_rigid(n_act, ed, d=d)
+
+    rigid, minimal = flags(sub)
+    ok = needed is None or (needed == "rigid" and rigid) or (needed == "minimally rigid" and minimal)
+    out = {"rigid": bool(rigid), "minimally_rigid": bool(minimal), "ok": bool(ok), "repair": [], "reason": ""}
+    if ok:
+        return out
+    out["reason"] = (f"the graph on the {n_act} agents of the team ({sub.shape[0]} edges; a minimally rigid one has "
+                     f"{expected_rank(n_act, d)}) is not {needed}")
+    generic = np.random.default_rng(seed).standard_normal((n_act, d))
+    target = expected_rank(n_act, d)
+
+    def rank(ed):
+        return int(np.linalg.matrix_rank(formation_matrix(generic, ed))) if len(ed) else 0
+
+    current = rank(sub)
+    if needed == "minimally rigid" and current < sub.shape[0]:
+        out.update(repair=None, reason=out["reason"] + f"; {sub.shape[0] - current} redundant edge(s): adding "
+                                       "edges cannot make it minimally rigid")
+        return out
+    have = {tuple(sorted(p)) for p in sub.tolist()}
+    have |= {tuple(sorted((relabel[int(a)], relabel[int(b)]))) for a, b in exclude
+             if int(a) in relabel and int(b) in relabel}
+    cand = [(float(np.linalg.norm(r[act[a]] - r[act[b]])), a, b) for a in range(n_act) for b in range(a + 1, n_act)
+            if (a, b) not in have]
+    cand = sorted(c for c in cand if c[0] <= sensing_range)
+    added = []
+    ed = sub
+    for _, a, b in cand:
+        if current == target:
+            break
+        trial = np.vstack([ed, [[a, b]]])
+        k = rank(trial)
+        if k > current:
+            ed, current = trial, k
+            added.append((int(act[a]), int(act[b])))
+    if current < target:
+        out.update(repair=None, reason=out["reason"] + f"; no set of pairs within the sensing range "
+                                       f"{sensing_range:g} m restores it (rank {current} < {target})")
+        return out
+    rigid2, minimal2 = flags(ed)
+    if not rigid2 or (needed == "minimally rigid" and not minimal2):   # generic rank and pebble game disagree
+        raise RigidityError(f"internal: the repair {added} was not confirmed by PyRigi; please report it")
+    out["repair"] = added
+    return out
 
 
 def trivial_motions(positions) -> np.ndarray:

@@ -30,7 +30,8 @@ from ..couplings import BarrierSpring, CompositeCoupling, QuadraticSpring
 from ..exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError, ScenarioError, suggest
 from ..graph import Graph, complete_graph, henneberg_graph, triangular_lattice
 from ..references import ConstantReference, PaperPath, StackedReference, WaypointSpline
-from ..simulation import InitialState, Problem, SolverOptions
+from ..simulation import InitialState, Problem, SolverOptions, TopologyChange
+from ..simulation.problem import check_topology_changes
 
 __all__ = ["Scenario", "load_scenario", "list_scenarios", "scenario_from_dict", "SCHEMA"]
 
@@ -47,7 +48,7 @@ MAX_AGENTS = 1_000_000
 SCHEMA = {
     "": {"name": "str", "description": "str", "extends": "str", "agents": "table", "initial": "table",
          "graph": "table", "shape": "table", "ecb": "table", "controller": "table", "orientation": "table",
-         "simulation": "table", "outputs": "table"},
+         "simulation": "table", "outputs": "table", "events": "list"},
     "agents": {"names": "list", "count": "int", "model": ("omni", "point_mass"), "dimension": "int",
                "mass": "numbers", "base_mass": "numbers", "arm": "numbers", "wheel_radius": "numbers",
                "base_inertia": "numbers", "wheel_inertia": "numbers"},
@@ -70,10 +71,12 @@ SCHEMA = {
                   "amplitude": "number", "duration": "number", "value": "numbers", "times": "numbers",
                   "points": "matrix"},
     "orientation": {"KP": "numbers", "KD": "numbers", "target_deg": "numbers", "wrap": "bool"},
-    "simulation": {"t_end": "number", "method": ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA"),
+    "simulation": {"t_end": "number", "method": ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA", "discrete-gradient"),
                    "rtol": "number", "atol": "number", "max_step": "number", "output_dt": "number",
                    "collision_distance": "number", "near_distance": "number"},
     "outputs": {"snapshots": "numbers", "figures": "bool", "animation": "bool", "animation_fps": "int"},
+    "events": {"at": "number", "remove_edges": "list", "add_edges": "list", "fail_agents": "list",
+               "on_loss": ("stop", "continue"), "sensing_range": "number"},
 }
 
 
@@ -183,6 +186,11 @@ def _validate_structure(doc):
         if not isinstance(ov, dict):
             raise ScenarioError(f"[[ecb.override]] entry {i} must be a table, got {_short(ov)}")
         _check_table(ov, "ecb.override", f"[[ecb.override]][{i}].")
+    events = doc.get("events", [])
+    for i, ev in enumerate(events if isinstance(events, list) else []):
+        if not isinstance(ev, dict):
+            raise ScenarioError(f"[[events]] entry {i} must be a table, got {_short(ev)}")
+        _check_table(ev, "events", f"[[events]][{i}].")
     ctl = doc.get("controller", {})
     for sub in ("leader", "position"):
         if sub in ctl:
@@ -663,8 +671,11 @@ def _build(doc, label):
         solver = SolverOptions(**sk)
     outs = doc.get("outputs", {})
     snaps = tuple(float(x) for x in np.atleast_1d(_arr(outs.get("snapshots", []), "[outputs].snapshots"))) if outs.get("snapshots") else ()
+    changes = _parse_events(doc.get("events", []), names, graph, shape)
+    with _ctx("[[events]]"):
+        check_topology_changes(graph, changes)
     with _ctx("[simulation]"):
-        problem = Problem(closed_loop=cl, initial=InitialState(positions=positions, velocities=velocities, angles=angles,
+        problem = Problem(closed_loop=cl, topology_changes=changes, initial=InitialState(positions=positions, velocities=velocities, angles=angles,
                                                                angular_velocities=w0, zt=zt0),
                           t_end=_num(sim["t_end"], "[simulation].t_end"), solver=solver,
                           collision_distance=_num(sim.get("collision_distance", 0.05), "[simulation].collision_distance"),
@@ -674,6 +685,33 @@ def _build(doc, label):
         problem.y0()  # validates the initial state now (coincident agents, shapes)
     return Scenario(name=name, description=str(doc.get("description", "")).strip(), source=label, config=doc,
                     graph=graph, shape=shape, problem=problem)
+
+
+def _parse_events(events, names, graph, shape):
+    """``[[events]]``: topology changes during the run (:class:`~formatrix.TopologyChange`)."""
+    out = []
+    for i, ev in enumerate(events):
+        where = f"[[events]][{i}]"
+        if "at" not in ev:
+            raise ScenarioError(f"{where} needs `at`, the time of the change [s]")
+        at = _num(ev["at"], f"{where}.at")
+
+        def pairs(key):
+            val = ev.get(key, [])
+            if not all(isinstance(p, list) and len(p) == 2 for p in val):
+                raise ScenarioError(f"{where}.{key} must be a list of agent pairs like [[\"1\", \"2\"]], got {_short(val)}")
+            return [(_agent_index(a, names, f"{where}.{key}"), _agent_index(b, names, f"{where}.{key}")) for a, b in val]
+
+        remove, add = pairs("remove_edges"), pairs("add_edges")
+        fail = [_agent_index(a, names, f"{where}.fail_agents") for a in ev.get("fail_agents", [])]
+        if add and shape is None:
+            raise ScenarioError(f"{where}.add_edges needs a [shape] to take the added edges' rest lengths from")
+        z_add = [float(np.linalg.norm(shape[b] - shape[a])) for a, b in add]
+        rng = _num(ev["sensing_range"], f"{where}.sensing_range") if "sensing_range" in ev else math.inf
+        with _ctx(where):
+            out.append(TopologyChange(at=at, remove_edges=remove, add_edges=add, add_z_star=z_add, fail_agents=fail,
+                                      on_loss=ev.get("on_loss", "stop"), sensing_range=rng))
+    return tuple(out)
 
 
 def _gain(value, where):

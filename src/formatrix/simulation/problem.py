@@ -15,7 +15,7 @@ from ..closedloop import ClosedLoop
 from ..exceptions import DegenerateConfigurationError, FormatrixValueError
 from .discrete_gradient import DiscreteGradient
 
-__all__ = ["SolverOptions", "InitialState", "Problem", "min_pair_distance", "METHODS"]
+__all__ = ["SolverOptions", "InitialState", "TopologyChange", "Problem", "min_pair_distance", "METHODS"]
 
 METHODS = {"DOP853": si.DOP853, "RK45": si.RK45, "RK23": si.RK23, "Radau": si.Radau, "BDF": si.BDF, "LSODA": si.LSODA,
            "discrete-gradient": DiscreteGradient}
@@ -72,6 +72,85 @@ class InitialState:
     zt: np.ndarray | None = None
 
 
+def _pairs(value, name):
+    pairs = tuple(tuple(int(i) for i in p) for p in value)
+    if any(len(p) != 2 or p[0] == p[1] for p in pairs):
+        raise FormatrixValueError(f"`{name}` must be pairs of two different agents, got {value!r}")
+    return pairs
+
+
+@dataclass(frozen=True, kw_only=True)
+class TopologyChange:
+    """A change of the graph during a run (scenario ``[[events]]``).
+
+    at : float [s], the time of the change (> 0, before t_end);
+    remove_edges, add_edges : pairs of agent indices (an added pair is oriented as given);
+    add_z_star : rest lengths [m] of the added edges, one each;
+    fail_agents : agents that stop and leave the team (their edges go, they stand still);
+    on_loss : "stop" (default: the run stops with status ``topology`` when the change breaks
+        what the controller needs) or "continue" (the run goes on, the laws built without it);
+    sensing_range : float [m], the pairs a repair may use (default: any distance);
+    label : str, the change as written (for messages).
+    """
+
+    at: float
+    remove_edges: tuple = ()
+    add_edges: tuple = ()
+    add_z_star: tuple = ()
+    fail_agents: tuple = ()
+    on_loss: str = "stop"
+    sensing_range: float = math.inf
+    label: str = ""
+
+    def __post_init__(self):
+        _validate.scalar(self.at, "at", positive=True, unit="s")
+        object.__setattr__(self, "remove_edges", _pairs(self.remove_edges, "remove_edges"))
+        object.__setattr__(self, "add_edges", _pairs(self.add_edges, "add_edges"))
+        object.__setattr__(self, "fail_agents", tuple(int(i) for i in self.fail_agents))
+        zs = tuple(float(z) for z in self.add_z_star)
+        if len(zs) != len(self.add_edges) or any(not (z > 0 and math.isfinite(z)) for z in zs):
+            raise FormatrixValueError(f"`add_z_star` must give a rest length > 0 m for each of the "
+                                      f"{len(self.add_edges)} added edges, got {self.add_z_star!r}")
+        object.__setattr__(self, "add_z_star", zs)
+        if self.on_loss not in ("stop", "continue"):
+            raise FormatrixValueError(f"`on_loss` must be \"stop\" or \"continue\", got {self.on_loss!r}")
+        if not (self.sensing_range > 0):
+            raise FormatrixValueError(f"`sensing_range` must be > 0 m, got {self.sensing_range!r}")
+        if not (self.remove_edges or self.add_edges or self.fail_agents):
+            raise FormatrixValueError("a topology change needs `remove_edges`, `add_edges` or `fail_agents`")
+
+
+def check_topology_changes(graph, changes) -> None:
+    """Raise unless every change fits the graph it meets: removed edges exist then, added ones
+    do not, failing agents exist and have not failed yet (edges are unordered pairs here)."""
+    label = graph.label
+    have = {tuple(sorted(e)) for e in graph.edges.tolist()}
+    failed = set()
+    for c in changes:
+        for i in c.fail_agents:
+            if not 0 <= i < graph.n:
+                raise FormatrixValueError(f"the change at t = {c.at:g} s: agent {i} is out of range 0..{graph.n - 1}")
+            if i in failed:
+                raise FormatrixValueError(f"the change at t = {c.at:g} s: agent {label(i)} has already failed")
+        for a, b in c.remove_edges + c.add_edges:
+            if not (0 <= a < graph.n and 0 <= b < graph.n):
+                raise FormatrixValueError(f"the change at t = {c.at:g} s: the pair ({a}, {b}) is out of range 0..{graph.n - 1}")
+        for a, b in c.remove_edges:
+            if tuple(sorted((a, b))) not in have:
+                raise FormatrixValueError(f"the change at t = {c.at:g} s removes ({label(a)}, {label(b)}), which is "
+                                          "not an edge of the graph then")
+            have.discard(tuple(sorted((a, b))))
+        for a, b in c.add_edges:
+            if tuple(sorted((a, b))) in have:
+                raise FormatrixValueError(f"the change at t = {c.at:g} s adds ({label(a)}, {label(b)}), which is "
+                                          "already an edge then")
+            have.add(tuple(sorted((a, b))))
+        failed |= set(c.fail_agents)
+        have = {e for e in have if not (set(e) & failed)}
+        if not have:
+            raise FormatrixValueError(f"the change at t = {c.at:g} s leaves the team without an edge")
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Problem:
     """Everything one run needs: the closed loop, the initial state, the horizon and options.
@@ -82,6 +161,8 @@ class Problem:
         Record an event each time a pair comes closer than this.
     config : dict
         The configuration that produced the problem (kept in the result).
+    topology_changes : tuple of TopologyChange
+        Graph changes during the run, in time order (numpy engine).
     """
 
     closed_loop: ClosedLoop
@@ -93,6 +174,7 @@ class Problem:
     snapshot_times: tuple = ()
     name: str = "run"
     config: dict = field(default_factory=dict)
+    topology_changes: tuple = ()
 
     def __post_init__(self):
         _validate.scalar(self.t_end, "t_end", positive=True, unit="s")
@@ -104,6 +186,15 @@ class Problem:
             raise FormatrixValueError(
                 f"`output_dt` = {self.solver.output_dt} s gives {samples:.3g} samples over t_end = {self.t_end} s; "
                 f"at most {MAX_SAMPLES:.0e} are kept (raise output_dt)")
+        changes = tuple(self.topology_changes)
+        if any(not isinstance(c, TopologyChange) for c in changes):
+            raise FormatrixValueError("`topology_changes` must hold TopologyChange items")
+        times = [c.at for c in changes]
+        if times != sorted(times) or len(set(times)) != len(times) or any(t >= self.t_end for t in times):
+            raise FormatrixValueError(f"topology changes must come at distinct increasing times before t_end = "
+                                      f"{self.t_end} s, got {times}")
+        object.__setattr__(self, "topology_changes", changes)
+        check_topology_changes(self.closed_loop.graph, changes)
         if self.t_end / self.solver.max_step > MAX_STEPS:
             raise FormatrixValueError(
                 f"`max_step` = {self.solver.max_step} s needs more than {MAX_STEPS:.0e} steps over t_end = {self.t_end} s")

@@ -58,6 +58,36 @@ def _series(cl: ClosedLoop, t, Y):
 
 
 
+_EDGE_SERIES = ("distances", "distance_errors", "spring_forces", "ecb_forces")
+
+
+def _segment_series(segments, t, Y, m_union):
+    """:func:`_series` of a run whose graph changed: each stretch by its own closed loop, the
+    per-edge series placed on the union of edges (NaN where an edge is absent)."""
+    parts = [(sl, idx, _series(cl, t[sl], Y[sl])) for sl, cl, idx in segments]
+    keys = [k for k in parts[0][2]]
+    out = {}
+    for k in keys:
+        shape = np.shape(parts[0][2][k])[1:]
+        out[k] = np.full((t.shape[0], m_union) if k in _EDGE_SERIES else (t.shape[0],) + shape, np.nan)
+        for sl, idx, ser in parts:
+            if k not in ser:
+                continue
+            if k in _EDGE_SERIES:
+                out[k][sl][:, idx] = ser[k]
+            else:
+                out[k][sl] = ser[k]
+    return out
+
+
+def _union_z_star(segments, m_union):
+    z = [None] * m_union
+    for _, cl, idx in segments:
+        for k, zk in zip(idx, cl.formation.z_star):
+            z[int(k)] = float(zk)
+    return z
+
+
 class Result:
     """The outcome of a run, with named, time-first views over an ``xarray.Dataset``.
 
@@ -75,9 +105,16 @@ class Result:
 
     # ------------------------------------------------------------------ building
     @classmethod
-    def from_run(cls, problem: Problem, t, Y, status, message, stats) -> "Result":
+    def from_run(cls, problem: Problem, t, Y, status, message, stats, *, segments=None, graph=None,
+                 topology_changes=()) -> "Result":
+        """The result of a run from its samples t (n_t,) [s] and states Y (n_t, size).
+
+        A run whose graph changed passes ``segments``: ``(slice, closed_loop, edge_index)`` per
+        stretch of samples, ``edge_index`` mapping the stretch's edges into ``graph``, the union of
+        every edge the run had; per-edge series are NaN while an edge is absent. ``topology_changes``
+        (dicts) are kept in ``attrs["topology_changes"]`` and among the events."""
         cl = problem.closed_loop
-        g = cl.graph
+        g = cl.graph if graph is None else graph
         lay = cl.layout
         n, d = g.n, cl.plant.d
         axes = ["x", "y", "z"][:d] if d <= 3 else [f"x{i}" for i in range(d)]
@@ -96,7 +133,7 @@ class Result:
             dv["angular_velocities"] = (("time", "agent"), np.array(w_), {"units": "rad/s"})
         if lay.m_dynamic:
             dv["controller_zt"] = (("time", "edge"), np.array(zt_), {"units": "m"})
-        ser = _series(cl, t, Y)
+        ser = _series(cl, t, Y) if segments is None else _segment_series(segments, t, Y, g.m)
         units = {"kinetic_energy": "J", "spring_energy": "J", "total_energy": "J", "lyapunov": "J",
                  "rotational_energy": "J", "power_dissipated": "W", "power_supplied": "W",
                  "power_balance_residual": "W", "rho_margin": "N"}
@@ -128,6 +165,9 @@ class Result:
         events = []
         if problem.near_distance is not None:
             events = _near_miss_events(g, t, R, problem.near_distance)
+        for ch in topology_changes:
+            events.append({"kind": "topology", **ch})
+        events.sort(key=lambda e: e.get("time", 0.0))
         if status == "collision":
             a, b = (int(x) for x in mp[-1, 1:])
             events.append({"kind": "collision", "time": float(t[-1]), "agents": [g.label(a), g.label(b)],
@@ -139,7 +179,8 @@ class Result:
             "events": json.dumps(events), "solver_stats": json.dumps(stats),
             "config": json.dumps(problem.config, default=_json_default),
             "snapshot_times": json.dumps([float(s) for s in problem.snapshot_times]),
-            "z_star": json.dumps(cl.formation.z_star.tolist()),
+            "z_star": json.dumps(cl.formation.z_star.tolist() if segments is None else _union_z_star(segments, g.m)),
+            "topology_changes": json.dumps(list(topology_changes)),
             "formatrix_version": __import__("formatrix").__version__,
             **meta,
         }
@@ -226,6 +267,12 @@ class Result:
     @property
     def controller(self) -> str:
         return self.dataset.attrs["controller"]
+
+    @property
+    def topology_changes(self) -> list:
+        """The graph changes of the run: dicts with ``time`` [s], ``change``, ``rigid``,
+        ``minimally_rigid``, ``needed``, ``ok`` and ``repair`` (agent-name pairs, or None)."""
+        return json.loads(self.dataset.attrs.get("topology_changes", "[]"))
 
     @property
     def z_star(self) -> np.ndarray:

@@ -20,41 +20,34 @@ from .result import Result
 __all__ = ["simulate"]
 
 
-def simulate(problem: Problem, progress=None) -> Result:
-    """Integrate ``problem`` with scipy's ``OdeSolver`` (``problem.solver.method``)."""
+def _integrate(problem: Problem, y0, t0: float, t1: float, grid, prog, counters):
+    """Integrate ``problem.closed_loop`` from (t0, y0) to t1, sampling ``grid`` (t0 < g <= t1).
+
+    Returns ``(ts, ys, status, message, solver)``; ts/ys exclude the start. ``counters`` (a
+    dict with ``nfev``, ``nsteps``) accumulates over calls."""
     cl = problem.closed_loop
     opts = problem.solver
-    y0 = problem.y0()
-    t_end = float(problem.t_end)
-    grid = output_grid(problem)
-    prog = _Progress(progress, t_end)
-
-    nfev = [0]
 
     def fun(t, y):
-        nfev[0] += 1
+        counters["nfev"] += 1
         ydot = cl.rhs(t, y)
         if not np.isfinite(ydot).all():
             raise FloatingPointError(f"the right-hand side is not finite at t = {t:.6g} s")
         return ydot
 
-    wall0 = _time.perf_counter()
     status, message = "success", "the run reached t_end"
-    ts, ys = [0.0], [y0.copy()]
-    nsteps = 0
+    ts, ys = [], []
     solver = None
-    contact = problem.collision_distance
-    gap = _ContactGuard(cl.graph.n, cl.plant.d, contact)
-
+    gap = _ContactGuard(cl.graph.n, cl.plant.d, problem.collision_distance)
     try:
         with np.errstate(divide="raise", invalid="raise", over="raise"):
             cls = METHODS[opts.method]
             extra = {"closed_loop": cl} if cls is DiscreteGradient else {}
-            solver = cls(fun, 0.0, y0, t_end, rtol=opts.rtol, atol=opts.atol, max_step=opts.max_step, **extra)
-            idx = 1
+            solver = cls(fun, float(t0), y0, float(t1), rtol=opts.rtol, atol=opts.atol, max_step=opts.max_step, **extra)
+            idx = 0
             while solver.status == "running":
                 msg = solver.step()
-                nsteps += 1
+                counters["nsteps"] += 1
                 if solver.status == "failed":
                     status, message = "solver_failure", failure_message(opts.method, solver.t, msg)
                     break
@@ -89,19 +82,42 @@ def simulate(problem: Problem, progress=None) -> Result:
                 idx = j
                 prog(t_new)
     except KeyboardInterrupt:
-        status, message = "interrupted", f"interrupted by the user at t = {ts[-1]:.6g} s"
+        status, message = "interrupted", f"interrupted by the user at t = {(ts[-1] if ts else t0):.6g} s"
     except (DegenerateConfigurationError, FloatingPointError) as exc:
         status, message = ("degenerate" if isinstance(exc, DegenerateConfigurationError) else "non_finite",
-                           f"the run stopped at t = {ts[-1]:.6g} s: {exc}")
-    prog(ts[-1], final=True)
-    wall = _time.perf_counter() - wall0
+                           f"the run stopped at t = {(ts[-1] if ts else t0):.6g} s: {exc}")
+    return ts, ys, status, message, solver
+
+
+def _stats(problem, counters, solver, wall):
+    opts = problem.solver
     stats = {
         "method": opts.method, "rtol": opts.rtol, "atol": opts.atol,
-        "nfev": int(nfev[0]), "njev": int(getattr(solver, "njev", 0) or 0), "nlu": int(getattr(solver, "nlu", 0) or 0),
-        "nsteps": int(nsteps), "wall_time_s": float(wall),
+        "nfev": int(counters["nfev"]), "njev": int(getattr(solver, "njev", 0) or 0),
+        "nlu": int(getattr(solver, "nlu", 0) or 0), "nsteps": int(counters["nsteps"]), "wall_time_s": float(wall),
     }
     if isinstance(solver, DiscreteGradient):
         # the energy balance of every step, W+ - W - h (supplied - dissipated) [J]
-        stats["energy_residual_max"] = float(solver.energy_residual_max)
-    return Result.from_run(problem, np.array(ts), np.array(ys), status, message, stats)
+        stats["energy_residual_max"] = float(max(counters.get("energy_residual_max", 0.0), solver.energy_residual_max))
+    return stats
 
+
+def _begin(problem: Problem, progress):
+    """What a run starts from: ``(y0, t_end, output grid, progress reporter, counters, wall clock)``."""
+    t_end = float(problem.t_end)
+    return problem.y0(), t_end, output_grid(problem), _Progress(progress, t_end), {"nfev": 0, "nsteps": 0}, \
+        _time.perf_counter()
+
+
+def simulate(problem: Problem, progress=None) -> Result:
+    """Integrate ``problem`` with scipy's ``OdeSolver`` (``problem.solver.method``); a problem with
+    topology changes runs segment by segment (:mod:`formatrix.simulation.topology`)."""
+    if problem.topology_changes:
+        from .topology import simulate_with_changes
+
+        return simulate_with_changes(problem, progress)
+    y0, t_end, grid, prog, counters, wall0 = _begin(problem, progress)
+    ts, ys, status, message, solver = _integrate(problem, y0, 0.0, t_end, grid[1:], prog, counters)
+    prog(ts[-1] if ts else 0.0, final=True)
+    stats = _stats(problem, counters, solver, _time.perf_counter() - wall0)
+    return Result.from_run(problem, np.array([0.0] + ts), np.array([y0.copy()] + ys), status, message, stats)
