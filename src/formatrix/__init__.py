@@ -50,13 +50,15 @@ from .graph import (
     complete_graph,
     from_networkx,
     henneberg_graph,
+    polyhedron,
     incidence_matrix,
     incidence_sparse,
     triangular_lattice,
 )
 from .porthamiltonian import IPSModel, casimir
 from .references import ConstantReference, PaperPath, Reference, StackedReference, WaypointSpline
-from .rigidity import RigidityReport, is_minimally_rigid, is_rigid, rigidity_repair, rigidity_report, trivial_motions
+from .rigidity import (RigidityReport, generic_rank, is_minimally_rigid, is_rigid, rigidity_repair, rigidity_report,
+                       trivial_motions)
 from .simulation import InitialState, Problem, Result, SolverOptions, TopologyChange, min_pair_distance, simulate
 from .linearization import ConvergencePrediction, Linearization, linearization, linearize, predict_convergence
 from .scenarios import Scenario, list_scenarios, load_scenario

@@ -21,6 +21,8 @@ from .exceptions import FormatrixTypeError, FormatrixValueError, GraphError
 
 __all__ = [
     "remap_edge_values",
+    "polyhedron",
+    "POLYHEDRA",
     "Graph",
     "as_edges",
     "incidence_matrix",
@@ -280,28 +282,42 @@ def triangular_lattice(rows: int, cols: int, *, spacing: float = 1.0) -> tuple[G
     return Graph(rows * cols, edges), pos
 
 
-def henneberg_graph(n: int, rng: np.random.Generator | int | None = None) -> Graph:
-    """A random minimally rigid graph in the plane, grown by Henneberg type-I steps.
+def henneberg_graph(n: int, rng: np.random.Generator | int | None = None, *, d: int = 2) -> Graph:
+    """A random minimally rigid graph in d dimensions, grown by Henneberg type-I steps
+    (vertex additions).
 
-    Starts from the edge (0, 1); agent ``v`` (v = 2 .. n-1) is joined to two distinct
-    agents chosen uniformly among ``0 .. v-1``. The result has ``2n - 3`` edges and is
-    generically minimally rigid (Laman).
+    In the plane it starts from the edge (0, 1) and agent ``v`` (v = 2 .. n-1) is joined to two
+    distinct agents chosen uniformly among ``0 .. v-1``: ``2n - 3`` edges, generically minimally
+    rigid (Laman). In d dimensions it starts from the complete graph on d agents and joins each
+    new agent to d distinct earlier ones: ``d n - d (d + 1) / 2`` edges; a vertex addition keeps
+    generic minimal rigidity in every dimension.
 
     Parameters
     ----------
     n : int
-        Number of agents, >= 2.
+        Number of agents, >= d.
     rng : numpy.random.Generator or int seed
         Source of randomness (seeded for reproducibility).
+    d : int
+        Dimension (default 2; 3 for aerial teams).
 
     >>> g = henneberg_graph(6, np.random.default_rng(0))
     >>> g.m == 2 * 6 - 3
     True
+    >>> henneberg_graph(7, 1, d=3).m == 3 * 7 - 6
+    True
     """
-    n = _count(n, "n", minimum=2)
+    d = _count(d, "d", minimum=1)
+    n = _count(n, "n", minimum=max(2, d))
     if not (rng is None or isinstance(rng, (np.random.Generator, int, np.integer))) or isinstance(rng, bool):
         raise FormatrixTypeError(f"`rng` must be a numpy.random.Generator or an integer seed, got {rng!r}")
     rng = np.random.default_rng(rng)
+    if d != 2:
+        i, j = np.triu_indices(d, k=1)
+        parts = [np.column_stack([i, j])]
+        for v in range(d, n):
+            parts.append(np.column_stack([np.sort(rng.choice(v, size=d, replace=False)), np.full(d, v)]))
+        return Graph(n, np.concatenate(parts).astype(np.int64))
     v = np.arange(2, n)
     # two distinct earlier agents for each new v, vectorised: a in [0, v), b in [0, v-1) shifted past a
     a = np.floor(rng.random(v.size) * v).astype(np.int64)
@@ -309,6 +325,54 @@ def henneberg_graph(n: int, rng: np.random.Generator | int | None = None) -> Gra
     b = b + (b >= a)
     edges = np.concatenate([[[0, 1]], np.column_stack([a, v]), np.column_stack([b, v])])
     return Graph(n, edges)
+
+
+POLYHEDRA = ("octahedron", "cube", "icosahedron")
+
+
+def polyhedron(kind: str, *, edge: float = 1.0) -> tuple[Graph, np.ndarray]:
+    """A triangulated convex polyhedron as a formation: its graph and its vertices (the target shape).
+
+    ``"octahedron"`` (6 agents, 12 edges), ``"cube"`` with one diagonal per face (8 agents,
+    12 + 6 edges), ``"icosahedron"`` (12 agents, 30 edges): each has ``3n - 6`` edges and is
+    minimally rigid in 3D (Cauchy-Dehn-Gluck: a triangulated convex polyhedron is rigid). The
+    vertices are centred on the origin and scaled so that the polyhedron's edges are ``edge`` [m]
+    long (the cube's face diagonals are ``sqrt(2) edge``).
+
+    >>> g, p = polyhedron("octahedron")
+    >>> g.n, g.m, round(float(np.linalg.norm(p[g.edges[0, 1]] - p[g.edges[0, 0]])), 12)
+    (6, 12, 1.0)
+    """
+    if kind not in POLYHEDRA:
+        from .exceptions import suggest
+
+        raise GraphError(f"`kind` must be one of {', '.join(POLYHEDRA)}, got {kind!r}{suggest(str(kind), POLYHEDRA)}")
+    if not (isinstance(edge, (int, float)) and not isinstance(edge, bool) and np.isfinite(edge) and edge > 0):
+        raise FormatrixValueError(f"`edge` must be a length > 0 m, got {edge!r}")
+    if kind == "octahedron":
+        pts = np.concatenate([np.eye(3), -np.eye(3)])              # opposite vertices i and i + 3
+        side = np.sqrt(2.0)
+        pairs = [(i, j) for i in range(6) for j in range(i + 1, 6) if j != i + 3]
+    elif kind == "cube":
+        pts = np.array([[x, y, z] for x in (0.0, 1.0) for y in (0.0, 1.0) for z in (0.0, 1.0)]) - 0.5
+        side = 1.0
+        dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+        pairs = [(i, j) for i in range(8) for j in range(i + 1, 8) if np.isclose(dist[i, j], 1.0)]
+        # one diagonal per face: on each face the one through its vertex with the smallest index
+        for axis in range(3):
+            for side_value in (-0.5, 0.5):
+                face = [i for i in range(8) if pts[i, axis] == side_value]
+                a = face[0]
+                b = next(k for k in face if np.isclose(dist[a, k], np.sqrt(2.0)))
+                pairs.append((a, b))
+    else:
+        phi = (1.0 + np.sqrt(5.0)) / 2.0
+        pts = np.array([p for s1 in (-1.0, 1.0) for s2 in (-phi, phi)
+                        for p in ((0.0, s1, s2), (s1, s2, 0.0), (s2, 0.0, s1))])
+        side = 2.0
+        dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+        pairs = [(i, j) for i in range(12) for j in range(i + 1, 12) if np.isclose(dist[i, j], 2.0)]
+    return Graph(pts.shape[0], np.array(pairs, dtype=np.int64)), pts * (float(edge) / side)
 
 
 def from_networkx(g: nx.Graph, *, names_attr: str = "name") -> Graph:

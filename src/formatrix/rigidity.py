@@ -21,7 +21,7 @@ from .exceptions import RigidityError
 from .geometry import formation_matrix
 from .graph import Graph, as_edges
 
-__all__ = ["RigidityReport", "rigidity_report", "is_minimally_rigid", "is_rigid", "expected_rank",
+__all__ = ["RigidityReport", "rigidity_report", "is_minimally_rigid", "is_rigid", "expected_rank", "generic_rank",
            "trivial_motions", "rigidity_repair", "NEEDS"]
 
 #: What each controller needs of its graph: leader control a minimally rigid one (T(r) square and
@@ -53,13 +53,45 @@ def _pyrigi_graph(n: int, edges: np.ndarray):
     return g
 
 
+#: Random configurations tried by the generic rank test (a rank-deficient draw has probability 0;
+#: two guard against an unlucky one that is merely ill-conditioned).
+GENERIC_DRAWS = 2
+
+
+def generic_rank(n: int, edges, d: int, *, seed: int = 0) -> int:
+    """The generic rank of the rigidity matrix: rank F(r) at random (Gaussian) positions, the
+    largest over :data:`GENERIC_DRAWS` draws. Equals ``d n - d (d + 1) / 2`` exactly when the graph
+    is generically rigid in d dimensions (n > d); in 3D no counting rule decides this (Laman's
+    theorem has no 3D analogue), the rank does.
+
+    >>> generic_rank(4, [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)], 3)
+    6
+    """
+    e = as_edges(edges, n) if len(edges) else np.zeros((0, 2), dtype=np.int64)
+    if not len(e):
+        return 0
+    rng = np.random.default_rng(seed)
+    best = 0
+    for _ in range(GENERIC_DRAWS):
+        F = formation_matrix(rng.standard_normal((n, d)), e)
+        best = max(best, int(np.linalg.matrix_rank(F)))
+    return best
+
+
 @lru_cache(maxsize=256)
 def _combinatorial(n: int, edges_key: bytes, d: int) -> tuple[bool, bool]:
+    """(generically rigid, generically minimally rigid): PyRigi's pebble game in the plane (exact,
+    Laman), the generic rank of F in 3D and above (the count m = d n - d (d+1)/2 necessary only)."""
     edges = np.frombuffer(edges_key, dtype=np.int64).reshape(-1, 2)
-    g = _pyrigi_graph(n, edges)
     if d == 2:
+        g = _pyrigi_graph(n, edges)
         return bool(g.is_rigid(dim=2)), bool(g.is_min_rigid(dim=2))
-    return bool(g.is_rigid(dim=d, algorithm="randomized")), bool(g.is_min_rigid(dim=d, algorithm="randomized"))
+    if n <= d:   # a simplex or less: rigid iff complete
+        rigid = edges.shape[0] == n * (n - 1) // 2
+        return rigid, rigid
+    rank = generic_rank(n, edges, d)
+    rigid = rank == expected_rank(n, d)
+    return rigid, bool(rigid and edges.shape[0] == expected_rank(n, d))
 
 
 def _key(graph_or_n, edges):
@@ -288,7 +320,7 @@ def rigidity_report(positions, edges, *, tol: float | None = None) -> RigidityRe
     exp = expected_rank(n, d)
     msgs = []
     what = "minimally rigid" if minimal else ("rigid but not minimally rigid (it has redundant edges)" if rigid else "not rigid (it has a generic flex)")
-    crit = "Laman / pebble game" if d == 2 else "randomized rank test"
+    crit = "Laman / pebble game" if d == 2 else "rank of F at generic positions"
     msgs.append(f"the graph is generically {what} in {d}D ({crit}); m = {m} edges {'=' if m == exp else ('>' if m > exp else '<')} d n - d(d+1)/2 = {exp}")
     if d * n <= DENSE_RANK_LIMIT:
         F = formation_matrix(r, e)
