@@ -27,13 +27,13 @@ SHORT_T_END = 3.0  # [s]
 def paper_problem(name: str, *, t_end: float = SHORT_T_END, snapshot_times=()) -> Problem:
     """The paper scenario ``name`` ("paper-leader", "paper-position", "paper-position-no-omega")."""
     robot = OmniRobot(**ROBOT, n=6)
-    ori = OrientationControl(robot.rotational_inertia, 16.0, 8.0)
+    ori = OrientationControl(inertia=robot.rotational_inertia, KP=16.0, KD=8.0)
     config = {"agents": {"names": list(NAMES), "arm": 0.2}}
     if name == "paper-leader":
         g = Graph(6, G1_EDGES, names=NAMES)
-        fl = FormationLaw(g, BarrierSpring(1.5, 10.0, m=9), 20.0)
-        ref = StackedReference(PaperPath(), ConstantReference([np.pi / 3]))
-        ext = LeaderControl(g, 0, 1, 20.0, 20.0, ref, target=SHAPE)
+        fl = FormationLaw(graph=g, coupling=BarrierSpring(z_star=1.5, mu=10.0, m=9), damping=20.0)
+        ref = StackedReference(parts=(PaperPath(), ConstantReference(value=[np.pi / 3])))
+        ext = LeaderControl(graph=g, leader=0, neighbour=1, KPa=20.0, KIa=20.0, reference=ref, target=SHAPE)
         config.update(shape={"positions": SHAPE.tolist()},
                       controller={"type": "leader", "leader": {"agent": "1", "neighbour": "2", "angle_deg": 60.0,
                                                                "reference": {"type": "paper_path"}}})
@@ -42,11 +42,12 @@ def paper_problem(name: str, *, t_end: float = SHORT_T_END, snapshot_times=()) -
         vrs = VRS
         g = complete_graph(6, names=NAMES)
         zs = np.linalg.norm(vrs[g.edges[:, 1]] - vrs[g.edges[:, 0]], axis=1)
-        fl = FormationLaw(g, BarrierSpring(zs, 10.0), 20.0)
-        ext = PositionControl(vrs, robot.translational_mass, PaperPath(), 5.0, 10.0, rho=rho, eps=0.1)
+        fl = FormationLaw(graph=g, coupling=BarrierSpring(z_star=zs, mu=10.0), damping=20.0)
+        ext = PositionControl(shape=vrs, masses=robot.translational_mass, frame_position=PaperPath(), KPs=5.0, KDs=10.0,
+                              rho=rho, eps=0.1)
         config.update(shape={"positions": vrs.tolist()},
                       controller={"type": "position", "position": {"rho": rho, "reference": {"type": "paper_path"}}})
-    cl = ClosedLoop(robot, fl, ext, ori)
+    cl = ClosedLoop(plant=robot, formation=fl, external=ext, orientation=ori)
     ini = InitialState(positions=Q0[:, :2], velocities=QD0[:, :2], angles=Q0[:, 2], angular_velocities=QD0[:, 2])
     return Problem(closed_loop=cl, initial=ini, t_end=t_end, solver=SolverOptions(output_dt=0.05),
                    snapshot_times=tuple(snapshot_times), name=name, config=config)

@@ -64,7 +64,7 @@ CASES = [
     ("duplicate edge", "Graph(3, [(0, 1), (1, 0), (1, 2)])", lambda: fx.Graph(3, [(0, 1), (1, 0), (1, 2)]), E.GraphError),
     ("disconnected graph", "Graph(4, [(0, 1), (2, 3)])", lambda: fx.Graph(4, [(0, 1), (2, 3)]), E.GraphError),
     ("z* <= 0 (file)", "`z_star = 0` in [ecb]", tiny(ecb={"z_star": 0.0}), E.ScenarioError),
-    ("z* <= 0 (API)", "BarrierSpring(z_star=-1, mu=10)", lambda: fx.BarrierSpring(-1.0, 10.0), E.FormatrixValueError),
+    ("z* <= 0 (API)", "BarrierSpring(z_star=-1, mu=10)", lambda: fx.BarrierSpring(z_star=-1.0, mu=10.0), E.FormatrixValueError),
     ("mu <= 0", "`mu = -1` in [ecb]", tiny(ecb={"mu": -1.0}), E.ScenarioError),
     ("mass <= 0", "`mass = 0` in [agents]", tiny(agents={"count": 3, "model": "point_mass", "mass": 0.0}), E.ScenarioError),
     ("inertia <= 0", "`base_inertia = -0.01` in paper-leader", leader(agents={"base_inertia": -0.01}), E.ScenarioError),

@@ -129,9 +129,9 @@ def ips_states(draw, d=None, on_leaf: bool = False, quadratic=None) -> IPSCase:
     m, n = f.graph.m, f.graph.n
     z_star = rng.uniform(0.5, 2.0, size=m)
     use_quadratic = draw(st.booleans()) if quadratic is None else quadratic
-    coupling = fx.QuadraticSpring(z_star, rng.uniform(0.5, 20.0, size=m)) if use_quadratic \
-        else fx.BarrierSpring(z_star, rng.uniform(0.5, 20.0, size=m))
-    model = fx.IPSModel(f.graph, coupling, damping=rng.uniform(0.0, 30.0, size=m),
+    coupling = fx.QuadraticSpring(z_star=z_star, k=rng.uniform(0.5, 20.0, size=m)) if use_quadratic \
+        else fx.BarrierSpring(z_star=z_star, mu=rng.uniform(0.5, 20.0, size=m))
+    model = fx.IPSModel(graph=f.graph, coupling=coupling, damping=rng.uniform(0.0, 30.0, size=m),
                         masses=rng.uniform(0.5, 3.0, size=n), d=f.d)
     p = rng.normal(size=(n, f.d))
     if on_leaf:

@@ -249,7 +249,7 @@ def test_picture_errors(tmp_path):
 
 def test_write_bondgraph_outputs(tmp_path, g1):
     out = tmp_path / "out"
-    paths = write_bondgraph_outputs(g1, out, coupling=BarrierSpring(1.5, 10.0, m=g1.m), damping=20.0,
+    paths = write_bondgraph_outputs(g1, out, coupling=BarrierSpring(z_star=1.5, mu=10.0, m=g1.m), damping=20.0,
                                     masses=1.531875, with_input=True, name="paper-G1")
     assert {"json", "dot", "png", "equations"} <= set(paths)
     for p in paths.values():
@@ -270,7 +270,7 @@ def test_write_bondgraph_outputs_errors(tmp_path):
     with pytest.raises(FormatrixTypeError, match="Graph"):
         write_bondgraph_outputs([(0, 1)], tmp_path)
     with pytest.raises(BondGraphError, match="coupling"):
-        write_bondgraph_outputs(Graph(2, [(0, 1)]), tmp_path, coupling=BarrierSpring(1.0, 1.0, m=2))
+        write_bondgraph_outputs(Graph(2, [(0, 1)]), tmp_path, coupling=BarrierSpring(z_star=1.0, mu=1.0, m=2))
 
 
 def test_outputs_without_graphviz(tmp_path, monkeypatch):

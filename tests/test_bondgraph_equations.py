@@ -142,8 +142,9 @@ def test_mtf_is_power_conserving():
 def _model(graph, seed, coupling="barrier"):
     rng = np.random.default_rng(seed)
     zs = rng.uniform(1.0, 2.0, graph.m)
-    c = BarrierSpring(zs, rng.uniform(5, 15, graph.m)) if coupling == "barrier" else QuadraticSpring(zs, 3.0)
-    return IPSModel(graph, c, rng.uniform(0.0, 25.0, graph.m), rng.uniform(0.5, 2.0, graph.n))
+    c = BarrierSpring(z_star=zs, mu=rng.uniform(5, 15, graph.m)) if coupling == "barrier" else QuadraticSpring(z_star=zs, k=3.0)
+    return IPSModel(graph=graph, coupling=c, damping=rng.uniform(0.0, 25.0, graph.m),
+                    masses=rng.uniform(0.5, 2.0, graph.n))
 
 
 def _state(model, rng, d=2):
@@ -224,7 +225,8 @@ def test_energy_balance_along_derived_equations():
 def test_other_dimensions_numerically(d):
     graph = complete_graph(4)
     rng = np.random.default_rng(d)
-    model = IPSModel(graph, BarrierSpring(1.5, 10.0, m=graph.m), 4.0, rng.uniform(1, 2, 4), d=d)
+    model = IPSModel(graph=graph, coupling=BarrierSpring(z_star=1.5, mu=10.0, m=graph.m), damping=4.0,
+                     masses=rng.uniform(1, 2, 4), d=d)
     f = derive_equations(ips_bond_graph(graph, d=d, with_input=True)).lambdify(*ips_numeric(model))
     r, p, zt = _state(model, rng, d)
     x = model.pack(r, p, zt)

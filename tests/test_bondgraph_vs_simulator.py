@@ -14,7 +14,7 @@ G2 = fx.complete_graph(6)
 
 def _parts(graph, seed):
     rng = np.random.default_rng(seed)
-    coupling = fx.BarrierSpring(rng.uniform(1.0, 2.0, graph.m), rng.uniform(5, 15, graph.m))
+    coupling = fx.BarrierSpring(z_star=rng.uniform(1.0, 2.0, graph.m), mu=rng.uniform(5, 15, graph.m))
     damping = rng.uniform(0.5, 20.0, graph.m)
     masses = rng.uniform(1.0, 2.0, graph.n)
     return coupling, damping, masses, rng
@@ -23,9 +23,9 @@ def _parts(graph, seed):
 @pytest.mark.parametrize("graph", [G1, G2], ids=["G1", "G2"])
 def test_read_off_law_equals_formation_law(graph):
     coupling, damping, masses, rng = _parts(graph, 3)
-    model = fx.IPSModel(graph, coupling, damping, masses)
+    model = fx.IPSModel(graph=graph, coupling=coupling, damping=damping, masses=masses)
     u = control_law(ips_bond_graph(graph, with_input=True)).lambdify(*ips_numeric(model))
-    law = fx.FormationLaw(graph, coupling, damping)
+    law = fx.FormationLaw(graph=graph, coupling=coupling, damping=damping)
     for _ in range(5):
         r = rng.normal(scale=3.0, size=(graph.n, 2))
         v = rng.normal(size=(graph.n, 2))
@@ -39,9 +39,10 @@ def test_read_off_law_equals_formation_law(graph):
 def test_bond_graph_equations_equal_closed_loop_rhs(graph):
     """Dynamic formation law on point masses: y = (r, rdot, zt), the bond graph's x = (r, p, zt)."""
     coupling, damping, masses, rng = _parts(graph, 5)
-    model = fx.IPSModel(graph, coupling, damping, masses)
+    model = fx.IPSModel(graph=graph, coupling=coupling, damping=damping, masses=masses)
     f = derive_equations(ips_bond_graph(graph)).lambdify(*ips_numeric(model))
-    loop = fx.ClosedLoop(fx.PointMass(masses, n=graph.n), fx.FormationLaw(graph, coupling, damping, dynamic=True))
+    loop = fx.ClosedLoop(plant=fx.PointMass(masses=masses, n=graph.n),
+                         formation=fx.FormationLaw(graph=graph, coupling=coupling, damping=damping, dynamic=True))
     lay = loop.layout
     n = graph.n
     for _ in range(5):

@@ -26,7 +26,7 @@ def paper_barrier(zt, zs, mu):
 
 
 def springs(zs, strength):
-    return [fx.BarrierSpring(zs, strength), fx.QuadraticSpring(zs, strength)]
+    return [fx.BarrierSpring(z_star=zs, mu=strength), fx.QuadraticSpring(z_star=zs, k=strength)]
 
 
 def central(fun, x, h):
@@ -39,7 +39,7 @@ def central(fun, x, h):
 @given(z_stars, strengths, fractions)
 def test_barrier_matches_the_paper_formula(zs, mu, frac):
     zt = frac * zs
-    s = fx.BarrierSpring(zs, mu)
+    s = fx.BarrierSpring(z_star=zs, mu=mu)
     assert float(s.energy(np.array([zt]))[0]) == pytest.approx(paper_barrier(zt, zs, mu), rel=1e-12, abs=1e-12 * mu)
 
 
@@ -47,7 +47,7 @@ def test_barrier_matches_the_paper_formula(zs, mu, frac):
 @given(z_stars, strengths)
 def test_barrier_is_c1_and_c2_at_zero(zs, mu):
     """One-sided derivatives of H and of f_r agree at zt = 0 (the paper: 'continuous derivative')."""
-    s = fx.BarrierSpring(zs, mu)
+    s = fx.BarrierSpring(z_star=zs, mu=mu)
     H = lambda x: float(s.energy(np.array([x]))[0])  # noqa: E731
     f = lambda x: float(s.force(np.array([x]))[0])  # noqa: E731
     h = 1e-7 * zs
@@ -70,7 +70,7 @@ def test_barrier_is_c1_and_c2_at_zero(zs, mu):
 @SETTINGS
 @given(z_stars, strengths)
 def test_barrier_force_tends_to_minus_infinity_as_the_distance_tends_to_zero(zs, mu):
-    s = fx.BarrierSpring(zs, mu)
+    s = fx.BarrierSpring(z_star=zs, mu=mu)
     z = zs * np.logspace(-1, -8, 8)  # distances decreasing to 0
     f = s.force(z - zs)
     assert np.all(np.diff(f) < 0)
@@ -92,7 +92,7 @@ def test_barrier_has_no_cancellation_near_the_rest_length(zs, mu, frac):
 
     (A literal transcription of the paper's formula loses every digit here and can even give H < 0.)
     """
-    s = fx.BarrierSpring(zs, mu)
+    s = fx.BarrierSpring(z_star=zs, mu=mu)
     zt = -frac * zs
     H = float(s.energy(np.array([zt]))[0])
     f = float(s.force(np.array([zt]))[0])
@@ -103,7 +103,7 @@ def test_barrier_has_no_cancellation_near_the_rest_length(zs, mu, frac):
 
 
 def test_barrier_docstring_values():
-    s = fx.BarrierSpring(1.5, 10.0)
+    s = fx.BarrierSpring(z_star=1.5, mu=10.0)
     np.testing.assert_allclose(s.force(np.array([0.0, -1.0, 0.5])), [0.0, -260.0, 10.0])
     np.testing.assert_allclose(s.energy(np.array([0.0, 0.5])), [0.0, 2.5])
 
@@ -159,7 +159,7 @@ def test_force_is_monotone(zs, strength, a, b):
 
 
 def test_quadratic_spring_is_k_zt_squared_over_two():
-    s = fx.QuadraticSpring(1.0, 4.0)
+    s = fx.QuadraticSpring(z_star=1.0, k=4.0)
     zt = np.array([-0.5, 0.0, 0.5, 2.0])
     np.testing.assert_allclose(s.energy(zt), 2.0 * zt**2)
     np.testing.assert_allclose(s.force(zt), 4.0 * zt)
@@ -175,50 +175,50 @@ def test_per_edge_parameters_broadcast(m, seed):
     zs = rng.uniform(0.5, 2.0, size=m)
     mu = rng.uniform(1.0, 20.0, size=m)
     zt = zs * rng.uniform(-0.9, 2.0, size=m)
-    for cls in (fx.BarrierSpring, fx.QuadraticSpring):
-        vec = cls(zs, mu)
+    for cls, strength in ((fx.BarrierSpring, "mu"), (fx.QuadraticSpring, "k")):
+        vec = cls(z_star=zs, **{strength: mu})
         assert vec.m == m
         for name in ("energy", "force", "stiffness"):
             got = getattr(vec, name)(zt)
             assert got.shape == (m,)
-            one_by_one = [float(getattr(cls(zs[k], mu[k]), name)(np.array([zt[k]]))[0]) for k in range(m)]
+            one_by_one = [float(getattr(cls(z_star=zs[k], **{strength: mu[k]}), name)(np.array([zt[k]]))[0]) for k in range(m)]
             np.testing.assert_allclose(got, one_by_one, rtol=1e-13)
         assert vec.total_energy(zt) == pytest.approx(float(np.sum(vec.energy(zt))))
         # a scalar parameter is broadcast to every edge
-        mixed = cls(zs, 7.0)
+        mixed = cls(z_star=zs, **{strength: 7.0})
         assert mixed.m == m
-        np.testing.assert_allclose(getattr(mixed, "mu" if cls is fx.BarrierSpring else "k"), np.full(m, 7.0))
+        np.testing.assert_allclose(getattr(mixed, strength), np.full(m, 7.0))
         np.testing.assert_allclose(mixed.z_star, zs)
 
 
 def test_m_keyword_and_params():
-    s = fx.BarrierSpring(1.5, 10.0, m=4)
+    s = fx.BarrierSpring(z_star=1.5, mu=10.0, m=4)
     assert s.m == 4
     assert s.params() == {"type": "barrier", "z_star": [1.5] * 4, "mu": [10.0] * 4}
-    q = fx.QuadraticSpring([1.0, 2.0], 3.0)
+    q = fx.QuadraticSpring(z_star=[1.0, 2.0], k=3.0)
     assert q.params() == {"type": "quadratic", "z_star": [1.0, 2.0], "k": [3.0, 3.0]}
     assert repr(s) == "BarrierSpring(m=4)"
 
 
 def test_mismatched_parameter_lengths_name_the_parameter():
     with pytest.raises(FormatrixValueError, match="`mu` must be a scalar or have shape \\(3,\\)"):
-        fx.BarrierSpring([1.0, 2.0, 3.0], [1.0, 2.0])
+        fx.BarrierSpring(z_star=[1.0, 2.0, 3.0], mu=[1.0, 2.0])
     with pytest.raises(FormatrixValueError, match="`z_star`"):
-        fx.QuadraticSpring([1.0, 2.0], [1.0, 2.0, 3.0])
+        fx.QuadraticSpring(z_star=[1.0, 2.0], k=[1.0, 2.0, 3.0])
 
 
 @pytest.mark.parametrize("cls,second", [(fx.BarrierSpring, "mu"), (fx.QuadraticSpring, "k")])
 @pytest.mark.parametrize("bad", [0.0, -1.0, np.nan, np.inf, [1.0, 0.0], [1.0, np.nan]])
 def test_bad_parameters_raise_naming_the_parameter(cls, second, bad):
     with pytest.raises(FormatrixValueError, match="`z_star`"):
-        cls(bad, 1.0) if np.ndim(bad) == 0 else cls(bad, [1.0, 1.0])
+        cls(z_star=bad, **{second: 1.0 if np.ndim(bad) == 0 else [1.0, 1.0]})
     with pytest.raises(FormatrixValueError, match=f"`{second}`"):
-        cls(1.0, bad) if np.ndim(bad) == 0 else cls([1.0, 1.0], bad)
+        cls(z_star=1.0 if np.ndim(bad) == 0 else [1.0, 1.0], **{second: bad})
 
 
 def test_bad_parameter_types():
     with pytest.raises(FormatrixTypeError, match="`mu`"):
-        fx.BarrierSpring(1.0, "ten")
+        fx.BarrierSpring(z_star=1.0, mu="ten")
 
 
 def test_coupling_is_abstract():

@@ -31,18 +31,31 @@ def _loops():
     sc = fx.load_scenario("paper-leader")
     cl = sc.problem.closed_loop
     fl = dataclasses.replace(cl.formation, dynamic=True)
-    loops["leader-dynamic-law"] = dataclasses.replace(sc.problem, closed_loop=fx.ClosedLoop(cl.plant, fl, cl.external, cl.orientation))
-    pm = fx.PointMass(cl.plant.translational_mass, n=6)
-    loops["leader-point-mass"] = dataclasses.replace(sc.problem, closed_loop=fx.ClosedLoop(pm, cl.formation, cl.external))
+    loops["leader-dynamic-law"] = dataclasses.replace(sc.problem,
+                                                      closed_loop=fx.ClosedLoop(plant=cl.plant, formation=fl,
+                                                                                external=cl.external,
+                                                                                orientation=cl.orientation))
+    pm = fx.PointMass(masses=cl.plant.translational_mass, n=6)
+    loops["leader-point-mass"] = dataclasses.replace(sc.problem,
+                                                     closed_loop=fx.ClosedLoop(plant=pm, formation=cl.formation,
+                                                                               external=cl.external))
     sp = fx.load_scenario("paper-position")
-    ext = dataclasses.replace(sp.problem.closed_loop.external, frame_angle=fx.WaypointSpline([0, 10, 30], [[0.0], [0.5], [1.0]]))
+    ext = dataclasses.replace(sp.problem.closed_loop.external,
+                              frame_angle=fx.WaypointSpline(times=[0, 10, 30], points=[[0.0], [0.5], [1.0]]))
     cl2 = sp.problem.closed_loop
-    loops["position-rotating-frame"] = dataclasses.replace(sp.problem, closed_loop=fx.ClosedLoop(cl2.plant, cl2.formation, ext, cl2.orientation))
+    loops["position-rotating-frame"] = dataclasses.replace(sp.problem,
+                                                           closed_loop=fx.ClosedLoop(plant=cl2.plant,
+                                                                                     formation=cl2.formation,
+                                                                                     external=ext,
+                                                                                     orientation=cl2.orientation))
     g = cl.graph
-    comp = fx.CompositeCoupling(g.m, [(list(range(5)), fx.BarrierSpring(1.5, 10.0, m=5)),
-                                      (list(range(5, 9)), fx.QuadraticSpring(1.5, 7.0, m=4))])
-    fl2 = fx.FormationLaw(g, comp, 20.0)
-    loops["leader-composite-springs"] = dataclasses.replace(sc.problem, closed_loop=fx.ClosedLoop(cl.plant, fl2, cl.external, cl.orientation))
+    comp = fx.CompositeCoupling(m=g.m, parts=[(list(range(5)), fx.BarrierSpring(z_star=1.5, mu=10.0, m=5)),
+                                      (list(range(5, 9)), fx.QuadraticSpring(z_star=1.5, k=7.0, m=4))])
+    fl2 = fx.FormationLaw(graph=g, coupling=comp, damping=20.0)
+    loops["leader-composite-springs"] = dataclasses.replace(sc.problem,
+                                                            closed_loop=fx.ClosedLoop(plant=cl.plant, formation=fl2,
+                                                                                      external=cl.external,
+                                                                                      orientation=cl.orientation))
     return loops
 
 

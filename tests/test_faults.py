@@ -35,7 +35,8 @@ class NaNAfter(fx.QuadraticSpring):
 
 def _pair(coupling, v=0.0):
     g = fx.Graph(2, [(0, 1)])
-    loop = fx.ClosedLoop(fx.PointMass(1.0, n=2), fx.FormationLaw(g, coupling, 0.0))
+    loop = fx.ClosedLoop(plant=fx.PointMass(masses=1.0, n=2),
+                         formation=fx.FormationLaw(graph=g, coupling=coupling, damping=0.0))
     return fx.Problem(closed_loop=loop, initial=fx.InitialState(positions=[[0, 0], [1.5, 0]], velocities=[[v, 0], [-v, 0]]),
                       t_end=5.0)
 
@@ -51,7 +52,7 @@ def test_solver_failure_keeps_partial_result(tmp_path):
 
 
 def test_non_finite_state_stops_cleanly():
-    res = fx.simulate(_pair(NaNAfter(1.0, 1.0)))
+    res = fx.simulate(_pair(NaNAfter(z_star=1.0, k=1.0)))
     assert res.status == "non_finite"
     assert np.all(np.isfinite(res.positions))
 

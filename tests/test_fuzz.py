@@ -142,7 +142,7 @@ def test_public_functions(positions, edges, fname):
 def test_spring_constructors(z_star, mu):
     TRIED["functions"] += 1
     try:
-        s = fx.BarrierSpring(z_star, mu)
+        s = fx.BarrierSpring(z_star=z_star, mu=mu)
     except fx.FormatrixError:
         return
     assert np.all(s.z_star > 0) and np.all(s.mu > 0)

@@ -189,7 +189,7 @@ def test_single_spring_damper_pair_matches_the_analytic_solution():
     """Two masses, one quadratic ECB: the reduced-mass oscillator mu_r zt'' + b zt' + k zt = 0."""
     m1, m2, k, b, z_star = 1.0, 3.0, 12.0, 2.0, 1.5
     graph = fx.Graph(2, [(0, 1)])
-    model = fx.IPSModel(graph, fx.QuadraticSpring(z_star, k), damping=b, masses=[m1, m2])
+    model = fx.IPSModel(graph=graph, coupling=fx.QuadraticSpring(z_star=z_star, k=k), damping=b, masses=[m1, m2])
     z0 = 2.0
     pos = np.array([[0.0, 0.0], [z0, 0.0]])
     x0 = model.pack(pos, np.zeros((2, 2)), [z0 - z_star])
@@ -214,7 +214,7 @@ def test_single_spring_damper_pair_matches_the_analytic_solution():
 
 def test_pack_unpack_round_trip_and_size():
     g = g1_graph()
-    model = fx.IPSModel(g, fx.BarrierSpring(1.5, 10.0, m=g.m), damping=20.0, masses=1.5)
+    model = fx.IPSModel(graph=g, coupling=fx.BarrierSpring(z_star=1.5, mu=10.0, m=g.m), damping=20.0, masses=1.5)
     assert model.size == 2 * 2 * 6 + 9
     rng = np.random.default_rng(0)
     p = rng.normal(size=(6, 2))
@@ -235,18 +235,19 @@ def test_pack_unpack_round_trip_and_size():
 def test_ips_model_validates_its_parameters():
     g = g1_graph()
     with pytest.raises(FormatrixValueError, match="`coupling` is defined on 3 edges"):
-        fx.IPSModel(g, fx.BarrierSpring(1.5, 10.0, m=3), damping=20.0, masses=1.5)
+        fx.IPSModel(graph=g, coupling=fx.BarrierSpring(z_star=1.5, mu=10.0, m=3), damping=20.0, masses=1.5)
     with pytest.raises(FormatrixValueError, match="`damping` must be >= 0"):
-        fx.IPSModel(g, fx.BarrierSpring(1.5, 10.0, m=9), damping=-1.0, masses=1.5)
+        fx.IPSModel(graph=g, coupling=fx.BarrierSpring(z_star=1.5, mu=10.0, m=9), damping=-1.0, masses=1.5)
     with pytest.raises(FormatrixValueError, match="`masses` must be > 0"):
-        fx.IPSModel(g, fx.BarrierSpring(1.5, 10.0, m=9), damping=1.0, masses=[1.0] * 5 + [0.0])
+        fx.IPSModel(graph=g, coupling=fx.BarrierSpring(z_star=1.5, mu=10.0, m=9), damping=1.0, masses=[1.0] * 5 + [0.0])
     with pytest.raises(FormatrixValueError, match="`masses`"):
-        fx.IPSModel(g, fx.BarrierSpring(1.5, 10.0, m=9), damping=1.0, masses=[1.0] * 5)
+        fx.IPSModel(graph=g, coupling=fx.BarrierSpring(z_star=1.5, mu=10.0, m=9), damping=1.0, masses=[1.0] * 5)
 
 
 def test_mass_matrix_and_input_matrix():
     g = fx.Graph(3, [(0, 1), (1, 2)])
-    model = fx.IPSModel(g, fx.QuadraticSpring(1.0, 1.0, m=2), damping=0.0, masses=[1.0, 2.0, 3.0])
+    model = fx.IPSModel(graph=g, coupling=fx.QuadraticSpring(z_star=1.0, k=1.0, m=2), damping=0.0,
+                        masses=[1.0, 2.0, 3.0])
     np.testing.assert_array_equal(np.diag(model.mass_matrix()), [1, 1, 2, 2, 3, 3])
     G = model.g()
     assert G.shape == (model.size, 6)

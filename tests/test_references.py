@@ -5,8 +5,8 @@ import pytest
 
 import formatrix as fx
 
-REFS = [fx.PaperPath(), fx.WaypointSpline([0, 4, 10], [[0, 0], [2, 1], [5, 5]]),
-        fx.StackedReference(fx.PaperPath(duration=30.0), fx.ConstantReference([0.3]))]
+REFS = [fx.PaperPath(), fx.WaypointSpline(times=[0, 4, 10], points=[[0, 0], [2, 1], [5, 5]]),
+        fx.StackedReference(parts=(fx.PaperPath(duration=30.0), fx.ConstantReference(value=[0.3])))]
 
 
 @pytest.mark.parametrize("ref", REFS, ids=["paper", "spline", "stacked"])
@@ -27,7 +27,7 @@ def test_c2_everywhere(ref):
 
 
 def test_spline_at_rest_at_the_ends_and_interpolates():
-    ref = fx.WaypointSpline([0, 4, 10], [[0, 0], [2, 1], [5, 5]])
+    ref = fx.WaypointSpline(times=[0, 4, 10], points=[[0, 0], [2, 1], [5, 5]])
     for t in (0.0, 10.0):
         _, v, a = ref(t)
         assert np.all(v == 0) and np.abs(a).max() < 1e-12
@@ -36,6 +36,6 @@ def test_spline_at_rest_at_the_ends_and_interpolates():
 
 def test_bad_waypoints():
     with pytest.raises(fx.FormatrixValueError, match="strictly increasing"):
-        fx.WaypointSpline([0, 0], [[0, 0], [1, 1]])
+        fx.WaypointSpline(times=[0, 0], points=[[0, 0], [1, 1]])
     with pytest.raises(fx.FormatrixValueError, match="one row per time"):
-        fx.WaypointSpline([0, 1, 2], [[0, 0], [1, 1]])
+        fx.WaypointSpline(times=[0, 1, 2], points=[[0, 0], [1, 1]])

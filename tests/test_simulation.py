@@ -18,11 +18,11 @@ def _robot(n=6):
 
 def _leader_loop(plant, reference=None, dynamic=False):
     g = fx.Graph(6, G1)
-    fl = fx.FormationLaw(g, fx.BarrierSpring(1.5, 10.0, m=9), 20.0, dynamic=dynamic)
-    ref = reference or fx.StackedReference(fx.PaperPath(), fx.ConstantReference([np.pi / 3]))
-    ext = fx.LeaderControl(g, 0, 1, 20.0, 20.0, ref, target=SHAPE)
-    ori = fx.OrientationControl(plant.rotational_inertia, 16.0, 8.0) if plant.rigid_body else None
-    return fx.ClosedLoop(plant, fl, ext, ori)
+    fl = fx.FormationLaw(graph=g, coupling=fx.BarrierSpring(z_star=1.5, mu=10.0, m=9), damping=20.0, dynamic=dynamic)
+    ref = reference or fx.StackedReference(parts=(fx.PaperPath(), fx.ConstantReference(value=[np.pi / 3])))
+    ext = fx.LeaderControl(graph=g, leader=0, neighbour=1, KPa=20.0, KIa=20.0, reference=ref, target=SHAPE)
+    ori = fx.OrientationControl(inertia=plant.rotational_inertia, KP=16.0, KD=8.0) if plant.rigid_body else None
+    return fx.ClosedLoop(plant=plant, formation=fl, external=ext, orientation=ori)
 
 
 def _initial(rigid=True, zt=None):
@@ -34,7 +34,7 @@ def test_inverse_dynamics_equals_point_mass():
     """tau = G^-1 (u_r + u_phi + C qdot) cancels the base dynamics exactly: same r(t) as point masses."""
     robot = _robot()
     rigid = fx.simulate(fx.Problem(closed_loop=_leader_loop(robot), initial=_initial(), t_end=10.0, solver=FAST))
-    pm = fx.PointMass(robot.translational_mass, n=6)
+    pm = fx.PointMass(masses=robot.translational_mass, n=6)
     point = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm), initial=_initial(False), t_end=10.0, solver=FAST))
     assert rigid.success and point.success
     np.testing.assert_allclose(rigid.positions, point.positions, atol=1e-7)
@@ -62,8 +62,8 @@ def test_G_inverse_exact():
 
 def test_leader_lyapunov_never_increases_constant_reference():
     """Proposition 4 (ii): dV/dt = -rdot^T T^T gamma T rdot <= 0 for constant a*."""
-    ref = fx.ConstantReference([-4.0, 4.0, np.pi / 3])
-    loop = _leader_loop(fx.PointMass(1.531875, n=6), reference=ref)
+    ref = fx.ConstantReference(value=[-4.0, 4.0, np.pi / 3])
+    loop = _leader_loop(fx.PointMass(masses=1.531875, n=6), reference=ref)
     res = fx.simulate(fx.Problem(closed_loop=loop, initial=_initial(False), t_end=20.0, solver=FAST))
     V = res.lyapunov
     assert np.all(np.diff(V) <= 1e-9 * V[0])
@@ -75,11 +75,12 @@ def _position_loop(rho=0.0, eps=0.1, reference=None, plant=None):
     vrs[[3, 5]] = vrs[[5, 3]]
     g = fx.complete_graph(6)
     zs = fx.distances(vrs, g.edges)
-    plant = plant or fx.PointMass(1.531875, n=6)
-    fl = fx.FormationLaw(g, fx.BarrierSpring(zs, 10.0), 20.0)
-    ext = fx.PositionControl(vrs, plant.translational_mass, reference or fx.ConstantReference([-4.0, 3.0]), 5.0, 10.0,
+    plant = plant or fx.PointMass(masses=1.531875, n=6)
+    fl = fx.FormationLaw(graph=g, coupling=fx.BarrierSpring(z_star=zs, mu=10.0), damping=20.0)
+    ext = fx.PositionControl(shape=vrs, masses=plant.translational_mass,
+                             frame_position=reference or fx.ConstantReference(value=[-4.0, 3.0]), KPs=5.0, KDs=10.0,
                              rho=rho, eps=eps)
-    return fx.ClosedLoop(plant, fl, ext)
+    return fx.ClosedLoop(plant=plant, formation=fl, external=ext)
 
 
 def test_position_lyapunov_never_increases_without_omega():
@@ -109,7 +110,7 @@ def test_power_balance_along_trajectory():
 
 
 def test_dynamic_law_on_casimir_leaf_equals_static():
-    pm = fx.PointMass(1.531875, n=6)
+    pm = fx.PointMass(masses=1.531875, n=6)
     static = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm), initial=_initial(False), t_end=10.0, solver=FAST))
     dyn = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm, dynamic=True), initial=_initial(False), t_end=10.0, solver=FAST))
     np.testing.assert_allclose(dyn.positions, static.positions, atol=1e-7)
@@ -117,7 +118,7 @@ def test_dynamic_law_on_casimir_leaf_equals_static():
 
 def test_dynamic_law_off_leaf_keeps_casimir_offset():
     """Remark 5: off Omega_c the Casimir K = F r - zt keeps its initial offset from z*."""
-    pm = fx.PointMass(1.531875, n=6)
+    pm = fx.PointMass(masses=1.531875, n=6)
     z0 = fx.distances(Q0[:, :2], G1)
     delta = np.linspace(-0.2, 0.2, 9)
     dyn = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm, dynamic=True), initial=_initial(False, zt=z0 - 1.5 + delta),
@@ -132,7 +133,8 @@ def test_two_agents_quadratic_spring_damped_oscillator():
     """Two masses, one ECB (k, b), no leader: the length obeys mu z'' + b z' + k (z - z*) = 0, mu = m / 2."""
     m, k, b, zs = 2.0, 8.0, 1.0, 1.0
     g = fx.Graph(2, [(0, 1)])
-    loop = fx.ClosedLoop(fx.PointMass(m, n=2), fx.FormationLaw(g, fx.QuadraticSpring(zs, k), b))
+    loop = fx.ClosedLoop(plant=fx.PointMass(masses=m, n=2),
+                         formation=fx.FormationLaw(graph=g, coupling=fx.QuadraticSpring(z_star=zs, k=k), damping=b))
     z0 = 1.5
     ini = fx.InitialState(positions=[[0, 0], [z0, 0]], velocities=[[0, 0], [0, 0]])
     res = fx.simulate(fx.Problem(closed_loop=loop, initial=ini, t_end=10.0,
@@ -156,14 +158,16 @@ def test_lyapunov_equation_residual_machine_precision():
     # the dense solve (non-diagonal gains) agrees with the decoupled one
     KP = 5.0 * np.eye(12)
     KP[0, 1] = KP[1, 0] = 1e-3
-    dense = fx.PositionControl(ctl.shape, ctl.masses, fx.ConstantReference([0.0, 0.0]), KP, 10.0, rho=1.0, eps=0.1)
+    dense = fx.PositionControl(shape=ctl.shape, masses=ctl.masses,
+                               frame_position=fx.ConstantReference(value=[0.0, 0.0]), KPs=KP, KDs=10.0, rho=1.0, eps=0.1)
     Hd, Qd = dense.H_matrix(), dense.Q_matrix()
     assert np.abs(Hd.T @ Qd + Qd @ Hd + np.eye(24)).max() < 1e-12
 
 
 def test_agents_driven_at_each_other_collide_cleanly():
     g = fx.Graph(2, [(0, 1)])
-    loop = fx.ClosedLoop(fx.PointMass(1.0, n=2), fx.FormationLaw(g, fx.QuadraticSpring(1.0, 1.0), 0.0))
+    loop = fx.ClosedLoop(plant=fx.PointMass(masses=1.0, n=2),
+                         formation=fx.FormationLaw(graph=g, coupling=fx.QuadraticSpring(z_star=1.0, k=1.0), damping=0.0))
     ini = fx.InitialState(positions=[[0, 0], [1.0, 0.001]], velocities=[[5, 0], [-5, 0]])
     res = fx.simulate(fx.Problem(closed_loop=loop, initial=ini, t_end=5.0, collision_distance=0.05))
     assert res.status == "collision"
@@ -236,11 +240,12 @@ def test_summary_from_the_model_not_the_configuration():
     assert cl.external.leader == 1 and cl.external.neighbour == 2
     g = fx.Graph(6, cl.graph.edges, names=[str(k) for k in range(1, 7)])
     shape = p.closed_loop.external.target
-    law = fx.FormationLaw(g, fx.BarrierSpring(1.5, 10.0, m=g.m), damping=20.0)
-    leader = fx.LeaderControl(g, 1, 2, KPa=20.0, KIa=20.0, target=shape,
-                              reference=fx.StackedReference(fx.PaperPath(), fx.ConstantReference([0.0])))
+    law = fx.FormationLaw(graph=g, coupling=fx.BarrierSpring(z_star=1.5, mu=10.0, m=g.m), damping=20.0)
+    leader = fx.LeaderControl(graph=g, leader=1, neighbour=2, KPa=20.0, KIa=20.0, target=shape,
+                              reference=fx.StackedReference(parts=(fx.PaperPath(), fx.ConstantReference(value=[0.0]))))
     robot = fx.OmniRobot(base_mass=1.5, arm=0.2, wheel_radius=0.024, base_inertia=0.0216, wheel_inertia=12.24e-6, n=6)
-    loop = fx.ClosedLoop(robot, law, leader, fx.OrientationControl(robot.rotational_inertia, 16.0, 8.0))
+    loop = fx.ClosedLoop(plant=robot, formation=law, external=leader,
+                         orientation=fx.OrientationControl(inertia=robot.rotational_inertia, KP=16.0, KD=8.0))
     by_hand = fx.simulate(loop, p.initial, t_end=3.0, rtol=1e-6, atol=1e-9, near_distance=0.5)
     from_toml = fx.simulate(sc)
     a, b = summary(from_toml), summary(by_hand)

@@ -30,7 +30,7 @@ __all__ = ["PointMass", "OmniRobot", "omni_input_matrix", "omni_input_matrix_inv
 
 
 @pytree(data=("masses",), static=("n", "d"))
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class PointMass:
     """n point masses in d dimensions (paper eq. pto_mat_din): ``rdot = M^-1 p``, ``pdot = u``.
 
@@ -42,7 +42,7 @@ class PointMass:
     d : int
         Dimension (2 in the paper; any d >= 1).
 
-    >>> PointMass(1.5, n=2).acceleration(np.ones((2, 2)))
+    >>> PointMass(masses=1.5, n=2).acceleration(np.ones((2, 2)))
     array([[0.66666667, 0.66666667],
            [0.66666667, 0.66666667]])
     """
@@ -52,7 +52,7 @@ class PointMass:
     d: int
     rigid_body = False
 
-    def __init__(self, masses, *, n: int, d: int = 2):
+    def __init__(self, *, masses, n: int, d: int = 2):
         object.__setattr__(self, "n", _count(n, "n", 1))
         object.__setattr__(self, "d", _count(d, "d", 1))
         object.__setattr__(self, "masses", _validate.per_item(masses, "masses", int(n), positive=True, unit="kg"))
@@ -130,7 +130,7 @@ def omni_input_matrix_inverse(phi, wheel_radius, arm) -> np.ndarray:
 
 @pytree(data=("base_mass", "arm", "wheel_radius", "base_inertia", "wheel_inertia", "coriolis_coefficient",
               "translational_mass", "rotational_inertia"), static=("n",))
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class OmniRobot:
     """Omnidirectional bases with three omni-wheels at 120 deg (paper eq. MB_dynamic_equation).
 

@@ -26,7 +26,7 @@ from .exceptions import FormatrixTypeError, FormatrixValueError
 __all__ = ["StateLayout", "ClosedLoop"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class StateLayout:
     """Where each block sits in the flat state vector.
 
@@ -74,7 +74,7 @@ class StateLayout:
 
 
 @pytree(data=("plant", "formation", "external", "orientation"))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class ClosedLoop:
     """Plant + controllers, giving the right-hand side and every diagnostic of a state.
 
@@ -122,8 +122,8 @@ class ClosedLoop:
 
     @cached_property
     def layout(self) -> StateLayout:
-        return StateLayout(self.graph.n, self.plant.d, self.plant.rigid_body,
-                           self.graph.m if self.formation.dynamic else 0)
+        return StateLayout(n=self.graph.n, d=self.plant.d, rigid=self.plant.rigid_body,
+                           m_dynamic=self.graph.m if self.formation.dynamic else 0)
 
     @property
     def masses(self) -> np.ndarray:

@@ -42,7 +42,7 @@ __all__ = [
 
 
 @pytree(data=("coupling", "damping"), static=("graph", "dynamic"))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class FormationLaw:
     """The CbI formation law on a graph with ECBs (spring ``coupling``, dampers ``damping``).
 
@@ -116,7 +116,7 @@ def _target_check(graph: Graph, leader: int, neighbour: int, target) -> None:
 
 
 @pytree(data=("KPa", "KIa", "reference"), static=("graph", "leader", "neighbour", "target"))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class LeaderControl:
     """Leader-agent control (Section VII): place the formation by its leader and one leader edge.
 
@@ -300,7 +300,7 @@ def _apply(gain, x):
 
 @pytree(data=("shape", "masses", "frame_position", "KPs", "KDs", "rho", "eps", "frame_angle", "P",
               "_Q_data", "_m2", "_cp", "_cd"), static=("_Q_kind",))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class PositionControl:
     """Position control against a Virtual Reference Structure (Section VIII).
 
@@ -505,7 +505,7 @@ class PositionControl:
 
 
 @pytree(data=("inertia", "KP", "KD", "reference"), static=("wrap",))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class OrientationControl:
     """Orientation PD per robot: ``u_phi = I (phi*'' + K_Dphi phit' + K_Pphi phit)``, ``phit = phi* - phi``.
 

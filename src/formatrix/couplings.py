@@ -67,7 +67,7 @@ def _zstar(z_star, m):
 
 
 @pytree(data=("z_star", "mu"))
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class BarrierSpring(Coupling):
     """The paper's barrier Hamiltonian (Section IX):
 
@@ -87,7 +87,7 @@ class BarrierSpring(Coupling):
     m : int, optional
         Number of edges when both parameters are scalars (default 1).
 
-    >>> s = BarrierSpring(1.5, 10.0)
+    >>> s = BarrierSpring(z_star=1.5, mu=10.0)
     >>> s.energy(np.array([0.0, 0.5]))
     array([0. , 2.5])
     >>> s.force(np.array([0.0, -1.0]))
@@ -97,7 +97,7 @@ class BarrierSpring(Coupling):
     z_star: np.ndarray
     mu: np.ndarray
 
-    def __init__(self, z_star, mu, *, m: int | None = None):
+    def __init__(self, *, z_star, mu, m: int | None = None):
         if m is None:
             m = max(np.size(z_star), np.size(mu))
         object.__setattr__(self, "z_star", _zstar(z_star, m))
@@ -141,7 +141,7 @@ class BarrierSpring(Coupling):
 
 
 @pytree(data=("z_star", "k"))
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class QuadraticSpring(Coupling):
     """A linear spring ``H(zt) = k zt^2 / 2`` (no collision barrier).
 
@@ -150,14 +150,14 @@ class QuadraticSpring(Coupling):
     z_star : float or (m,) array [m], > 0
     k : float or (m,) array [N/m], > 0
 
-    >>> QuadraticSpring(1.0, 4.0).force(np.array([0.5]))
+    >>> QuadraticSpring(z_star=1.0, k=4.0).force(np.array([0.5]))
     array([2.])
     """
 
     z_star: np.ndarray
     k: np.ndarray
 
-    def __init__(self, z_star, k, *, m: int | None = None):
+    def __init__(self, *, z_star, k, m: int | None = None):
         if m is None:
             m = max(np.size(z_star), np.size(k))
         object.__setattr__(self, "z_star", _zstar(z_star, m))
@@ -180,13 +180,14 @@ class QuadraticSpring(Coupling):
 
 
 @pytree(data=("z_star", "couplings"), static=("_index", "_inverse"))
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class CompositeCoupling(Coupling):
     """Different Hamiltonians on different edges: ``parts`` is a list of ``(edge_indices, coupling)``.
 
     Every edge belongs to exactly one part.
 
-    >>> c = CompositeCoupling(2, [([0], BarrierSpring(1.0, 10.0)), ([1], QuadraticSpring(2.0, 4.0))])
+    >>> c = CompositeCoupling(m=2, parts=[([0], BarrierSpring(z_star=1.0, mu=10.0)),
+    ...                               ([1], QuadraticSpring(z_star=2.0, k=4.0))])
     >>> c.z_star, c.force(np.array([0.5, 0.5]))
     (array([1., 2.]), array([15.,  2.]))
     """
@@ -194,7 +195,7 @@ class CompositeCoupling(Coupling):
     z_star: np.ndarray
     couplings: tuple
 
-    def __init__(self, m: int, parts):
+    def __init__(self, *, m: int, parts):
         owner = np.full(int(m), -1)
         clean = []
         for p, (idx, coupling) in enumerate(parts):

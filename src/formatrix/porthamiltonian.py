@@ -44,7 +44,7 @@ def casimir(positions, edges, zt) -> np.ndarray:
     return F @ r - np.asarray(zt, dtype=float)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class IPSModel:
     """The IPS of n point masses coupled by m ECBs, as a port-Hamiltonian system.
 

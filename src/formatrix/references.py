@@ -17,7 +17,7 @@ from scipy.interpolate import PPoly, make_interp_spline
 
 from . import _validate
 from ._backend import as_float, namespace, pytree, stack
-from .exceptions import FormatrixValueError
+from .exceptions import FormatrixTypeError, FormatrixValueError
 
 __all__ = ["Reference", "ConstantReference", "PaperPath", "WaypointSpline", "StackedReference"]
 
@@ -41,17 +41,17 @@ class Reference(ABC):
 
 
 @pytree(data=("value",))
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class ConstantReference(Reference):
     """A constant value; derivatives are zero.
 
-    >>> ConstantReference([1.0, 2.0])(3.0)[0]
+    >>> ConstantReference(value=[1.0, 2.0])(3.0)[0]
     array([1., 2.])
     """
 
     value: np.ndarray
 
-    def __init__(self, value):
+    def __init__(self, *, value):
         v = np.atleast_1d(_validate.float_array(value, "value")).astype(float)
         v.flags.writeable = False
         object.__setattr__(self, "value", v)
@@ -72,7 +72,7 @@ class ConstantReference(Reference):
 
 
 @pytree(data=(), static=("start", "displacement", "amplitude", "duration"))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class PaperPath(Reference):
     """The reconstructed reference path of the paper's scenarios (``paper_scenarios.md``).
 
@@ -126,7 +126,7 @@ class PaperPath(Reference):
 
 
 @pytree(data=("_breaks", "_coefficients"), static=("times", "points"))
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class WaypointSpline(Reference):
     """A C2 quintic spline through waypoints (scipy ``make_interp_spline``, k = 5), at rest at both ends.
 
@@ -139,7 +139,7 @@ class WaypointSpline(Reference):
     times : (w,) strictly increasing [s]
     points : (w, k) waypoints
 
-    >>> ref = WaypointSpline([0, 10], [[0, 0], [5, 5]])
+    >>> ref = WaypointSpline(times=[0, 10], points=[[0, 0], [5, 5]])
     >>> ref(10.0)[0], ref(20.0)[1]
     (array([5., 5.]), array([0., 0.]))
     """
@@ -147,7 +147,7 @@ class WaypointSpline(Reference):
     times: np.ndarray
     points: np.ndarray
 
-    def __init__(self, times, points):
+    def __init__(self, *, times, points):
         t = _validate.float_array(times, "times", ndim=1)
         p = _validate.float_array(points, "points")
         if p.ndim == 1:
@@ -198,19 +198,25 @@ class WaypointSpline(Reference):
 
 
 @pytree(data=("parts",))
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class StackedReference(Reference):
     """Concatenate references component-wise (e.g. a path (x, y) and a constant angle).
 
-    >>> ref = StackedReference(PaperPath(), ConstantReference([np.pi / 3]))
+    >>> ref = StackedReference(parts=(PaperPath(), ConstantReference(value=[np.pi / 3])))
     >>> ref.size, ref(0.0)[0].round(4)
     (3, array([-6.    ,  5.    ,  1.0472]))
     """
 
     parts: tuple
 
-    def __init__(self, *parts):
-        object.__setattr__(self, "parts", tuple(parts))
+    def __init__(self, *, parts):
+        parts = tuple(parts)
+        if not parts:
+            raise FormatrixValueError("`parts` must hold at least one Reference, got none")
+        for k, part in enumerate(parts):
+            if not isinstance(part, Reference):
+                raise FormatrixTypeError(f"`parts[{k}]` must be a Reference, got {type(part).__name__}")
+        object.__setattr__(self, "parts", parts)
 
     @property
     def size(self) -> int:

@@ -700,7 +700,9 @@ def ips_numeric(model) -> tuple[dict, Callable]:
     >>> from formatrix.graph import Graph
     >>> from formatrix.couplings import QuadraticSpring
     >>> from formatrix.porthamiltonian import IPSModel
-    >>> values, efforts = ips_numeric(IPSModel(Graph(2, [(0, 1)]), QuadraticSpring(1.0, 4.0), [2.0], [1.0, 3.0]))
+    >>> model = IPSModel(graph=Graph(2, [(0, 1)]), coupling=QuadraticSpring(z_star=1.0, k=4.0), damping=[2.0],
+    ...                  masses=[1.0, 3.0])
+    >>> values, efforts = ips_numeric(model)
     >>> values
     {'m1': 1.0, 'm2': 3.0, 'b1': 2.0}
     """

@@ -518,7 +518,7 @@ def _numeric_checks(graph, bg, eqs, law, coupling, damping, masses, with_input) 
     from ..porthamiltonian import IPSModel
     from .equations import ips_numeric
 
-    model = IPSModel(graph, coupling, damping, masses)
+    model = IPSModel(graph=graph, coupling=coupling, damping=damping, masses=masses)
     values, efforts = ips_numeric(model)
     rng = np.random.default_rng(0)
     n, m = graph.n, graph.m

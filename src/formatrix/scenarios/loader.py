@@ -403,7 +403,7 @@ def _build(doc, label):
         if np.any(masses <= 0):
             raise ScenarioError(f"[agents].mass must be > 0 kg, got {masses[np.argmax(masses <= 0)]}")
         with _ctx("[agents]"):
-            plant = PointMass(masses, n=n, d=d)
+            plant = PointMass(masses=masses, n=n, d=d)
     if shape is not None and shape.shape[1] != d:
         raise ScenarioError(f"[shape] points have {shape.shape[1]} coordinates, the agents move in d = {d}")
 
@@ -464,10 +464,10 @@ def _build(doc, label):
         if kind == "barrier":
             if "stiffness" in table and table is not ecb:
                 raise ScenarioError(f"{where}: `stiffness` belongs to the 'quadratic' Hamiltonian; the barrier has `mu`")
-            return BarrierSpring(zs, _per(table.get("mu"), f"{where}.mu", idx.size), m=idx.size)
+            return BarrierSpring(z_star=zs, mu=_per(table.get("mu"), f"{where}.mu", idx.size), m=idx.size)
         if "mu" in table and table is not ecb:
             raise ScenarioError(f"{where}: `mu` belongs to the 'barrier' Hamiltonian; the quadratic spring has `stiffness`")
-        return QuadraticSpring(zs, _per(table.get("stiffness"), f"{where}.stiffness", idx.size), m=idx.size)
+        return QuadraticSpring(z_star=zs, k=_per(table.get("stiffness"), f"{where}.stiffness", idx.size), m=idx.size)
 
     hamiltonian = ecb.get("hamiltonian", "barrier")
     all_idx = np.arange(m)
@@ -509,7 +509,7 @@ def _build(doc, label):
                 value = _per(ecb[param], f"[ecb].{param}", m)
                 base[param] = value[rest].tolist()
             parts.append((rest, make(hamiltonian, base, rest, "[ecb]")))
-        coupling = CompositeCoupling(m, parts)
+        coupling = CompositeCoupling(m=m, parts=parts)
     if shape is not None:
         # every z* (from [ecb] or an override) must agree with the distances in [shape]
         zs_shape = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
@@ -523,7 +523,7 @@ def _build(doc, label):
     damping = _per(ecb.get("damping"), "[ecb].damping", m)
     law = ecb.get("law", "static")
     with _ctx("[ecb]"):
-        formation = FormationLaw(graph, coupling, damping, dynamic=(law == "dynamic"))
+        formation = FormationLaw(graph=graph, coupling=coupling, damping=damping, dynamic=(law == "dynamic"))
 
     # --- initial state
     if pos_cfg is None:
@@ -567,10 +567,11 @@ def _build(doc, label):
     ori = doc.get("orientation", {})
     if plant.rigid_body:
         tgt = np.radians(_per(ori.get("target_deg"), "[orientation].target_deg", n, default=0.0))
-        ref = ConstantReference(tgt)
+        ref = ConstantReference(value=tgt)
         with _ctx("[orientation]"):
-            orientation = OrientationControl(plant.rotational_inertia, _per(ori.get("KP"), "[orientation].KP", n),
-                                             _per(ori.get("KD"), "[orientation].KD", n), reference=ref,
+            orientation = OrientationControl(inertia=plant.rotational_inertia,
+                                             KP=_per(ori.get("KP"), "[orientation].KP", n),
+                                             KD=_per(ori.get("KD"), "[orientation].KD", n), reference=ref,
                                              wrap=ori.get("wrap", True))
     elif ori:
         raise ScenarioError("[orientation] needs rigid-body robots ([agents].model = 'omni')")
@@ -605,11 +606,12 @@ def _build(doc, label):
                 raise ScenarioError(f"{where}.duration must be > 0 s, got {kw['duration']}")
             ref = PaperPath(**kw)
         elif t == "constant":
-            ref = ConstantReference(_per(table.get("value"), f"{where}.value", size))
+            ref = ConstantReference(value=_per(table.get("value"), f"{where}.value", size))
         else:
             if "times" not in table or "points" not in table:
                 raise ScenarioError(f"{where}: a 'waypoints' reference needs `times` and `points`")
-            ref = WaypointSpline(_arr(table["times"], f"{where}.times"), _arr(table["points"], f"{where}.points"))
+            ref = WaypointSpline(times=_arr(table["times"], f"{where}.times"),
+                                 points=_arr(table["points"], f"{where}.points"))
         if ref.size != size:
             raise ScenarioError(f"{where} must have {size} components, got {ref.size}")
         return ref
@@ -623,14 +625,16 @@ def _build(doc, label):
                 raise ScenarioError(f"[controller.leader].{k} is required")
         L = _agent_index(lt["agent"], names, "[controller.leader].agent")
         j = _agent_index(lt["neighbour"], names, "[controller.leader].neighbour")
-        ref = StackedReference(reference(lt["reference"], "[controller.leader.reference]", 2),
-                               ConstantReference([math.radians(_num(lt["angle_deg"], "[controller.leader].angle_deg"))]))
+        ref = StackedReference(parts=(
+            reference(lt["reference"], "[controller.leader.reference]", 2),
+            ConstantReference(value=[math.radians(_num(lt["angle_deg"], "[controller.leader].angle_deg"))])))
         target = None
         if lt.get("check_target", True) and shape is not None:
             target = shape
         with _ctx("[controller.leader]"):
-            external = LeaderControl(graph, L, j, _gain(lt["KPa"], "[controller.leader].KPa"),
-                                     _gain(lt["KIa"], "[controller.leader].KIa"), ref, target=target)
+            external = LeaderControl(graph=graph, leader=L, neighbour=j,
+                                     KPa=_gain(lt["KPa"], "[controller.leader].KPa"),
+                                     KIa=_gain(lt["KIa"], "[controller.leader].KIa"), reference=ref, target=target)
     elif kind == "position":
         pt = ctl.get("position")
         if pt is None:
@@ -645,14 +649,16 @@ def _build(doc, label):
         fa = pt.get("frame_angle_deg")
         with _ctx("[controller.position]"):
             external = PositionControl(
-                shape, plant.translational_mass, reference(pt["reference"], "[controller.position.reference]", 2),
-                _gain(pt["KPs"], "[controller.position].KPs"), _gain(pt["KDs"], "[controller.position].KDs"),
+                shape=shape, masses=plant.translational_mass,
+                frame_position=reference(pt["reference"], "[controller.position.reference]", 2),
+                KPs=_gain(pt["KPs"], "[controller.position].KPs"), KDs=_gain(pt["KDs"], "[controller.position].KDs"),
                 rho=_num(pt.get("rho", 0.0), "[controller.position].rho"), eps=_num(pt.get("eps", 0.0), "[controller.position].eps"),
-                frame_angle=None if fa is None else ConstantReference([math.radians(_num(fa, "[controller.position].frame_angle_deg"))]),
+                frame_angle=None if fa is None else ConstantReference(
+                    value=[math.radians(_num(fa, "[controller.position].frame_angle_deg"))]),
                 P=None if "P" not in pt else _num(pt["P"], "[controller.position].P"))
 
     with _ctx("scenario"):
-        cl = ClosedLoop(plant, formation, external, orientation)
+        cl = ClosedLoop(plant=plant, formation=formation, external=external, orientation=orientation)
 
     sim = doc.get("simulation", {})
     if "t_end" not in sim:
