@@ -305,7 +305,7 @@ def bench_latency(out):
 
 
 def child_latency():
-    from formatrix.engines.realtime import make_torque_law
+    from formatrix.control import make_torque_law
 
     row = {}
     for name in ("paper-leader", "paper-position"):

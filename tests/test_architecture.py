@@ -21,7 +21,7 @@ LAYERS = [
     {"couplings", "agents", "references", "porthamiltonian"},
     {"controllers"},
     {"closedloop", "_literal"},
-    {"simulation", "engines", "batch"},
+    {"simulation", "engines", "batch", "control"},
     {"scenarios"},
     {"analysis", "linearization", "plots", "animation", "report", "bondgraph"},
     {"cli"},
@@ -83,12 +83,14 @@ def test_imports_go_one_way(path, parts):
                                    "a lower layer must not import a higher one")
 
 
-def test_engines_do_not_know_the_laws():
-    """The engines import no law, plant or reference: they only integrate ClosedLoop.rhs."""
-    for name in ("jax_engine", "dop853", "realtime"):
-        imported = _imports(SRC / "engines" / f"{name}.py", ("engines", name))
+@pytest.mark.parametrize("package", ["engines", "control"])
+def test_engines_and_the_controller_alone_do_not_know_the_laws(package):
+    """The engines and the controller alone import no law, plant or reference: they only
+    integrate ClosedLoop.rhs or evaluate ClosedLoop.commands."""
+    for path in sorted((SRC / package).glob("*.py")):
+        imported = _imports(path, (package, path.stem))
         laws = imported & {"couplings", "agents", "references", "controllers", "geometry"}
-        assert not laws, f"engines/{name}.py imports {sorted(laws)}"
+        assert not laws, f"{package}/{path.name} imports {sorted(laws)}"
 
 
 def test_no_private_scipy_import():

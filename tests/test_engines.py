@@ -11,7 +11,7 @@ import pytest
 
 import formatrix as fx
 from formatrix._literal import LiteralModel
-from formatrix.engines.realtime import make_torque_law
+from formatrix.control import make_torque_law
 
 SCENARIOS = ["paper-leader", "paper-position", "paper-position-no-omega", "lattice-position"]
 

@@ -7,7 +7,7 @@ Multi-Agent Systems". Layers (a lower one never imports a higher one; a test che
       -> graph -> geometry / rigidity
         -> couplings / agents / references / porthamiltonian
           -> controllers -> closedloop
-            -> simulation / engines / batch -> scenarios
+            -> simulation / engines / batch / control -> scenarios
               -> analysis / plots / animation / report / bondgraph -> cli
 
 Every law, robot model and reference is written once, against the array API, and every
@@ -61,6 +61,7 @@ from .simulation import InitialState, Problem, Result, SolverOptions, min_pair_d
 from .linearization import ConvergencePrediction, Linearization, linearization, linearize, predict_convergence
 from .scenarios import Scenario, list_scenarios, load_scenario
 from .batch import simulate_batch
+from .control import make_torque_law
 
 __version__ = "0.1.0"
 

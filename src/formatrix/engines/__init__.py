@@ -6,8 +6,6 @@
 * ``"jax"`` (:mod:`formatrix.engines.jax_engine`, the optional extra ``formatrix[jax]``):
   the same closed loops compiled with ``jax.jit`` and integrated with diffrax, ``jax.vmap``
   over the runs of a batch, on a GPU when JAX finds one.
-* :mod:`formatrix.engines.realtime`: the controller alone, as a lean function from a measured
-  state to wheel torques (for a control loop, not a simulation).
 
 An engine module provides ``simulate(problem, progress=None) -> Result``; batched engines
 also provide ``simulate_many``.

@@ -65,16 +65,15 @@ def make_torque_law(scenario_or_loop, *, engine: str | None = None):
     [m/s, m/s, rad/s] -> ``tau`` (n, 3) [N m], the torques ``ClosedLoop`` applies at that state.
 
     >>> import formatrix as fx
-    >>> from formatrix.engines.realtime import make_torque_law
     >>> sc = fx.load_scenario("paper-leader")
-    >>> law = make_torque_law(sc, engine="numpy")
+    >>> law = fx.make_torque_law(sc, engine="numpy")
     >>> q = np.column_stack([sc.problem.initial.positions, sc.problem.initial.angles])
     >>> law(0.0, q, np.zeros((6, 3))).shape
     (6, 3)
     """
     cl = _closed_loop(scenario_or_loop)
     if engine is None:
-        from . import available
+        from ..engines import available
 
         engine = "jax" if "jax" in available() else "numpy"
     if engine == "numpy":
@@ -89,7 +88,7 @@ def make_torque_law(scenario_or_loop, *, engine: str | None = None):
 
 
 def _jax_law(cl: ClosedLoop):
-    from . import jax_engine  # noqa: F401 - enables float64 and registers the pytrees
+    from ..engines import jax_engine  # noqa: F401 - enables float64, sets the CPU devices, registers the pytrees
     import jax
     import jax.numpy as jnp
 
