@@ -48,6 +48,11 @@ def namespace(*xs):
     numpy when there is no array at all (a law evaluated at a float time, say). The numpy
     case is decided by a type check first: laws call this on every evaluation.
 
+    Parameters
+    ----------
+    *xs : arrays, scalars or None
+        The values whose namespace is wanted.
+
     >>> namespace(np.ones(2), 1.0).__name__
     'numpy'
     """
@@ -375,6 +380,13 @@ def pytree(*, data: tuple, static: tuple = ()):
     Registration happens when JAX is first used by formatrix (:func:`register_all`), or at
     once if JAX is already imported. Unflattening bypasses ``__init__`` (its validation ran
     when the object was built; tracers could not pass it).
+
+    Parameters
+    ----------
+    data : tuple of str
+        Names of the fields that are children (arrays, floats, nested parameter objects, None).
+    static : tuple of str
+        Names of the fields that are static structure (ints, flags, graphs, index arrays).
     """
     def wrap(cls):
         cls._pytree_fields = (tuple(data), tuple(static))

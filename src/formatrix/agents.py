@@ -76,6 +76,7 @@ class PointMass:
         return self.acceleration(commands if external_forces is None else commands + external_forces), None
 
     def params(self) -> dict:
+        """The parameters as plain data (for saving a configuration)."""
         return {"model": "point_mass", "masses": self.masses.tolist(), "d": self.d}
 
 
@@ -250,6 +251,7 @@ class OmniRobot:
         return acc / self.translational_mass[:, None], w[..., 2] / self.rotational_inertia
 
     def params(self) -> dict:
+        """The parameters as plain data (for saving a configuration)."""
         return {"model": "omni", "base_mass": self.base_mass.tolist(), "arm": self.arm.tolist(),
                 "wheel_radius": self.wheel_radius.tolist(), "base_inertia": self.base_inertia.tolist(),
                 "wheel_inertia": self.wheel_inertia.tolist()}

@@ -86,6 +86,12 @@ class _Frames:
         return canvas.buffer_rgba()
 
 
+def _no_savefig_options(options: dict) -> None:
+    """The blitting writers render frames themselves: savefig options would be ignored, so refuse them."""
+    if options:
+        raise TypeError(f"grab_frame() renders the frame itself and takes no savefig options, got {sorted(options)}")
+
+
 class _BlitPillowWriter(_mpl_animation.PillowWriter):
     """PillowWriter fed from :class:`_Frames` instead of a full savefig per frame."""
 
@@ -94,6 +100,7 @@ class _BlitPillowWriter(_mpl_animation.PillowWriter):
     def grab_frame(self, **savefig_kwargs):
         from PIL import Image
 
+        _no_savefig_options(savefig_kwargs)
         buf = self.frames.render()
         im = Image.frombuffer("RGBA", self.frame_size, buf, "raw", "RGBA", 0, 1).convert("RGB")
         # a fast octree palette per frame: GIF needs <= 256 colours, median cut is 7x slower
@@ -106,6 +113,7 @@ class _BlitFFMpegWriter(_mpl_animation.FFMpegWriter):
     frames: _Frames | None = None
 
     def grab_frame(self, **savefig_kwargs):
+        _no_savefig_options(savefig_kwargs)
         self._proc.stdin.write(bytes(self.frames.render()))
 
 

@@ -32,6 +32,17 @@ class StateLayout:
 
     ``r`` (n, d) [m], ``v = rdot`` (n, d) [m/s], optionally ``phi`` (n,) [rad],
     ``w = phidot`` (n,) [rad/s] (rigid bodies) and ``zt`` (m,) [m] (dynamic formation law).
+
+    Parameters
+    ----------
+    n : int
+        Number of agents.
+    d : int
+        Dimension.
+    rigid : bool
+        Whether angles and turn rates are states (rigid bodies).
+    m_dynamic : int
+        Number of zt states (m for the dynamic law, else 0).
     """
 
     n: int
@@ -41,6 +52,7 @@ class StateLayout:
 
     @property
     def size(self) -> int:
+        """Length of the flat state vector."""
         return 2 * self.n * self.d + (2 * self.n if self.rigid else 0) + self.m_dynamic
 
     def pack(self, r, v, phi=None, w=None, zt=None) -> np.ndarray:
@@ -118,6 +130,7 @@ class ClosedLoop:
 
     @property
     def graph(self):
+        """The formation law's graph."""
         return self.formation.graph
 
     @cached_property
@@ -127,6 +140,7 @@ class ClosedLoop:
 
     @property
     def masses(self) -> np.ndarray:
+        """The plant's translational masses (n,) [kg]."""
         return self.plant.translational_mass
 
     @property

@@ -74,6 +74,7 @@ class FormationLaw:
 
     @property
     def z_star(self) -> np.ndarray:
+        """The rest lengths z* (m,) [m] of the coupling."""
         return self.coupling.z_star
 
     def evaluate(self, positions, velocities, zt=None) -> dict:
@@ -230,6 +231,13 @@ def _require(value, cls, name):
 def lyapunov_matrix(H, P) -> np.ndarray:
     """Solve ``H^T Q + Q H = -P`` for Q with scipy's Bartels-Stewart solver.
 
+    Parameters
+    ----------
+    H : (k, k) array
+        A Hurwitz matrix.
+    P : (k, k) array
+        Symmetric positive definite right-hand side.
+
     >>> H = np.array([[0.0, 1.0], [-2.0, -3.0]])
     >>> Q = lyapunov_matrix(H, np.eye(2))
     >>> bool(np.allclose(H.T @ Q + Q @ H, -np.eye(2)))
@@ -251,6 +259,15 @@ def sliding_term(lam, rho: float, eps: float) -> np.ndarray:
 
     eps = 0 is the paper's discontinuous law (omega = 0 at lambda = 0). The norm is over
     all entries of ``lam``.
+
+    Parameters
+    ----------
+    lam : array
+        The sliding variable lambda (any shape; one norm over all entries).
+    rho : float [N], >= 0
+        Sliding gain.
+    eps : float, >= 0
+        Boundary layer (0: the discontinuous law).
 
     >>> sliding_term(np.array([3.0, 4.0]), 10.0, 0.0)
     array([6., 8.])
@@ -382,6 +399,7 @@ class PositionControl:
 
     @property
     def n(self) -> int:
+        """Number of agents (VRS points)."""
         return int(self.shape.shape[0])
 
     def _minv(self):

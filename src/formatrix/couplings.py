@@ -45,13 +45,16 @@ class Coupling(ABC):
         return int(self.z_star.shape[0])
 
     @abstractmethod
-    def energy(self, zt): ...
+    def energy(self, zt):
+        """The spring energy ``H(zt)`` per edge [J], for zt (..., m) [m]."""
 
     @abstractmethod
-    def force(self, zt): ...
+    def force(self, zt):
+        """The spring force ``dH/dzt`` per edge [N] (positive attracts), for zt (..., m) [m]."""
 
     @abstractmethod
-    def stiffness(self, zt): ...
+    def stiffness(self, zt):
+        """The stiffness ``d2H/dzt2`` per edge [N/m], for zt (..., m) [m]."""
 
     def total_energy(self, zt) -> float:
         """``H_s(zt) = sum_k H_k(zt_k)`` [J]."""
@@ -149,6 +152,8 @@ class QuadraticSpring(Coupling):
     ----------
     z_star : float or (m,) array [m], > 0
     k : float or (m,) array [N/m], > 0
+    m : int, optional
+        Number of edges when both parameters are scalars (default 1).
 
     >>> QuadraticSpring(z_star=1.0, k=4.0).force(np.array([0.5]))
     array([2.])
@@ -185,6 +190,13 @@ class CompositeCoupling(Coupling):
     """Different Hamiltonians on different edges: ``parts`` is a list of ``(edge_indices, coupling)``.
 
     Every edge belongs to exactly one part.
+
+    Parameters
+    ----------
+    m : int
+        Number of edges.
+    parts : sequence of (edge_indices, Coupling)
+        The couplings and the edges each acts on; every edge in exactly one part.
 
     >>> c = CompositeCoupling(m=2, parts=[([0], BarrierSpring(z_star=1.0, mu=10.0)),
     ...                               ([1], QuadraticSpring(z_star=2.0, k=4.0))])

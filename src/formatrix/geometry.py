@@ -51,6 +51,13 @@ def _prepare(positions, edges):
 def edge_vectors(positions, edges) -> np.ndarray:
     """Edge vectors ``dr_k = r_j - r_i`` for edges ``(i, j)``, shape (m, d) [m].
 
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
+    edges : (m, 2) int array or Graph edges
+        Oriented edges ``(i, j)``, 0-based agent indices.
+
     >>> edge_vectors([[0, 0], [3, 4]], [(0, 1)])
     array([[3., 4.]])
     """
@@ -60,6 +67,13 @@ def edge_vectors(positions, edges) -> np.ndarray:
 
 def distances(positions, edges) -> np.ndarray:
     """Edge lengths ``z_k = |r_j - r_i|`` (paper eq. distance), shape (m,) [m].
+
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
+    edges : (m, 2) int array or Graph edges
+        Oriented edges ``(i, j)``, 0-based agent indices.
 
     >>> distances([[0, 0], [3, 4], [0, 4]], [(0, 1), (1, 2)])
     array([5., 3.])
@@ -91,6 +105,13 @@ def unit_vectors(positions, edges) -> np.ndarray:
 
     Raises :class:`DegenerateConfigurationError` if two coupled agents coincide.
 
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
+    edges : (m, 2) int array or Graph edges
+        Oriented edges ``(i, j)``, 0-based agent indices.
+
     >>> unit_vectors([[0, 0], [3, 4]], [(0, 1)])
     array([[0.6, 0.8]])
     """
@@ -100,6 +121,13 @@ def unit_vectors(positions, edges) -> np.ndarray:
 
 def beta_matrix(positions, edges) -> np.ndarray:
     """The paper's block-diagonal ``beta(r)``, shape (d m, m): column k holds ``u_k`` in rows ``d k..``.
+
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
+    edges : (m, 2) int array or Graph edges
+        Oriented edges ``(i, j)``, 0-based agent indices.
 
     >>> beta_matrix([[0, 0], [3, 4]], [(0, 1)])
     array([[0.6],
@@ -118,6 +146,13 @@ def formation_matrix(positions, edges) -> np.ndarray:
     Row k has ``-u_k`` in the columns of its positive end i and ``+u_k`` in those of j,
     so that ``F(r) r = z`` (paper eq. distance_2) and ``F(r) rdot = zdot`` (eq. dot_z).
     Use :func:`formation_product` for large teams.
+
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
+    edges : (m, 2) int array or Graph edges
+        Oriented edges ``(i, j)``, 0-based agent indices.
 
     >>> F = formation_matrix([[0, 0], [3, 4]], [(0, 1)])
     >>> F
@@ -166,6 +201,17 @@ def formation_transpose_product(units: np.ndarray, edges: np.ndarray, f: np.ndar
     The ECB forces on the agents are ``-F^T f`` (eq. fuerzas_ECB). Leading batch axes are
     allowed: units (..., m, d) and f (..., m) give (..., n, d).
 
+    Parameters
+    ----------
+    units : (..., m, d) array
+        Unit edge vectors ``u_k`` (:func:`unit_vectors`).
+    edges : (m, 2) int array
+        Oriented edges ``(i, j)``, 0-based.
+    f : (..., m) array [N]
+        One effort per edge.
+    n : int
+        Number of agents.
+
     >>> e = np.array([[0, 1]]); u = unit_vectors([[0, 0], [3, 4]], e)
     >>> formation_transpose_product(u, e, np.array([1.0]), 2)
     array([[-0.6, -0.8],
@@ -176,6 +222,13 @@ def formation_transpose_product(units: np.ndarray, edges: np.ndarray, f: np.ndar
 
 def formation_operator(positions, edges) -> LinearOperator:
     """F(r) as a matrix-free :class:`~scipy.sparse.linalg.LinearOperator` of shape (m, d n).
+
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
+    edges : (m, 2) int array or Graph edges
+        Oriented edges ``(i, j)``, 0-based agent indices.
 
     >>> op = formation_operator([[0, 0], [3, 4]], [(0, 1)])
     >>> op @ np.array([0, 0, 3, 4.0])
@@ -198,6 +251,13 @@ def formation_operator(positions, edges) -> LinearOperator:
 def formation_sparse(positions, edges) -> sp.csr_matrix:
     """F(r) as a CSR matrix with ``2 d m`` stored entries.
 
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
+    edges : (m, 2) int array or Graph edges
+        Oriented edges ``(i, j)``, 0-based agent indices.
+
     >>> formation_sparse([[0, 0], [3, 4]], [(0, 1)]).toarray()
     array([[-0.6, -0.8,  0.6,  0.8]])
     """
@@ -213,6 +273,11 @@ def formation_sparse(positions, edges) -> sp.csr_matrix:
 
 def wrap_angle(a):
     """Wrap angles to (-pi, pi] [rad].
+
+    Parameters
+    ----------
+    a : float or array [rad]
+        Angles, any shape.
 
     >>> float(wrap_angle(3 * np.pi / 2))
     -1.5707963267948966
@@ -248,6 +313,13 @@ def _leader_pair(r: np.ndarray, leader, neighbour):
 def leader_angle(positions, leader: int, neighbour: int) -> float:
     """The leader-edge angle ``alpha``: direction of ``r_L - r_j`` from the x axis [rad], in (-pi, pi].
 
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
+    leader, neighbour : int
+        The leader agent L and its neighbour j on the leader edge (0-based).
+
     >>> round(float(np.degrees(leader_angle([[0, 0], [-0.5, -np.sqrt(3) / 2]], 0, 1))), 9)
     60.0
     """
@@ -262,6 +334,13 @@ def leader_matrix(positions, leader: int, neighbour: int) -> np.ndarray:
     ``a = [x_L, y_L, alpha]``; rows 1-2 select the leader's velocity, row 3 is the
     gradient of ``alpha`` (the direction of ``r_L - r_j``): ``(-s/z, c/z)`` at the leader,
     ``(s/z, -c/z)`` at the neighbour.
+
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
+    leader, neighbour : int
+        The leader agent L and its neighbour j on the leader edge (0-based).
 
     >>> leader_matrix([[0, 0], [-1, 0]], 0, 1)
     array([[ 1.,  0.,  0.,  0.],
@@ -310,6 +389,15 @@ def place_shape(shape, leader: int, neighbour: int, a, adot=None):
 
 def transformation_matrix(positions, edges, leader: int, neighbour: int) -> np.ndarray:
     """``T(r) = [F(r); A(r)]``, shape (m + 3, 2 n); square (2n x 2n) for a minimally rigid graph.
+
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
+    edges : (m, 2) int array or Graph edges
+        Oriented edges ``(i, j)``, 0-based agent indices.
+    leader, neighbour : int
+        The leader agent L and its neighbour j on the leader edge (0-based).
 
     >>> T = transformation_matrix([[0, 0], [1, 0]], [(0, 1)], 0, 1)
     >>> T.shape, int(np.linalg.matrix_rank(T))

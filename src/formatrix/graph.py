@@ -200,6 +200,13 @@ def incidence_matrix(n: int, edges) -> np.ndarray:
     ``D[i, k] = -1`` if agent i is the positive end (first entry) of edge k,
     ``+1`` if it is the negative end, 0 otherwise. Every column sums to zero.
 
+    Parameters
+    ----------
+    n : int
+        Number of agents.
+    edges : (m, 2) int array
+        Oriented edges ``(i, j)``, 0-based.
+
     >>> incidence_matrix(3, [(0, 1), (1, 2)])
     array([[-1.,  0.],
            [ 1., -1.],
@@ -218,6 +225,13 @@ def incidence_matrix(n: int, edges) -> np.ndarray:
 def incidence_sparse(n: int, edges) -> sp.csr_matrix:
     """Sparse CSR incidence matrix, same entries as :func:`incidence_matrix`, O(m) memory.
 
+    Parameters
+    ----------
+    n : int
+        Number of agents.
+    edges : (m, 2) int array
+        Oriented edges ``(i, j)``, 0-based.
+
     >>> incidence_sparse(3, [(0, 1), (1, 2)]).toarray()[:, 1]
     array([ 0., -1.,  1.])
     """
@@ -233,6 +247,13 @@ def incidence_sparse(n: int, edges) -> sp.csr_matrix:
 def complete_graph(n: int, names=None) -> Graph:
     """The complete graph K_n: edges ``(i, j)``, ``i < j``, in lexicographic order.
 
+    Parameters
+    ----------
+    n : int
+        Number of agents (>= 2).
+    names : sequence of str, optional
+        Agent names (default ``"0".."n-1"``).
+
     >>> complete_graph(4).edges.tolist()
     [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]
     """
@@ -247,6 +268,13 @@ def triangular_lattice(rows: int, cols: int, *, spacing: float = 1.0) -> tuple[G
     Row ``r`` is shifted by half a spacing when ``r`` is odd. The result is rigid
     (every triangle is), with ``3 rows cols - 2 (rows + cols) + 1`` edges for
     ``rows, cols >= 2``.
+
+    Parameters
+    ----------
+    rows, cols : int
+        Size of the patch (each >= 1, at least 2 agents).
+    spacing : float [m]
+        Distance between nearest neighbours (default 1).
 
     Returns
     -------
@@ -317,6 +345,13 @@ def from_networkx(g: nx.Graph, *, names_attr: str = "name") -> Graph:
     become the names unless a ``names_attr`` attribute is set on every node). If every
     edge carries an ``index`` attribute (as :meth:`Graph.to_networkx` writes), the
     edge order and orientation (``tail``) are restored.
+
+    Parameters
+    ----------
+    g : networkx.Graph
+        The graph; its nodes become agents ``0..n-1`` in node order.
+    names_attr : str
+        Node attribute holding the agent names (default ``"name"``).
 
     >>> g = complete_graph(3)
     >>> from_networkx(g.to_networkx()).edges.tolist()

@@ -36,6 +36,15 @@ def casimir(positions, edges, zt) -> np.ndarray:
 
     Constant along the IPS dynamics; equal to ``z*`` on the leaf Omega_c.
 
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
+    edges : (m, 2) int array or Graph edges
+        Oriented edges ``(i, j)``, 0-based agent indices.
+    zt : (m,) array [m]
+        The controller state (edge length errors).
+
     >>> casimir([[0, 0], [3, 4]], [(0, 1)], [1.0])
     array([4.])
     """

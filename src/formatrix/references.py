@@ -31,12 +31,14 @@ class Reference(ABC):
     size: int
 
     @abstractmethod
-    def evaluate(self, t): ...
+    def evaluate(self, t):
+        """``(value, d/dt, d2/dt2)`` at time t [s] (float or array (...)), each (..., k)."""
 
     def __call__(self, t):
         return self.evaluate(t)
 
     def params(self) -> dict:
+        """The parameters as plain data (for saving a configuration)."""
         return {"type": type(self).__name__}
 
 
@@ -44,6 +46,11 @@ class Reference(ABC):
 @dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class ConstantReference(Reference):
     """A constant value; derivatives are zero.
+
+    Parameters
+    ----------
+    value : float or (k,) array
+        The constant value (any unit: that of the signal it stands for).
 
     >>> ConstantReference(value=[1.0, 2.0])(3.0)[0]
     array([1., 2.])
@@ -58,6 +65,7 @@ class ConstantReference(Reference):
 
     @property
     def size(self) -> int:
+        """Number of components k."""
         return int(self.value.shape[0])
 
     def evaluate(self, t):
@@ -80,6 +88,17 @@ class PaperPath(Reference):
     ``x = x0 + dx s``, ``y = y0 + dy s + A sin(2 pi s)``. Defaults: start (-6, 5),
     displacement (12, -4), amplitude 2 m, duration T = 50 s. Derivatives are exact
     (chain rule through s; s' and s'' vanish at tau = 0 and 1, so the path is C2).
+
+    Parameters
+    ----------
+    start : (2,) [m]
+        ``(x0, y0)`` (default (-6, 5)).
+    displacement : (2,) [m]
+        ``(dx, dy)`` from start to end (default (12, -4)).
+    amplitude : float [m]
+        Amplitude A of the sine in y (default 2).
+    duration : float [s], > 0
+        Time T of the motion (default 50).
 
     >>> p = PaperPath()
     >>> p(0.0)[0], p(50.0)[0], p(80.0)[1]
@@ -169,6 +188,7 @@ class WaypointSpline(Reference):
 
     @property
     def size(self) -> int:
+        """Number of components k (columns of ``points``)."""
         return int(self.points.shape[1])
 
     def evaluate(self, t):
@@ -202,6 +222,11 @@ class WaypointSpline(Reference):
 class StackedReference(Reference):
     """Concatenate references component-wise (e.g. a path (x, y) and a constant angle).
 
+    Parameters
+    ----------
+    parts : sequence of Reference
+        The references, concatenated in order (sizes add up).
+
     >>> ref = StackedReference(parts=(PaperPath(), ConstantReference(value=[np.pi / 3])))
     >>> ref.size, ref(0.0)[0].round(4)
     (3, array([-6.    ,  5.    ,  1.0472]))
@@ -220,6 +245,7 @@ class StackedReference(Reference):
 
     @property
     def size(self) -> int:
+        """Number of components: the sum over the parts."""
         return sum(p.size for p in self.parts)
 
     def evaluate(self, t):

@@ -66,6 +66,15 @@ def _key(graph_or_n, edges):
 def is_rigid(graph_or_n, edges=None, *, d: int = 2) -> bool:
     """Generic rigidity of the graph in dimension d (pebble game for d = 2).
 
+    Parameters
+    ----------
+    graph_or_n : Graph or int
+        A graph, or the number of agents n (then ``edges`` is required).
+    edges : (m, 2) int array, optional
+        The edges when ``graph_or_n`` is a count.
+    d : int
+        Dimension (default 2).
+
     >>> is_rigid(4, [(0, 1), (1, 2), (2, 3), (3, 0)])
     False
     """
@@ -75,6 +84,15 @@ def is_rigid(graph_or_n, edges=None, *, d: int = 2) -> bool:
 
 def is_minimally_rigid(graph_or_n, edges=None, *, d: int = 2) -> bool:
     """Generic minimal rigidity (Laman: ``m = 2n - 3`` and every subset of n' nodes spans <= 2n' - 3 edges).
+
+    Parameters
+    ----------
+    graph_or_n : Graph or int
+        A graph, or the number of agents n (then ``edges`` is required).
+    edges : (m, 2) int array, optional
+        The edges when ``graph_or_n`` is a count.
+    d : int
+        Dimension (default 2).
 
     >>> is_minimally_rigid(3, [(0, 1), (1, 2), (0, 2)])
     True
@@ -90,6 +108,11 @@ def trivial_motions(positions) -> np.ndarray:
 
     k = d (d + 1) / 2 for a configuration that spans the space; fewer when it does not
     (e.g. collinear points in 3D have no rotation about their own line).
+
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions, one row per agent.
 
     >>> trivial_motions([[0, 0], [1, 0], [0, 1]]).shape
     (3, 6)

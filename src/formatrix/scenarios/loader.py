@@ -298,6 +298,21 @@ class Scenario:
 
     ``config`` is the merged document (after ``extends``), ``problem`` the
     :class:`~formatrix.simulation.Problem` ready for :func:`formatrix.simulate`.
+
+    Parameters
+    ----------
+    name, description : str
+        The scenario's name and one-line description.
+    source : str
+        Where it came from (file path or built-in name).
+    config : dict
+        The merged document (after ``extends`` and overrides).
+    graph : Graph
+        The communication graph.
+    shape : (n, d) array [m] or None
+        The target shape or VRS, if the scenario has one.
+    problem : Problem
+        The run it defines.
     """
 
     name: str
@@ -309,10 +324,12 @@ class Scenario:
     problem: Problem = field(repr=False)
 
     def to_problem(self) -> Problem:
+        """The :class:`~formatrix.simulation.Problem` this scenario defines."""
         return self.problem
 
     @property
     def outputs(self) -> dict:
+        """The ``[outputs]`` table with its defaults (snapshots, figures, animation, fps)."""
         o = {"snapshots": [], "figures": True, "animation": True, "animation_fps": 20}
         o.update(self.config.get("outputs", {}))
         return o
@@ -718,6 +735,13 @@ def load_scenario(name_or_path, overrides: dict | None = None) -> Scenario:
     """Load a built-in scenario by name, or a TOML file by path, validated.
 
     ``overrides`` is merged over the file (same rules as ``extends``).
+
+    Parameters
+    ----------
+    name_or_path : str or path
+        A built-in scenario's name (:func:`list_scenarios`) or a TOML file.
+    overrides : dict, optional
+        Tables and keys merged over the file.
 
     >>> sc = load_scenario("paper-leader")
     >>> sc.graph.n, sc.graph.m, sc.problem.t_end

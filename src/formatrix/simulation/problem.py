@@ -63,7 +63,21 @@ class SolverOptions:
 class InitialState:
     """Initial condition: positions (n, d) [m], velocities (n, d) [m/s], and for rigid
     bodies angles (n,) [rad] and angular velocities (n,) [rad/s]; ``zt`` (m,) [m] for the
-    dynamic formation law (default: on the Casimir leaf)."""
+    dynamic formation law (default: on the Casimir leaf).
+
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Initial positions.
+    velocities : (n, d) array [m/s]
+        Initial velocities.
+    angles : (n,) array [rad], optional
+        Initial headings (rigid bodies only).
+    angular_velocities : (n,) array [rad/s], optional
+        Initial turn rates (rigid bodies only).
+    zt : (m,) array [m], optional
+        Initial controller state of the dynamic law (default: on the Casimir leaf).
+    """
 
     positions: np.ndarray
     velocities: np.ndarray
@@ -82,6 +96,21 @@ class Problem:
         Record an event each time a pair comes closer than this.
     config : dict
         The configuration that produced the problem (kept in the result).
+
+    Parameters
+    ----------
+    closed_loop : ClosedLoop
+        The plant and its controllers.
+    initial : InitialState
+        The state at t = 0.
+    t_end : float [s], > 0
+        The horizon.
+    solver : SolverOptions
+        Integrator settings (default ``SolverOptions()``).
+    snapshot_times : tuple of float [s]
+        Times at which figures show the formation (sampled as well).
+    name : str
+        Name of the run (results, figures, messages).
     """
 
     closed_loop: ClosedLoop
@@ -122,6 +151,7 @@ class Problem:
         return dataclasses.replace(self, closed_loop=loop, initial=ini, **changes)
 
     def y0(self) -> np.ndarray:
+        """The flat initial state (size,) of the closed loop, checked against its shapes."""
         cl = self.closed_loop
         n, d = cl.graph.n, cl.plant.d
         ini = self.initial
@@ -146,6 +176,11 @@ class Problem:
 
 def min_pair_distance(positions) -> tuple[float, int, int]:
     """Smallest distance over ALL pairs of agents and the pair, ``(d [m], i, j)``.
+
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Agent positions (n >= 2).
 
     >>> min_pair_distance(np.array([[0.0, 0], [3, 0], [0, 1]]))
     (1.0, 0, 2)

@@ -58,6 +58,11 @@ def _series(cl: ClosedLoop, t, Y):
 
 
 
+def _view(name: str, doc: str) -> property:
+    """A read-only view of the data variable ``name`` (an AttributeError naming it when the run has none)."""
+    return property(lambda self: self._get(name), doc=doc)
+
+
 class Result:
     """The outcome of a run, with named, time-first views over an ``xarray.Dataset``.
 
@@ -68,6 +73,11 @@ class Result:
     ``omega_norm``, ``wheel_torques`` (n_t, n, 3), ``kinetic_energy``, ``spring_energy``,
     ``total_energy`` (W), ``lyapunov``, ``power_balance_residual``, ``events``,
     ``status``/``message``, ``solver_stats`` and ``config``.
+
+    Parameters
+    ----------
+    dataset : xarray.Dataset
+        The samples and attributes of a run (as :meth:`from_run` builds them and :meth:`load` reads them).
     """
 
     def __init__(self, dataset: xr.Dataset):
@@ -76,6 +86,9 @@ class Result:
     # ------------------------------------------------------------------ building
     @classmethod
     def from_run(cls, problem: Problem, t, Y, status, message, stats) -> "Result":
+        """The result of a run: the samples t (n_t,) [s] and Y (n_t, size) of ``problem``, with every
+        diagnostic evaluated on them, the typed metadata of the model and the stop ``status`` and
+        ``message``, and the solver statistics ``stats``."""
         cl = problem.closed_loop
         g = cl.graph
         lay = cl.layout
@@ -153,24 +166,25 @@ class Result:
                                  f"plant: {self.dataset.attrs['plant']})")
         return self.dataset[name].values
 
-    t = property(lambda self: self.dataset["time"].values)
-    positions = property(lambda self: self._get("positions"))
-    velocities = property(lambda self: self._get("velocities"))
-    angles = property(lambda self: self._get("angles"))
-    angular_velocities = property(lambda self: self._get("angular_velocities"))
-    distances = property(lambda self: self._get("distances"))
-    distance_errors = property(lambda self: self._get("distance_errors"))
-    leader_error = property(lambda self: self._get("leader_error"))
-    position_error = property(lambda self: self._get("position_error"))
-    omega = property(lambda self: self._get("omega"))
-    wheel_torques = property(lambda self: self._get("wheel_torques"))
-    kinetic_energy = property(lambda self: self._get("kinetic_energy"))
-    spring_energy = property(lambda self: self._get("spring_energy"))
-    total_energy = property(lambda self: self._get("total_energy"))
-    lyapunov = property(lambda self: self._get("lyapunov"))
-    power_balance_residual = property(lambda self: self._get("power_balance_residual"))
-    rho_margin = property(lambda self: self._get("rho_margin"))
-    pair_distance_min = property(lambda self: self._get("pair_distance_min"))
+    t = property(lambda self: self.dataset["time"].values, doc="Sample times (n_t,) [s].")
+    positions = _view("positions", "Positions (n_t, n, d) [m].")
+    velocities = _view("velocities", "Velocities (n_t, n, d) [m/s].")
+    angles = _view("angles", "Headings (n_t, n) [rad] (rigid bodies only).")
+    angular_velocities = _view("angular_velocities", "Turn rates (n_t, n) [rad/s] (rigid bodies only).")
+    distances = _view("distances", "Edge lengths z (n_t, m) [m].")
+    distance_errors = _view("distance_errors", "Edge length errors zt = z - z* (n_t, m) [m].")
+    leader_error = _view("leader_error", "Leader error at = a* - a (n_t, 3) [m, m, rad] (leader control only).")
+    position_error = _view("position_error", "Position error rt = r* - r (n_t, n, 2) [m] (position control only).")
+    omega = _view("omega", "Sliding term omega (n_t, n, 2) [N] (position control only).")
+    wheel_torques = _view("wheel_torques", "Wheel torques (n_t, n, 3) [N m] (omni robots only).")
+    kinetic_energy = _view("kinetic_energy", "Kinetic energy (n_t,) [J].")
+    spring_energy = _view("spring_energy", "Spring energy H_s(zt) (n_t,) [J].")
+    total_energy = _view("total_energy", "Total energy W = kinetic + spring (n_t,) [J].")
+    lyapunov = _view("lyapunov", "The controller's Lyapunov function (n_t,) [J].")
+    power_balance_residual = _view("power_balance_residual",
+                                   "dW/dt - (supplied - dissipated power) (n_t,) [W]: zero up to rounding.")
+    rho_margin = _view("rho_margin", "rho - |F^T f| (n_t,) [N]: the sliding term's margin (position control only).")
+    pair_distance_min = _view("pair_distance_min", "Smallest distance between any two agents at each sample (n_t,) [m].")
 
     @property
     def position_error_norm(self) -> np.ndarray:
@@ -196,47 +210,58 @@ class Result:
 
     @property
     def min_pair_agents(self) -> tuple[int, int]:
+        """The two agents ``(i, j)`` at :attr:`min_pair_distance`."""
         k = int(np.argmin(self.pair_distance_min))
         return tuple(int(v) for v in self.dataset["pair_distance_min_agents"].values[k])
 
     @property
     def status(self) -> str:
+        """How the run ended: success, collision, solver_failure, non_finite, degenerate or interrupted."""
         return self.dataset.attrs["status"]
 
     @property
     def success(self) -> bool:
+        """True when the run reached t_end."""
         return self.status == "success"
 
     @property
     def message(self) -> str:
+        """The stop message (one line, for people)."""
         return self.dataset.attrs["message"]
 
     @property
     def events(self) -> list:
+        """Recorded events (near misses, contacts), list of dict."""
         return json.loads(self.dataset.attrs["events"])
 
     @property
     def solver_stats(self) -> dict:
+        """Integrator statistics: method, tolerances, nfev, nsteps, wall time."""
         return json.loads(self.dataset.attrs["solver_stats"])
 
     @property
     def config(self) -> dict:
+        """The configuration that produced the run (dict; empty for a problem built in Python)."""
         return json.loads(self.dataset.attrs["config"])
 
     @property
     def controller(self) -> str:
+        """The controller kind: ``"leader"``, ``"position"`` or ``"formation"``."""
         return self.dataset.attrs["controller"]
 
     @property
     def z_star(self) -> np.ndarray:
+        """The rest lengths z* (m,) [m]."""
         return np.array(json.loads(self.dataset.attrs["z_star"]))
 
     @property
     def edges(self) -> np.ndarray:
+        """The oriented edges (m, 2), 0-based."""
         return np.column_stack([self.dataset["edge_tail"].values, self.dataset["edge_head"].values])
 
     @property
     def agent_names(self) -> list[str]:
+        """The agent names, one per agent."""
         return [str(s) for s in self.dataset["agent_name"].values]
 
     def at(self, time: float) -> int:
