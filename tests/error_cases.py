@@ -7,7 +7,6 @@ each row and that the document is up to date.
 from __future__ import annotations
 
 import copy
-import math
 import pathlib
 import sys
 
@@ -46,7 +45,6 @@ def position(**overrides):
     return lambda: fx.load_scenario("paper-position", overrides=overrides)
 
 
-H = 1.5 * math.sin(math.radians(60))
 G1 = G1_EDGES_1BASED
 
 # (bad input, how it is provoked, thunk, exception type)

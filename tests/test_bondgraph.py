@@ -29,8 +29,7 @@ from formatrix.bondgraph import (
 from formatrix.couplings import BarrierSpring
 from formatrix.exceptions import FormatrixTypeError, FormatrixValueError
 from formatrix.graph import Graph, complete_graph
-
-G1_EDGES = [(0, 1), (0, 2), (1, 2), (1, 3), (1, 4), (2, 4), (2, 5), (3, 4), (4, 5)]
+from paper_data import G1_EDGES, MASS
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +183,7 @@ def test_from_dict_rejects_unknown_keys():
 # --- JSON -------------------------------------------------------------------------------------
 @pytest.mark.parametrize("make", [
     lambda: mass_spring_damper(),
-    lambda: ips_bond_graph(Graph(6, G1_EDGES), with_input=True, masses=1.531875, damping=20.0),
+    lambda: ips_bond_graph(Graph(6, G1_EDGES), with_input=True, masses=MASS, damping=20.0),
     lambda: ips_bond_graph(complete_graph(4), with_input=False, d=3),
 ])
 def test_json_round_trip(make):
@@ -250,12 +249,12 @@ def test_picture_errors(tmp_path):
 def test_write_bondgraph_outputs(tmp_path, g1):
     out = tmp_path / "out"
     paths = write_bondgraph_outputs(g1, out, coupling=BarrierSpring(z_star=1.5, mu=10.0, m=g1.m), damping=20.0,
-                                    masses=1.531875, with_input=True, name="paper-G1")
+                                    masses=MASS, with_input=True, name="paper-G1")
     assert {"json", "dot", "png", "equations"} <= set(paths)
     for p in paths.values():
         assert p.exists() and p.stat().st_size > 0 and p.parent == out
     assert {p.name for p in out.iterdir()} == {p.name for p in paths.values()}  # nothing temporary left
-    assert from_json(paths["json"].read_text()) == ips_bond_graph(g1, with_input=True, masses=1.531875,
+    assert from_json(paths["json"].read_text()) == ips_bond_graph(g1, with_input=True, masses=MASS,
                                                                   damping=20.0, name="paper-G1")
     md = paths["equations"].read_text()
     assert "# Bond graph `paper-G1`" in md

@@ -25,8 +25,9 @@ from formatrix.porthamiltonian import IPSModel
 
 
 from bondgraph_examples import build as _build, two_mass_chain  # noqa: E402
+from paper_data import G1_EDGES  # noqa: E402
 
-G1 = Graph(6, [(0, 1), (0, 2), (1, 2), (1, 3), (1, 4), (2, 4), (2, 5), (3, 4), (4, 5)])
+G1 = Graph(6, G1_EDGES)
 G2 = complete_graph(6)
 S = sympy.Symbol
 

@@ -19,6 +19,7 @@ from formatrix.graph import Graph, complete_graph
 
 
 from bondgraph_examples import build as _build, two_mass_chain  # noqa: E402
+from paper_data import G1_EDGES  # noqa: E402
 
 
 def test_mass_spring_damper():
@@ -109,7 +110,7 @@ def test_resistive_loop_is_reported_arbitrary():
 
 
 @pytest.mark.parametrize("with_input", [False, True])
-@pytest.mark.parametrize("graph", [Graph(6, [(0, 1), (0, 2), (1, 2), (1, 3), (1, 4), (2, 4), (2, 5), (3, 4), (4, 5)]),
+@pytest.mark.parametrize("graph", [Graph(6, G1_EDGES),
                                    complete_graph(6), complete_graph(5), Graph(2, [(0, 1)])])
 def test_paper_ips(graph, with_input):
     """All agents and springs in integral causality, dampers in resistance form, MTF forward."""

@@ -12,6 +12,7 @@ import pytest
 import formatrix as fx
 from formatrix._literal import LiteralModel
 from formatrix.control import make_torque_law
+from paper_data import MASS
 
 SCENARIOS = ["paper-leader", "paper-position", "paper-position-no-omega", "lattice-position"]
 
@@ -20,7 +21,7 @@ def _variants():
     """The built-in scenarios plus point-mass, dynamic-law and rotating-frame variants."""
     out = {name: fx.load_scenario(name) for name in SCENARIOS}
     out["leader-point-mass"] = fx.load_scenario("paper-leader", overrides={
-        "agents": {"model": "point_mass", "mass": 1.531875, "base_mass": None}})
+        "agents": {"model": "point_mass", "mass": MASS, "base_mass": None}})
     return out
 
 

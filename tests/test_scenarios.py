@@ -1,17 +1,12 @@
 """Scenario files: the built-ins encode paper_scenarios.md exactly; validation names the key."""
 
-import math
-
 import numpy as np
 import pytest
 
 import formatrix as fx
 from formatrix.exceptions import ScenarioError
 from formatrix.scenarios import scenario_from_dict
-from paper_data import G1_EDGES, Q0
-
-H = 1.5 * math.sin(math.radians(60))
-SHAPE = np.array([[0, 0], [-0.75, -H], [0.75, -H], [-1.5, -2 * H], [0, -2 * H], [1.5, -2 * H]])
+from paper_data import G1_EDGES, G1_EDGES_1BASED, Q0, SHAPE
 
 
 def test_catalogue_lists_the_paper_scenarios():
@@ -147,7 +142,7 @@ def test_z_star_contradicting_vrs_is_an_error():
 
 def test_leader_needs_minimally_rigid_graph():
     with pytest.raises(fx.RigidityError, match="minimally rigid"):
-        fx.load_scenario("paper-leader", overrides={"graph": {"edges": [[1, 2], [1, 3], [2, 3], [2, 4], [2, 5], [3, 5], [3, 6], [4, 5], [5, 6], [1, 5]]},
+        fx.load_scenario("paper-leader", overrides={"graph": {"edges": G1_EDGES_1BASED + [[1, 5]]},
                                                    "ecb": {"z_star": "shape"}})
 
 

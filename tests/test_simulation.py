@@ -8,7 +8,7 @@ import xarray as xr
 import formatrix as fx
 from formatrix.agents import omni_input_matrix, omni_input_matrix_inverse
 
-from paper_data import G1_EDGES as G1, H, Q0, QD0, ROBOT, SHAPE  # noqa: F401
+from paper_data import G1_EDGES as G1, MASS, H, Q0, QD0, ROBOT, SHAPE  # noqa: F401
 FAST = fx.SolverOptions(output_dt=0.05)
 
 
@@ -63,7 +63,7 @@ def test_G_inverse_exact():
 def test_leader_lyapunov_never_increases_constant_reference():
     """Proposition 4 (ii): dV/dt = -rdot^T T^T gamma T rdot <= 0 for constant a*."""
     ref = fx.ConstantReference(value=[-4.0, 4.0, np.pi / 3])
-    loop = _leader_loop(fx.PointMass(masses=1.531875, n=6), reference=ref)
+    loop = _leader_loop(fx.PointMass(masses=MASS, n=6), reference=ref)
     res = fx.simulate(fx.Problem(closed_loop=loop, initial=_initial(False), t_end=20.0, solver=FAST))
     V = res.lyapunov
     assert np.all(np.diff(V) <= 1e-9 * V[0])
@@ -75,7 +75,7 @@ def _position_loop(rho=0.0, eps=0.1, reference=None, plant=None):
     vrs[[3, 5]] = vrs[[5, 3]]
     g = fx.complete_graph(6)
     zs = fx.distances(vrs, g.edges)
-    plant = plant or fx.PointMass(masses=1.531875, n=6)
+    plant = plant or fx.PointMass(masses=MASS, n=6)
     fl = fx.FormationLaw(graph=g, coupling=fx.BarrierSpring(z_star=zs, mu=10.0), damping=20.0)
     ext = fx.PositionControl(shape=vrs, masses=plant.translational_mass,
                              frame_position=reference or fx.ConstantReference(value=[-4.0, 3.0]), KPs=5.0, KDs=10.0,
@@ -110,7 +110,7 @@ def test_power_balance_along_trajectory():
 
 
 def test_dynamic_law_on_casimir_leaf_equals_static():
-    pm = fx.PointMass(masses=1.531875, n=6)
+    pm = fx.PointMass(masses=MASS, n=6)
     static = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm), initial=_initial(False), t_end=10.0, solver=FAST))
     dyn = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm, dynamic=True), initial=_initial(False), t_end=10.0, solver=FAST))
     np.testing.assert_allclose(dyn.positions, static.positions, atol=1e-7)
@@ -118,7 +118,7 @@ def test_dynamic_law_on_casimir_leaf_equals_static():
 
 def test_dynamic_law_off_leaf_keeps_casimir_offset():
     """Remark 5: off Omega_c the Casimir K = F r - zt keeps its initial offset from z*."""
-    pm = fx.PointMass(masses=1.531875, n=6)
+    pm = fx.PointMass(masses=MASS, n=6)
     z0 = fx.distances(Q0[:, :2], G1)
     delta = np.linspace(-0.2, 0.2, 9)
     dyn = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm, dynamic=True), initial=_initial(False, zt=z0 - 1.5 + delta),
@@ -243,7 +243,7 @@ def test_summary_from_the_model_not_the_configuration():
     law = fx.FormationLaw(graph=g, coupling=fx.BarrierSpring(z_star=1.5, mu=10.0, m=g.m), damping=20.0)
     leader = fx.LeaderControl(graph=g, leader=1, neighbour=2, KPa=20.0, KIa=20.0, target=shape,
                               reference=fx.StackedReference(parts=(fx.PaperPath(), fx.ConstantReference(value=[0.0]))))
-    robot = fx.OmniRobot(base_mass=1.5, arm=0.2, wheel_radius=0.024, base_inertia=0.0216, wheel_inertia=12.24e-6, n=6)
+    robot = fx.OmniRobot(**ROBOT, n=6)
     loop = fx.ClosedLoop(plant=robot, formation=law, external=leader,
                          orientation=fx.OrientationControl(inertia=robot.rotational_inertia, KP=16.0, KD=8.0))
     by_hand = fx.simulate(loop, p.initial, t_end=3.0, rtol=1e-6, atol=1e-9, near_distance=0.5)
