@@ -242,3 +242,69 @@ def test_jax_engine_refuses_what_it_cannot_run(je):
     sc = fx.load_scenario("paper-leader", overrides={"simulation": {"method": "Radau"}})
     with pytest.raises(fx.FormatrixValueError, match="methods"):
         fx.simulate(sc, engine="jax")
+
+
+# ------------------------------------------------------------------------------ JAX, large graphs
+def _lattice_problem(n_edges_over: int = 0, n_times_m_over: int = 0):
+    """The lattice-position scenario on the smallest square-ish lattice with more than
+    ``n_edges_over`` edges and more than ``n_times_m_over`` agent-edge pairs."""
+    for size in range(2, 40):
+        for rows, cols in ((size, size), (size, size + 1)):
+            n, m = rows * cols, 3 * rows * cols - 2 * (rows + cols) + 1
+            if m > n_edges_over and n * m > n_times_m_over:
+                return fx.load_scenario("lattice-position", overrides={
+                    "agents": {"count": n}, "shape": {"rows": rows, "cols": cols}}).problem
+    raise AssertionError("no lattice large enough")
+
+
+@pytest.fixture(scope="module")
+def large_graphs():
+    """Lattices just past the JAX branch thresholds of _backend (whatever their values)."""
+    from formatrix import _backend
+
+    return {"dense-incidence": _lattice_problem(n_edges_over=_backend.UNROLL_EDGES),
+            "segment-sum": _lattice_problem(n_times_m_over=_backend.DENSE_INCIDENCE)}
+
+
+@pytest.mark.parametrize("branch", ["dense-incidence", "segment-sum"])
+def test_jax_large_graph_branches_match_literal_oracle(je, large_graphs, branch):
+    """Graphs with more edges than the JAX unroll threshold: edge gathers by ``take`` and the
+    scatter-add as a dense incidence product (medium graphs) or ``segment_sum`` (large ones),
+    traced inside the closed loop's right-hand side, against the paper's dense equations."""
+    import jax
+    import jax.numpy as jnp
+
+    from formatrix import _backend
+
+    problem = large_graphs[branch]
+    cl = problem.closed_loop
+    g = cl.graph
+    assert g.m > _backend.UNROLL_EDGES
+    assert (g.n * g.m <= _backend.DENSE_INCIDENCE) == (branch == "dense-incidence")
+    lit = LiteralModel(cl)
+    states = _states(problem, 3, np.random.default_rng(21), spread=0.1)
+    rhs = jax.jit(je.vector_field)
+    T = np.array([s[0] for s in states])
+    Y = np.array([s[1] for s in states])
+    out = np.asarray(rhs(cl, jnp.asarray(T), jnp.asarray(Y)))
+    for k, (t, y) in enumerate(states):
+        _close(out[k], lit.rhs(t, y), 1e-10)
+
+
+@pytest.mark.parametrize("branch", ["dense-incidence", "segment-sum"])
+def test_jax_edge_helpers_equal_numpy_on_large_graphs(je, large_graphs, branch):
+    """_backend.edge_difference and scatter_edges, JAX branch for large graphs against numpy,
+    batch-first (two leading axes) and for one state."""
+    import jax.numpy as jnp
+
+    from formatrix import _backend
+
+    g = large_graphs[branch].closed_loop.graph
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((2, 3, g.n, 2))
+    w = rng.standard_normal((2, 3, g.m, 2))
+    for xs, ws in ((x, w), (x[0, 0], w[0, 0])):
+        np.testing.assert_allclose(np.asarray(_backend.edge_difference(jnp.asarray(xs), g.heads, g.tails)),
+                                   _backend.edge_difference(xs, g.heads, g.tails), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(np.asarray(_backend.scatter_edges(jnp.asarray(ws), g.heads, g.tails, g.n)),
+                                   _backend.scatter_edges(ws, g.heads, g.tails, g.n), rtol=0, atol=1e-12)
