@@ -67,20 +67,26 @@ def test_partial_result_is_plotted(tmp_path):
 
 def test_sigint_saves_partial_result(tmp_path):
     out = tmp_path / "out"
-    # a long horizon (1000 s simulated, ~40 s of work) so that the interrupt lands during the
-    # integration however fast the machine is; the first progress line comes at 10 %
+    # a long horizon (1000 s simulated, ~100 s of work) so that the interrupt lands during the
+    # integration however fast the machine is. The first progress line ("(0 %)") is printed from
+    # inside the integration loop, after the first step; a second later the run has samples.
+    # SIGINT is restored to its default in the child (a shell's background job ignores it, and
+    # Python then installs no KeyboardInterrupt handler).
     proc = subprocess.Popen([sys.executable, "-m", "formatrix.cli", "run", "paper-position", "--out", str(out),
-                             "--no-animation", "--t-end", "1000"], stderr=subprocess.PIPE, text=True)
+                             "--no-animation", "--t-end", "1000"], stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     seen = False
     while time.monotonic() < deadline:
         line = proc.stderr.readline()
-        if "paper-position: t =" in line and "(0 %)" not in line:
+        if "paper-position: t =" in line:
             seen = True
             break
         if proc.poll() is not None:
             break
     assert seen, "the run never reported progress"
+    time.sleep(1.0)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     rest = proc.stderr.read()
     assert proc.wait(timeout=120) == 1
