@@ -111,9 +111,10 @@ def _example_code():
     return block.group(1)
 
 
-def test_worked_example_adds_a_coupling_in_one_file():
+def test_worked_example_adds_a_coupling_in_one_file(leader_result):
     """docs/architecture.md's new coupling: one class, run by the numpy engine and, with the
-    extra, the JAX engine, which agree; its force is the derivative of its energy."""
+    extra, the JAX engine, which agree; its force is the derivative of its energy; the run is
+    not the paper's (``leader_result``: the barrier springs, the session's shared 3 s run)."""
     pytest.importorskip("jax")
     ns = {}
     exec(compile(_example_code(), "docs/architecture.md", "exec"), ns)
@@ -127,6 +128,8 @@ def test_worked_example_adds_a_coupling_in_one_file():
     np.testing.assert_allclose(spring.force(zt), (spring.energy(zt + h) - spring.energy(zt - h)) / (2 * h),
                                rtol=1e-6, atol=1e-8)
     assert np.all(spring.energy(np.zeros(spring.m)) == 0.0)
-    # the new law is not the paper's barrier: the run differs from paper-leader's
-    ref = fx.simulate(ns["problem"], t_end=6.0)
-    assert np.abs(ref.positions[-1] - a.positions[-1]).max() > 1e-3
+    # the new law is not the paper's barrier: the run differs from paper-leader's (same start)
+    np.testing.assert_allclose(leader_result.positions[0], a.positions[0])
+    t = 3.0
+    assert np.abs(leader_result.positions[leader_result.at(t)] - a.positions[a.at(t)]).max() > 1e-3
+    assert leader_result.t[leader_result.at(t)] == a.t[a.at(t)] == t
