@@ -30,20 +30,30 @@ def _initial(rigid=True, zt=None):
                            angles=Q0[:, 2] if rigid else None, angular_velocities=QD0[:, 2] if rigid else None, zt=zt)
 
 
-def test_inverse_dynamics_equals_point_mass():
+@pytest.fixture(scope="module")
+def rigid_leader_run():
+    """The paper's leader loop on omni robots, 10 s (shared by the tests that only read it)."""
+    return fx.simulate(fx.Problem(closed_loop=_leader_loop(_robot()), initial=_initial(), t_end=10.0, solver=FAST))
+
+
+@pytest.fixture(scope="module")
+def point_leader_run():
+    """The same loop on point masses of the robots' translational mass, static law, 10 s."""
+    pm = fx.PointMass(masses=_robot().translational_mass, n=6)
+    return fx.simulate(fx.Problem(closed_loop=_leader_loop(pm), initial=_initial(False), t_end=10.0, solver=FAST))
+
+
+def test_inverse_dynamics_equals_point_mass(rigid_leader_run, point_leader_run):
     """tau = G^-1 (u_r + u_phi + C qdot) cancels the base dynamics exactly: same r(t) as point masses."""
-    robot = _robot()
-    rigid = fx.simulate(fx.Problem(closed_loop=_leader_loop(robot), initial=_initial(), t_end=10.0, solver=FAST))
-    pm = fx.PointMass(masses=robot.translational_mass, n=6)
-    point = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm), initial=_initial(False), t_end=10.0, solver=FAST))
+    rigid, point = rigid_leader_run, point_leader_run
     assert rigid.success and point.success
     np.testing.assert_allclose(rigid.positions, point.positions, atol=1e-7)
     assert np.all(np.isfinite(rigid.wheel_torques))
 
 
-def test_orientation_error_obeys_linear_ode():
-    """phit'' + K_D phit' + K_P phit = 0: critically damped for K_P = 16, K_D = 8."""
-    res = fx.simulate(fx.Problem(closed_loop=_leader_loop(_robot()), initial=_initial(), t_end=5.0, solver=FAST))
+def test_orientation_error_obeys_linear_ode(rigid_leader_run):
+    """phit'' + K_D phit' + K_P phit = 0: critically damped for K_P = 16, K_D = 8 (every sample of 10 s)."""
+    res = rigid_leader_run
     e0 = fx.wrap_angle(0.0 - Q0[:, 2])
     de0 = -QD0[:, 2]
     t = res.t[:, None]
@@ -109,14 +119,14 @@ def test_power_balance_along_trajectory():
     assert gaps[1] < gaps[0] / 2.5
 
 
-def test_dynamic_law_on_casimir_leaf_equals_static():
+def test_dynamic_law_on_casimir_leaf_equals_static(point_leader_run):
     pm = fx.PointMass(masses=MASS, n=6)
-    static = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm), initial=_initial(False), t_end=10.0, solver=FAST))
+    static = point_leader_run
     dyn = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm, dynamic=True), initial=_initial(False), t_end=10.0, solver=FAST))
     np.testing.assert_allclose(dyn.positions, static.positions, atol=1e-7)
 
 
-def test_dynamic_law_off_leaf_keeps_casimir_offset():
+def test_dynamic_law_off_leaf_keeps_casimir_offset(point_leader_run):
     """Remark 5: off Omega_c the Casimir K = F r - zt keeps its initial offset from z*."""
     pm = fx.PointMass(masses=MASS, n=6)
     z0 = fx.distances(Q0[:, :2], G1)
@@ -125,8 +135,7 @@ def test_dynamic_law_off_leaf_keeps_casimir_offset():
                                  t_end=10.0, solver=FAST))
     K = dyn.distances - dyn.dataset["controller_zt"].values
     np.testing.assert_allclose(K, np.broadcast_to(1.5 - delta, K.shape), atol=1e-7)
-    static = fx.simulate(fx.Problem(closed_loop=_leader_loop(pm), initial=_initial(False), t_end=10.0, solver=FAST))
-    assert np.abs(dyn.positions - static.positions).max() > 1e-2  # it drifts from the static law
+    assert np.abs(dyn.positions - point_leader_run.positions).max() > 1e-2  # it drifts from the static law
 
 
 def test_two_agents_quadratic_spring_damped_oscillator():
@@ -177,8 +186,8 @@ def test_agents_driven_at_each_other_collide_cleanly():
     assert res.t[-1] < 0.2
 
 
-def test_result_netcdf_roundtrip_bit_for_bit(tmp_path):
-    res = fx.simulate(fx.Problem(closed_loop=_leader_loop(_robot()), initial=_initial(), t_end=2.0, solver=FAST))
+def test_result_netcdf_roundtrip_bit_for_bit(tmp_path, rigid_leader_run):
+    res = rigid_leader_run
     path = res.save(tmp_path / "r.nc")
     back = fx.Result.load(path)
     xr.testing.assert_identical(back.dataset, res.dataset)
