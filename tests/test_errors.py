@@ -6,6 +6,8 @@ import sys
 
 import pytest
 
+from formatrix.cli import main
+
 import error_cases as ec
 
 
@@ -63,21 +65,24 @@ def test_cli_debug_shows_traceback(tmp_path):
     assert "Traceback" in p.stderr
 
 
-def test_cli_refuses_non_empty_output_folder(tmp_path):
+def test_cli_refuses_non_empty_output_folder(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
     keep = out / "mine.txt"
     keep.write_text("precious")
-    p = _cli("run", "paper-leader", "--out", str(out), "--t-end", "0.5", "--no-animation")
-    assert p.returncode == 2 and "--force" in p.stderr
+    # in-process: the same main() as `python -m formatrix.cli` (whose exit codes the tests above check)
+    assert main(["run", "paper-leader", "--out", str(out), "--t-end", "0.5", "--no-animation"]) == 2
+    assert "--force" in capsys.readouterr().err
     assert keep.read_text() == "precious"
 
 
-def test_cli_usage_errors_exit_2():
-    assert _cli("frobnicate").returncode == 2
-    assert _cli("run").returncode == 2
-    p = _cli("--help")
-    assert p.returncode == 0 and "reproduce" in p.stdout
+def test_cli_usage_errors_exit_2(capsys):
+    assert _cli("frobnicate").returncode == 2          # the process's exit status
+    for argv, code in ((["run"], 2), (["--help"], 0)):  # argparse exits from main() itself
+        with pytest.raises(SystemExit) as info:
+            main(argv)
+        assert info.value.code == code
+    assert "reproduce" in capsys.readouterr().out
 
 
 def test_no_eval_exec_or_pickle_in_the_package():
