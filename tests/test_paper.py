@@ -17,7 +17,8 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
-    rc = main(["--quiet", "reproduce", "--out", str(out), "--force", "--no-animation"])
+    # two worker processes: the three runs are independent (the sequential path is the same function)
+    rc = main(["--quiet", "reproduce", "--out", str(out), "--force", "--no-animation", "--jobs", "2"])
     assert rc == 0
     return out
 

@@ -3,7 +3,7 @@
     formatrix list
     formatrix show SCENARIO|FILE
     formatrix run SCENARIO|FILE --out DIR [--force] [--no-animation] [--t-end T]
-    formatrix reproduce --out DIR [--force]
+    formatrix reproduce --out DIR [--force] [--no-animation] [--jobs N]
     formatrix bondgraph SCENARIO|FILE --out DIR [--force]
     formatrix plot RESULT.nc --out DIR [--force] [--animation]
     formatrix report DIR... --out FILE.html [--force] [--title TITLE]
@@ -227,33 +227,54 @@ def _cmd_bondgraph(args, rep):
     return EXIT_OK
 
 
-def _cmd_reproduce(args, rep):
-    from .report import ReportEntry, paper_claims, write_report
+def _reproduce_one(name: str, out: str, shown_as: str, quiet: bool, animation: bool, rep: _Reporter | None = None):
+    """One paper scenario of ``reproduce``: its run, outputs and bond graph in ``out/name``
+    (``shown_as/name`` in messages); returns ``(report entry, whether the run completed)``.
+    Runs in a worker process with ``--jobs`` (then with its own reporter)."""
+    from .report import ReportEntry, paper_claims
     from .scenarios import load_scenario
 
+    rep = rep if rep is not None else _Reporter(quiet)
+    sc = load_scenario(name)
+    folder = os.path.join(out, name)
+    os.makedirs(folder, exist_ok=True)
+    result, summ, figures, anim, _ = run_scenario(sc, folder, rep, animation=animation,
+                                                  shown_as=os.path.join(shown_as, name))
+    links = [("result.nc", f"{name}/result.nc"), ("summary.json", f"{name}/summary.json")]
+    if anim:
+        links.append((os.path.basename(anim), f"{name}/{os.path.basename(anim)}"))
+    try:
+        bg = _bondgraph(sc, os.path.join(folder, "bondgraph"))
+        for p in (bg.values() if isinstance(bg, dict) else bg):
+            links.append((f"bond graph: {os.path.basename(p)}", os.path.relpath(p, out)))
+    except ImportError:
+        pass
+    entry = ReportEntry(name=name, title=sc.description or name, description=sc.description,
+                        figures=figures, claims=paper_claims(name, result), summary=summ, links=links)
+    return entry, result.success
+
+
+def _cmd_reproduce(args, rep):
+    from .report import write_report
+
+    if args.jobs < 1:
+        raise _UsageError(f"--jobs must be at least 1, got {args.jobs}")
     t_start = time.perf_counter()
-    entries, failed = [], []
     with _prepare_out(args.out, args.force) as folder_out:
         out = folder_out.staging
-        for name in PAPER_SCENARIOS:
-            sc = load_scenario(name)
-            folder = os.path.join(out, name)
-            os.makedirs(folder, exist_ok=True)
-            result, summ, figures, anim, _ = run_scenario(sc, folder, rep, animation=not args.no_animation,
-                                                          shown_as=os.path.join(folder_out.path, name))
-            if not result.success:
-                failed.append(name)
-            links = [("result.nc", f"{name}/result.nc"), ("summary.json", f"{name}/summary.json")]
-            if anim:
-                links.append((os.path.basename(anim), f"{name}/{os.path.basename(anim)}"))
-            try:
-                bg = _bondgraph(sc, os.path.join(folder, "bondgraph"))
-                for p in (bg.values() if isinstance(bg, dict) else bg):
-                    links.append((f"bond graph: {os.path.basename(p)}", os.path.relpath(p, out)))
-            except ImportError:
-                pass
-            entries.append(ReportEntry(name=name, title=sc.description or name, description=sc.description,
-                                       figures=figures, claims=paper_claims(name, result), summary=summ, links=links))
+        work = [(name, out, folder_out.path, args.quiet, not args.no_animation) for name in PAPER_SCENARIOS]
+        if args.jobs == 1:
+            done = [_reproduce_one(*w, rep=rep) for w in work]
+        else:
+            import concurrent.futures
+            import multiprocessing
+
+            # fresh interpreters ("spawn"): forking a process that runs threads (JAX, BLAS) is unsafe
+            with concurrent.futures.ProcessPoolExecutor(max_workers=min(args.jobs, len(work)),
+                                                        mp_context=multiprocessing.get_context("spawn")) as pool:
+                done = list(pool.map(_reproduce_one, *zip(*work)))
+        entries = [entry for entry, _ in done]
+        failed = [name for name, (_, ok) in zip(PAPER_SCENARIOS, done) if not ok]
         staged = write_report(entries, os.path.join(out, "report.html"),
                               title="formatrix: the paper's scenarios reproduced")
     path = folder_out.final(staged)
@@ -337,6 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, metavar="DIR")
     s.add_argument("--force", action="store_true")
     s.add_argument("--no-animation", action="store_true")
+    s.add_argument("--jobs", "-j", type=int, default=1, metavar="N",
+                   help="run the scenarios in N worker processes (default 1: one after the other)")
     s.set_defaults(func=_cmd_reproduce)
     s = sub.add_parser("plot", parents=[common], help="draw the figures (and optionally the animation) of a saved result")
     s.add_argument("result", metavar="RESULT.nc")
