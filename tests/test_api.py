@@ -148,36 +148,39 @@ def _initial():
     return fx.InitialState(positions=[[0.0, 0.0], [1.5, 0.0]], velocities=[[0.0, 0.0], [0.0, 0.0]])
 
 
-def _grab_frame(cls):
+def _grab_frame(writer):
+    from formatrix import animation
+
+    cls = getattr(animation, writer)
     return lambda: cls.grab_frame(object.__new__(cls), dpi=100)
 
 
 def _bond_graph_add():
     from formatrix.bondgraph.model import BondGraphBuilder
 
-    return lambda: BondGraphBuilder("g").add("C", "spring", stiffnes=1.0)
+    return BondGraphBuilder("g").add("C", "spring", stiffnes=1.0)
 
 
-#: Every ``**kwargs`` function of the package, with a call that passes it an unknown option.
+def _discrete_gradient():
+    from formatrix.simulation.discrete_gradient import DiscreteGradient
+
+    return DiscreteGradient(None, 0.0, np.zeros(2), 1.0, closed_loop=_loop(), first_stepp=0.1)
+
+
+def _problem():
+    return fx.Problem(closed_loop=_loop(), initial=_initial(), t_end=1.0)
+
+
+#: Every ``**kwargs`` function of the package: a call passing it an unknown option, and that option.
 UNKNOWN_OPTION_CALLS = {
-    "formatrix.simulation.simulate.simulate": lambda: fx.simulate(_loop(), _initial(), t_end=1.0, rtoll=1e-6),
-    "formatrix.batch.simulate_batch": lambda: fx.simulate_batch(fx.Problem(closed_loop=_loop(), initial=_initial(), t_end=1.0),
-                                                        [_initial()], chunks=2),
-    "formatrix.bondgraph.model.BondGraphBuilder.add": None,     # filled below (the class name is looked up)
-    "formatrix.animation._BlitPillowWriter.grab_frame": None,
-    "formatrix.animation._BlitFFMpegWriter.grab_frame": None,
+    "formatrix.simulation.simulate.simulate": (lambda: fx.simulate(_loop(), _initial(), t_end=1.0, rtoll=1e-6), "rtoll"),
+    "formatrix.batch.simulate_batch": (lambda: fx.simulate_batch(_problem(), [_initial()], chunks=2), "chunks"),
+    "formatrix.simulation.problem.Problem.as_point_masses": (lambda: _problem().as_point_masses(t_endd=2.0), "t_endd"),
+    "formatrix.simulation.discrete_gradient.DiscreteGradient.__init__": (_discrete_gradient, "first_stepp"),
+    "formatrix.bondgraph.model.BondGraphBuilder.add": (_bond_graph_add, "stiffnes"),
+    "formatrix.animation._BlitPillowWriter.grab_frame": (_grab_frame("_BlitPillowWriter"), "dpi"),
+    "formatrix.animation._BlitFFMpegWriter.grab_frame": (_grab_frame("_BlitFFMpegWriter"), "dpi"),
 }
-
-
-def _call_for(qualname):
-    call = UNKNOWN_OPTION_CALLS[qualname]
-    if call is not None:
-        return call
-    if qualname.endswith("BondGraphBuilder.add"):
-        return _bond_graph_add()
-    from formatrix import animation
-
-    return _grab_frame(getattr(animation, qualname.split(".")[-2]))
 
 
 def test_every_var_keyword_function_is_listed():
@@ -189,10 +192,10 @@ def test_every_var_keyword_function_is_listed():
 
 @pytest.mark.parametrize("qualname", sorted(UNKNOWN_OPTION_CALLS))
 def test_unknown_keywords_are_rejected_by_name(qualname):
-    call = _call_for(qualname)
-    with pytest.raises(TypeError) as info:
+    call, option = UNKNOWN_OPTION_CALLS[qualname]
+    with pytest.raises((TypeError, ValueError)) as info:
         call()
-    assert re.search(r"rtoll|chunks|stiffnes|dpi", str(info.value)), str(info.value)
+    assert option in str(info.value), str(info.value)
 
 
 def test_documented_options_are_honoured():

@@ -50,7 +50,7 @@ def test_second_order_at_fixed_steps():
     # a pair of point masses, quadratic ECB and damper: halving h divides the error by 4
     g = fx.Graph(2, [(0, 1)])
     law = fx.FormationLaw(graph=g, coupling=fx.QuadraticSpring(z_star=1.0, k=4.0), damping=0.5)
-    loop = fx.ClosedLoop(plant=fx.PointMass(1.0, n=2), formation=law)
+    loop = fx.ClosedLoop(plant=fx.PointMass(masses=1.0, n=2), formation=law)
     start = fx.InitialState(positions=[[0.0, 0.0], [1.6, 0.3]], velocities=[[0.1, 0.0], [0.0, -0.2]])
     problem = fx.Problem(closed_loop=loop, initial=start, t_end=2.0)
     exact = fx.simulate(problem, rtol=1e-12, atol=1e-13).positions[-1]

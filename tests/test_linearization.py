@@ -16,7 +16,7 @@ from formatrix.linearization import (convergence_summary, linearization, measure
 def _pair(d, m, k, b, z=1.5):
     g = fx.Graph(2, [(0, 1)])
     law = fx.FormationLaw(graph=g, coupling=fx.QuadraticSpring(z_star=z, k=k), damping=b)
-    loop = fx.ClosedLoop(plant=fx.PointMass(m, n=2, d=d), formation=law)
+    loop = fx.ClosedLoop(plant=fx.PointMass(masses=m, n=2, d=d), formation=law)
     shape = np.zeros((2, d))
     shape[1, 0] = z
     y = loop.initial_state(shape, np.zeros((2, d)))

@@ -44,6 +44,25 @@ class Linearization:
     A (s, s), B (s, n d), C (n d + m, s), D (n d + m, n d) with s the state size (the layout of
     :class:`~formatrix.StateLayout`); inputs are the external forces on the agents [N], outputs
     the positions [m] and the edge lengths [m].
+
+    Attributes
+    ----------
+    A, B, C, D : arrays
+        The state-space matrices (shapes above).
+    t : float [s]
+        The time at which the references were frozen.
+    state : (s,) array
+        The operating point (flat state).
+    closed_loop : ClosedLoop
+        The loop that was linearised.
+    residual : float
+        ``|f(t, x*) - x*'|_inf`` (see below).
+    jacobian : str
+        How A and B were obtained.
+    jacobian_error : float
+        Estimated largest error of an entry of A.
+    state_names, input_names, output_names : tuple of str
+        Names of the states, inputs and outputs, in order.
     """
 
     A: np.ndarray
@@ -81,12 +100,23 @@ class Linearization:
 class ConvergencePrediction:
     """What the linearisation predicts about the approach to the target.
 
-    eigenvalues : (s,) complex [1/s], sorted by decreasing real part (slowest first), neutral
-        ones excluded; neutral : int, the zero eigenvalues of the trivial motions split off;
-    decay_rate : float [1/s], ``-max Re(lambda)`` (<= 0: not asymptotically stable);
-    settling_time : float [s], ``ln(1 / 0.02) / decay_rate`` (inf when not stable);
-    slowest_eigenvalue : complex; mode : (n, d) real, the slowest mode's position part (largest
-        agent displacement 1), up to sign; damping_ratio : float, ``-Re / |lambda|`` of it.
+    Attributes
+    ----------
+    eigenvalues : (s,) complex [1/s]
+        Sorted by decreasing real part (slowest first), neutral ones excluded.
+    neutral : int
+        The zero eigenvalues of the trivial motions split off.
+    decay_rate : float [1/s]
+        ``-max Re(lambda)`` (<= 0: not asymptotically stable).
+    settling_time : float [s]
+        ``ln(1 / 0.02) / decay_rate`` (inf when not stable).
+    slowest_eigenvalue : complex
+    mode : (n, d) real
+        The slowest mode's position part (largest agent displacement 1), up to sign.
+    damping_ratio : float
+        ``-Re / |lambda|`` of the slowest eigenvalue.
+    linearization : Linearization
+        The linearisation it was computed from.
     """
 
     eigenvalues: np.ndarray
@@ -297,8 +327,12 @@ def linearize(scenario_or_problem, state=None, *, t: float = 0.0, exact: bool | 
 
     Inputs: the external forces on the agents ``f_x_i, f_y_i`` [N]; outputs: the positions
     ``x_i, y_i`` [m] and the edge lengths ``z_(i,j)`` [m]; states: deviations of the flat state
-    (positions, velocities, headings, their rates, ``zt``) from the operating point. Parameters
-    as in :func:`linearization` (``t`` [s], ``exact``).
+    (positions, velocities, headings, their rates, ``zt``) from the operating point.
+
+    Parameters
+    ----------
+    scenario_or_problem, state, t, exact :
+        As for :func:`linearization`.
 
     >>> import formatrix as fx
     >>> sys = fx.linearize(fx.load_scenario("paper-position"), exact=False)
@@ -328,8 +362,12 @@ def _trivial_basis(lin: Linearization):
 def predict_convergence(scenario_or_problem, state=None, *, t: float = 0.0, exact: bool | None = None) -> ConvergencePrediction:
     """Eigenvalues, slowest decay rate, predicted settling time and slowest mode at the target.
 
-    ``scenario_or_problem`` may also be a :class:`Linearization`; the other parameters as in
-    :func:`linearization`.
+    Parameters
+    ----------
+    scenario_or_problem : Scenario, Problem, ClosedLoop or Linearization
+        What to predict for (a Linearization is used as it is).
+    state, t, exact :
+        As for :func:`linearization`.
 
     >>> import formatrix as fx
     >>> p = fx.predict_convergence(fx.load_scenario("paper-position"), exact=False)

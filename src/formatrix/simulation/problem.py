@@ -146,7 +146,7 @@ class Problem:
         from ..agents import PointMass
 
         cl = self.closed_loop
-        loop = dataclasses.replace(cl, plant=PointMass(cl.masses, n=cl.graph.n, d=cl.plant.d), orientation=None)
+        loop = dataclasses.replace(cl, plant=PointMass(masses=cl.masses, n=cl.graph.n, d=cl.plant.d), orientation=None)
         ini = dataclasses.replace(self.initial, angles=None, angular_velocities=None)
         return dataclasses.replace(self, closed_loop=loop, initial=ini, **changes)
 
