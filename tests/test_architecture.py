@@ -21,7 +21,7 @@ LAYERS = [
     {"couplings", "agents", "references", "porthamiltonian"},
     {"controllers"},
     {"closedloop", "_literal"},
-    {"simulation", "engines", "batch"},
+    {"simulation", "engines", "batch", "control"},
     {"scenarios"},
     {"analysis", "linearization", "plots", "animation", "report", "bondgraph"},
     {"cli"},
@@ -83,12 +83,14 @@ def test_imports_go_one_way(path, parts):
                                    "a lower layer must not import a higher one")
 
 
-def test_engines_do_not_know_the_laws():
-    """The engines import no law, plant or reference: they only integrate ClosedLoop.rhs."""
-    for name in ("jax_engine", "dop853", "realtime"):
-        imported = _imports(SRC / "engines" / f"{name}.py", ("engines", name))
+@pytest.mark.parametrize("package", ["engines", "control"])
+def test_engines_and_the_controller_alone_do_not_know_the_laws(package):
+    """The engines and the controller alone import no law, plant or reference: they only
+    integrate ClosedLoop.rhs or evaluate ClosedLoop.commands."""
+    for path in sorted((SRC / package).glob("*.py")):
+        imported = _imports(path, (package, path.stem))
         laws = imported & {"couplings", "agents", "references", "controllers", "geometry"}
-        assert not laws, f"engines/{name}.py imports {sorted(laws)}"
+        assert not laws, f"{package}/{path.name} imports {sorted(laws)}"
 
 
 def test_no_private_scipy_import():
@@ -109,9 +111,10 @@ def _example_code():
     return block.group(1)
 
 
-def test_worked_example_adds_a_coupling_in_one_file():
+def test_worked_example_adds_a_coupling_in_one_file(leader_result):
     """docs/architecture.md's new coupling: one class, run by the numpy engine and, with the
-    extra, the JAX engine, which agree; its force is the derivative of its energy."""
+    extra, the JAX engine, which agree; its force is the derivative of its energy; the run is
+    not the paper's (``leader_result``: the barrier springs, the session's shared 3 s run)."""
     pytest.importorskip("jax")
     ns = {}
     exec(compile(_example_code(), "docs/architecture.md", "exec"), ns)
@@ -125,6 +128,8 @@ def test_worked_example_adds_a_coupling_in_one_file():
     np.testing.assert_allclose(spring.force(zt), (spring.energy(zt + h) - spring.energy(zt - h)) / (2 * h),
                                rtol=1e-6, atol=1e-8)
     assert np.all(spring.energy(np.zeros(spring.m)) == 0.0)
-    # the new law is not the paper's barrier: the run differs from paper-leader's
-    ref = fx.simulate(ns["problem"], t_end=6.0)
-    assert np.abs(ref.positions[-1] - a.positions[-1]).max() > 1e-3
+    # the new law is not the paper's barrier: the run differs from paper-leader's (same start)
+    np.testing.assert_allclose(leader_result.positions[0], a.positions[0])
+    t = 3.0
+    assert np.abs(leader_result.positions[leader_result.at(t)] - a.positions[a.at(t)]).max() > 1e-3
+    assert leader_result.t[leader_result.at(t)] == a.t[a.at(t)] == t

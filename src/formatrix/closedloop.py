@@ -26,12 +26,23 @@ from .exceptions import FormatrixTypeError, FormatrixValueError
 __all__ = ["StateLayout", "ClosedLoop"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class StateLayout:
     """Where each block sits in the flat state vector.
 
     ``r`` (n, d) [m], ``v = rdot`` (n, d) [m/s], optionally ``phi`` (n,) [rad],
     ``w = phidot`` (n,) [rad/s] (rigid bodies) and ``zt`` (m,) [m] (dynamic formation law).
+
+    Parameters
+    ----------
+    n : int
+        Number of agents.
+    d : int
+        Dimension.
+    rigid : bool
+        Whether angles and turn rates are states (rigid bodies).
+    m_dynamic : int
+        Number of zt states (m for the dynamic law, else 0).
     """
 
     n: int
@@ -41,6 +52,7 @@ class StateLayout:
 
     @property
     def size(self) -> int:
+        """Length of the flat state vector."""
         return 2 * self.n * self.d + (2 * self.n if self.rigid else 0) + self.m_dynamic
 
     def pack(self, r, v, phi=None, w=None, zt=None) -> np.ndarray:
@@ -74,7 +86,7 @@ class StateLayout:
 
 
 @pytree(data=("plant", "formation", "external", "orientation"), static=("stopped",))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class ClosedLoop:
     """Plant + controllers, giving the right-hand side and every diagnostic of a state.
 
@@ -121,6 +133,7 @@ class ClosedLoop:
 
     @property
     def graph(self):
+        """The formation law's graph."""
         return self.formation.graph
 
     def with_topology(self, graph, keep, z_star_new, *, stopped=(), require_rigidity=True) -> "ClosedLoop":
@@ -140,11 +153,12 @@ class ClosedLoop:
 
     @cached_property
     def layout(self) -> StateLayout:
-        return StateLayout(self.graph.n, self.plant.d, self.plant.rigid_body,
-                           self.graph.m if self.formation.dynamic else 0)
+        return StateLayout(n=self.graph.n, d=self.plant.d, rigid=self.plant.rigid_body,
+                           m_dynamic=self.graph.m if self.formation.dynamic else 0)
 
     @property
     def masses(self) -> np.ndarray:
+        """The plant's translational masses (n,) [kg]."""
         return self.plant.translational_mass
 
     @property

@@ -42,7 +42,7 @@ __all__ = [
 
 
 @pytree(data=("coupling", "damping"), static=("graph", "dynamic"))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class FormationLaw:
     """The CbI formation law on a graph with ECBs (spring ``coupling``, dampers ``damping``).
 
@@ -83,6 +83,7 @@ class FormationLaw:
 
     @property
     def z_star(self) -> np.ndarray:
+        """The rest lengths z* (m,) [m] of the coupling."""
         return self.coupling.z_star
 
     def evaluate(self, positions, velocities, zt=None) -> dict:
@@ -125,7 +126,7 @@ def _target_check(graph: Graph, leader: int, neighbour: int, target) -> None:
 
 
 @pytree(data=("KPa", "KIa", "reference"), static=("graph", "leader", "neighbour", "target", "require_rigidity"))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class LeaderControl:
     """Leader-agent control (Section VII): place the formation by its leader and one leader edge.
 
@@ -247,6 +248,13 @@ def _require(value, cls, name):
 def lyapunov_matrix(H, P) -> np.ndarray:
     """Solve ``H^T Q + Q H = -P`` for Q with scipy's Bartels-Stewart solver.
 
+    Parameters
+    ----------
+    H : (k, k) array
+        A Hurwitz matrix.
+    P : (k, k) array
+        Symmetric positive definite right-hand side.
+
     >>> H = np.array([[0.0, 1.0], [-2.0, -3.0]])
     >>> Q = lyapunov_matrix(H, np.eye(2))
     >>> bool(np.allclose(H.T @ Q + Q @ H, -np.eye(2)))
@@ -268,6 +276,15 @@ def sliding_term(lam, rho: float, eps: float) -> np.ndarray:
 
     eps = 0 is the paper's discontinuous law (omega = 0 at lambda = 0). The norm is over
     all entries of ``lam``.
+
+    Parameters
+    ----------
+    lam : array
+        The sliding variable lambda (any shape; one norm over all entries).
+    rho : float [N], >= 0
+        Sliding gain.
+    eps : float, >= 0
+        Boundary layer (0: the discontinuous law).
 
     >>> sliding_term(np.array([3.0, 4.0]), 10.0, 0.0)
     array([6., 8.])
@@ -317,7 +334,7 @@ def _apply(gain, x):
 
 @pytree(data=("shape", "masses", "frame_position", "KPs", "KDs", "rho", "eps", "frame_angle", "P",
               "_Q_data", "_m2", "_cp", "_cd"), static=("_Q_kind",))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class PositionControl:
     """Position control against a Virtual Reference Structure (Section VIII).
 
@@ -399,6 +416,7 @@ class PositionControl:
 
     @property
     def n(self) -> int:
+        """Number of agents (VRS points)."""
         return int(self.shape.shape[0])
 
     def _minv(self):
@@ -522,7 +540,7 @@ class PositionControl:
 
 
 @pytree(data=("inertia", "KP", "KD", "reference"), static=("wrap",))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class OrientationControl:
     """Orientation PD per robot: ``u_phi = I (phi*'' + K_Dphi phit' + K_Pphi phit)``, ``phit = phi* - phi``.
 

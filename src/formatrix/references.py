@@ -17,7 +17,7 @@ from scipy.interpolate import PPoly, make_interp_spline
 
 from . import _validate
 from ._backend import as_float, namespace, pytree, stack
-from .exceptions import FormatrixValueError
+from .exceptions import FormatrixTypeError, FormatrixValueError
 
 __all__ = ["Reference", "ConstantReference", "PaperPath", "WaypointSpline", "StackedReference"]
 
@@ -31,33 +31,41 @@ class Reference(ABC):
     size: int
 
     @abstractmethod
-    def evaluate(self, t): ...
+    def evaluate(self, t):
+        """``(value, d/dt, d2/dt2)`` at time t [s] (float or array (...)), each (..., k)."""
 
     def __call__(self, t):
         return self.evaluate(t)
 
     def params(self) -> dict:
+        """The parameters as plain data (for saving a configuration)."""
         return {"type": type(self).__name__}
 
 
 @pytree(data=("value",))
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class ConstantReference(Reference):
     """A constant value; derivatives are zero.
 
-    >>> ConstantReference([1.0, 2.0])(3.0)[0]
+    Parameters
+    ----------
+    value : float or (k,) array
+        The constant value (any unit: that of the signal it stands for).
+
+    >>> ConstantReference(value=[1.0, 2.0])(3.0)[0]
     array([1., 2.])
     """
 
     value: np.ndarray
 
-    def __init__(self, value):
+    def __init__(self, *, value):
         v = np.atleast_1d(_validate.float_array(value, "value")).astype(float)
         v.flags.writeable = False
         object.__setattr__(self, "value", v)
 
     @property
     def size(self) -> int:
+        """Number of components k."""
         return int(self.value.shape[0])
 
     def evaluate(self, t):
@@ -72,7 +80,7 @@ class ConstantReference(Reference):
 
 
 @pytree(data=(), static=("start", "displacement", "amplitude", "duration"))
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class PaperPath(Reference):
     """The reconstructed reference path of the paper's scenarios (``paper_scenarios.md``).
 
@@ -80,6 +88,17 @@ class PaperPath(Reference):
     ``x = x0 + dx s``, ``y = y0 + dy s + A sin(2 pi s)``. Defaults: start (-6, 5),
     displacement (12, -4), amplitude 2 m, duration T = 50 s. Derivatives are exact
     (chain rule through s; s' and s'' vanish at tau = 0 and 1, so the path is C2).
+
+    Parameters
+    ----------
+    start : (2,) [m]
+        ``(x0, y0)`` (default (-6, 5)).
+    displacement : (2,) [m]
+        ``(dx, dy)`` from start to end (default (12, -4)).
+    amplitude : float [m]
+        Amplitude A of the sine in y (default 2).
+    duration : float [s], > 0
+        Time T of the motion (default 50).
 
     >>> p = PaperPath()
     >>> p(0.0)[0], p(50.0)[0], p(80.0)[1]
@@ -126,7 +145,7 @@ class PaperPath(Reference):
 
 
 @pytree(data=("_breaks", "_coefficients"), static=("times", "points"))
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class WaypointSpline(Reference):
     """A C2 quintic spline through waypoints (scipy ``make_interp_spline``, k = 5), at rest at both ends.
 
@@ -139,7 +158,7 @@ class WaypointSpline(Reference):
     times : (w,) strictly increasing [s]
     points : (w, k) waypoints
 
-    >>> ref = WaypointSpline([0, 10], [[0, 0], [5, 5]])
+    >>> ref = WaypointSpline(times=[0, 10], points=[[0, 0], [5, 5]])
     >>> ref(10.0)[0], ref(20.0)[1]
     (array([5., 5.]), array([0., 0.]))
     """
@@ -147,7 +166,7 @@ class WaypointSpline(Reference):
     times: np.ndarray
     points: np.ndarray
 
-    def __init__(self, times, points):
+    def __init__(self, *, times, points):
         t = _validate.float_array(times, "times", ndim=1)
         p = _validate.float_array(points, "points")
         if p.ndim == 1:
@@ -169,6 +188,7 @@ class WaypointSpline(Reference):
 
     @property
     def size(self) -> int:
+        """Number of components k (columns of ``points``)."""
         return int(self.points.shape[1])
 
     def evaluate(self, t):
@@ -198,22 +218,34 @@ class WaypointSpline(Reference):
 
 
 @pytree(data=("parts",))
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class StackedReference(Reference):
     """Concatenate references component-wise (e.g. a path (x, y) and a constant angle).
 
-    >>> ref = StackedReference(PaperPath(), ConstantReference([np.pi / 3]))
+    Parameters
+    ----------
+    parts : sequence of Reference
+        The references, concatenated in order (sizes add up).
+
+    >>> ref = StackedReference(parts=(PaperPath(), ConstantReference(value=[np.pi / 3])))
     >>> ref.size, ref(0.0)[0].round(4)
     (3, array([-6.    ,  5.    ,  1.0472]))
     """
 
     parts: tuple
 
-    def __init__(self, *parts):
-        object.__setattr__(self, "parts", tuple(parts))
+    def __init__(self, *, parts):
+        parts = tuple(parts)
+        if not parts:
+            raise FormatrixValueError("`parts` must hold at least one Reference, got none")
+        for k, part in enumerate(parts):
+            if not isinstance(part, Reference):
+                raise FormatrixTypeError(f"`parts[{k}]` must be a Reference, got {type(part).__name__}")
+        object.__setattr__(self, "parts", parts)
 
     @property
     def size(self) -> int:
+        """Number of components: the sum over the parts."""
         return sum(p.size for p in self.parts)
 
     def evaluate(self, t):
