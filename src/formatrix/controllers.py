@@ -78,8 +78,8 @@ class FormationLaw:
         and dampers of kept edges are unchanged, added ones take the values the old edges share."""
         from .graph import remap_edge_values
 
-        return FormationLaw(graph, self.coupling.on_edges(keep, z_star_new),
-                            remap_edge_values(self.damping, keep, "damping"), self.dynamic)
+        return FormationLaw(graph=graph, coupling=self.coupling.on_edges(keep, z_star_new),
+                            damping=remap_edge_values(self.damping, keep, "damping"), dynamic=self.dynamic)
 
     @property
     def z_star(self) -> np.ndarray:

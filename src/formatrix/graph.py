@@ -367,6 +367,13 @@ def polyhedron(kind: str, *, edge: float = 1.0) -> tuple[Graph, np.ndarray]:
     vertices are centred on the origin and scaled so that the polyhedron's edges are ``edge`` [m]
     long (the cube's face diagonals are ``sqrt(2) edge``).
 
+    Parameters
+    ----------
+    kind : str
+        ``"octahedron"``, ``"cube"`` or ``"icosahedron"``.
+    edge : float [m], > 0
+        Length of the polyhedron's edges.
+
     >>> g, p = polyhedron("octahedron")
     >>> g.n, g.m, round(float(np.linalg.norm(p[g.edges[0, 1]] - p[g.edges[0, 0]])), 12)
     (6, 12, 1.0)

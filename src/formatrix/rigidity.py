@@ -64,6 +64,16 @@ def generic_rank(n: int, edges, d: int, *, seed: int = 0) -> int:
     is generically rigid in d dimensions (n > d); in 3D no counting rule decides this (Laman's
     theorem has no 3D analogue), the rank does.
 
+    Parameters
+    ----------
+    n : int
+        Number of agents.
+    edges : (m, 2) edge list
+    d : int
+        Dimension.
+    seed : int
+        Seed of the random positions.
+
     >>> generic_rank(4, [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)], 3)
     6
     """
@@ -151,9 +161,26 @@ def rigidity_repair(positions, edges, *, active=None, needed: str | None = "rigi
     that just failed). Generic rigidity is a matroid (the rows of F at
     generic positions), so adding, greedily, every candidate that raises the generic rank of F
     reaches full rank with the fewest edges there are (any two maximal independent extensions
-    have the same size); the result is checked with PyRigi's pebble game (d = 2) or randomized
-    test. Returns ``rigid``, ``minimally_rigid``, ``ok`` (the need is met), ``repair`` (a list of
-    agent pairs, [] when ok, None when no set of candidates restores it) and ``reason``.
+    have the same size); the result is checked with PyRigi's pebble game (d = 2) or the generic
+    rank (d >= 3). Returns ``rigid``, ``minimally_rigid``, ``ok`` (the need is met), ``repair`` (a
+    list of agent pairs, [] when ok, None when no set of candidates restores it) and ``reason``.
+
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Where the agents are (the candidates' distances are measured there).
+    edges : (m, 2) edge list
+        The graph after the change.
+    active : sequence of int, optional
+        The agents still in the team (default all).
+    needed : "minimally rigid", "rigid" or None
+        What the controller needs (``NEEDS[kind]``).
+    sensing_range : float [m]
+        Largest distance of a repair pair (default any).
+    exclude : sequence of pairs
+        Pairs a repair may not use.
+    seed : int
+        Seed of the generic positions of the rank test.
 
     >>> square = [[0, 0], [1, 0], [1, 1], [0, 1]]
     >>> rigidity_repair(square, [(0, 1), (1, 2), (2, 3), (3, 0)], needed="minimally rigid")["repair"]
