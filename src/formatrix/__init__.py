@@ -63,7 +63,7 @@ from .simulation import InitialState, Problem, Result, SolverOptions, TopologyCh
 from .linearization import ConvergencePrediction, Linearization, linearization, linearize, predict_convergence
 from .scenarios import Scenario, list_scenarios, load_scenario
 from .batch import simulate_batch
-from .control import make_torque_law
+from .control import Controller, controller, make_torque_law
 
 __version__ = "0.1.0"
 

@@ -3,12 +3,15 @@
 * :func:`make_torque_law` (:mod:`formatrix.control.realtime`): ``law(t, q, qdot) -> tau``, the
   wheel torques of an omni-wheel team at a measured state, from :meth:`ClosedLoop.commands`
   (the very function the simulator feeds its plant with), with numpy or compiled ahead of
-  time by XLA.
+  time by XLA;
+* :func:`controller` (:mod:`formatrix.control.controller`): a stateful :class:`Controller` for any
+  team, ``step(t, measurement) -> commands`` (forces or wheel torques) and ``reset()``.
 
 Like the engines, this package restates no law: it only evaluates the one model of
 :mod:`formatrix.closedloop`.
 """
 
+from .controller import Controller, controller
 from .realtime import make_torque_law
 
-__all__ = ["make_torque_law"]
+__all__ = ["make_torque_law", "controller", "Controller"]

@@ -22,19 +22,14 @@ from __future__ import annotations
 import numpy as np
 
 from ..closedloop import ClosedLoop
-from ..exceptions import FormatrixTypeError, FormatrixValueError
+from ..exceptions import FormatrixValueError
+from .controller import closed_loop_of
 
 __all__ = ["make_torque_law"]
 
 
 def _closed_loop(scenario_or_loop) -> ClosedLoop:
-    cl = scenario_or_loop
-    if hasattr(cl, "to_problem"):
-        cl = cl.to_problem()
-    if hasattr(cl, "closed_loop"):
-        cl = cl.closed_loop
-    if not isinstance(cl, ClosedLoop):
-        raise FormatrixTypeError(f"make_torque_law() needs a scenario, Problem or ClosedLoop, got {type(cl).__name__}")
+    cl = closed_loop_of(scenario_or_loop, "make_torque_law")
     if not cl.plant.rigid_body:
         raise FormatrixValueError("wheel torques exist for omni-wheel robots only; this team is point masses")
     if cl.formation.dynamic:

@@ -1,0 +1,186 @@
+"""The team's controller alone, as a robot's control loop runs it: ``step(t, measurement)``.
+
+:func:`controller` gives a :class:`Controller` for any scenario, Problem or ClosedLoop: each
+:meth:`Controller.step` takes the measured state and returns the actuator commands the simulator's
+law applies at that state (:meth:`ClosedLoop.commands`, the one definition), in the units robot
+drivers take: forces [N] (n, d) for point masses, wheel torques [N m] (n, 3) for omni-wheel bases.
+It keeps the controller's own state between calls: the dynamic formation law's ``zt``, started on
+the Casimir leaf at the first step and integrated as ``zt' = F(r) rdot`` (trapezoid rule) from one
+measurement to the next; :meth:`Controller.reset` forgets it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..closedloop import ClosedLoop
+from ..exceptions import FormatrixTypeError, FormatrixValueError
+
+__all__ = ["Controller", "controller"]
+
+
+def closed_loop_of(obj, caller: str = "controller") -> ClosedLoop:
+    """The ClosedLoop of a scenario, a Problem or a ClosedLoop (an error naming ``caller`` otherwise)."""
+    cl = obj
+    if hasattr(cl, "to_problem"):
+        cl = cl.to_problem()
+    if hasattr(cl, "closed_loop"):
+        cl = cl.closed_loop
+    if not isinstance(cl, ClosedLoop):
+        raise FormatrixTypeError(f"{caller}() needs a scenario, Problem or ClosedLoop, got {type(obj).__name__}")
+    return cl
+
+
+class Controller:
+    """The controller of a team, stateful (see :func:`controller`).
+
+    Parameters
+    ----------
+    closed_loop : ClosedLoop
+        The team whose law the controller evaluates.
+    engine : "jax", "numpy" or None
+        As in :func:`controller`.
+
+    Attributes
+    ----------
+    commands_kind : str
+        ``"forces"`` [N] or ``"wheel_torques"`` [N m].
+    commands_shape : tuple
+        ``(n, d)`` or ``(n, 3)``.
+    engine : str
+        ``"numpy"`` or ``"jax"`` (the law compiled ahead of time by XLA for one state).
+    """
+
+    def __init__(self, closed_loop: ClosedLoop, *, engine: str | None = None):
+        self.closed_loop = cl = closed_loop
+        lay = cl.layout
+        self._n, self._d = lay.n, lay.d
+        self.commands_kind = "wheel_torques" if cl.plant.rigid_body else "forces"
+        self.commands_shape = (lay.n, 3) if cl.plant.rigid_body else (lay.n, lay.d)
+        if engine is None:
+            from ..engines import available
+
+            engine = "jax" if "jax" in available() else "numpy"
+        if engine not in ("numpy", "jax"):
+            raise FormatrixValueError(f"`engine` must be 'jax' or 'numpy', got {engine!r}")
+        self.engine = engine
+        self._law = self._compiled() if engine == "jax" else (lambda t, y: np.asarray(cl.commands(t, y)))
+        self.reset()
+
+    def _compiled(self):
+        from ..engines import jax_engine  # noqa: F401 - float64, pytrees
+        import jax
+        import jax.numpy as jnp
+
+        cl = self.closed_loop
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
+        spec = jax.ShapeDtypeStruct((cl.layout.size,), jnp.float64)
+        exe = jax.jit(lambda t, y: cl.commands(t, y)).lower(jax.ShapeDtypeStruct((), jnp.float64), spec).compile(
+            {"xla_cpu_multi_thread_eigen": False})
+        return lambda t, y: np.asarray(exe(np.float64(t), y))
+
+    def reset(self) -> None:
+        """Forget the controller's state (the next step starts it afresh)."""
+        self._t = None
+        self._zt = None
+        self._zdot = None
+
+    @property
+    def state(self) -> dict:
+        """The controller's own state: ``t`` [s] of the last step and ``zt`` [m] (dynamic law)."""
+        return {"t": self._t, "zt": None if self._zt is None else self._zt.copy()}
+
+    def _array(self, value, name, shape, unit):
+        try:
+            a = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise FormatrixValueError(f"measurement `{name}` must be numbers [{unit}], got {type(value).__name__}") from None
+        if a.shape != shape:
+            raise FormatrixValueError(f"measurement `{name}` must have shape {shape} [{unit}], got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise FormatrixValueError(f"measurement `{name}` has non-finite entries")
+        return a
+
+    def step(self, t, measurement=None, *, positions=None, velocities=None, angles=None, angular_velocities=None):
+        """The commands at time ``t`` [s] for a measured state.
+
+        Parameters
+        ----------
+        t : float [s]
+            Time of the measurement (non-decreasing from step to step).
+        measurement : dict, optional
+            ``positions`` (n, d) [m], ``velocities`` (n, d) [m/s] and, for omni bases, ``angles``
+            (n,) [rad] and ``angular_velocities`` (n,) [rad/s]; or give them as keywords.
+        positions, velocities, angles, angular_velocities : arrays
+            The same, as keywords.
+
+        Returns
+        -------
+        (n, d) forces [N] (point masses) or (n, 3) wheel torques [N m] (omni bases).
+        """
+        if measurement is not None:
+            if not isinstance(measurement, dict):
+                raise FormatrixTypeError(f"`measurement` must be a dict of arrays, got {type(measurement).__name__}")
+            unknown = set(measurement) - {"positions", "velocities", "angles", "angular_velocities"}
+            if unknown:
+                raise FormatrixValueError(f"unknown measurement {sorted(unknown)[0]!r}; expected positions, "
+                                          "velocities, angles, angular_velocities")
+            positions = measurement.get("positions", positions)
+            velocities = measurement.get("velocities", velocities)
+            angles = measurement.get("angles", angles)
+            angular_velocities = measurement.get("angular_velocities", angular_velocities)
+        if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)) or not math.isfinite(t):
+            raise FormatrixValueError(f"`t` must be a finite time [s], got {t!r}")
+        t = float(t)
+        if self._t is not None and t < self._t:
+            raise FormatrixValueError(f"`t` = {t:g} s is before the last step's {self._t:g} s (reset() to start over)")
+        n, d = self._n, self._d
+        if positions is None or velocities is None:
+            raise FormatrixValueError("a measurement needs `positions` and `velocities`")
+        r = self._array(positions, "positions", (n, d), "m")
+        v = self._array(velocities, "velocities", (n, d), "m/s")
+        cl = self.closed_loop
+        phi = w = None
+        if cl.plant.rigid_body:
+            if angles is None or angular_velocities is None:
+                raise FormatrixValueError("omni-wheel bases need `angles` and `angular_velocities` in the measurement")
+            phi = self._array(angles, "angles", (n,), "rad")
+            w = self._array(angular_velocities, "angular_velocities", (n,), "rad/s")
+        zt = None
+        if cl.formation.dynamic:
+            form = cl.formation
+            if self._zt is None:
+                e = cl.graph.edges
+                self._zt = np.linalg.norm(r[e[:, 1]] - r[e[:, 0]], axis=1) - form.z_star   # on Omega_c
+                zdot = np.asarray(form.evaluate(r, v, self._zt)["zdot"])
+            else:
+                zdot = np.asarray(form.evaluate(r, v, self._zt)["zdot"])
+                self._zt = self._zt + 0.5 * (t - self._t) * (self._zdot + zdot)              # trapezoid
+            self._zdot = zdot
+            zt = self._zt
+        self._t = t
+        return self._law(t, cl.layout.pack(r, v, phi, w, zt))
+
+
+def controller(scenario_or_loop, *, engine: str | None = None) -> Controller:
+    """The team's controller alone: an object with ``step(t, measurement) -> commands`` and ``reset()``.
+
+    Parameters
+    ----------
+    scenario_or_loop : Scenario, Problem or ClosedLoop
+        Any team: point masses (commands: forces [N], (n, d)) or omni-wheel bases (wheel torques
+        [N m], (n, 3)); static or dynamic formation law, leader, position or no external control.
+    engine : "jax", "numpy" or None
+        None: "jax" (compiled ahead of time) when the JAX extra is installed, else "numpy".
+
+    >>> import formatrix as fx
+    >>> sc = fx.load_scenario("paper-leader")
+    >>> ctl = fx.controller(sc, engine="numpy")
+    >>> ini = sc.problem.initial
+    >>> ctl.step(0.0, {"positions": ini.positions, "velocities": ini.velocities, "angles": ini.angles,
+    ...                "angular_velocities": np.zeros(6)}).shape
+    (6, 3)
+    """
+    return Controller(closed_loop_of(scenario_or_loop), engine=engine)
