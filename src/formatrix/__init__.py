@@ -59,7 +59,7 @@ from .porthamiltonian import IPSModel, casimir
 from .references import ConstantReference, PaperPath, Reference, StackedReference, WaypointSpline
 from .rigidity import (RigidityReport, generic_rank, is_minimally_rigid, is_rigid, rigidity_repair, rigidity_report,
                        trivial_motions)
-from .simulation import InitialState, Problem, Result, SolverOptions, TopologyChange, min_pair_distance, simulate
+from .simulation import Deployment, InitialState, Problem, Result, SolverOptions, TopologyChange, min_pair_distance, simulate
 from .linearization import ConvergencePrediction, Linearization, linearization, linearize, predict_convergence
 from .scenarios import Scenario, list_scenarios, load_scenario
 from .batch import simulate_batch

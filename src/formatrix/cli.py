@@ -133,6 +133,18 @@ def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True, 
     timings["simulation"] = wall
     result.save(os.path.join(out, "result.nc"))
     summ = summary(result, wall_time_s=wall)
+    if scenario.problem.deployment is not None:
+        import dataclasses
+
+        import numpy as np
+
+        rep.info(f"formatrix: running {scenario.name} with the continuous law, for comparison")
+        cont = simulate(dataclasses.replace(scenario.problem, deployment=None))
+        k = min(result.t.size, cont.t.size) - 1
+        summ["deployment"] = {**result.solver_stats["deployment"],
+                              "final_deviation_from_continuous_m": float(np.max(np.linalg.norm(
+                                  result.positions[k] - cont.positions[k], axis=1))),
+                              "compared_at_s": float(result.t[k])}
     prediction = _prediction(scenario, rep)
     summ["convergence"] = convergence_summary(prediction, result)
     _write_json(os.path.join(out, "summary.json"), summ)

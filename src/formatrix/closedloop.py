@@ -208,6 +208,16 @@ class ClosedLoop:
         :meth:`rhs` feeds the plant."""
         return self._step(t, y)["commands"]
 
+    def plant_rhs(self, t, y, commands) -> np.ndarray:
+        """``dy/dt`` of the plant alone under given actuator ``commands`` (held between the samples
+        of a sampled-data controller): forces (n, d) [N] or wheel torques (n, 3) [N m], through the
+        plants' ``dynamics``, the one definition :meth:`rhs` uses too. Static formation law only
+        (the dynamic law's zt is the controller's state)."""
+        lay = self.layout
+        r, v, phi, w, _ = lay.unpack(y)
+        acc, alpha = self.plant.dynamics(phi, v, w, commands)
+        return lay.pack(v, acc, w, alpha)
+
     def rhs(self, t, y, external_forces=None) -> np.ndarray:
         """``dy/dt`` at time t [s] and flat state y (or a batch: t (B,), y (B, size)); optional
         external forces on the agents (..., n, d) [N]."""

@@ -47,6 +47,7 @@ __all__ = [
     "plot_lyapunov",
     "plot_plane",
     "plot_slowest_mode",
+    "plot_sampled_commands",
     "write_figures",
     "DEFAULT_SNAPSHOTS",
 ]
@@ -337,6 +338,34 @@ def plot_omega_norm(result, t_max: float | None = 30.0, *, log: bool = False) ->
     until = "" if t_max is None else f" (until {_fmt_time(min(t_max, t[-1]))} s)"
     ax.set_title(_title(result, r"sliding term $\|\omega\|$" + until))
     _legend(fig, ax)
+    return fig
+
+
+@_styled
+def plot_sampled_commands(result, *, t_max: float | None = 10.0) -> Figure:
+    """The commands a sampled controller's robots held (zero-order hold, drawn as steps) until
+    ``t_max`` [s]: each robot's largest actuator command magnitude, in the model's units, with
+    the deployment's saturation limit when it has one."""
+    if "sampled_commands" not in result.dataset:
+        raise FormatrixValueError("this run has no sampled controller (no [deployment]): nothing to draw")
+    fig, ax = _figure()
+    t = result.t
+    u = result.dataset["sampled_commands"].values                  # (n_t, n, k)
+    unit = result.dataset["sampled_commands"].attrs.get("units", "")
+    names = result.agent_names
+    big = np.max(np.abs(u), axis=2)                                 # (n_t, n)
+    for i in range(u.shape[1]):
+        ax.plot(t, big[:, i], drawstyle="steps-post", color=agent_color(i), lw=1.0, label=f"robot {names[i]}")
+    dep = result.solver_stats.get("deployment") or {}
+    if dep.get("saturation"):
+        ax.axhline(dep["saturation"], color="0.3", ls="--", lw=0.9, label="saturation")
+    _time_axis(ax, result, t_max)
+    ax.set_ylim(bottom=0.0)
+    what = "wheel torque" if unit == "N m" else "force"
+    ax.set_ylabel(f"largest |{what}| command [{unit}]")
+    rate = dep.get("rate")
+    ax.set_title(_title(result, f"sampled commands ({rate:g} Hz, held between samples)" if rate else "sampled commands"))
+    _legend(fig, ax, ncol=1)
     return fig
 
 
@@ -706,6 +735,8 @@ def write_figures(result, folder, *, kind: str | None = None, dpi: int = 150) ->
         if s <= t_last + 1e-9 and s >= result.t[0] - 1e-9:
             jobs.append((f"plane_t={_fmt_time(s)}s", lambda s=s: plot_plane(result, s)))
     jobs += [("energies", lambda: plot_energies(result)), ("lyapunov", lambda: plot_lyapunov(result))]
+    if "sampled_commands" in result.dataset:
+        jobs.append(("sampled_commands", lambda: plot_sampled_commands(result)))
     paths = []
     for name, make in jobs:
         fig = make()

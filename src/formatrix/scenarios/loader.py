@@ -30,7 +30,7 @@ from ..couplings import BarrierSpring, CompositeCoupling, QuadraticSpring
 from ..exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError, ScenarioError, suggest
 from ..graph import Graph, complete_graph, henneberg_graph, triangular_lattice
 from ..references import ConstantReference, PaperPath, StackedReference, WaypointSpline
-from ..simulation import InitialState, Problem, SolverOptions, TopologyChange
+from ..simulation import Deployment, InitialState, Problem, SolverOptions, TopologyChange
 from ..simulation.problem import check_topology_changes
 
 __all__ = ["Scenario", "load_scenario", "list_scenarios", "scenario_from_dict", "SCHEMA"]
@@ -48,7 +48,7 @@ MAX_AGENTS = 1_000_000
 SCHEMA = {
     "": {"name": "str", "description": "str", "extends": "str", "agents": "table", "initial": "table",
          "graph": "table", "shape": "table", "ecb": "table", "controller": "table", "orientation": "table",
-         "simulation": "table", "outputs": "table", "events": "list"},
+         "simulation": "table", "outputs": "table", "events": "list", "deployment": "table"},
     "agents": {"names": "list", "count": "int", "model": ("omni", "point_mass"), "dimension": "int",
                "mass": "numbers", "base_mass": "numbers", "arm": "numbers", "wheel_radius": "numbers",
                "base_inertia": "numbers", "wheel_inertia": "numbers"},
@@ -75,6 +75,8 @@ SCHEMA = {
                    "rtol": "number", "atol": "number", "max_step": "number", "output_dt": "number",
                    "collision_distance": "number", "near_distance": "number"},
     "outputs": {"snapshots": "numbers", "figures": "bool", "animation": "bool", "animation_fps": "int"},
+    "deployment": {"rate": "number", "delay": "number", "noise_position": "number", "noise_velocity": "number",
+                   "noise_angle_deg": "number", "loss": "number", "saturation": "number", "seed": "int"},
     "events": {"at": "number", "remove_edges": "list", "add_edges": "list", "fail_agents": "list",
                "on_loss": ("stop", "continue"), "sensing_range": "number"},
 }
@@ -174,7 +176,8 @@ def _check_table(table, schema_key, where):
 
 def _validate_structure(doc):
     _check_table(doc, "", "")
-    for sect in ("agents", "initial", "graph", "shape", "ecb", "controller", "orientation", "simulation", "outputs"):
+    for sect in ("agents", "initial", "graph", "shape", "ecb", "controller", "orientation", "simulation", "outputs",
+                 "deployment"):
         if sect in doc:
             _check_table(doc[sect], sect, f"[{sect}].")
     pos = doc.get("initial", {}).get("positions")
@@ -694,11 +697,18 @@ def _build(doc, label):
         solver = SolverOptions(**sk)
     outs = doc.get("outputs", {})
     snaps = tuple(float(x) for x in np.atleast_1d(_arr(outs.get("snapshots", []), "[outputs].snapshots"))) if outs.get("snapshots") else ()
+    deployment = None
+    if "deployment" in doc:
+        dt = doc["deployment"]
+        if "rate" not in dt:
+            raise ScenarioError("[deployment] needs `rate`, the controller's sample rate [Hz]")
+        with _ctx("[deployment]"):
+            deployment = Deployment(**{k: (int(v) if k == "seed" else _num(v, f"[deployment].{k}")) for k, v in dt.items()})
     changes = _parse_events(doc.get("events", []), names, graph, shape)
     with _ctx("[[events]]"):
         check_topology_changes(graph, changes)
     with _ctx("[simulation]"):
-        problem = Problem(closed_loop=cl, topology_changes=changes, initial=InitialState(positions=positions, velocities=velocities, angles=angles,
+        problem = Problem(closed_loop=cl, topology_changes=changes, deployment=deployment, initial=InitialState(positions=positions, velocities=velocities, angles=angles,
                                                                angular_velocities=w0, zt=zt0),
                           t_end=_num(sim["t_end"], "[simulation].t_end"), solver=solver,
                           collision_distance=_num(sim.get("collision_distance", 0.05), "[simulation].collision_distance"),

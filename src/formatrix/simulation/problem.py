@@ -192,6 +192,9 @@ class Problem:
         Name of the run (results, figures, messages).
     topology_changes : tuple of TopologyChange
         Graph changes during the run, in time order (numpy engine).
+    deployment : Deployment or None
+        The controller sampled, delayed, noisy, saturated, lossy (numpy engine;
+        :mod:`formatrix.simulation.deployment`); None: the continuous law.
     """
 
     closed_loop: ClosedLoop
@@ -204,6 +207,7 @@ class Problem:
     name: str = "run"
     config: dict = field(default_factory=dict)
     topology_changes: tuple = ()
+    deployment: object = None
 
     def __post_init__(self):
         _validate.scalar(self.t_end, "t_end", positive=True, unit="s")
@@ -224,6 +228,13 @@ class Problem:
                                       f"{self.t_end} s, got {times}")
         object.__setattr__(self, "topology_changes", changes)
         check_topology_changes(self.closed_loop.graph, changes)
+        if self.deployment is not None:
+            from .deployment import Deployment
+
+            if not isinstance(self.deployment, Deployment):
+                raise FormatrixValueError(f"`deployment` must be a Deployment or None, got {type(self.deployment).__name__}")
+            if changes:
+                raise FormatrixValueError("a run cannot have both topology changes and a sampled deployment (yet)")
         if self.t_end / self.solver.max_step > MAX_STEPS:
             raise FormatrixValueError(
                 f"`max_step` = {self.solver.max_step} s needs more than {MAX_STEPS:.0e} steps over t_end = {self.t_end} s")

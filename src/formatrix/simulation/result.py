@@ -116,7 +116,7 @@ class Result:
     # ------------------------------------------------------------------ building
     @classmethod
     def from_run(cls, problem: Problem, t, Y, status, message, stats, *, segments=None, graph=None,
-                 topology_changes=()) -> "Result":
+                 topology_changes=(), sampled_commands=None) -> "Result":
         """The result of a run: the samples t (n_t,) [s] and Y (n_t, size) of ``problem``, with every
         diagnostic evaluated on them, the typed metadata of the model and the stop ``status`` and
         ``message``, and the solver statistics ``stats``.
@@ -124,7 +124,8 @@ class Result:
         A run whose graph changed passes ``segments``: ``(slice, closed_loop, edge_index)`` per
         stretch of samples, ``edge_index`` mapping the stretch's edges into ``graph``, the union of
         every edge the run had; per-edge series are NaN while an edge is absent. ``topology_changes``
-        (dicts) are kept in ``attrs["topology_changes"]`` and among the events."""
+        (dicts) are kept in ``attrs["topology_changes"]`` and among the events. A sampled run
+        passes the commands its robots held at each sample, ``sampled_commands`` (n_t, n, k)."""
         cl = problem.closed_loop
         g = cl.graph if graph is None else graph
         lay = cl.layout
@@ -169,6 +170,11 @@ class Result:
             dv["position_error"] = (("time", "agent", "axis"), ser["position_error"], {"units": "m"})
             dv["omega"] = (("time", "agent", "axis"), ser["omega"], {"units": "N"})
             dv["target_positions"] = (("time", "agent", "axis"), ser["target_positions"], {"units": "m"})
+        if sampled_commands is not None:
+            k = np.shape(sampled_commands)[-1]
+            coords["actuator"] = ("actuator", np.arange(1, k + 1))
+            dv["sampled_commands"] = (("time", "agent", "actuator"), np.asarray(sampled_commands, dtype=float),
+                                      {"units": "N m" if lay.rigid else "N"})
         meta = _typed_metadata(cl, t, float(problem.t_end), coords, dv)
         # all-pairs minimum distance per sample
         mp = _pair_minima(R)

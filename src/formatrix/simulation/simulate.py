@@ -62,6 +62,9 @@ def resolve_problem(problem, overrides: dict, engine: str, caller: str, initial=
         from ..exceptions import suggest
         raise FormatrixValueError(f"`engine` must be one of {', '.join(repr(e) for e in ENGINES)}, got {engine!r}"
                                   f"{suggest(engine, ENGINES)}")
+    if problem.deployment is not None and (engine != "numpy" or caller != "simulate"):
+        raise FormatrixValueError(f"a sampled deployment runs on the numpy engine, one run at a time: "
+                                  f"{caller}(engine={engine!r}) does not take it")
     if problem.topology_changes and (engine != "numpy" or caller != "simulate"):
         raise FormatrixValueError(f"topology changes ([[events]]) run on the numpy engine, one run at a time: "
                                   f"{caller}(engine={engine!r}) does not take them")

@@ -20,17 +20,19 @@ from .result import Result
 __all__ = ["simulate"]
 
 
-def _integrate(problem: Problem, y0, t0: float, t1: float, grid, prog, counters):
+def _integrate(problem: Problem, y0, t0: float, t1: float, grid, prog, counters, vector_field=None):
     """Integrate ``problem.closed_loop`` from (t0, y0) to t1, sampling ``grid`` (t0 < g <= t1).
 
     Returns ``(ts, ys, status, message, solver)``; ts/ys exclude the start. ``counters`` (a
-    dict with ``nfev``, ``nsteps``) accumulates over calls."""
+    dict with ``nfev``, ``nsteps``) accumulates over calls. ``vector_field(t, y)`` replaces the
+    closed loop's right-hand side (the plant under held commands, for a sampled controller)."""
     cl = problem.closed_loop
     opts = problem.solver
+    field = cl.rhs if vector_field is None else vector_field
 
     def fun(t, y):
         counters["nfev"] += 1
-        ydot = cl.rhs(t, y)
+        ydot = field(t, y)
         if not np.isfinite(ydot).all():
             raise FloatingPointError(f"the right-hand side is not finite at t = {t:.6g} s")
         return ydot
@@ -102,8 +104,14 @@ def _stats(problem, counters, solver, wall):
     return stats
 
 
-def _begin(problem: Problem, progress):
-    """What a run starts from: ``(y0, t_end, output grid, progress reporter, counters, wall clock)``."""
+def _begin(problem: Problem, progress, *, static_law_for: str | None = None):
+    """What a run starts from: ``(y0, t_end, output grid, progress reporter, counters, wall clock)``.
+    ``static_law_for``: the feature (in words) that needs the static formation law, checked here."""
+    if static_law_for and problem.closed_loop.formation.dynamic:
+        from ..exceptions import FormatrixValueError
+
+        raise FormatrixValueError(f"{static_law_for} need the static formation law (the dynamic law's zt is a "
+                                  "controller state with one entry per edge: not modelled for this yet)")
     t_end = float(problem.t_end)
     return problem.y0(), t_end, output_grid(problem), _Progress(progress, t_end), {"nfev": 0, "nsteps": 0}, \
         _time.perf_counter()
@@ -116,6 +124,10 @@ def simulate(problem: Problem, progress=None) -> Result:
         from .topology import simulate_with_changes
 
         return simulate_with_changes(problem, progress)
+    if problem.deployment is not None:
+        from .deployment import simulate_sampled
+
+        return simulate_sampled(problem, progress)
     y0, t_end, grid, prog, counters, wall0 = _begin(problem, progress)
     ts, ys, status, message, solver = _integrate(problem, y0, 0.0, t_end, grid[1:], prog, counters)
     prog(ts[-1] if ts else 0.0, final=True)

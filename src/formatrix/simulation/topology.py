@@ -17,7 +17,7 @@ import time as _time
 
 import numpy as np
 
-from ..exceptions import FormatrixError, FormatrixValueError
+from ..exceptions import FormatrixError
 from ..graph import Graph
 from ..rigidity import NEEDS, rigidity_repair
 from .problem import Problem
@@ -85,11 +85,8 @@ def simulate_with_changes(problem: Problem, progress=None) -> Result:
     from .solvers import _begin, _integrate, _stats
 
     cl = problem.closed_loop
-    if cl.formation.dynamic:
-        raise FormatrixValueError("topology changes need the static formation law (the dynamic law's controller "
-                                  "state zt has one entry per edge)")
     lay = cl.layout
-    y, t_end, grid, prog, counters, wall0 = _begin(problem, progress)
+    y, t_end, grid, prog, counters, wall0 = _begin(problem, progress, static_law_for="topology changes")
     union = [tuple(e) for e in cl.graph.edges.tolist()]
     edge_index = np.arange(cl.graph.m)
     ts, ys, segments, records = [0.0], [y.copy()], [], []

@@ -1,0 +1,69 @@
+"""The sampled-data controller: convergence to the continuous law, saturation, loss, seeds, errors."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import formatrix as fx
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return dataclasses.replace(fx.load_scenario("paper-leader").problem, t_end=3.0)
+
+
+@pytest.fixture(scope="module")
+def continuous(problem):
+    return fx.simulate(problem)
+
+
+def test_an_ideal_sampled_loop_converges_to_the_continuous_one_at_first_order(problem, continuous):
+    errs = []
+    for rate in (50.0, 100.0, 200.0):
+        res = fx.simulate(dataclasses.replace(problem, deployment=fx.Deployment(rate=rate)))
+        assert res.success
+        errs.append(np.max(np.abs(res.positions - continuous.positions)))
+    ratios = np.array(errs[:-1]) / np.array(errs[1:])
+    assert errs[-1] < 5e-3 and np.all((1.7 < ratios) & (ratios < 2.3)), (errs, ratios)   # zero-order hold: O(h)
+
+
+def test_saturation_holds_and_every_draw_comes_from_the_seed(problem):
+    dep = fx.Deployment(rate=50.0, delay=0.03, noise_position=0.01, noise_velocity=0.01, noise_angle_deg=0.5,
+                        loss=0.2, saturation=0.05, seed=7)
+    a = fx.simulate(dataclasses.replace(problem, deployment=dep))
+    b = fx.simulate(dataclasses.replace(problem, deployment=dep))
+    c = fx.simulate(dataclasses.replace(problem, deployment=dataclasses.replace(dep, seed=8)))
+    u = a.dataset["sampled_commands"].values
+    assert np.max(np.abs(u)) <= 0.05 and np.max(np.abs(u)) == pytest.approx(0.05)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    assert np.max(np.abs(a.positions - c.positions)) > 1e-6
+    # commands are held: with a 50 Hz controller they change at most at the sample instants (+ delay)
+    changes = np.flatnonzero(np.any(np.diff(u, axis=0) != 0, axis=(1, 2)))
+    assert changes.size <= int(3.0 * 50) + 1
+    assert a.solver_stats["deployment"]["loss"] == 0.2
+
+
+def test_the_figure_draws_the_held_commands(problem, tmp_path):
+    res = fx.simulate(dataclasses.replace(problem, deployment=fx.Deployment(rate=20.0, saturation=0.05)))
+    from formatrix.plots import write_figures
+
+    paths = write_figures(res, tmp_path)
+    assert any(p.endswith("sampled_commands.png") for p in paths)
+
+
+def test_bad_deployments_are_named(problem):
+    with pytest.raises(fx.FormatrixValueError, match="rate"):
+        fx.Deployment(rate=0.0)
+    with pytest.raises(fx.FormatrixValueError, match=r"`loss` must be a probability in \[0, 1\)"):
+        fx.Deployment(rate=10.0, loss=1.0)
+    with pytest.raises(fx.FormatrixValueError, match="delay"):
+        fx.Deployment(rate=10.0, delay=-0.1)
+    with pytest.raises(fx.FormatrixValueError, match="numpy engine, one run at a time"):
+        fx.simulate(dataclasses.replace(problem, deployment=fx.Deployment(rate=10.0)), engine="jax")
+    with pytest.raises(fx.ScenarioError, match=r"\[deployment\] needs `rate`"):
+        fx.load_scenario("paper-leader", overrides={"deployment": {"delay": 0.1}})
+    with pytest.raises(fx.ScenarioError, match=r"\[deployment\]: `loss`"):
+        fx.load_scenario("paper-leader", overrides={"deployment": {"rate": 10, "loss": 2}})
+    sc = fx.load_scenario("paper-leader", overrides={"deployment": {"rate": 25, "delay": 0.01, "seed": 3}})
+    assert sc.problem.deployment == fx.Deployment(rate=25.0, delay=0.01, seed=3)
