@@ -171,6 +171,14 @@ def test_duplicate_message_names_the_agents_and_positions():
     assert "agents 1 and 2" in msg and "positions 1 and 2" in msg
 
 
+def test_duplicate_message_when_the_pair_is_not_the_first_in_sorted_order():
+    # (0, 1) sorts before the duplicated (0, 2): the message must still name (0, 2), not crash
+    with pytest.raises(GraphError) as info:
+        fx.Graph(3, [(0, 1), (0, 2), (2, 0), (1, 2)])
+    msg = str(info.value)
+    assert "agents 0 and 2" in msg and "positions 1 and 2" in msg
+
+
 def test_graph_errors_are_value_errors():
     with pytest.raises(ValueError):
         fx.Graph(3, [(0, 0), (1, 2)])

@@ -84,9 +84,9 @@ def as_edges(edges, n: int | None = None, *, name: str = "edges", names=None) ->
             k = int(loops[0])
             raise GraphError(f"`{name}`[{k}] = ({lab(arr[k, 0])}, {lab(arr[k, 1])}) is a self-loop; an edge joins two different agents")
         key = np.sort(arr, axis=1)
-        _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+        pairs, counts = np.unique(key, axis=0, return_counts=True)
         if np.any(counts > 1):
-            dup = key[np.flatnonzero(counts > 1)[0]]
+            dup = pairs[np.flatnonzero(counts > 1)[0]]
             ks = np.flatnonzero(np.all(key == dup, axis=1))
             raise GraphError(
                 f"`{name}` holds the edge between agents {lab(dup[0])} and {lab(dup[1])} twice "
