@@ -224,3 +224,10 @@ def test_bad_parameter_types():
 def test_coupling_is_abstract():
     with pytest.raises(TypeError):
         fx.Coupling()
+
+
+def test_composite_coupling_rejects_an_edge_listed_twice_in_one_part():
+    with pytest.raises(FormatrixValueError, match="part 0 lists edge 1 twice"):
+        fx.CompositeCoupling(3, [([1, 1], fx.BarrierSpring(1.0, 10.0, m=2)), ([0, 2], fx.BarrierSpring(1.0, 10.0, m=2))])
+    with pytest.raises(FormatrixValueError, match="edge 1 is given two Hamiltonians"):
+        fx.CompositeCoupling(3, [([0, 1], fx.BarrierSpring(1.0, 10.0, m=2)), ([1, 2], fx.BarrierSpring(1.0, 10.0, m=2))])

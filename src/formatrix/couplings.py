@@ -241,6 +241,9 @@ class CompositeCoupling(Coupling):
                 raise FormatrixValueError(f"part {p}: {idx.size} edges but its coupling has {coupling.m}")
             if np.any((idx < 0) | (idx >= m)):
                 raise FormatrixValueError(f"part {p}: edge index out of range 0..{m - 1}")
+            uniq, counts = np.unique(idx, return_counts=True)
+            if np.any(counts > 1):
+                raise FormatrixValueError(f"part {p} lists edge {int(uniq[np.argmax(counts > 1)])} twice")
             if np.any(owner[idx] >= 0):
                 k = int(idx[np.argmax(owner[idx] >= 0)])
                 raise FormatrixValueError(f"edge {k} is given two Hamiltonians (parts {owner[k]} and {p})")
