@@ -102,7 +102,7 @@ def test_scenario_from_dict_runs():
     (lambda d: d["ecb"].update(dampin=1.0), r"unknown key \[ecb\].'dampin' \(did you mean 'damping'\?\)"),
     (lambda d: d.update(simulaton={}), r"unknown key 'simulaton' \(did you mean 'simulation'\?\)"),
     (lambda d: d["ecb"].update(mu=-1.0), r"`mu` must be > 0"),
-    (lambda d: d["ecb"].update(z_star=0.0), r"z_star must be > 0"),
+    (lambda d: d["ecb"].update(z_star=0.0), r"\[ecb\]: `z_star` must be > 0"),
     (lambda d: d["simulation"].update(t_end=0.0), r"`t_end` must be > 0"),
     (lambda d: d["graph"].update(edges=[[0, 1], [1, 7]]), r"refers to agent 7, but the scenario has 3 agents"),
     (lambda d: d["graph"].update(edges=[[0, 1], [1, 1]]), r"self-loop"),
@@ -180,3 +180,8 @@ def test_override_on_a_shape_scenario():
 def test_override_z_star_checked_against_shape():
     with pytest.raises(ScenarioError, match="contradicts"):
         fx.load_scenario("paper-leader", overrides={"ecb": {"override": [{"edges": [[1, 2]], "z_star": 1.0}]}})
+
+
+def test_override_listing_an_edge_twice_is_an_error():
+    with pytest.raises(ScenarioError, match=r"\[ecb\]: part 0 lists edge \d+ twice"):
+        fx.load_scenario("paper-position", overrides={"ecb": {"override": [{"edges": [[1, 4], [4, 1]], "mu": 20.0}]}})

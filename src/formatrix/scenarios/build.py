@@ -1,0 +1,363 @@
+"""From typed scenario configuration (:mod:`formatrix.scenarios.schema`) to the model.
+
+One function per section, called in the order the sections depend on each other:
+shape -> team (count and names) -> agents (the plant) -> graph -> ECBs (the formation law)
+-> initial state -> orientation -> external controller -> deployment (sampled-data loop)
+-> events (topology changes) -> simulation (the problem).
+The physical checks (masses > 0, gains positive definite, a minimally rigid leader graph,
+...) are the constructors' own; each constructor call sits in a :class:`_ctx` that re-raises
+the constructor's error naming the section, and the file key where the constructor calls
+the parameter differently (``masses`` -> ``mass``). What is checked here is only what no
+constructor can know: sizes given per agent or per edge, agent names, and the agreement
+of the given ``z_star`` with ``[shape]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..agents import OmniRobot, PointMass
+from ..closedloop import ClosedLoop
+from ..controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
+from ..couplings import BarrierSpring, CompositeCoupling, QuadraticSpring
+from ..exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError, ScenarioError, suggest
+from ..graph import Graph, complete_graph, henneberg_graph, triangular_lattice
+from ..references import ConstantReference, PaperPath, StackedReference, WaypointSpline
+from ..simulation import Deployment, InitialState, Problem, SolverOptions, TopologyChange
+from ..simulation.problem import check_topology_changes
+from .schema import (MAX_AGENTS, OMNI_KEYS, STRENGTH, AgentsConfig, ControllerConfig, DeploymentConfig, EcbConfig, EventConfig,
+                     FromShapeConfig, GraphConfig, InitialConfig, OrientationConfig, ReferenceConfig, ScenarioConfig, ShapeConfig,
+                     SimulationConfig)
+
+__all__ = ["build"]
+
+
+class _ctx:
+    """Re-raise a constructor's error with the scenario section that caused it.
+
+    Generic value / type errors become ScenarioError; specific ones (GraphError,
+    RigidityError, DegenerateConfigurationError) keep their type. ``rename`` maps a
+    constructor parameter to the key of the file (``{"masses": "mass"}``).
+    """
+
+    def __init__(self, where, rename=None):
+        self.where = where
+        self.rename = rename or {}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, et, exc, tb):
+        if exc is None or isinstance(exc, ScenarioError) or not isinstance(exc, FormatrixError):
+            return False
+        cls = type(exc) if type(exc) not in (FormatrixValueError, FormatrixTypeError) else ScenarioError
+        msg = str(exc)
+        for param, key in self.rename.items():
+            msg = msg.replace(f"`{param}`", f"`{key}`")
+        raise cls(f"{self.where}: {msg}") from None
+
+
+def _per(value, where, count):
+    """A number (every item) or ``count`` numbers, as an array (count,)."""
+    if value is None:
+        raise ScenarioError(f"{where} is required")
+    a = np.array(value, dtype=float)
+    if a.ndim == 0:
+        return np.full(count, float(a))
+    if a.shape != (count,):
+        raise ScenarioError(f"{where} must be a number or a list of {count} numbers, got {a.size} values")
+    return a
+
+
+def _gain(value):
+    return np.array(value, dtype=float) if isinstance(value, tuple) else value
+
+
+def _agent_index(ref, names, where):
+    """The index of the agent a file names (by name, or by index when the names are 0..n-1)."""
+    n = len(names)
+    key = str(ref)
+    if key in names:
+        return names.index(key)
+    if isinstance(ref, int) and names == [str(i) for i in range(n)] and 0 <= ref < n:
+        return ref
+    raise ScenarioError(f"{where} refers to agent {ref!r}, but the scenario has {n} agents "
+                        f"({names[0]}..{names[-1]}){suggest(key, names)}")
+
+
+# --------------------------------------------------------------------------------------
+# One builder per section
+# --------------------------------------------------------------------------------------
+def _build_shape(cfg: ShapeConfig) -> np.ndarray | None:
+    """The desired formation / VRS in the structure frame, (n, d) [m], or None."""
+    if cfg.positions is not None:
+        return np.array(cfg.positions, dtype=float)
+    if cfg.generator == "lattice":
+        if cfg.spacing <= 0:
+            raise ScenarioError(f"[shape].spacing must be > 0 m, got {cfg.spacing}")
+        with _ctx("[shape]"):
+            _, shape = triangular_lattice(rows=cfg.rows, cols=cfg.cols, spacing=cfg.spacing)
+        return shape
+    return None
+
+
+def _build_team(agents: AgentsConfig, initial: InitialConfig, shape) -> list[str]:
+    """The agents' names (their count is the team size)."""
+    n = len(agents.names) if agents.names is not None else agents.count
+    if n is None:
+        if isinstance(initial.positions, tuple):
+            n = len(initial.positions)
+        elif shape is not None:
+            n = shape.shape[0]
+        else:
+            raise ScenarioError("the number of agents is unknown: give [agents].names, [agents].count or [initial].positions")
+    if n < 2:
+        raise ScenarioError(f"a formation needs at least 2 agents, got {n}")
+    if n > MAX_AGENTS:
+        raise ScenarioError(f"at most {MAX_AGENTS:,} agents are supported in a scenario file, got {n:,}")
+    if shape is not None and shape.shape[0] != n:
+        raise ScenarioError(f"[shape] has {shape.shape[0]} points but the scenario has {n} agents")
+    return list(agents.names) if agents.names is not None else [str(i) for i in range(n)]
+
+
+def _build_agents(cfg: AgentsConfig, n: int, shape):
+    """The plant: n omni robots, or n point masses in d dimensions."""
+    with _ctx("[agents]", {"masses": "mass", "d": "dimension"}):
+        if cfg.model == "omni":
+            plant = OmniRobot(**{k: getattr(cfg, k) for k in OMNI_KEYS}, n=n)
+        else:
+            d = cfg.dimension if cfg.dimension is not None else (shape.shape[1] if shape is not None else 2)
+            plant = PointMass(masses=cfg.mass, n=n, d=d)
+    if shape is not None and shape.shape[1] != plant.d:
+        raise ScenarioError(f"[shape] points have {shape.shape[1]} coordinates, the agents move in d = {plant.d}")
+    return plant
+
+
+def _edge_indices(pairs, names, where):
+    return np.array([(_agent_index(a, names, f"{where}[{q}][0]"), _agent_index(b, names, f"{where}[{q}][1]"))
+                     for q, (a, b) in enumerate(pairs)], dtype=np.int64).reshape(-1, 2)
+
+
+def _build_graph(cfg: GraphConfig, shape_cfg: ShapeConfig, names: list[str]) -> Graph:
+    n = len(names)
+    with _ctx("[graph]"):
+        if cfg.generator == "complete":
+            return complete_graph(n, names=names)
+        if cfg.generator == "lattice":
+            return Graph(n=n, edges=triangular_lattice(rows=shape_cfg.rows, cols=shape_cfg.cols)[0].edges, names=names)
+        if cfg.generator == "henneberg":
+            return Graph(n=n, edges=henneberg_graph(n, np.random.default_rng(cfg.seed)).edges, names=names)
+        return Graph(n=n, edges=_edge_indices(cfg.edges, names, "[graph].edges"), names=names)
+
+
+def _coupling(kind, strength, z_star, where, m):
+    """One Hamiltonian on m edges: 'barrier' (strength mu [N]) or 'quadratic' (stiffness [N/m])."""
+    if strength is None:
+        raise ScenarioError(f"{where}.{STRENGTH[kind]} is required")
+    with _ctx(where, {"k": "stiffness"}):
+        if kind == "barrier":
+            return BarrierSpring(z_star=z_star, mu=strength, m=m)
+        return QuadraticSpring(z_star=z_star, k=strength, m=m)
+
+
+def _build_ecb(cfg: EcbConfig, graph: Graph, shape, names: list[str]) -> FormationLaw:
+    """The ECB springs and dampers on every edge, and the formation law."""
+    m = graph.m
+    if cfg.z_star in (None, "shape"):
+        z_star = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
+        if np.any(z_star == 0):
+            k = int(np.argmax(z_star == 0))
+            raise ScenarioError(f"[shape]: agents {names[graph.edges[k, 0]]} and {names[graph.edges[k, 1]]} coincide, so edge {k} has z* = 0")
+    elif isinstance(cfg.z_star, str):
+        raise ScenarioError(f"[ecb].z_star must be a number, a list of {m} numbers or \"shape\", got {cfg.z_star!r}")
+    else:
+        z_star = _per(cfg.z_star, "[ecb].z_star", m)
+    if not cfg.overrides:
+        coupling = _coupling(cfg.hamiltonian, cfg.strength(cfg.hamiltonian), z_star, "[ecb]", m)
+    else:
+        keyset = {tuple(sorted(e)): k for k, e in enumerate(graph.edges.tolist())}
+        parts = []
+        for o, ov in enumerate(cfg.overrides):
+            where = f"[[ecb.override]][{o}]"
+            idx = []
+            for q, (a, b) in enumerate(_edge_indices(ov.edges, names, f"{where}.edges").tolist()):
+                if tuple(sorted((a, b))) not in keyset:
+                    raise ScenarioError(f"{where}.edges[{q}] = [{ov.edges[q][0]}, {ov.edges[q][1]}] is not an edge of the graph")
+                idx.append(keyset[tuple(sorted((a, b)))])
+            idx = np.array(idx, dtype=np.int64)
+            kind = ov.hamiltonian or cfg.hamiltonian
+            strength = getattr(ov, STRENGTH[kind])
+            if strength is None and kind == cfg.hamiltonian and np.ndim(cfg.strength(kind)) == 0:
+                strength = cfg.strength(kind)      # a single [ecb] value holds for the override too
+            zs = z_star[idx] if ov.z_star is None else ov.z_star
+            parts.append((idx, _coupling(kind, strength, zs, where, idx.size)))
+        # the edges no override names keep [ecb]'s Hamiltonian, parameters and z* (restricted to them)
+        rest = np.setdiff1d(np.arange(m), np.concatenate([idx for idx, _ in parts]))
+        if rest.size:
+            strength = cfg.strength(cfg.hamiltonian)
+            if strength is not None:
+                strength = _per(strength, f"[ecb].{STRENGTH[cfg.hamiltonian]}", m)[rest]
+            parts.append((rest, _coupling(cfg.hamiltonian, strength, z_star[rest], "[ecb]", rest.size)))
+        with _ctx("[ecb]"):
+            coupling = CompositeCoupling(m=m, parts=parts)
+    if shape is not None:
+        # every z* (from [ecb] or an override) must agree with the distances in [shape]
+        zs_shape = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
+        bad = np.flatnonzero(np.abs(zs_shape - coupling.z_star) > 1e-9 * np.maximum(1.0, zs_shape))
+        if bad.size:
+            k = int(bad[0])
+            raise ScenarioError(
+                f"[ecb].z_star contradicts [shape]: edge ({names[graph.edges[k, 0]]}, {names[graph.edges[k, 1]]}) "
+                f"has z* = {coupling.z_star[k]:.6g} m but the shape puts the agents {zs_shape[k]:.6g} m apart "
+                "(drop z_star or set it to \"shape\")")
+    with _ctx("[ecb]"):
+        return FormationLaw(graph=graph, coupling=coupling, damping=cfg.damping, dynamic=(cfg.law == "dynamic"))
+
+
+def _rows(value, where, n, d):
+    a = np.array(value, dtype=float)
+    if a.shape != (n, d):
+        raise ScenarioError(f"{where} must have {n} rows of {d} coordinates, got shape {a.shape}")
+    return a
+
+
+def _build_initial(cfg: InitialConfig, plant, graph: Graph, shape) -> InitialState:
+    n, d, m = graph.n, plant.d, graph.m
+    if isinstance(cfg.positions, FromShapeConfig):
+        p = cfg.positions
+        rng = np.random.default_rng(p.seed)
+        th = math.radians(p.rotation_deg)
+        c, s = math.cos(th), math.sin(th)
+        base = shape * p.scale
+        if d == 2:
+            base = base @ np.array([[c, s], [-s, c]])
+        off = _per(p.offset, "[initial.positions].offset", d)
+        if p.noise < 0:
+            raise ScenarioError(f"[initial.positions].noise must be >= 0 m, got {p.noise}")
+        positions = base + off + p.noise * rng.standard_normal(base.shape)
+    else:
+        positions = np.array(cfg.positions, dtype=float)
+    positions = _rows(positions, "[initial].positions", n, d)
+    velocities = _rows(cfg.velocities, "[initial].velocities", n, d) if cfg.velocities is not None else np.zeros((n, d))
+    angles = w0 = None
+    if plant.rigid_body:
+        angles = np.radians(_per(0.0 if cfg.angles_deg is None else cfg.angles_deg, "[initial].angles_deg", n))
+        w0 = _per(0.0 if cfg.angular_velocities is None else cfg.angular_velocities, "[initial].angular_velocities", n)
+    zt0 = None if cfg.zt is None else _per(cfg.zt, "[initial].zt", m)
+    return InitialState(positions=positions, velocities=velocities, angles=angles, angular_velocities=w0, zt=zt0)
+
+
+def _build_orientation(cfg: OrientationConfig | None, plant) -> OrientationControl | None:
+    """The orientation PD of rigid-body robots (None for point masses)."""
+    if not plant.rigid_body:
+        return None
+    target = np.radians(_per(cfg.target_deg, "[orientation].target_deg", plant.n))
+    with _ctx("[orientation]", {"K_Pphi": "KP", "K_Dphi": "KD"}):
+        return OrientationControl(inertia=plant.rotational_inertia, KP=cfg.KP, KD=cfg.KD,
+                                  reference=ConstantReference(value=target), wrap=cfg.wrap)
+
+
+def _build_reference(cfg: ReferenceConfig, where: str, size: int):
+    """A reference signal of ``size`` components."""
+    with _ctx(where):
+        if cfg.type == "paper_path":
+            kw = {k: tuple(_per(getattr(cfg, k), f"{where}.{k}", 2)) for k in ("start", "displacement")
+                  if getattr(cfg, k) is not None}
+            kw.update({k: getattr(cfg, k) for k in ("amplitude", "duration") if getattr(cfg, k) is not None})
+            ref = PaperPath(**kw)
+        elif cfg.type == "constant":
+            ref = ConstantReference(value=_per(cfg.value, f"{where}.value", size))
+        else:
+            ref = WaypointSpline(times=np.array(cfg.times, dtype=float), points=np.array(cfg.points, dtype=float))
+    if ref.size != size:
+        raise ScenarioError(f"{where} must have {size} components, got {ref.size}")
+    return ref
+
+
+def _build_controller(cfg: ControllerConfig, graph: Graph, plant, shape, names: list[str]):
+    """The external controller: leader control, position control against the VRS, or None."""
+    if cfg.type == "leader":
+        lt = cfg.leader
+        L = _agent_index(lt.agent, names, "[controller.leader].agent")
+        j = _agent_index(lt.neighbour, names, "[controller.leader].neighbour")
+        ref = StackedReference(parts=(_build_reference(lt.reference, "[controller.leader.reference]", 2),
+                                      ConstantReference(value=[math.radians(lt.angle_deg)])))
+        with _ctx("[controller.leader]"):
+            return LeaderControl(graph=graph, leader=L, neighbour=j, KPa=_gain(lt.KPa), KIa=_gain(lt.KIa), reference=ref,
+                                 target=shape if lt.check_target else None)
+    if cfg.type == "position":
+        pt = cfg.position
+        if plant.d != 2:
+            raise ScenarioError(f"position control is planar; the agents move in d = {plant.d}")
+        with _ctx("[controller.position]"):
+            return PositionControl(
+                shape=shape, masses=plant.translational_mass,
+                frame_position=_build_reference(pt.reference, "[controller.position.reference]", 2),
+                KPs=_gain(pt.KPs), KDs=_gain(pt.KDs), rho=pt.rho, eps=pt.eps,
+                frame_angle=None if pt.frame_angle_deg is None else ConstantReference(value=[math.radians(pt.frame_angle_deg)]),
+                P=pt.P)
+    return None
+
+
+def _build_events(events: tuple[EventConfig, ...], graph: Graph, shape, names: list[str]) -> tuple:
+    """The topology changes during the run, checked against the graph they meet."""
+    out = []
+    for i, ev in enumerate(events):
+        where = f"[[events]][{i}]"
+
+        def index(pairs, key):
+            return [(_agent_index(a, names, f"{where}.{key}"), _agent_index(b, names, f"{where}.{key}")) for a, b in pairs]
+
+        remove, add = index(ev.remove_edges, "remove_edges"), index(ev.add_edges, "add_edges")
+        fail = [_agent_index(a, names, f"{where}.fail_agents") for a in ev.fail_agents]
+        z_add = [float(np.linalg.norm(shape[b] - shape[a])) for a, b in add]
+        with _ctx(where):
+            out.append(TopologyChange(at=ev.at, remove_edges=remove, add_edges=add, add_z_star=z_add, fail_agents=fail,
+                                      on_loss=ev.on_loss,
+                                      sensing_range=math.inf if ev.sensing_range is None else ev.sensing_range))
+    with _ctx("[[events]]"):
+        check_topology_changes(graph, out)
+    return tuple(out)
+
+
+def _build_deployment(cfg: DeploymentConfig | None) -> Deployment | None:
+    """The sampled-data deployment loop (None: the continuous controller)."""
+    if cfg is None:
+        return None
+    with _ctx("[deployment]"):
+        return Deployment(**cfg.given())
+
+
+def _build_simulation(cfg: SimulationConfig, closed_loop: ClosedLoop, initial: InitialState, *, deployment, changes,
+                      snapshots, name, doc):
+    with _ctx("[simulation]"):
+        kw = {k: getattr(cfg, k) for k in ("collision_distance", "near_distance") if getattr(cfg, k) is not None}
+        problem = Problem(closed_loop=closed_loop, topology_changes=changes, deployment=deployment, initial=initial,
+                          t_end=cfg.t_end,
+                          solver=SolverOptions(**cfg.solver_options()), snapshot_times=snapshots, name=name,
+                          config=doc, **kw)
+    with _ctx("[initial]"):
+        problem.y0()  # validates the initial state now (coincident agents, shapes)
+    return problem
+
+
+def build(cfg: ScenarioConfig, doc: dict):
+    """``(graph, shape, problem)`` of a parsed scenario; ``doc`` (the document) is kept as
+    ``problem.config``."""
+    shape = _build_shape(cfg.shape)
+    names = _build_team(cfg.agents, cfg.initial, shape)
+    plant = _build_agents(cfg.agents, len(names), shape)
+    graph = _build_graph(cfg.graph, cfg.shape, names)
+    formation = _build_ecb(cfg.ecb, graph, shape, names)
+    initial = _build_initial(cfg.initial, plant, graph, shape)
+    orientation = _build_orientation(cfg.orientation, plant)
+    external = _build_controller(cfg.controller, graph, plant, shape, names)
+    with _ctx("scenario"):
+        closed_loop = ClosedLoop(plant=plant, formation=formation, external=external, orientation=orientation)
+    deployment = _build_deployment(cfg.deployment)
+    changes = _build_events(cfg.events, graph, shape, names)
+    problem = _build_simulation(cfg.simulation, closed_loop, initial, deployment=deployment, changes=changes,
+                                snapshots=cfg.outputs.snapshots, name=cfg.name, doc=doc)
+    return graph, shape, problem
