@@ -105,18 +105,20 @@ def _build_shape(cfg: ShapeConfig) -> np.ndarray | None:
 
 def _build_team(agents: AgentsConfig, initial: InitialConfig, shape) -> list[str]:
     """The agents' names (their count is the team size)."""
-    n = len(agents.names) if agents.names is not None else agents.count
-    if n is None:
-        if isinstance(initial.positions, tuple):
-            n = len(initial.positions)
-        elif shape is not None:
-            n = shape.shape[0]
-        else:
-            raise ScenarioError("the number of agents is unknown: give [agents].names, [agents].count or [initial].positions")
+    if agents.names is not None:
+        n, source = len(agents.names), "[agents].names"
+    elif agents.count is not None:
+        n, source = agents.count, "[agents].count"
+    elif isinstance(initial.positions, tuple):
+        n, source = len(initial.positions), "[initial].positions"
+    elif shape is not None:
+        n, source = shape.shape[0], "[shape]"
+    else:
+        raise ScenarioError("the number of agents is unknown: give [agents].names, [agents].count or [initial].positions")
     if n < 2:
-        raise ScenarioError(f"a formation needs at least 2 agents, got {n}")
+        raise ScenarioError(f"a formation needs at least 2 agents, got {n} ({source})")
     if n > MAX_AGENTS:
-        raise ScenarioError(f"at most {MAX_AGENTS:,} agents are supported in a scenario file, got {n:,}")
+        raise ScenarioError(f"at most {MAX_AGENTS:,} agents are supported in a scenario file, got {n:,} ({source})")
     if shape is not None and shape.shape[0] != n:
         raise ScenarioError(f"[shape] has {shape.shape[0]} points but the scenario has {n} agents")
     return list(agents.names) if agents.names is not None else [str(i) for i in range(n)]

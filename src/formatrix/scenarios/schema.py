@@ -430,6 +430,14 @@ def _opt(table, key, where, read=_numbers):
     return read(table[key], f"{where}.{key}") if key in table else None
 
 
+def _seed(table, where):
+    """A random seed: an integer >= 0 (numpy's SeedSequence takes no negative entropy)."""
+    seed = table.get("seed", 0)
+    if seed < 0:
+        raise ScenarioError(f"{where}.seed must be an integer >= 0, got {seed}")
+    return seed
+
+
 def _agent_ref(value, where):
     if isinstance(value, bool):
         raise ScenarioError(f"{where} must name an agent, got {value!r}")
@@ -504,7 +512,7 @@ def _parse_initial(t: dict) -> InitialConfig:
         pos = FromShapeConfig(scale=_num(pos.get("scale", 1.0), f"{w}.scale"),
                               rotation_deg=_num(pos.get("rotation_deg", 0.0), f"{w}.rotation_deg"),
                               offset=_numbers(pos.get("offset", 0.0), f"{w}.offset"),
-                              noise=_num(pos.get("noise", 0.0), f"{w}.noise"), seed=pos.get("seed", 0))
+                              noise=_num(pos.get("noise", 0.0), f"{w}.noise"), seed=_seed(pos, w))
     else:
         _check_kind(pos, "matrix", "[initial].positions")
         pos = _numbers(pos, "[initial].positions")
@@ -521,7 +529,7 @@ def _parse_graph(t: dict) -> GraphConfig:
     if t.get("generator") == "henneberg" and "seed" not in t:
         raise ScenarioError("[graph].generator = 'henneberg' needs an integer `seed`")
     edges = _pairs(t["edges"], "[graph].edges") if "edges" in t else None
-    return GraphConfig(edges=edges, generator=t.get("generator"), seed=t.get("seed"))
+    return GraphConfig(edges=edges, generator=t.get("generator"), seed=_seed(t, "[graph]") if "seed" in t else None)
 
 
 def _parse_ecb(t: dict) -> EcbConfig:
