@@ -116,7 +116,7 @@ class Scenario:
 
     ``config`` is the merged document (after ``extends``), ``typed_config`` the same document
     parsed (:class:`~formatrix.scenarios.schema.ScenarioConfig`: one frozen dataclass per
-    section, numbers as floats, defaults filled in), ``problem`` the
+    section, numbers as floats, None where the constructor's default applies), ``problem`` the
     :class:`~formatrix.simulation.Problem` ready for :func:`formatrix.simulate`.
 
     Parameters
