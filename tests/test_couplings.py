@@ -227,7 +227,9 @@ def test_coupling_is_abstract():
 
 
 def test_composite_coupling_rejects_an_edge_listed_twice_in_one_part():
+    def spring():
+        return fx.BarrierSpring(z_star=1.0, mu=10.0, m=2)
     with pytest.raises(FormatrixValueError, match="part 0 lists edge 1 twice"):
-        fx.CompositeCoupling(3, [([1, 1], fx.BarrierSpring(1.0, 10.0, m=2)), ([0, 2], fx.BarrierSpring(1.0, 10.0, m=2))])
+        fx.CompositeCoupling(m=3, parts=[([1, 1], spring()), ([0, 2], spring())])
     with pytest.raises(FormatrixValueError, match="edge 1 is given two Hamiltonians"):
-        fx.CompositeCoupling(3, [([0, 1], fx.BarrierSpring(1.0, 10.0, m=2)), ([1, 2], fx.BarrierSpring(1.0, 10.0, m=2))])
+        fx.CompositeCoupling(m=3, parts=[([0, 1], spring()), ([1, 2], spring())])
