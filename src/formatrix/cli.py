@@ -5,6 +5,7 @@
     formatrix run SCENARIO|FILE --out DIR [--force] [--no-animation] [--t-end T]
     formatrix reproduce --out DIR [--force] [--no-animation] [--jobs N]
     formatrix bondgraph SCENARIO|FILE --out DIR [--force]
+    formatrix margins SCENARIO|FILE --out DIR [--factors LIST] [--resolution R] [--t-end T]
     formatrix plot RESULT.nc --out DIR [--force] [--animation]
     formatrix report DIR... --out FILE.html [--force] [--title TITLE]
 
@@ -339,6 +340,32 @@ def _cmd_report(args, rep):
     return EXIT_OK
 
 
+def _cmd_margins(args, rep):
+    from .margins import FACTORS, margins
+    from .plots import _save, plot_margins
+    from .scenarios import load_scenario
+
+    factors = [f.strip() for f in args.factors.split(",") if f.strip()]
+    unknown = [f for f in factors if f not in FACTORS]
+    if unknown:
+        raise _UsageError(f"unknown factor {unknown[0]!r} in --factors; factors: {', '.join(FACTORS)}")
+    overrides = {"simulation": {"t_end": args.t_end}} if args.t_end is not None else None
+    sc = load_scenario(args.scenario, overrides=overrides)
+    t_start = time.perf_counter()
+
+    def progress(factor, value, ok):
+        rep.info(f"formatrix: {sc.name}: {factor} = {value:.4g}: {'converges' if ok else 'does not converge'}")
+
+    found = margins(sc, factors=factors, resolution=args.resolution, progress=progress)
+    with _prepare_out(args.out, args.force) as out:
+        _write_json(os.path.join(out.staging, "margins.json"), {"scenario": sc.name, **found})
+        _save(plot_margins(found, name=sc.name), os.path.join(out.staging, "margins.png"), 150)
+    for f in factors:
+        rep.info(f"formatrix: {f} margin: {found[f]['margin']}")
+    rep.info(f"formatrix: margins of {sc.name} in {out.path} ({time.perf_counter() - t_start:.1f} s)")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     # --quiet / --debug work before or after the command; SUPPRESS keeps a sub-command's
     # default from overwriting a value given before it
@@ -385,6 +412,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="replace an existing report file")
     s.add_argument("--title", default="formatrix: runs", help="the page's title")
     s.set_defaults(func=_cmd_report)
+    s = sub.add_parser("margins", parents=[common], help="robustness margins of the sampled controller (delay, rate, noise, loss)")
+    s.add_argument("scenario", metavar="SCENARIO|FILE")
+    s.add_argument("--out", required=True, metavar="DIR", help="output folder (margins.json, margins.png)")
+    s.add_argument("--force", action="store_true", help="replace the formatrix outputs of an existing folder")
+    s.add_argument("--factors", default="delay,rate,noise_position,loss", metavar="LIST",
+                   help="comma-separated factors (default all four)")
+    s.add_argument("--resolution", type=float, default=0.05, metavar="R", help="relative width of the final bracket")
+    s.add_argument("--t-end", type=float, default=None, metavar="T", help="override the horizon [s]")
+    s.set_defaults(func=_cmd_margins)
     s = sub.add_parser("bondgraph", parents=[common], help="write the IPS bond graph (JSON, DOT, picture, equations)")
     s.add_argument("scenario", metavar="SCENARIO|FILE")
     s.add_argument("--out", required=True, metavar="DIR")

@@ -48,6 +48,7 @@ __all__ = [
     "plot_plane",
     "plot_slowest_mode",
     "plot_sampled_commands",
+    "plot_margins",
     "write_figures",
     "DEFAULT_SNAPSHOTS",
 ]
@@ -366,6 +367,41 @@ def plot_sampled_commands(result, *, t_max: float | None = 10.0) -> Figure:
     rate = dep.get("rate")
     ax.set_title(_title(result, f"sampled commands ({rate:g} Hz, held between samples)" if rate else "sampled commands"))
     _legend(fig, ax, ncol=1)
+    return fig
+
+
+_FACTOR_LABELS = {"delay": "delay [s]", "rate": "sample rate [Hz]", "noise_position": "position noise (std) [m]",
+                  "loss": "message loss probability"}
+
+
+@_styled
+def plot_margins(margins: dict, *, name: str = "") -> Figure:
+    """The margins of :func:`formatrix.margins.margins`: per factor, each run's final distance to
+    the target [m] against the factor's value (filled: converged, hollow: not), the convergence
+    tolerance and the margin found."""
+    factors = [f for f in _FACTOR_LABELS if f in margins]
+    fig = Figure(figsize=(3.3 * max(1, len(factors)), 3.4), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, max(1, len(factors)), squeeze=False)[0]
+    tol = margins["tolerance_m"]
+    for ax, f in zip(axes, factors):
+        runs = np.array([(v, ok, e if np.isfinite(e) else np.nan) for v, ok, e in margins[f]["runs"]], dtype=float)
+        ok = runs[:, 1] > 0
+        top = np.nanmax(runs[:, 2]) if np.any(np.isfinite(runs[:, 2])) else 10 * tol
+        err = np.where(np.isfinite(runs[:, 2]), runs[:, 2], 3 * max(top, tol))     # a stopped run: drawn on top
+        ax.plot(runs[ok, 0], err[ok], "o", color="tab:green", label="converged")
+        ax.plot(runs[~ok, 0], err[~ok], "o", mfc="none", color="tab:red", label="did not")
+        ax.axhline(tol, color="0.3", ls="--", lw=0.9, label=f"tolerance {tol:g} m")
+        m = margins[f]["margin"]
+        if m is not None:
+            ax.axvline(m, color="tab:blue", lw=1.0, label=f"margin {m:.3g}")
+        ax.set_yscale("log")
+        if f == "rate":
+            ax.set_xscale("log")
+        ax.set_xlabel(_FACTOR_LABELS[f])
+        ax.set_ylabel("final distance to target [m]")
+        ax.legend(loc="best", fontsize=7)
+    fig.suptitle(f"{name + ': ' if name else ''}robustness margins (one factor at a time)")
     return fig
 
 
