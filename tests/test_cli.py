@@ -2,6 +2,9 @@
 
 import json
 
+import numpy as np
+import pytest
+
 import formatrix as fx
 from formatrix.cli import main
 
@@ -170,3 +173,34 @@ def test_run_reports_honest_timings(tmp_path, capsys):
     assert main(["run", "paper-position", "--out", str(tmp_path / "t"), "--t-end", "1", "--no-animation"]) == 0
     err = capsys.readouterr().err
     assert "done in" in err and "(simulation" in err and "figures" in err
+
+
+def test_set_overrides_scenario_keys_and_unset_removes_inherited_ones(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main(["--quiet", "run", "paper-position", "--out", str(out), "--t-end", "1", "--no-animation",
+                 "--set", "ecb.mu=12", "--set", "simulation.method=RK45", "--set", "controller.position.rho=0"]) == 0
+    cfg = json.loads((out / "summary.json").read_text())
+    assert cfg["solver"]["method"] == "RK45"
+    res = fx.Result.load(out / "result.nc")
+    assert res.config["ecb"]["mu"] == 12 and res.config["controller"]["position"]["rho"] == 0
+    assert main(["--quiet", "run", "paper-position", "--out", str(tmp_path / "x"), "--set", "ecb.mu"]) == 2
+    assert "expected KEY=VALUE" in capsys.readouterr().err
+    # a point-mass variant of a paper scenario: the omni keys it inherits are removed with `unset`
+    f = tmp_path / "pm.toml"
+    f.write_text('extends = "paper-leader"\nunset = ["agents.base_mass", "agents.arm", "agents.wheel_radius", '
+                 '"agents.base_inertia", "agents.wheel_inertia", "initial.angles_deg", "initial.angular_velocities", '
+                 '"orientation"]\n[agents]\nmodel = "point_mass"\nmass = 1.5\n')
+    sc = fx.load_scenario(f)
+    assert sc.problem.closed_loop.plant.rigid_body is False
+    f.write_text('extends = "paper-leader"\nunset = ["agents.colour"]\n')
+    with pytest.raises(fx.ScenarioError, match="`unset` names 'agents.colour', which the extended scenario does not have"):
+        fx.load_scenario(f)
+
+
+def test_leader_angle_defaults_to_the_shape(tmp_path):
+    a = fx.load_scenario("paper-leader")
+    f = tmp_path / "a.toml"
+    f.write_text('extends = "paper-leader"\nunset = ["controller.leader.angle_deg"]\n')
+    b = fx.load_scenario(f)
+    ra, rb = a.problem.closed_loop.external.reference, b.problem.closed_loop.external.reference
+    np.testing.assert_allclose(rb.evaluate(0.0)[0], ra.evaluate(0.0)[0], atol=1e-12)   # 60 deg: the shape's

@@ -78,6 +78,16 @@ def _prepare_out(path: str, force: bool):
     return OutputFolder(path)
 
 
+def _overrides(args):
+    """The scenario overrides of a command: ``--set KEY=VALUE`` (repeatable) and ``--t-end``."""
+    from .scenarios.loader import merge_overrides, parse_assignment
+
+    docs = [parse_assignment(a) for a in (getattr(args, "set", None) or [])]
+    if getattr(args, "t_end", None) is not None:
+        docs.append({"simulation": {"t_end": args.t_end}})
+    return merge_overrides(*docs) if docs else None
+
+
 def _write_json(path, obj):
     from ._io import write_text
 
@@ -192,7 +202,7 @@ def _cmd_show(args, rep):
     from .rigidity import rigidity_report
     from .scenarios import load_scenario
 
-    sc = load_scenario(args.scenario)
+    sc = load_scenario(args.scenario, overrides=_overrides(args))
     print(f"# scenario {sc.name} ({sc.source})")
     if sc.description:
         print(f"# {sc.description}")
@@ -214,8 +224,7 @@ def _cmd_run(args, rep):
     from .scenarios import load_scenario
 
     t_start = time.perf_counter()
-    overrides = {"simulation": {"t_end": args.t_end}} if args.t_end is not None else None
-    sc = load_scenario(args.scenario, overrides=overrides)
+    sc = load_scenario(args.scenario, overrides=_overrides(args))
     with _prepare_out(args.out, args.force) as out:
         result, summ, figures, anim, timings = run_scenario(sc, out.staging, rep, animation=not args.no_animation,
                                                             shown_as=out.path)
@@ -349,8 +358,7 @@ def _cmd_margins(args, rep):
     unknown = [f for f in factors if f not in FACTORS]
     if unknown:
         raise _UsageError(f"unknown factor {unknown[0]!r} in --factors; factors: {', '.join(FACTORS)}")
-    overrides = {"simulation": {"t_end": args.t_end}} if args.t_end is not None else None
-    sc = load_scenario(args.scenario, overrides=overrides)
+    sc = load_scenario(args.scenario, overrides=_overrides(args))
     t_start = time.perf_counter()
 
     def progress(factor, value, ok):
@@ -385,6 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_list)
     s = sub.add_parser("show", parents=[common], help="print a scenario's resolved configuration and rigidity analysis")
     s.add_argument("scenario", metavar="SCENARIO|FILE")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
     s.set_defaults(func=_cmd_show)
     s = sub.add_parser("run", parents=[common], help="simulate a scenario; write result.nc, summary.json, figures, animation")
     s.add_argument("scenario", metavar="SCENARIO|FILE")
@@ -392,6 +402,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="replace the formatrix outputs of an existing folder (other files are kept)")
     s.add_argument("--no-animation", action="store_true", help="skip the animation")
     s.add_argument("--t-end", type=float, default=None, metavar="T", help="override the horizon [s]")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
     s.set_defaults(func=_cmd_run)
     s = sub.add_parser("reproduce", parents=[common], help="run the paper's three scenarios and write DIR/report.html")
     s.add_argument("--out", required=True, metavar="DIR")
@@ -399,6 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-animation", action="store_true")
     s.add_argument("--jobs", "-j", type=int, default=1, metavar="N",
                    help="run the scenarios in N worker processes (default 1: one after the other)")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
     s.set_defaults(func=_cmd_reproduce)
     s = sub.add_parser("plot", parents=[common], help="draw the figures (and optionally the animation) of a saved result")
     s.add_argument("result", metavar="RESULT.nc")
@@ -420,6 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated factors (default all four)")
     s.add_argument("--resolution", type=float, default=0.05, metavar="R", help="relative width of the final bracket")
     s.add_argument("--t-end", type=float, default=None, metavar="T", help="override the horizon [s]")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
     s.set_defaults(func=_cmd_margins)
     s = sub.add_parser("bondgraph", parents=[common], help="write the IPS bond graph (JSON, DOT, picture, equations)")
     s.add_argument("scenario", metavar="SCENARIO|FILE")

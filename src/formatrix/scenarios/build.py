@@ -284,8 +284,16 @@ def _build_controller(cfg: ControllerConfig, graph: Graph, plant, shape, names: 
         lt = cfg.leader
         L = _agent_index(lt.agent, names, "[controller.leader].agent")
         j = _agent_index(lt.neighbour, names, "[controller.leader].neighbour")
+        if lt.angle_deg is not None:
+            alpha = math.radians(lt.angle_deg)
+        elif shape is not None:
+            # the shape fixes the direction of the leader edge r_L - r_j
+            alpha = math.atan2(shape[L][1] - shape[j][1], shape[L][0] - shape[j][0])
+        else:
+            raise ScenarioError("[controller.leader].angle_deg is required without a [shape] (it defaults to the "
+                                "shape's direction of the leader edge)")
         ref = StackedReference(parts=(_build_reference(lt.reference, "[controller.leader.reference]", 2),
-                                      ConstantReference(value=[math.radians(lt.angle_deg)])))
+                                      ConstantReference(value=[alpha])))
         with _ctx("[controller.leader]"):
             return LeaderControl(graph=graph, leader=L, neighbour=j, KPa=_gain(lt.KPa), KIa=_gain(lt.KIa), reference=ref,
                                  target=shape if lt.check_target else None)

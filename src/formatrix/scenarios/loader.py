@@ -102,12 +102,64 @@ def _resolve(name_or_path, base_dir=None, chain=()):
     if not isinstance(doc.get("extends", ""), str):
         raise ScenarioError(f"{label}: `extends` must be a scenario name or path, got {_short(doc['extends'])}")
     parent = doc.pop("extends", None)
+    unset = doc.pop("unset", [])
+    if unset and not parent:
+        raise ScenarioError(f"{label}: `unset` removes keys inherited through `extends`, and there is no `extends`")
     if parent:
         base, _ = _resolve(parent, folder, chain + (label,))
         base.pop("name", None)
         base.pop("description", None)
+        _unset(base, unset, label)
         doc = _merge(base, doc)
     return doc, label
+
+
+def _unset(doc, paths, label):
+    """Remove inherited keys: ``unset = ["agents.base_mass", "controller.leader.angle_deg"]``."""
+    if not isinstance(paths, list) or not all(isinstance(p, str) and p for p in paths):
+        raise ScenarioError(f"{label}: `unset` must be a list of key paths like \"agents.base_mass\", got {_short(paths)}")
+    for path in paths:
+        *tables, key = path.split(".")
+        t = doc
+        for name in tables:
+            t = t.get(name) if isinstance(t, dict) else None
+        if not isinstance(t, dict) or key not in t:
+            raise ScenarioError(f"{label}: `unset` names {path!r}, which the extended scenario does not have")
+        del t[key]
+
+
+def parse_assignment(text: str) -> dict:
+    """``"ecb.mu=12"`` -> ``{"ecb": {"mu": 12}}``: a scenario key path and a TOML value (a bare word
+    that is not TOML is taken as a string), for ``--set`` on the command line.
+
+    >>> parse_assignment("controller.leader.KPa=[10, 10, 5]")
+    {'controller': {'leader': {'KPa': [10, 10, 5]}}}
+    >>> parse_assignment("simulation.method=RK45")
+    {'simulation': {'method': 'RK45'}}
+    """
+    if "=" not in text:
+        raise ScenarioError(f"--set {text!r}: expected KEY=VALUE with KEY a scenario key path like ecb.mu")
+    key, _, value = text.partition("=")
+    parts = key.strip().split(".")
+    if not all(parts) or len(parts) < 2:
+        raise ScenarioError(f"--set {text!r}: KEY must be a path like section.key (e.g. ecb.mu), got {key.strip()!r}")
+    try:
+        val = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        val = value.strip()
+    out = cur = {}
+    for name in parts[:-1]:
+        cur = cur.setdefault(name, {})
+    cur[parts[-1]] = val
+    return out
+
+
+def merge_overrides(*docs) -> dict:
+    """Several override documents merged in order (later ones win)."""
+    out = {}
+    for d in docs:
+        out = _merge(out, d)
+    return out
 
 
 @dataclass(frozen=True, eq=False)

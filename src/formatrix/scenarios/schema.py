@@ -43,7 +43,7 @@ MAX_AGENTS = 1_000_000
 SCHEMA = {
     "": {"name": "str", "description": "str", "extends": "str", "agents": "table", "initial": "table",
          "graph": "table", "shape": "table", "ecb": "table", "controller": "table", "orientation": "table",
-         "simulation": "table", "outputs": "table", "events": "list", "deployment": "table"},
+         "simulation": "table", "outputs": "table", "events": "list", "deployment": "table", "unset": "list"},
     "agents": {"names": "list", "count": "int", "model": ("omni", "point_mass"), "dimension": "int",
                "mass": "numbers", "base_mass": "numbers", "arm": "numbers", "wheel_radius": "numbers",
                "base_inertia": "numbers", "wheel_inertia": "numbers"},
@@ -207,13 +207,14 @@ class ReferenceConfig:
 @dataclass(frozen=True, kw_only=True)
 class LeaderConfig:
     """``[controller.leader]``: leader and neighbour, gains ``KPa``, ``KIa`` (number, diagonal or
-    matrix), ``angle_deg`` alpha* [deg], the leader's path, and whether T(r*) is checked."""
+    matrix), ``angle_deg`` alpha* [deg] (None: the shape's direction of the leader edge), the
+    leader's path, and whether T(r*) is checked."""
 
     agent: AgentRef
     neighbour: AgentRef
     KPa: Numbers
     KIa: Numbers
-    angle_deg: float
+    angle_deg: float | None
     reference: ReferenceConfig
     check_target: bool = True
 
@@ -583,12 +584,12 @@ def _parse_reference(t: dict, where: str) -> ReferenceConfig:
 def _parse_leader(t: dict) -> LeaderConfig:
     w = "[controller.leader]"
     _check_table(t, "controller.leader", f"{w}.")
-    for k in ("agent", "neighbour", "KPa", "KIa", "angle_deg", "reference"):
+    for k in ("agent", "neighbour", "KPa", "KIa", "reference"):
         if k not in t:
             raise ScenarioError(f"{w}.{k} is required")
     return LeaderConfig(agent=_agent_ref(t["agent"], f"{w}.agent"), neighbour=_agent_ref(t["neighbour"], f"{w}.neighbour"),
                         KPa=_numbers(t["KPa"], f"{w}.KPa"), KIa=_numbers(t["KIa"], f"{w}.KIa"),
-                        angle_deg=_num(t["angle_deg"], f"{w}.angle_deg"),
+                        angle_deg=_opt(t, "angle_deg", w, _num),
                         reference=_parse_reference(t["reference"], "[controller.leader.reference]"),
                         check_target=t.get("check_target", True))
 
