@@ -70,11 +70,13 @@ def test_sigint_saves_partial_result(tmp_path):
     # a long horizon (1000 s simulated, ~100 s of work) so that the interrupt lands during the
     # integration however fast the machine is. The first progress line ("(0 %)") is printed from
     # inside the integration loop, after the first step; a second later the run has samples.
-    # SIGINT is restored to its default in the child (a shell's background job ignores it, and
-    # Python then installs no KeyboardInterrupt handler).
-    proc = subprocess.Popen([sys.executable, "-m", "formatrix.cli", "run", "paper-position", "--out", str(out),
-                             "--no-animation", "--t-end", "1000"], stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # The child installs Python's SIGINT handler itself: a shell's background job starts with
+    # SIGINT ignored, and Python then installs none (no preexec_fn: forking a process that runs
+    # JAX's threads is unsafe).
+    cli = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+           "from formatrix.cli import main; sys.exit(main())")
+    proc = subprocess.Popen([sys.executable, "-c", cli, "run", "paper-position", "--out", str(out),
+                             "--no-animation", "--t-end", "1000"], stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     seen = False
     while time.monotonic() < deadline:
