@@ -5,7 +5,7 @@ python-control's ``docstrings_test.py`` and ``kwargs_test.py``).
   parameter of it (a class: of its constructor) is documented there in the numpydoc form the
   package uses: a line ``name : description`` (or ``a, b : ...`` for parameters sharing one)
   in a ``Parameters`` section. Every public method and property of an exported class has a
-  docstring.
+  docstring, and every method documents its parameters the same way.
 * Laws, controllers, couplings, robot models, references and the closed loop take their
   parameters by keyword only.
 * No function anywhere in the package silently swallows unknown keywords: each one with
@@ -97,6 +97,23 @@ def test_every_public_method_of_an_exported_class_has_a_docstring(name):
                and not any((getattr(getattr(base, m, None), "__doc__", None) or "").strip()
                            for base in cls.__mro__[1:] if base.__module__.startswith("formatrix"))]
     assert not missing, f"fx.{name}: methods without a docstring: {missing}"
+
+
+@pytest.mark.parametrize("name", sorted(n for n, o in EXPORTED.items() if inspect.isclass(o)))
+def test_every_public_method_documents_its_parameters(name):
+    """Methods too (an override may rely on the docstring of the formatrix base it overrides)."""
+    cls = EXPORTED[name]
+    missing = []
+    for m, f in _methods(cls):
+        if isinstance(f, property):
+            continue
+        docs = [inspect.getdoc(f) or ""] + [inspect.getdoc(getattr(base, m)) or "" for base in cls.__mro__[1:]
+                                            if base.__module__.startswith("formatrix") and m in vars(base)]
+        for p in _parameters(f):
+            starred = p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+            if not any(documented(doc, p.name, starred=starred) for doc in docs):
+                missing.append(f"{m}({p.name})")
+    assert not missing, f"fx.{name}: method parameters not documented (numpydoc): {missing}"
 
 
 @pytest.mark.parametrize("cls", KEYWORD_ONLY, ids=lambda c: c.__name__)

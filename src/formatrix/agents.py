@@ -63,16 +63,50 @@ class PointMass:
         return self.masses
 
     def acceleration(self, forces) -> np.ndarray:
-        """``rddot = M^-1 u`` for forces (..., n, d) [N] -> (..., n, d) [m/s^2]."""
+        """``rddot = M^-1 u`` for forces (..., n, d) [N] -> (..., n, d) [m/s^2].
+
+        Parameters
+        ----------
+        forces : (..., n, d) array [N]
+            Forces on the agents.
+        """
         return forces / self.masses[:, None]
 
     def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi=None):
-        """The commands are the forces ``u_r`` (..., n, d) [N] themselves."""
+        """The commands are the forces ``u_r`` (..., n, d) [N] themselves.
+
+        Parameters
+        ----------
+        angles : (..., n) array [rad] or None
+            Headings (rigid bodies; None for point masses).
+        velocities : (..., n, d) array [m/s]
+            Agent velocities.
+        angular_velocities : (..., n) array [rad/s] or None
+            Turn rates (rigid bodies; None for point masses).
+        u_r : (..., n, d) array [N]
+            Translational efforts (formation law plus leader or position control).
+        u_phi : (..., n) array [N m] or None
+            Rotational efforts (orientation control; None for point masses).
+        """
         return u_r
 
     def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None):
         """``(M^-1 (u + f_ext), None)``; ``external_forces`` (..., n, d) [N] act on the masses
-        besides the commands (disturbances, the inputs of :func:`formatrix.linearize`)."""
+        besides the commands (disturbances, the inputs of :func:`formatrix.linearize`).
+
+        Parameters
+        ----------
+        angles : (..., n) array [rad] or None
+            Headings (rigid bodies; None for point masses).
+        velocities : (..., n, d) array [m/s]
+            Agent velocities.
+        angular_velocities : (..., n) array [rad/s] or None
+            Turn rates (rigid bodies; None for point masses).
+        commands : array
+            What :meth:`inverse_dynamics` returned (forces [N] or wheel torques [N m]).
+        external_forces : (..., n, d) array [N], optional
+            Forces on the agents besides the commands (disturbances, linearisation inputs).
+        """
         return self.acceleration(commands if external_forces is None else commands + external_forces), None
 
     def params(self) -> dict:
@@ -196,7 +230,13 @@ class OmniRobot:
         return M
 
     def coriolis_matrix(self, qdot) -> np.ndarray:
-        """``C_i(q_i, qdot_i)`` per robot, (n, 3, 3)."""
+        """``C_i(q_i, qdot_i)`` per robot, (n, 3, 3).
+
+        Parameters
+        ----------
+        qdot : (n, 3) array [m/s, m/s, rad/s]
+            Pose rates per robot.
+        """
         qdot = np.asarray(qdot, dtype=float)
         C = np.zeros((self.n, 3, 3))
         w = self.coriolis_coefficient * qdot[:, 2]
@@ -205,28 +245,64 @@ class OmniRobot:
         return C
 
     def coriolis_force(self, qdot) -> np.ndarray:
-        """``C(q, qdot) qdot`` per robot, (..., n, 3) [N, N m], without forming C."""
+        """``C(q, qdot) qdot`` per robot, (..., n, 3) [N, N m], without forming C.
+
+        Parameters
+        ----------
+        qdot : (..., n, 3) array [m/s, m/s, rad/s]
+            Pose rates per robot.
+        """
         (qdot,) = _floats(qdot)
         w = self.coriolis_coefficient * qdot[..., 2]
         return stack([w * qdot[..., 1], -w * qdot[..., 0], 0.0 * w])
 
     def input_matrix(self, q) -> np.ndarray:
-        """``G_i(q_i)`` per robot, (..., n, 3, 3) [1/m]."""
+        """``G_i(q_i)`` per robot, (..., n, 3, 3) [1/m].
+
+        Parameters
+        ----------
+        q : (..., n, 3) array [m, m, rad]
+            Poses ``(x, y, phi)`` per robot.
+        """
         (q,) = _floats(q)
         return omni_input_matrix(q[..., 2], self.wheel_radius, self.arm)
 
     def input_matrix_inverse(self, q) -> np.ndarray:
-        """``G_i(q_i)^-1`` per robot, (..., n, 3, 3) [m], in closed form."""
+        """``G_i(q_i)^-1`` per robot, (..., n, 3, 3) [m], in closed form.
+
+        Parameters
+        ----------
+        q : (..., n, 3) array [m, m, rad]
+            Poses ``(x, y, phi)`` per robot.
+        """
         (q,) = _floats(q)
         return omni_input_matrix_inverse(q[..., 2], self.wheel_radius, self.arm)
 
     def torques(self, q, wrench) -> np.ndarray:
-        """Wheel torques ``tau = G^-1 w`` for base wrenches w (..., n, 3) [N, N, N m] -> (..., n, 3) [N m]."""
+        """Wheel torques ``tau = G^-1 w`` for base wrenches w (..., n, 3) [N, N, N m] -> (..., n, 3) [N m].
+
+        Parameters
+        ----------
+        q : (..., n, 3) array [m, m, rad]
+            Poses ``(x, y, phi)`` per robot.
+        wrench : (..., n, 3) array [N, N, N m]
+            Base wrenches.
+        """
         (wrench,) = _floats(wrench)
         return matvec(self.input_matrix_inverse(q), wrench)
 
     def acceleration(self, q, qdot, tau) -> np.ndarray:
-        """``qddot = M_b^-1 (G(q) tau - C(q, qdot) qdot)``, (..., n, 3)."""
+        """``qddot = M_b^-1 (G(q) tau - C(q, qdot) qdot)``, (..., n, 3).
+
+        Parameters
+        ----------
+        q : (..., n, 3) array [m, m, rad]
+            Poses ``(x, y, phi)`` per robot.
+        qdot : (..., n, 3) array [m/s, m/s, rad/s]
+            Pose rates per robot.
+        tau : (..., n, 3) array [N m]
+            Wheel torques.
+        """
         (tau,) = _floats(tau)
         w = matvec(self.input_matrix(q), tau) - self.coriolis_force(qdot)
         xp = namespace(w)
@@ -235,14 +311,42 @@ class OmniRobot:
 
     def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi):
         """The paper's inverse-dynamics law ``tau = G(q)^-1 (u_r + u_phi + C(q, qdot) qdot)``,
-        (..., n, 3) [N m], for efforts u_r (..., n, 2) [N] and u_phi (..., n) [N m]."""
+        (..., n, 3) [N m], for efforts u_r (..., n, 2) [N] and u_phi (..., n) [N m].
+
+        Parameters
+        ----------
+        angles : (..., n) array [rad]
+            Headings.
+        velocities : (..., n, d) array [m/s]
+            Agent velocities.
+        angular_velocities : (..., n) array [rad/s]
+            Turn rates.
+        u_r : (..., n, d) array [N]
+            Translational efforts (formation law plus leader or position control).
+        u_phi : (..., n) array [N m]
+            Rotational efforts (orientation control).
+        """
         cw = self.coriolis_coefficient * angular_velocities        # C(q, qdot) qdot = (cw vy, -cw vx, 0)
         wrench = [u_r[..., 0] + cw * velocities[..., 1], u_r[..., 1] - cw * velocities[..., 0], u_phi]
         return matvec(_inverse_rows(angles, self.wheel_radius, self.arm), wrench)
 
     def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None):
         """The plant ``M_b qddot = G(q) tau - C(q, qdot) qdot + (f_ext, 0)``: ``(acc (..., n, 2),
-        alpha (..., n))``; ``external_forces`` (..., n, 2) [N] act on the bases' centres of mass."""
+        alpha (..., n))``; ``external_forces`` (..., n, 2) [N] act on the bases' centres of mass.
+
+        Parameters
+        ----------
+        angles : (..., n) array [rad]
+            Headings.
+        velocities : (..., n, d) array [m/s]
+            Agent velocities.
+        angular_velocities : (..., n) array [rad/s]
+            Turn rates.
+        commands : (..., n, 3) array [N m]
+            Wheel torques.
+        external_forces : (..., n, d) array [N], optional
+            Forces on the agents besides the commands (disturbances, linearisation inputs).
+        """
         cw = self.coriolis_coefficient * angular_velocities
         w = matvec(_input_rows(angles, self.wheel_radius, self.arm), commands)
         acc = stack([w[..., 0] - cw * velocities[..., 1], w[..., 1] + cw * velocities[..., 0]])

@@ -56,7 +56,17 @@ class StateLayout:
         return 2 * self.n * self.d + (2 * self.n if self.rigid else 0) + self.m_dynamic
 
     def pack(self, r, v, phi=None, w=None, zt=None) -> np.ndarray:
-        """The flat state (size,); blocks with leading batch axes give (..., size)."""
+        """The flat state (size,); blocks with leading batch axes give (..., size).
+
+        Parameters
+        ----------
+        r, v : (..., n, d) arrays [m], [m/s]
+            Positions and velocities.
+        phi, w : (..., n) arrays [rad], [rad/s], optional
+            Headings and turn rates (rigid bodies).
+        zt : (..., m) array [m], optional
+            The dynamic law's controller state.
+        """
         blocks = [r, v] + ([phi, w] if self.rigid else []) + ([zt] if self.m_dynamic else [])
         blocks = [np.asarray(b, dtype=float) if isinstance(b, (list, tuple, int, float)) else b for b in blocks]
         xp = namespace(*blocks)
@@ -68,6 +78,11 @@ class StateLayout:
         """``(r, v, phi, w, zt)``; absent blocks are None. Views into ``y`` (no copies, numpy).
 
         y may carry leading batch axes (..., size): every block then has them too.
+
+        Parameters
+        ----------
+        y : (..., size) array
+            A flat state (or a batch).
         """
         xp = namespace(y)
         n, d = self.n, self.d
@@ -141,7 +156,21 @@ class ClosedLoop:
         old edge ``keep[k]``, or an added one, -1, with rest length ``z_star_new[k]`` [m]), leader
         control on the new graph (its rigidity hypotheses checked unless ``require_rigidity`` is
         False: the checks raise :class:`~formatrix.RigidityError` / GraphError), ``stopped`` the
-        agents that failed so far."""
+        agents that failed so far.
+
+        Parameters
+        ----------
+        graph : Graph
+            The new graph (same agents).
+        keep : (m_new,) int array
+            For each new edge, the index of the old edge it was, or -1 for an added edge.
+        z_star_new : (m_new,) array [m]
+            Rest lengths of the new edges (those of added edges are used).
+        stopped : sequence of int
+            The agents that failed so far.
+        require_rigidity : bool
+            Check leader control's rigidity hypotheses on the new graph (default True).
+        """
         import dataclasses
 
         formation = self.formation.on_graph(graph, keep, z_star_new)
@@ -205,7 +234,15 @@ class ClosedLoop:
     def commands(self, t, y):
         """The controller alone: the actuator commands at time t and state y (forces (..., n, d)
         [N] for point masses, wheel torques (..., n, 3) [N m] for omni bases), the very ones
-        :meth:`rhs` feeds the plant."""
+        :meth:`rhs` feeds the plant.
+
+        Parameters
+        ----------
+        t : float or (...) array [s]
+            Time (a batch: one time per sample).
+        y : (size,) or (B, size) array
+            The flat state (:class:`StateLayout`), or a batch of them.
+        """
         return self._step(t, y)["commands"]
 
     def plant_rhs(self, t, y, commands) -> np.ndarray:
@@ -220,12 +257,34 @@ class ClosedLoop:
 
     def rhs(self, t, y, external_forces=None) -> np.ndarray:
         """``dy/dt`` at time t [s] and flat state y (or a batch: t (B,), y (B, size)); optional
-        external forces on the agents (..., n, d) [N]."""
+        external forces on the agents (..., n, d) [N].
+
+        Parameters
+        ----------
+        t : float or (...) array [s]
+            Time (a batch: one time per sample).
+        y : (size,) or (B, size) array
+            The flat state (:class:`StateLayout`), or a batch of them.
+        external_forces : (..., n, d) array [N], optional
+            Forces on the agents besides the commands (disturbances, linearisation inputs).
+        """
         return self._step(t, y, external_forces)["ydot"]
 
     # ------------------------------------------------------------------ diagnostics
     def initial_state(self, positions, velocities, angles=None, angular_velocities=None, zt=None) -> np.ndarray:
-        """Flat initial state; for the dynamic law the default ``zt(0)`` is on Omega_c."""
+        """Flat initial state; for the dynamic law the default ``zt(0)`` is on Omega_c.
+
+        Parameters
+        ----------
+        positions : (n, d) array [m]
+            Initial positions.
+        velocities : (n, d) array [m/s]
+            Initial velocities.
+        angles, angular_velocities : (n,) arrays [rad], [rad/s], optional
+            Headings and turn rates (rigid bodies).
+        zt : (m,) array [m], optional
+            The dynamic law's controller state (default: on the Casimir leaf).
+        """
         lay = self.layout
         if lay.m_dynamic and zt is None:
             e = self.graph.edges
@@ -233,12 +292,28 @@ class ClosedLoop:
         return lay.pack(positions, velocities, angles, angular_velocities, zt)
 
     def diagnostics(self, t, y) -> dict:
-        """Every named quantity at one state (energies [J], powers [W], errors, torques)."""
+        """Every named quantity at one state (energies [J], powers [W], errors, torques).
+
+        Parameters
+        ----------
+        t : float [s]
+            Time.
+        y : (size,) array
+            The flat state.
+        """
         d = self.diagnostics_batch(np.asarray([t], dtype=float), np.asarray(y, dtype=float)[None, :])
         return {k: (float(v[0]) if np.ndim(v) == 1 else v[0]) for k, v in d.items()}
 
     def diagnostics_batch(self, t, Y) -> dict:
-        """:meth:`diagnostics` for many states at once: t (B,), Y (B, size); every value gains a leading B."""
+        """:meth:`diagnostics` for many states at once: t (B,), Y (B, size); every value gains a leading B.
+
+        Parameters
+        ----------
+        t : (B,) array [s]
+            Times.
+        Y : (B, size) array
+            Flat states, one per time.
+        """
         s = self._step(t, Y)
         r, v, phi, w, _ = self.layout.unpack(Y)
         fo, ext = s["formation"], s["external"]

@@ -75,7 +75,17 @@ class FormationLaw:
     def on_graph(self, graph: Graph, keep, z_star_new) -> "FormationLaw":
         """The law on another graph of the same agents (a topology change): new edge k is old
         edge ``keep[k]`` or an added one (-1) with rest length ``z_star_new[k]`` [m]; the springs
-        and dampers of kept edges are unchanged, added ones take the values the old edges share."""
+        and dampers of kept edges are unchanged, added ones take the values the old edges share.
+
+        Parameters
+        ----------
+        graph : Graph
+            The new graph (same agents).
+        keep : (m_new,) int array
+            For each new edge, the index of the old edge it was, or -1 for an added edge.
+        z_star_new : (m_new,) array [m]
+            Rest lengths of the new edges (those of added edges are used).
+        """
         from .graph import remap_edge_values
 
         return FormationLaw(graph=graph, coupling=self.coupling.on_edges(keep, z_star_new),
@@ -93,6 +103,15 @@ class FormationLaw:
         ``f_r`` (spring force, m,), ``f`` (total ECB effort ``f_r + B zdot``), ``units`` (m, d).
         For the dynamic law ``zt`` must be given (the controller state). Leading batch axes
         are allowed (positions, velocities (..., n, d); every output gains the same axes).
+
+        Parameters
+        ----------
+        positions : (..., n, d) array [m]
+            Agent positions.
+        velocities : (..., n, d) array [m/s]
+            Agent velocities.
+        zt : (..., m) array [m], optional
+            The controller state (dynamic law; the static law computes it).
         """
         g = self.graph
         heads, tails = g.heads, g.tails
@@ -199,7 +218,15 @@ class LeaderControl:
 
     def state(self, positions, velocities):
         """``a`` (..., 3) and ``adot = A(r) rdot`` (..., 3), without forming A, and the leader
-        edge vector ``r_L - r_j`` (..., 2) with its squared length (...)."""
+        edge vector ``r_L - r_j`` (..., 2) with its squared length (...).
+
+        Parameters
+        ----------
+        positions : (..., n, d) array [m]
+            Agent positions.
+        velocities : (..., n, d) array [m/s]
+            Agent velocities.
+        """
         L, j = self.leader, self.neighbour
         xp = namespace(positions)
         pL, vL = positions[..., L, :], velocities[..., L, :]
@@ -217,6 +244,15 @@ class LeaderControl:
         """``nu`` (..., n, 2) [N], the error ``at`` (..., 3) and its rate ``atdot`` (..., 3).
 
         A batch: t (B,), positions and velocities (B, n, 2) give nu (B, n, 2), at (B, 3).
+
+        Parameters
+        ----------
+        t : float or (...) array [s]
+            Time (a batch: one time per sample).
+        positions : (..., n, d) array [m]
+            Agent positions.
+        velocities : (..., n, d) array [m/s]
+            Agent velocities.
         """
         xp = namespace(positions)
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
@@ -233,7 +269,13 @@ class LeaderControl:
         return {"nu": nu, "leader_error": at, "leader_error_rate": atdot}
 
     def lyapunov_extra(self, at):
-        """``at^T K_Ia at / 2`` [J], the term that V adds to W (eq. lyap_leader); per sample for a batch."""
+        """``at^T K_Ia at / 2`` [J], the term that V adds to W (eq. lyap_leader); per sample for a batch.
+
+        Parameters
+        ----------
+        at : (..., 3) array [m, m, rad]
+            The leader error.
+        """
         v = 0.5 * np.einsum("...i,ij,...j->...", at, self.KIa, at)
         return float(v) if np.ndim(v) == 0 else v
 
@@ -483,7 +525,13 @@ class PositionControl:
         return Q
 
     def target(self, t):
-        """``r*(t)``, ``r*'(t)``, ``r*''(t)``, each (..., n, 2) [m, m/s, m/s^2] for t (...)."""
+        """``r*(t)``, ``r*'(t)``, ``r*''(t)``, each (..., n, 2) [m, m/s, m/s^2] for t (...).
+
+        Parameters
+        ----------
+        t : float or (...) array [s]
+            Time (a batch: one time per sample).
+        """
         p, v, acc = self.frame_position.evaluate(t)
         xp = namespace(p)
         S = self.shape
@@ -509,6 +557,15 @@ class PositionControl:
         """``nu`` (..., n, 2) [N] and the errors ``rt``, ``rtdot``, the sliding term ``omega``, ``lambda``.
 
         A batch: t (B,), positions and velocities (B, n, 2) give every output with a leading B.
+
+        Parameters
+        ----------
+        t : float or (...) array [s]
+            Time (a batch: one time per sample).
+        positions : (..., n, d) array [m]
+            Agent positions.
+        velocities : (..., n, d) array [m/s]
+            Agent velocities.
         """
         xp = namespace(positions)
         rs, vs, acc = self.target(t)
@@ -530,7 +587,15 @@ class PositionControl:
     def lyapunov(self, rt, rtd, spring_energy):
         """``V_p = rt'^T M rt' / 2 + rt^T K_Ps rt / 2 + H_c(zt)`` [J] (eq. Lyapunov_function_2).
 
-        A batch (rt, rtd (B, n, 2), spring_energy (B,)) gives (B,)."""
+        A batch (rt, rtd (B, n, 2), spring_energy (B,)) gives (B,).
+
+        Parameters
+        ----------
+        rt, rtd : (..., n, 2) arrays [m], [m/s]
+            Position error and its rate.
+        spring_energy : float or (...) array [J]
+            H_c(zt).
+        """
         rt, rtd = np.asarray(rt, dtype=float), np.asarray(rtd, dtype=float)
         lead = rt.shape[:-2] if rt.ndim > 2 else ()
         rt, rtd = rt.reshape(lead + (-1,)), rtd.reshape(lead + (-1,))
@@ -572,7 +637,17 @@ class OrientationControl:
             raise FormatrixValueError(f"the orientation reference must have {n} components (one per robot), got {self.reference.size}")
 
     def evaluate(self, t, angles, angular_velocities) -> dict:
-        """``u_phi`` (..., n) [N m] and the error ``phit`` (..., n) [rad]."""
+        """``u_phi`` (..., n) [N m] and the error ``phit`` (..., n) [rad].
+
+        Parameters
+        ----------
+        t : float or (...) array [s]
+            Time (a batch: one time per sample).
+        angles : (..., n) array [rad]
+            Headings.
+        angular_velocities : (..., n) array [rad/s]
+            Turn rates.
+        """
         if self.reference is None:
             ref, dref, ddref = 0.0, 0.0, 0.0
         else:

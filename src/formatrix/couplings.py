@@ -46,18 +46,42 @@ class Coupling(ABC):
 
     @abstractmethod
     def energy(self, zt):
-        """The spring energy ``H(zt)`` per edge [J], for zt (..., m) [m]."""
+        """The spring energy ``H(zt)`` per edge [J], for zt (..., m) [m].
+
+        Parameters
+        ----------
+        zt : (..., m) array [m]
+            Edge length errors ``z - z*``.
+        """
 
     @abstractmethod
     def force(self, zt):
-        """The spring force ``dH/dzt`` per edge [N] (positive attracts), for zt (..., m) [m]."""
+        """The spring force ``dH/dzt`` per edge [N] (positive attracts), for zt (..., m) [m].
+
+        Parameters
+        ----------
+        zt : (..., m) array [m]
+            Edge length errors ``z - z*``.
+        """
 
     @abstractmethod
     def stiffness(self, zt):
-        """The stiffness ``d2H/dzt2`` per edge [N/m], for zt (..., m) [m]."""
+        """The stiffness ``d2H/dzt2`` per edge [N/m], for zt (..., m) [m].
+
+        Parameters
+        ----------
+        zt : (..., m) array [m]
+            Edge length errors ``z - z*``.
+        """
 
     def total_energy(self, zt) -> float:
-        """``H_s(zt) = sum_k H_k(zt_k)`` [J]."""
+        """``H_s(zt) = sum_k H_k(zt_k)`` [J].
+
+        Parameters
+        ----------
+        zt : (..., m) array [m]
+            Edge length errors ``z - z*``.
+        """
         return float(np.sum(self.energy(as_float(zt))))
 
     def params(self) -> dict:
@@ -68,7 +92,15 @@ class Coupling(ABC):
         """The same coupling on another edge list (a topology change): new edge k is old edge
         ``keep[k]``, or an added one (``keep[k] = -1``) with rest length ``z_star_new[k]`` [m] and
         the per-edge parameters the old edges share. Generic over the subclass's per-edge fields
-        (those of shape (m,)), which its constructor must accept by name."""
+        (those of shape (m,)), which its constructor must accept by name.
+
+        Parameters
+        ----------
+        keep : (m_new,) int array
+            For each new edge, the index of the old edge it was, or -1 for an added edge.
+        z_star_new : (m_new,) array [m]
+            Rest lengths of the new edges (those of added edges are used).
+        """
         from dataclasses import fields
 
         from .graph import remap_edge_values
@@ -226,7 +258,15 @@ class CompositeCoupling(Coupling):
     couplings: tuple
 
     def on_edges(self, keep, z_star_new):
-        """Not supported: which part's Hamiltonian an added edge gets would be a guess."""
+        """Not supported: which part's Hamiltonian an added edge gets would be a guess.
+
+        Parameters
+        ----------
+        keep : (m_new,) int array
+            For each new edge, the index of the old edge it was, or -1 for an added edge.
+        z_star_new : (m_new,) array [m]
+            Rest lengths of the new edges (those of added edges are used).
+        """
         raise FormatrixValueError("a topology change on a per-edge mix of Hamiltonians (CompositeCoupling) is not "
                                   "supported; give every edge the same [ecb] Hamiltonian")
 

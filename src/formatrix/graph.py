@@ -168,7 +168,13 @@ class Graph:
         return (self.n, self.edges.tobytes(), self.names)
 
     def label(self, i: int) -> str:
-        """Display name of agent ``i``."""
+        """Display name of agent ``i``.
+
+        Parameters
+        ----------
+        i : int
+            Agent index (0-based).
+        """
         return self.names[i] if self.names is not None else str(i)
 
     def adjacency(self) -> sp.csr_matrix:

@@ -91,11 +91,27 @@ class IPSModel:
         return 2 * self.d * self.graph.n + self.graph.m
 
     def pack(self, positions, momenta, zt) -> np.ndarray:
-        """Flat state from positions (n, d) [m], momenta (n, d) [kg m/s], zt (m,) [m]."""
+        """Flat state from positions (n, d) [m], momenta (n, d) [kg m/s], zt (m,) [m].
+
+        Parameters
+        ----------
+        positions : (n, d) array [m]
+            Agent positions.
+        momenta : (n, d) array [kg m/s]
+            Agent momenta p = M rdot.
+        zt : (m,) array [m]
+            Edge length errors (controller state).
+        """
         return np.concatenate([np.ravel(positions), np.ravel(momenta), np.ravel(zt)]).astype(float)
 
     def unpack(self, x):
-        """``(positions (n, d), momenta (n, d), zt (m,))`` from a flat state."""
+        """``(positions (n, d), momenta (n, d), zt (m,))`` from a flat state.
+
+        Parameters
+        ----------
+        x : (2 n d + m,) array
+            The flat pH state ``(r, p, zt)`` (:meth:`pack`).
+        """
         x = np.asarray(x, dtype=float)
         n, d, m = self.graph.n, self.d, self.graph.m
         if x.shape != (self.size,):
@@ -109,7 +125,13 @@ class IPSModel:
         return np.diag(np.repeat(self.masses, self.d))
 
     def J(self, x) -> np.ndarray:
-        """Skew-symmetric interconnection matrix J(x) of the full form."""
+        """Skew-symmetric interconnection matrix J(x) of the full form.
+
+        Parameters
+        ----------
+        x : (2 n d + m,) array
+            The flat pH state ``(r, p, zt)`` (:meth:`pack`).
+        """
         r, _, _ = self.unpack(x)
         F = formation_matrix(r, self.graph.edges)
         k, m = self.d * self.graph.n, self.graph.m
@@ -121,7 +143,13 @@ class IPSModel:
         return J
 
     def R(self, x) -> np.ndarray:
-        """Symmetric positive semidefinite dissipation matrix R(x) = diag(0, F^T B F, 0)."""
+        """Symmetric positive semidefinite dissipation matrix R(x) = diag(0, F^T B F, 0).
+
+        Parameters
+        ----------
+        x : (2 n d + m,) array
+            The flat pH state ``(r, p, zt)`` (:meth:`pack`).
+        """
         r, _, _ = self.unpack(x)
         F = formation_matrix(r, self.graph.edges)
         k = self.d * self.graph.n
@@ -138,22 +166,48 @@ class IPSModel:
 
     # --- energy -----------------------------------------------------------------------
     def kinetic_energy(self, momenta) -> float:
-        """``H_p = p^T M^-1 p / 2`` [J]."""
+        """``H_p = p^T M^-1 p / 2`` [J].
+
+        Parameters
+        ----------
+        momenta : (n, d) array [kg m/s]
+            Agent momenta p = M rdot.
+        """
         p = np.asarray(momenta, dtype=float)
         return float(0.5 * np.sum(p**2 / self.masses[:, None]))
 
     def energy(self, x) -> float:
-        """``W(p, zt) = H_p(p) + H_s(zt)`` [J] (eq. W_CbI; Phi_s = 0 for the built-in springs)."""
+        """``W(p, zt) = H_p(p) + H_s(zt)`` [J] (eq. W_CbI; Phi_s = 0 for the built-in springs).
+
+        Parameters
+        ----------
+        x : (2 n d + m,) array
+            The flat pH state ``(r, p, zt)`` (:meth:`pack`).
+        """
         _, p, zt = self.unpack(x)
         return self.kinetic_energy(p) + self.coupling.total_energy(zt)
 
     def grad_W(self, x) -> np.ndarray:
-        """``grad W = (0, M^-1 p, f_r(zt))``."""
+        """``grad W = (0, M^-1 p, f_r(zt))``.
+
+        Parameters
+        ----------
+        x : (2 n d + m,) array
+            The flat pH state ``(r, p, zt)`` (:meth:`pack`).
+        """
         r, p, zt = self.unpack(x)
         return self.pack(np.zeros_like(r), p / self.masses[:, None], self.coupling.force(zt))
 
     def vector_field(self, x, nu=None) -> np.ndarray:
-        """``xdot`` of eq. dynamics_CbI_1, computed matrix-free in O(n + m)."""
+        """``xdot`` of eq. dynamics_CbI_1, computed matrix-free in O(n + m).
+
+        Parameters
+        ----------
+        x : (2 n d + m,) array
+            The flat pH state ``(r, p, zt)`` (:meth:`pack`).
+        nu : (n d,) array [N], optional
+            The external input (default zero).
+        """
         r, p, zt = self.unpack(x)
         e = self.graph.edges
         _, u = _units(r[e[:, 1]] - r[e[:, 0]], e)
@@ -177,6 +231,13 @@ class IPSModel:
 
         ``dW/dt = supplied - dissipated`` with ``dissipated = zdot^T B zdot`` and
         ``supplied = rdot^T nu``; ``kinetic + spring = dW/dt``.
+
+        Parameters
+        ----------
+        x : (2 n d + m,) array
+            The flat pH state ``(r, p, zt)`` (:meth:`pack`).
+        nu : (n d,) array [N], optional
+            The external input (default zero).
         """
         r, p, zt = self.unpack(x)
         xdot = self.vector_field(x, nu)
@@ -190,20 +251,40 @@ class IPSModel:
         }
 
     def casimir(self, x) -> np.ndarray:
-        """``K(r, zt) = F(r) r - zt`` [m]."""
+        """``K(r, zt) = F(r) r - zt`` [m].
+
+        Parameters
+        ----------
+        x : (2 n d + m,) array
+            The flat pH state ``(r, p, zt)`` (:meth:`pack`).
+        """
         r, _, zt = self.unpack(x)
         return casimir(r, self.graph.edges, zt)
 
     # --- reduced form on Omega_c ---------------------------------------------------------
     def reduced_energy(self, positions, momenta) -> float:
-        """``W_c(r, p) = H_p(p) + H_s(F(r) r - z*)`` [J]."""
+        """``W_c(r, p) = H_p(p) + H_s(F(r) r - z*)`` [J].
+
+        Parameters
+        ----------
+        positions : (n, d) array [m]
+            Agent positions.
+        momenta : (n, d) array [kg m/s]
+            Agent momenta p = M rdot.
+        """
         r = np.asarray(positions, dtype=float)
         e = self.graph.edges
         z = np.linalg.norm(r[e[:, 1]] - r[e[:, 0]], axis=1)
         return self.kinetic_energy(momenta) + self.coupling.total_energy(z - self.coupling.z_star)
 
     def reduced_structure(self, positions) -> tuple[np.ndarray, np.ndarray]:
-        """``(J_c, R_c)`` of the reduced (r, p) form, each (2 d n, 2 d n)."""
+        """``(J_c, R_c)`` of the reduced (r, p) form, each (2 d n, 2 d n).
+
+        Parameters
+        ----------
+        positions : (n, d) array [m]
+            Agent positions.
+        """
         F = formation_matrix(positions, self.graph.edges)
         k = self.d * self.graph.n
         J = np.block([[np.zeros((k, k)), np.eye(k)], [-np.eye(k), np.zeros((k, k))]])
@@ -212,7 +293,15 @@ class IPSModel:
         return J, R
 
     def reduced_grad_W(self, positions, momenta) -> np.ndarray:
-        """``grad W_c = (F(r)^T f_r(F r - z*), M^-1 p)`` (Lemma 1 gives the r part)."""
+        """``grad W_c = (F(r)^T f_r(F r - z*), M^-1 p)`` (Lemma 1 gives the r part).
+
+        Parameters
+        ----------
+        positions : (n, d) array [m]
+            Agent positions.
+        momenta : (n, d) array [kg m/s]
+            Agent momenta p = M rdot.
+        """
         r = np.asarray(positions, dtype=float)
         e = self.graph.edges
         z, u = _units(r[e[:, 1]] - r[e[:, 0]], e)

@@ -32,7 +32,13 @@ class Reference(ABC):
 
     @abstractmethod
     def evaluate(self, t):
-        """``(value, d/dt, d2/dt2)`` at time t [s] (float or array (...)), each (..., k)."""
+        """``(value, d/dt, d2/dt2)`` at time t [s] (float or array (...)), each (..., k).
+
+        Parameters
+        ----------
+        t : float or (...) array [s]
+            Time (a batch: one time per sample).
+        """
 
     def __call__(self, t):
         return self.evaluate(t)

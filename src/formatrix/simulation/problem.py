@@ -242,7 +242,13 @@ class Problem:
     def as_point_masses(self, **changes) -> "Problem":
         """The same problem with its robots replaced by point masses of their translational mass
         (no headings, no orientation control); ``changes`` replace further fields (``t_end=...``).
-        For omni bases under inverse dynamics the positions then follow the same law."""
+        For omni bases under inverse dynamics the positions then follow the same law.
+
+        Parameters
+        ----------
+        **changes
+            Further fields of the Problem to replace.
+        """
         import dataclasses
 
         from ..agents import PointMass

@@ -125,7 +125,29 @@ class Result:
         stretch of samples, ``edge_index`` mapping the stretch's edges into ``graph``, the union of
         every edge the run had; per-edge series are NaN while an edge is absent. ``topology_changes``
         (dicts) are kept in ``attrs["topology_changes"]`` and among the events. A sampled run
-        passes the commands its robots held at each sample, ``sampled_commands`` (n_t, n, k)."""
+        passes the commands its robots held at each sample, ``sampled_commands`` (n_t, n, k).
+
+        Parameters
+        ----------
+        problem : Problem
+            The run's problem.
+        t : (n_t,) array [s]
+            Sample times.
+        Y : (n_t, size) array
+            Flat states at the samples.
+        status, message : str
+            How and why the run ended.
+        stats : dict
+            Solver statistics.
+        segments : list of (slice, ClosedLoop, edge_index), optional
+            Stretches of samples with their own graph (see above).
+        graph : Graph, optional
+            The union of every edge the run had (default the problem's graph).
+        topology_changes : sequence of dict
+            The topology changes of the run.
+        sampled_commands : (n_t, n, k) array, optional
+            The commands held at each sample (sampled-data runs).
+        """
         cl = problem.closed_loop
         g = cl.graph if graph is None else graph
         lay = cl.layout
@@ -317,7 +339,13 @@ class Result:
         return [str(s) for s in self.dataset["agent_name"].values]
 
     def at(self, time: float) -> int:
-        """Index of the sample nearest to ``time`` [s]."""
+        """Index of the sample nearest to ``time`` [s].
+
+        Parameters
+        ----------
+        time : float [s]
+            The time wanted.
+        """
         return int(np.argmin(np.abs(self.t - time)))
 
     def __repr__(self) -> str:
@@ -326,7 +354,13 @@ class Result:
 
     # ------------------------------------------------------------------ I/O
     def save(self, path) -> str:
-        """Write NetCDF (h5netcdf engine) atomically: a temporary file, then rename."""
+        """Write NetCDF (h5netcdf engine) atomically: a temporary file, then rename.
+
+        Parameters
+        ----------
+        path : str or path
+            The NetCDF file.
+        """
         from .._io import atomic_path
 
         with atomic_path(path, suffix=".nc") as tmp:
@@ -335,7 +369,13 @@ class Result:
 
     @classmethod
     def load(cls, path) -> "Result":
-        """Read a result written by :meth:`save` (bit for bit)."""
+        """Read a result written by :meth:`save` (bit for bit).
+
+        Parameters
+        ----------
+        path : str or path
+            The NetCDF file.
+        """
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise FormatrixValueError(f"no result file at {path!r}")
