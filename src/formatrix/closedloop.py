@@ -249,7 +249,17 @@ class ClosedLoop:
         """``dy/dt`` of the plant alone under given actuator ``commands`` (held between the samples
         of a sampled-data controller): forces (n, d) [N] or wheel torques (n, 3) [N m], through the
         plants' ``dynamics``, the one definition :meth:`rhs` uses too. Static formation law only
-        (the dynamic law's zt is the controller's state)."""
+        (the dynamic law's zt is the controller's state).
+
+        Parameters
+        ----------
+        t : float [s]
+            Time (the plant is time-invariant; kept for the solver's signature).
+        y : (size,) array
+            The flat state.
+        commands : (n, d) or (n, 3) array [N] or [N m]
+            The held commands: forces (point masses) or wheel torques (omni bases).
+        """
         lay = self.layout
         r, v, phi, w, _ = lay.unpack(y)
         acc, alpha = self.plant.dynamics(phi, v, w, commands)
