@@ -8,7 +8,7 @@ Multi-Agent Systems". Layers (a lower one never imports a higher one; a test che
         -> couplings / agents / references / porthamiltonian
           -> controllers -> closedloop
             -> simulation / engines / batch / control -> scenarios
-              -> analysis / plots / animation / report / bondgraph -> cli
+              -> analysis / linearization / margins / plots / animation / report / bondgraph -> cli
 
 Every law, robot model and reference is written once, against the array API, and every
 engine (numpy, JAX) and the controller alone evaluate that one definition; see
