@@ -204,3 +204,19 @@ def test_leader_angle_defaults_to_the_shape(tmp_path):
     b = fx.load_scenario(f)
     ra, rb = a.problem.closed_loop.external.reference, b.problem.closed_loop.external.reference
     np.testing.assert_allclose(rb.evaluate(0.0)[0], ra.evaluate(0.0)[0], atol=1e-12)   # 60 deg: the shape's
+
+
+@pytest.mark.parametrize("name", sorted(fx.list_scenarios()))
+def test_show_toml_loads_back_to_the_same_scenario(name, tmp_path, capsys):
+    assert main(["show", name, "--toml"]) == 0
+    text = capsys.readouterr().out
+    f = tmp_path / "resolved.toml"
+    f.write_text(text)
+    a, b = fx.load_scenario(name), fx.load_scenario(f)
+    pa, pb = a.problem, b.problem
+    assert "extends" not in text and "[graph]" in text and "method =" in text
+    assert a.graph.edges.tolist() == b.graph.edges.tolist() and a.graph.names == b.graph.names
+    np.testing.assert_array_equal(pa.y0(), pb.y0())
+    np.testing.assert_array_equal(pa.closed_loop.rhs(0.5, pa.y0()), pb.closed_loop.rhs(0.5, pb.y0()))
+    assert pa.solver == pb.solver and pa.t_end == pb.t_end and a.outputs == b.outputs
+    assert pa.snapshot_times == pb.snapshot_times and pa.collision_distance == pb.collision_distance

@@ -203,6 +203,10 @@ def _cmd_show(args, rep):
     from .scenarios import load_scenario
 
     sc = load_scenario(args.scenario, overrides=_overrides(args))
+    if args.toml:
+        print(f"# {sc.name}: the fully resolved scenario (formatrix show --toml {args.scenario}); it loads as is")
+        print(sc.to_toml(), end="")
+        return EXIT_OK
     print(f"# scenario {sc.name} ({sc.source})")
     if sc.description:
         print(f"# {sc.description}")
@@ -395,6 +399,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", metavar="SCENARIO|FILE")
     s.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
+    s.add_argument("--toml", action="store_true",
+                   help="print the fully resolved scenario as TOML (defaults and generated edges written out)")
     s.set_defaults(func=_cmd_show)
     s = sub.add_parser("run", parents=[common], help="simulate a scenario; write result.nc, summary.json, figures, animation")
     s.add_argument("scenario", metavar="SCENARIO|FILE")

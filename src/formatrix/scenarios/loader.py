@@ -162,6 +162,17 @@ def merge_overrides(*docs) -> dict:
     return out
 
 
+def _plain(obj):
+    """Numbers and containers TOML can hold (numpy scalars become Python ones)."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
 @dataclass(frozen=True, eq=False)
 class Scenario:
     """A validated scenario: its resolved configuration and the problem it defines.
@@ -205,6 +216,53 @@ class Scenario:
     def to_problem(self) -> Problem:
         """The :class:`~formatrix.simulation.Problem` this scenario defines."""
         return self.problem
+
+    def to_document(self) -> dict:
+        """The fully resolved scenario as a document that loads back to the same scenario: the merged
+        configuration with every generated or defaulted value written out (edges by agent name, the
+        shape, the initial state, the solver and output options), no ``extends``."""
+        import copy as _copy
+        import math as _math
+
+        doc = _copy.deepcopy(self.config)
+        doc.pop("extends", None)
+        doc.pop("unset", None)
+        doc["name"], doc["description"] = self.name, self.description
+        g = self.graph
+        names = [g.label(i) for i in range(g.n)]
+        doc.setdefault("agents", {})["names"] = names
+        doc["agents"].pop("count", None)
+        doc["graph"] = {"edges": [[names[int(a)], names[int(b)]] for a, b in g.edges]}
+        if self.shape is not None:
+            doc["shape"] = {"positions": np.asarray(self.shape, dtype=float).tolist()}
+        pr = self.problem
+        ini = pr.initial
+        init = {"positions": np.asarray(ini.positions, dtype=float).tolist(),
+                "velocities": np.asarray(ini.velocities, dtype=float).tolist()}
+        if ini.angles is not None:
+            init["angles_deg"] = np.degrees(np.asarray(ini.angles, dtype=float)).tolist()
+        if ini.angular_velocities is not None:
+            init["angular_velocities"] = np.asarray(ini.angular_velocities, dtype=float).tolist()
+        if ini.zt is not None:
+            init["zt"] = np.asarray(ini.zt, dtype=float).tolist()
+        doc["initial"] = init
+        opts = pr.solver
+        sim = dict(doc.get("simulation", {}))
+        sim.update(t_end=float(pr.t_end), method=opts.method, rtol=opts.rtol, atol=opts.atol, output_dt=opts.output_dt,
+                   collision_distance=float(pr.collision_distance))
+        if _math.isfinite(opts.max_step):
+            sim["max_step"] = float(opts.max_step)
+        if pr.near_distance is not None:
+            sim["near_distance"] = float(pr.near_distance)
+        doc["simulation"] = sim
+        doc["outputs"] = self.outputs
+        return doc
+
+    def to_toml(self) -> str:
+        """:meth:`to_document` as TOML text (tomli-w)."""
+        import tomli_w
+
+        return tomli_w.dumps(_plain(self.to_document()))
 
     @property
     def outputs(self) -> dict:
