@@ -15,6 +15,7 @@ import numpy as np
 import formatrix as fx
 from formatrix import exceptions as E
 from formatrix.scenarios import scenario_from_dict
+from formatrix.studies import study_from_dict
 from paper_data import G1_EDGES_1BASED
 
 TINY = {
@@ -39,6 +40,13 @@ def tiny(**changes):
 
 def leader(**overrides):
     return lambda: fx.load_scenario("paper-leader", overrides=overrides)
+
+
+def study(**changes):
+    """A small valid study document with top-level ``changes``."""
+    d = {"runs": 10, "seed": 1, "scenario": {"extends": "paper-leader"}}
+    d.update(changes)
+    return lambda: study_from_dict(d)
 
 
 def position(**overrides):
@@ -92,6 +100,19 @@ CASES = [
      leader(events=[{"remove_edges": [["2", "3"]]}]), E.ScenarioError),
     ("topology change: after t_end", "`at = 90` in [[events]] of paper-leader (t_end = 80 s)",
      leader(events=[{"at": 90.0, "remove_edges": [["2", "3"]]}]), E.ScenarioError),
+    ("study: unknown key", "`run = 10` in a study file", study(run=10), E.StudyError),
+    ("study: runs <= 0", "`runs = 0`", study(runs=0), E.StudyError),
+    ("study: unknown key path", "`key = \"ecb.muu\"` in [[vary]]", study(vary=[{"key": "ecb.muu", "uniform": [5, 20]}]), E.StudyError),
+    ("study: key path of a table", "`key = \"ecb\"` in [[vary]]", study(vary=[{"key": "ecb", "uniform": [5, 20]}]), E.StudyError),
+    ("study: bad distribution", "`uniform = [20, 5]` in [[vary]]", study(vary=[{"key": "ecb.mu", "uniform": [20, 5]}]), E.StudyError),
+    ("study: two distributions", "`uniform` and `normal` in one [[vary]]", study(vary=[{"key": "ecb.mu", "uniform": [5, 20], "normal": [10, 1]}]), E.StudyError),
+    ("study: loguniform from 0", "`loguniform = [0, 1]`", study(vary=[{"key": "ecb.damping", "loguniform": [0, 1]}]), E.StudyError),
+    ("study: factor value invalid", "`choice = [10, -1]` for ecb.mu", study(vary=[{"key": "ecb.mu", "choice": [10, -1]}]), E.StudyError),
+    ("study: key varied twice", "ecb.mu in [[vary]] and in [grid]", study(vary=[{"key": "ecb.mu", "uniform": [5, 20]}], grid={"ecb.mu": [5, 10]}), E.StudyError),
+    ("study: grid too large", "a [grid] of 10^4 x 10^4 points, runs = 10", study(grid={"ecb.mu": list(range(1, 10001)), "ecb.damping": list(range(1, 10001))}), E.StudyError),
+    ("study: scenario error", "`mu = -1` in [scenario.ecb]", study(scenario={"extends": "paper-leader", "ecb": {"mu": -1.0}}), E.StudyError),
+    ("study: negative perturbation", "`positions = -0.3` in [perturb]", study(perturb={"positions": -0.3}), E.StudyError),
+    ("unknown study", "load_study(\"paper-leader-robustnes\")", lambda: fx.studies.load_study("paper-leader-robustnes"), E.StudyError),
 ]
 
 

@@ -8,7 +8,7 @@ Multi-Agent Systems". Layers (a lower one never imports a higher one; a test che
         -> couplings / agents / references / porthamiltonian
           -> controllers -> closedloop
             -> simulation / engines / batch / control -> scenarios
-              -> analysis / plots / animation / report / bondgraph -> cli
+              -> analysis / plots / animation / report / bondgraph / studies -> cli
 
 Every law, robot model and reference is written once, against the array API, and every
 engine (numpy, JAX) and the controller alone evaluate that one definition; see
@@ -29,6 +29,7 @@ from .exceptions import (
     RigidityError,
     ScenarioError,
     SimulationError,
+    StudyError,
 )
 from .geometry import (
     beta_matrix,
@@ -64,6 +65,8 @@ from .linearization import ConvergencePrediction, Linearization, linearization, 
 from .scenarios import Scenario, list_scenarios, load_scenario
 from .batch import simulate_batch
 from .control import Controller, controller, make_torque_law
+from . import studies
+from .studies import Study, load_study, run_study
 
 __version__ = "0.1.0"
 

@@ -16,6 +16,7 @@ __all__ = [
     "DegenerateConfigurationError",
     "RigidityError",
     "ScenarioError",
+    "StudyError",
     "SimulationError",
     "suggest",
 ]
@@ -47,6 +48,10 @@ class RigidityError(FormatrixValueError):
 
 class ScenarioError(FormatrixValueError):
     """A scenario file or dictionary is invalid; the message names the key."""
+
+
+class StudyError(FormatrixValueError):
+    """A study file or dictionary is invalid; the message names the file, the section and the key."""
 
 
 class SimulationError(FormatrixError, RuntimeError):

@@ -1,0 +1,303 @@
+"""Running a study: chunks of runs through :func:`formatrix.simulate_batch` as Dask tasks, each
+finished chunk written atomically as one Parquet file of ``DIR/runs/``.
+
+``run_study(study, out, client=None)`` starts a ``distributed.LocalCluster`` (processes, one
+thread each) unless it is given a client or a scheduler address. A rerun on the same folder
+resumes: chunk files whose metadata carries the study's hash are kept, the others run. A chunk
+is the unit of work, retried by Dask when its worker dies.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+import uuid
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._io import atomic_path, write_text
+from ..batch import simulate_batch
+from ..exceptions import FormatrixError, StudyError
+from .outcome import OUTCOMES, run_metrics
+from .spec import Study, load_study
+
+__all__ = ["COLUMNS", "UNITS", "run_chunk", "run_study", "read_table", "StudyRun", "chunk_path"]
+
+#: The columns of the run table, in order (the factor columns follow, named by key path).
+COLUMNS = ("run", "status", "outcome", "final_max_abs_distance_error", "shape_error", "mirror_shape_error",
+           "convergence_time", "min_pair_distance", "min_pair_time", "min_pair_agents", "peak_command",
+           "final_energy", "nsteps", "wall_time_s", "message", "final_positions")
+
+#: Units of the columns (stored in the Parquet metadata).
+UNITS = {"final_max_abs_distance_error": "m", "shape_error": "m", "mirror_shape_error": "m",
+         "convergence_time": "s", "min_pair_distance": "m", "min_pair_time": "s",
+         "peak_command": "N m (omni wheel torque) or N (point-mass force)", "final_energy": "J",
+         "wall_time_s": "s", "final_positions": "m, (n d) flattened row-major"}
+
+_FLOATS = ("final_max_abs_distance_error", "shape_error", "mirror_shape_error", "convergence_time",
+           "min_pair_distance", "min_pair_time", "peak_command", "final_energy", "wall_time_s")
+
+
+def _numeric(factor) -> bool:
+    return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in factor.params)
+
+
+def schema(study: Study):
+    """The pyarrow schema of every chunk file of ``study`` (with the hash and units as metadata)."""
+    import pyarrow as pa
+
+    fields = [pa.field("run", pa.int64()), pa.field("status", pa.string()), pa.field("outcome", pa.string())]
+    fields += [pa.field(c, pa.float64()) for c in _FLOATS[:6]]
+    fields += [pa.field("min_pair_agents", pa.string()), pa.field("peak_command", pa.float64()),
+               pa.field("final_energy", pa.float64()), pa.field("nsteps", pa.int64()),
+               pa.field("wall_time_s", pa.float64()), pa.field("message", pa.string()),
+               pa.field("final_positions", pa.list_(pa.float64()))]
+    for f in study.grid + study.factors:
+        fields.append(pa.field(f.key, pa.float64() if _numeric(f) else pa.string()))
+    n, d = np.shape(study.base_scenario().problem.initial.positions)
+    meta = {"formatrix.study_hash": study.hash, "formatrix.units": json.dumps(UNITS),
+            "formatrix.agents": json.dumps([n, d])}
+    return pa.schema(fields, metadata=meta)
+
+
+def _invalid_row(message, positions):
+    nan = float("nan")
+    row = {c: nan for c in _FLOATS}
+    row.update(status="invalid", outcome="invalid", min_pair_agents="", nsteps=0, message=message,
+               final_positions=np.asarray(positions, dtype=float).ravel().tolist())
+    return row
+
+
+def run_chunk(study: Study, index: int):
+    """Run chunk ``index`` of ``study`` and return its rows as a ``pyarrow.Table`` sorted by run.
+
+    Runs with the same factor values share one :func:`simulate_batch` call.
+    """
+    import pyarrow as pa
+
+    plans = [(q, *study.run_plan(q)) for q in study.chunk_runs(index)]
+    groups = {}
+    for q, values, rng in plans:
+        groups.setdefault(json.dumps(values, sort_keys=True), []).append((q, values, rng))
+    rows = {}
+    for members in groups.values():
+        values = members[0][1]
+        try:
+            sc = study.scenario_for(values)
+        except FormatrixError as exc:
+            base = study.base_scenario().problem.initial.positions
+            for q, vals, _ in members:
+                rows[q] = {**_invalid_row(f"invalid scenario: {exc}", base), "run": q, **vals}
+            continue
+        initials = [study.initial_state(sc, rng, vals) for _, vals, rng in members]
+        t0 = time.perf_counter()
+        batch = simulate_batch(sc, initials, engine=study.engine, full_results=True)
+        wall = (time.perf_counter() - t0) / len(members)
+        for (q, vals, _), summ, res, ini in zip(members, batch.summaries, batch.results, initials):
+            if res is None:
+                row = _invalid_row(summ["message"], ini.positions)
+            else:
+                row = run_metrics(res, study.tolerances)
+                row["message"] = res.message
+                row["final_positions"] = res.positions[-1].ravel().tolist()
+            row["wall_time_s"] = wall
+            rows[q] = {**row, "run": q, **vals}
+    sch = schema(study)
+    ordered = [rows[q] for q, _, _ in plans]
+    text = {f.name for f in sch if pa.types.is_string(f.type)}
+    cols = {f.name: [str(r[f.name]) if f.name in text and r.get(f.name) is not None else r.get(f.name)
+                     for r in ordered] for f in sch}
+    return pa.Table.from_pydict(cols, schema=sch)
+
+
+def chunk_path(out, index: int) -> str:
+    return os.path.join(out, "runs", f"chunk-{index:06d}.parquet")
+
+
+def _write_chunk(out, index, table):
+    import pyarrow.parquet as pq
+
+    with atomic_path(chunk_path(out, index), suffix=".parquet") as tmp:
+        pq.write_table(table, tmp)
+
+
+def _done_chunks(study: Study, out) -> set[int]:
+    """Chunks of ``out/runs`` already finished for this very study (hash and row count)."""
+    import pyarrow.parquet as pq
+
+    done = set()
+    folder = os.path.join(out, "runs")
+    if not os.path.isdir(folder):
+        return done
+    for name in os.listdir(folder):
+        if not (name.startswith("chunk-") and name.endswith(".parquet")):
+            continue
+        try:
+            index = int(name[6:-8])
+            meta = pq.read_metadata(os.path.join(folder, name))
+        except (ValueError, OSError):
+            continue
+        kv = meta.metadata or {}
+        if (kv.get(b"formatrix.study_hash", b"").decode() == study.hash and 0 <= index < study.n_chunks
+                and meta.num_rows == len(study.chunk_runs(index))):
+            done.add(index)
+    return done
+
+
+def _versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("formatrix", "numpy", "scipy", "jax", "dask", "distributed", "pyarrow"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            pass
+    import formatrix
+
+    out["formatrix"] = formatrix.__version__
+    return out
+
+
+def _check_folder(study: Study, out, force: bool):
+    """Refuse a folder holding another study's results (``force``: remove them); write
+    ``out/study.json``."""
+    path = os.path.join(out, "study.json")
+    runs = os.path.join(out, "runs")
+    if force:
+        for name in os.listdir(runs) if os.path.isdir(runs) else ():
+            if name.startswith("chunk-") and name.endswith(".parquet"):
+                os.unlink(os.path.join(runs, name))
+    elif os.path.isfile(path):
+        try:
+            with open(path, encoding="utf-8") as fh:
+                old = json.load(fh)
+        except (OSError, ValueError):
+            old = {}
+        if old.get("hash") != study.hash:
+            raise StudyError(f"{out} holds the results of another study (hash {str(old.get('hash'))[:12]}, this one "
+                             f"{study.hash[:12]}); use another --out folder, or --force to start it over")
+        if old.get("chunk_size") != study.chunk_size:
+            raise StudyError(f"{out} was run with chunk_size {old.get('chunk_size')}, this run asks for "
+                             f"{study.chunk_size}; resume with the same chunk size (the table does not depend on it)")
+    elif os.path.isdir(out) and [n for n in os.listdir(out) if not n.startswith(".")]:
+        raise StudyError(f"the output folder {out!r} exists, is not empty and holds no study.json; "
+                         "use another folder, or --force to write into it")
+    os.makedirs(os.path.join(out, "runs"), exist_ok=True)
+    write_text(path, json.dumps({"hash": study.hash, "chunk_size": study.chunk_size, "n_chunks": study.n_chunks,
+                                 "source": study.source, "versions": _versions(), "study": study.to_dict()},
+                                indent=2, sort_keys=True) + "\n")
+
+
+def read_table(out):
+    """The run table of a study folder as a pandas DataFrame sorted by ``run`` (every finished chunk)."""
+    import pyarrow.dataset as pds
+
+    folder = os.path.join(os.fspath(out), "runs")
+    if not os.path.isdir(folder) or not any(n.endswith(".parquet") for n in os.listdir(folder)):
+        raise StudyError(f"{out}: no run table (no {os.path.join('runs', 'chunk-*.parquet')}); run the study first")
+    table = pds.dataset(folder, format="parquet").to_table()
+    return table.to_pandas().sort_values("run", kind="stable").reset_index(drop=True)
+
+
+@dataclass(frozen=True)
+class StudyRun:
+    """What :func:`run_study` did: the folder, the runs and chunks run now and kept, the time."""
+
+    out: str
+    n_runs: int
+    chunks_run: int
+    chunks_kept: int
+    wall_time_s: float
+    counts: dict
+
+    @property
+    def runs_per_s(self) -> float:
+        return self.n_runs / self.wall_time_s if self.wall_time_s > 0 else float("nan")
+
+
+def _client(scheduler, workers):
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        return Client(scheduler, timeout="30s"), None
+    n = workers or os.cpu_count() or 1
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise StudyError(f"`workers` must be a positive integer, got {workers!r}")
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def run_study(study, client=None, *, out=None, scheduler: str | None = None, workers: int | None = None,
+              progress=None, force: bool = False) -> StudyRun:
+    """Run every unfinished chunk of ``study`` on Dask and write ``out/runs/chunk-*.parquet``.
+
+    Parameters
+    ----------
+    study : Study (:func:`~formatrix.studies.load_study`), or a built-in study name or file path
+    out : folder of the results (``study.json``, ``runs/``); default ``./<study name>``
+    client : distributed.Client, optional; else one for ``scheduler`` (an address such as
+        ``"tcp://10.0.0.5:8786"``), else a ``LocalCluster`` of ``workers`` processes (default one
+        per core), one thread each, closed at the end.
+    progress : callable ``(info)``, optional, after each chunk; ``info`` holds ``done`` and
+        ``total`` runs, ``rate`` [runs/s], ``eta_s`` [s] and the outcome ``counts`` so far.
+    force : bool
+        Start over: remove the finished chunks of another study in ``out`` first.
+    """
+    if not isinstance(study, Study):
+        study = load_study(study)
+    out = os.path.abspath(os.fspath(out if out is not None else study.name))
+    _check_folder(study, out, force)
+    done = _done_chunks(study, out)
+    todo = [i for i in range(study.n_chunks) if i not in done]
+    import pyarrow.parquet as pq
+
+    counts = Counter()
+    for i in done:
+        counts.update(pq.read_table(chunk_path(out, i), columns=["outcome"]).column("outcome").to_pylist())
+    kept_runs = sum(counts.values())
+    t0 = time.perf_counter()
+    if not todo:
+        return StudyRun(out, study.n_runs, 0, len(done), 0.0, _ordered(counts))
+    own = None
+    if client is None:
+        client, own = _client(scheduler, workers)
+    futures = []
+    try:
+        from distributed import as_completed
+
+        token = uuid.uuid4().hex[:8]           # a resubmitted chunk never meets a cancelled key
+        futures = [client.submit(run_chunk, study, i, key=f"formatrix-study-{study.hash[:12]}-{token}-{i}",
+                                 retries=2, pure=False) for i in todo]
+        index = {f.key: i for f, i in zip(futures, todo)}
+        ran = 0
+        for fut, table in as_completed(futures, with_results=True):
+            _write_chunk(out, index[fut.key], table)
+            counts.update(table.column("outcome").to_pylist())
+            ran += table.num_rows
+            fut.release()
+            if progress is not None:
+                el = time.perf_counter() - t0
+                rate = ran / el if el > 0 else math.nan
+                left = study.n_runs - kept_runs - ran
+                progress({"done": kept_runs + ran, "total": study.n_runs, "rate": rate,
+                          "eta_s": left / rate if rate > 0 else math.nan, "counts": _ordered(counts)})
+    finally:
+        if futures:
+            client.cancel([f for f in futures if not f.done()])
+        if own is not None:
+            client.close()
+            own.close()
+        elif scheduler is not None and client is not None:
+            client.close()
+    return StudyRun(out, study.n_runs, len(todo), len(done), time.perf_counter() - t0, _ordered(counts))
+
+
+def _ordered(counts) -> dict:
+    return {k: int(counts.get(k, 0)) for k in OUTCOMES}

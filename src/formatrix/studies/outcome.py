@@ -1,0 +1,217 @@
+"""The outcome of one run of a study: which realization of the formation it reached.
+
+A minimally rigid graph fixes the edge lengths, not the shape: the mirror image of the target
+and the *folds* (part of the formation flipped over an edge) have the same edge lengths. On
+the paper's triangular graph G1 a fold puts two non-adjacent agents onto one point, so such a
+run stops on their contact. The rules (``docs/studies.md``), with ``e`` the largest
+``|zt|`` at the last sample (at the contact for a run that stopped on one):
+
+============  ===========================================================================
+outcome       rule
+============  ===========================================================================
+invalid       the initial state is not admissible (status ``invalid``)
+failed        the solver gave up or the state broke (``solver_failure``, ``non_finite``,
+              ``degenerate``, ``interrupted``)
+folded        stopped on the contact of two *non-adjacent* agents with ``e <= fold``;
+              or reached t_end with ``e <= fold`` at a shape congruent to neither the
+              target nor its mirror image
+collision     stopped on a contact otherwise (an edge's agents, or ``e > fold``)
+converged     reached t_end, ``e <= distance`` and ``shape_error <= shape``
+mirror        reached t_end, ``e <= distance`` and only ``mirror_shape_error <= shape``
+stalled       reached t_end, none of the above
+============  ===========================================================================
+
+``shape_error`` is the root-mean-square distance of the agents from the target shape after
+the best rotation and translation (Procrustes / Kabsch, no reflection); ``mirror_shape_error``
+the same against the target's reflection. Without a target shape (no ``[shape]``) the shape
+errors are NaN and ``converged`` rests on the edges alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..exceptions import FormatrixValueError
+
+__all__ = ["OUTCOMES", "Tolerances", "aligned_error", "shape_errors", "convergence_time", "classify",
+           "run_metrics"]
+
+#: Every outcome, in the order of tables and figures.
+OUTCOMES = ("converged", "mirror", "folded", "collision", "stalled", "failed", "invalid")
+
+_FAILED = ("solver_failure", "non_finite", "degenerate", "interrupted")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Tolerances:
+    """Thresholds of the outcome rules.
+
+    distance : float [m]
+        Largest final |zt| of a converged (or mirrored) formation; also the level of
+        ``convergence_time``.
+    shape : float [m]
+        Largest RMS shape error (after rotation + translation) of a shape that matches.
+    fold : float [m]
+        Largest final |zt| of a formation whose edges are "right or converging to right"
+        (folds, and the contacts they cause).
+    """
+
+    distance: float = 0.01
+    shape: float = 0.05
+    fold: float = 0.15
+
+    def __post_init__(self):
+        for name in ("distance", "shape", "fold"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+                raise FormatrixValueError(f"tolerance `{name}` must be a number > 0 m, got {v!r}")
+        if self.fold < self.distance:
+            raise FormatrixValueError(f"tolerance `fold` ({self.fold} m) must be >= `distance` ({self.distance} m)")
+
+
+def aligned_error(positions, target) -> float:
+    """RMS distance [m] of ``positions`` (n, d) from ``target`` (n, d) after the best proper
+    rotation and translation of ``positions`` (Kabsch: an SVD, the determinant fixed to +1).
+
+    >>> sq = [[0, 0], [1, 0], [1, 1], [0, 1]]
+    >>> turned = [[2, 0], [2, 1], [1, 1], [1, 0]]          # sq turned by 90 deg and moved
+    >>> round(aligned_error(turned, sq), 12)
+    0.0
+    >>> round(aligned_error([[0, 0], [-1, 0], [-1, 1], [0, 1]], sq), 3)   # its mirror image
+    1.0
+    """
+    X = np.asarray(positions, dtype=float)
+    Y = np.asarray(target, dtype=float)
+    if X.shape != Y.shape or X.ndim != 2:
+        raise FormatrixValueError(f"`positions` {X.shape} and `target` {Y.shape} must both be (n, d)")
+    Xc, Yc = X - X.mean(axis=0), Y - Y.mean(axis=0)
+    U, _, Vt = np.linalg.svd(Xc.T @ Yc)
+    D = np.eye(X.shape[1])
+    D[-1, -1] = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    R = U @ D @ Vt                                   # Xc @ R ~ Yc, det R = +1
+    return float(np.sqrt(np.mean(np.sum((Xc @ R - Yc) ** 2, axis=1))))
+
+
+def shape_errors(positions, shape) -> tuple[float, float]:
+    """(``shape_error``, ``mirror_shape_error``) [m]: :func:`aligned_error` against the target
+    shape and against its reflection (the last coordinate negated); NaN without a shape.
+
+    >>> tri = [[0, 0], [1, 0], [0.5, 1]]
+    >>> flipped = [[0, 0], [1, 0], [0.5, -1]]               # tri reflected in the x axis
+    >>> [round(e, 6) for e in shape_errors(flipped, tri)]
+    [0.816497, 0.0]
+    """
+    if shape is None:
+        return float("nan"), float("nan")
+    S = np.asarray(shape, dtype=float)
+    mirror = S * np.r_[np.ones(S.shape[1] - 1), -1.0]
+    return aligned_error(positions, S), aligned_error(positions, mirror)
+
+
+def convergence_time(t, max_abs_zt, tolerance: float) -> float:
+    """First time [s] after which ``max_abs_zt`` (n_t,) stays at or below ``tolerance``;
+    NaN if it is above at the last sample (a NaN sample counts as above).
+
+    >>> convergence_time([0, 1, 2, 3], [0.5, 0.2, 0.001, 0.0005], 0.01)
+    2.0
+    >>> convergence_time([0, 1, 2], [0.5, 0.001, 0.2], 0.01)
+    nan
+    """
+    t = np.asarray(t, dtype=float)
+    e = np.asarray(max_abs_zt, dtype=float)
+    above = ~(e <= tolerance)
+    if above[-1]:
+        return float("nan")
+    idx = np.flatnonzero(above)
+    return float(t[0] if idx.size == 0 else t[idx[-1] + 1])
+
+
+def classify(status: str, final_max_abs_zt: float, shape_error: float, mirror_shape_error: float,
+             contact_adjacent: bool | None = None, tolerances: Tolerances = Tolerances()) -> str:
+    """The outcome (one of :data:`OUTCOMES`) of a run by the rules of the module docstring.
+
+    ``status`` is the run's status (``success``, ``collision``, ...); ``contact_adjacent``
+    says, for a run stopped on a contact, whether the two agents share an edge.
+
+    >>> classify("success", 1e-4, 2e-3, 0.9)
+    'converged'
+    >>> classify("success", 1e-4, 0.9, 2e-3)
+    'mirror'
+    >>> classify("collision", 0.02, 0.6, 0.6, contact_adjacent=False)
+    'folded'
+    >>> classify("collision", 0.8, 0.6, 0.6, contact_adjacent=False)
+    'collision'
+    """
+    tol = tolerances
+    if status == "invalid":
+        return "invalid"
+    if status in _FAILED:
+        return "failed"
+    e = final_max_abs_zt
+    near = bool(e <= tol.fold)
+    if status == "collision":
+        return "folded" if near and contact_adjacent is False else "collision"
+    if status != "success":
+        raise FormatrixValueError(f"unknown run status {status!r}")
+    right = bool(e <= tol.distance)
+    if np.isnan(shape_error):
+        return "converged" if right else "stalled"
+    match, mirror = shape_error <= tol.shape, mirror_shape_error <= tol.shape
+    if right and match:
+        return "converged"
+    if right and mirror:
+        return "mirror"
+    if near and not match and not mirror:
+        return "folded"
+    return "stalled"
+
+
+def _peak_command(result) -> float:
+    """Largest actuator command over the run: wheel torque [N m] for omni robots, the force
+    on an agent |u| [N] for point masses."""
+    ds = result.dataset
+    if "wheel_torques" in ds:
+        return float(np.nanmax(np.abs(ds["wheel_torques"].values)))
+    u = ds["ecb_forces"].values + ds["nu"].values
+    return float(np.nanmax(np.sqrt(np.sum(u**2, axis=-1))))
+
+
+def run_metrics(result, tolerances: Tolerances = Tolerances()) -> dict:
+    """The outcome columns of one run from its :class:`~formatrix.simulation.Result`:
+    ``status``, ``outcome``, ``final_max_abs_distance_error`` [m], ``shape_error`` and
+    ``mirror_shape_error`` [m], ``convergence_time`` [s], ``min_pair_distance`` [m],
+    ``min_pair_time`` [s], ``min_pair_agents`` ("i-j", agent names), ``peak_command``,
+    ``final_energy`` [J], ``nsteps``."""
+    zt = np.abs(result.distance_errors)
+    max_zt = np.max(zt, axis=1) if zt.shape[1] else np.zeros(zt.shape[0])
+    e = float(max_zt[-1])
+    ds = result.dataset
+    shape = ds["shape"].values if "shape" in ds else None
+    se, me = shape_errors(result.positions[-1], shape)
+    names = result.agent_names
+    i, j = result.min_pair_agents
+    adjacent = None
+    if result.status == "collision":
+        edges = {frozenset(map(int, ed)) for ed in result.edges}
+        final_d = np.linalg.norm(result.positions[-1][:, None] - result.positions[-1][None], axis=-1)
+        final_d[np.diag_indices_from(final_d)] = np.inf
+        i, j = (int(k) for k in np.unravel_index(np.argmin(final_d), final_d.shape))
+        adjacent = frozenset((i, j)) in edges
+    i, j = sorted((i, j))
+    status = result.status
+    return {
+        "status": status,
+        "outcome": classify(status, e, se, me, adjacent, tolerances),
+        "final_max_abs_distance_error": e,
+        "shape_error": se,
+        "mirror_shape_error": me,
+        "convergence_time": convergence_time(result.t, max_zt, tolerances.distance),
+        "min_pair_distance": result.min_pair_distance,
+        "min_pair_time": result.min_pair_distance_time,
+        "min_pair_agents": f"{names[i]}-{names[j]}",
+        "peak_command": _peak_command(result),
+        "final_energy": float(result.total_energy[-1]),
+        "nsteps": int(result.solver_stats.get("nsteps", 0)),
+    }

@@ -1,0 +1,204 @@
+"""Studies: the outcome rules on constructed states whose answer is known, reproducible run
+plans, and real executions on a ``distributed.LocalCluster`` of two worker processes."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import formatrix as fx
+from formatrix.studies import Tolerances, classify, convergence_time, load_study, shape_errors, study_from_dict
+from formatrix.studies.execute import COLUMNS, chunk_path, read_table, run_chunk, run_study
+
+from paper_data import G1_EDGES, SHAPE
+
+
+def _turn(points, angle, offset):
+    c, s = np.cos(angle), np.sin(angle)
+    return points @ np.array([[c, s], [-s, c]]) + offset
+
+
+def _edge_errors(positions):
+    return fx.distances(positions, G1_EDGES) - 1.5
+
+
+def _reflect(point, a, b):
+    """``point`` reflected in the line through ``a`` and ``b``."""
+    u = (b - a) / np.linalg.norm(b - a)
+    p = point - a
+    return a + 2 * (p @ u) * u - p
+
+
+# ---------------------------------------------------------------- outcome rules
+def test_target_moved_and_turned_is_converged():
+    r = _turn(SHAPE, 0.7, [3.0, -2.0])
+    e = np.max(np.abs(_edge_errors(r)))
+    se, me = shape_errors(r, SHAPE)
+    assert e < 1e-12 and se < 1e-12 and me > 0.5
+    assert classify("success", e, se, me) == "converged"
+
+
+def test_exact_mirror_image_of_the_paper_target_is_mirror():
+    mirror = _turn(SHAPE * [-1.0, 1.0], -0.3, [1.0, 5.0])       # reflected in the y axis, then moved
+    e = np.max(np.abs(_edge_errors(mirror)))
+    se, me = shape_errors(mirror, SHAPE)
+    assert e < 1e-12 and me < 1e-12 and se > 0.5
+    assert classify("success", e, se, me) == "mirror"
+
+
+def test_fold_over_an_edge_is_folded_and_puts_two_agents_on_one_point():
+    # agent 4 (index 3) flipped over edge (2, 5) lands on agent 3 (index 2): every edge length is kept
+    r = SHAPE.copy()
+    r[3] = _reflect(SHAPE[3], SHAPE[1], SHAPE[4])
+    assert np.max(np.abs(_edge_errors(r))) < 1e-12
+    assert np.linalg.norm(r[3] - r[2]) < 1e-12 and {2, 3} not in [set(e) for e in G1_EDGES]
+    se, me = shape_errors(r, SHAPE)
+    assert se > 0.1 and me > 0.1
+    assert classify("success", 0.0, se, me) == "folded"
+    # a run heading there stops on the contact of 3 and 4: folded, not a collision
+    assert classify("collision", 0.02, se, me, contact_adjacent=False) == "folded"
+    # a fold of agent 6 over edge (3, 5), 30 % of the way, and nearly right edges: still folded at t_end
+    r2 = SHAPE.copy()
+    r2[5] = _reflect(SHAPE[5], SHAPE[2], SHAPE[4])
+    se2, me2 = shape_errors(r2, SHAPE)
+    assert classify("success", 0.05, se2, me2) == "folded"
+
+
+def test_collision_stalled_failed_invalid():
+    tol = Tolerances()
+    assert classify("collision", 0.8, 1.0, 1.0, contact_adjacent=False) == "collision"   # edges far from z*
+    assert classify("collision", 0.01, 1.0, 1.0, contact_adjacent=True) == "collision"   # an edge's agents met
+    assert classify("success", 0.5, 0.3, 0.9) == "stalled"
+    assert classify("success", 0.05, 0.01, 0.9) == "stalled"              # right shape, edges not yet right
+    assert classify("success", 2 * tol.distance, 0.01, 0.9) == "stalled"
+    assert classify("success", 2 * tol.distance, 0.01, 0.9, tolerances=Tolerances(distance=0.05)) == "converged"
+    for st in ("solver_failure", "non_finite", "degenerate"):
+        assert classify(st, np.nan, np.nan, np.nan) == "failed"
+    assert classify("invalid", np.nan, np.nan, np.nan) == "invalid"
+    with pytest.raises(fx.FormatrixValueError, match="fold"):
+        Tolerances(distance=0.2, fold=0.1)
+
+
+def test_convergence_time_is_the_last_entry_below_tolerance():
+    t = np.linspace(0, 10, 11)
+    e = np.array([1, 0.5, 0.001, 0.02, 0.009, 0.008, 0.001, 0, 0, 0, 0])
+    assert convergence_time(t, e, 0.01) == 4.0
+    assert convergence_time(t, np.zeros(11), 0.01) == 0.0
+    assert np.isnan(convergence_time(t, np.r_[np.zeros(10), np.nan], 0.01))
+
+
+# ---------------------------------------------------------------- study plans
+def _doc(runs=6, t_end=0.4, chunk=2, **extra):
+    doc = {"name": "tiny-study", "runs": runs, "seed": 3,
+           "scenario": {"extends": "paper-leader", "simulation": {"t_end": t_end, "output_dt": 0.05}},
+           "perturb": {"positions": 0.2, "velocities": 0.05, "angles_deg": 5.0},
+           "vary": [{"key": "ecb.mu", "uniform": [5, 20]}, {"key": "ecb.damping", "choice": [10.0, 20.0]}],
+           "execution": {"engine": "numpy", "chunk_size": chunk}}
+    doc.update(extra)
+    return doc
+
+
+def test_run_plans_depend_only_on_seed_and_run_index():
+    a = study_from_dict(_doc(runs=20, chunk=3))
+    b = study_from_dict(_doc(runs=20, chunk=7))
+    for q in (19, 0, 11, 3):                       # any order
+        (va, ra), (vb, rb) = a.run_plan(q), b.run_plan(q)
+        assert va == vb
+        ia = a.initial_state(a.scenario_for(va), ra, va)
+        ib = b.initial_state(b.scenario_for(vb), rb, vb)
+        np.testing.assert_array_equal(ia.positions, ib.positions)
+        np.testing.assert_array_equal(ia.angles, ib.angles)
+    assert a.hash == b.hash                        # chunking is not part of what the runs are
+    assert a.run_plan(1)[0] != a.run_plan(2)[0]
+    assert study_from_dict(_doc(runs=20, seed=4)).hash != a.hash
+
+
+def test_grid_runs_are_cells_times_runs_in_file_order():
+    st = study_from_dict(_doc(runs=2, vary=[], grid={"controller.leader.KPa": [10.0, 20.0, 30.0],
+                                                      "perturb.positions": [0.0, 0.5]}))
+    assert st.n_runs == 12 and st.factor_keys == ["controller.leader.KPa", "perturb.positions"]
+    cells = [tuple(st.run_plan(q)[0].values()) for q in range(12)]
+    assert cells[:4] == [(10.0, 0.0), (10.0, 0.0), (10.0, 0.5), (10.0, 0.5)]
+    assert cells[-1] == (30.0, 0.5)
+    v, rng = st.run_plan(0)
+    ini = st.initial_state(st.scenario_for(v), rng, v)      # perturbation scale 0: the scenario's start
+    np.testing.assert_array_equal(ini.positions, st.base_scenario().problem.initial.positions)
+    assert st.scenario_for(st.run_plan(11)[0]).problem.closed_loop.external.KPa is not None
+
+
+def test_built_in_studies_load():
+    assert set(fx.studies.list_studies()) >= {"paper-leader-robustness", "paper-position-gains"}
+    st = load_study("paper-position-gains", engine="numpy")
+    assert st.n_runs == 4 * 15 and st.engine == "numpy"
+
+
+def test_scenario_extends_a_path_relative_to_the_study_file(tmp_path):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "mine.toml").write_text('extends = "paper-leader"\n[ecb]\nmu = 7.5\n')
+    (tmp_path / "s.toml").write_text('runs = 2\n[scenario]\nextends = "sub/mine.toml"\n[scenario.ecb]\ndamping = 5.0\n')
+    st = load_study(tmp_path / "s.toml")
+    assert st.scenario_config["ecb"]["mu"] == 7.5 and st.scenario_config["ecb"]["damping"] == 5.0
+
+
+# ---------------------------------------------------------------- execution on Dask
+@pytest.fixture(scope="module")
+def client():
+    distributed = pytest.importorskip("distributed")
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                       silence_logs=40)
+    cl = distributed.Client(cluster)
+    yield cl
+    cl.close()
+    cluster.close()
+
+
+def _table(out):
+    return read_table(out).drop(columns=["wall_time_s"])
+
+
+def test_table_is_the_same_for_any_chunking_and_worker_count(client, tmp_path):
+    serial = study_from_dict(_doc(runs=4, chunk=4))
+    one = run_chunk(serial, 0).to_pandas().drop(columns=["wall_time_s"])     # one process, one chunk
+    runs = {}
+    for chunk in (2, 3):
+        st = study_from_dict(_doc(runs=4, chunk=chunk))
+        res = run_study(st, client, out=tmp_path / f"c{chunk}")
+        assert res.chunks_run == st.n_chunks == 2 and sum(res.counts.values()) == 4
+        runs[chunk] = _table(tmp_path / f"c{chunk}")
+    for table in runs.values():
+        pd.testing.assert_frame_equal(table, one.reset_index(drop=True))
+    assert list(one.columns) == [c for c in COLUMNS if c != "wall_time_s"] + ["ecb.mu", "ecb.damping"]
+    assert one["run"].tolist() == list(range(4))
+
+
+def test_interrupted_study_resumes_and_keeps_finished_chunks(client, tmp_path):
+    st = study_from_dict(_doc(chunk=2))
+    out = tmp_path / "s"
+    seen = []
+
+    def stop_after_first(info):
+        seen.append(info["done"])
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_study(st, client, out=out, progress=stop_after_first)
+    kept = sorted(os.listdir(out / "runs"))
+    assert len(kept) == 1 and not any(n.startswith(".") for n in kept)
+    # a stale temporary file of a killed writer is ignored and does not count
+    (out / "runs" / ".tmp-dead.parquet").write_bytes(b"half a file")
+    res = run_study(st, client, out=out)
+    assert res.chunks_kept == 1 and res.chunks_run == st.n_chunks - 1
+    table = _table(out)
+    assert table["run"].tolist() == list(range(st.n_runs))
+    again = run_study(st, client, out=out)                      # all done: nothing runs
+    assert again.chunks_run == 0 and again.counts == res.counts
+    # another study refuses the folder
+    with pytest.raises(fx.StudyError, match="another study"):
+        run_study(study_from_dict(_doc(chunk=2, seed=9)), client, out=out)
+    # the same study with another chunk size too
+    with pytest.raises(fx.StudyError, match="chunk_size"):
+        run_study(study_from_dict(_doc(chunk=3)), client, out=out)
+    assert os.path.isfile(chunk_path(out, 0)) or os.path.isfile(chunk_path(out, 1))
