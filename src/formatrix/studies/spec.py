@@ -317,8 +317,8 @@ def load_study(name_or_path, *, engine: str | None = None, chunk_size: int | Non
     ``engine`` and ``chunk_size`` replace the file's ``[execution]`` values.
 
     >>> st = load_study("paper-leader-robustness")
-    >>> st.n_runs > 0, st.factor_keys
-    (True, [])
+    >>> st.n_runs, st.factor_keys
+    (400, ['perturb.positions'])
     """
     s = os.fspath(name_or_path)
     if os.path.isfile(s):
