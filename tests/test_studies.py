@@ -4,6 +4,7 @@ plans, and real executions on a ``distributed.LocalCluster`` of two worker proce
 from __future__ import annotations
 
 import os
+import signal
 
 import numpy as np
 import pandas as pd
@@ -91,9 +92,10 @@ def test_convergence_time_is_the_last_entry_below_tolerance():
 
 
 # ---------------------------------------------------------------- study plans
-def _doc(runs=6, t_end=0.4, chunk=2, **extra):
+def _doc(runs=6, t_end=0.3, chunk=2, **extra):
     doc = {"name": "tiny-study", "runs": runs, "seed": 3,
-           "scenario": {"extends": "paper-leader", "simulation": {"t_end": t_end, "output_dt": 0.05}},
+           "scenario": {"extends": "paper-leader",
+                        "simulation": {"t_end": t_end, "output_dt": 0.05, "rtol": 1e-6, "atol": 1e-8}},
            "perturb": {"positions": 0.2, "velocities": 0.05, "angles_deg": 5.0},
            "vary": [{"key": "ecb.mu", "uniform": [5, 20]}, {"key": "ecb.damping", "choice": [10.0, 20.0]}],
            "execution": {"engine": "numpy", "chunk_size": chunk}}
@@ -202,3 +204,20 @@ def test_interrupted_study_resumes_and_keeps_finished_chunks(client, tmp_path):
     with pytest.raises(fx.StudyError, match="chunk_size"):
         run_study(study_from_dict(_doc(chunk=3)), client, out=out)
     assert os.path.isfile(chunk_path(out, 0)) or os.path.isfile(chunk_path(out, 1))
+
+
+def test_a_killed_worker_is_replaced_and_every_run_finishes(client, tmp_path):
+    st = study_from_dict(_doc(runs=6, chunk=1, t_end=0.6))
+    killed = []
+
+    def kill_a_busy_worker(info):
+        if not killed:
+            pid = sorted(client.run(os.getpid).values())[0]
+            os.kill(pid, signal.SIGKILL)               # a worker process dies mid-study
+            killed.append(pid)
+
+    res = run_study(st, client, out=tmp_path / "k", progress=kill_a_busy_worker)
+    assert killed and res.chunks_run == 6 and sum(res.counts.values()) == 6
+    assert _table(tmp_path / "k")["run"].tolist() == list(range(6))
+    serial = run_chunk(study_from_dict(_doc(runs=6, chunk=6, t_end=0.6)), 0).to_pandas().drop(columns=["wall_time_s"])
+    pd.testing.assert_frame_equal(_table(tmp_path / "k"), serial)

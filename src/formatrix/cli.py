@@ -8,9 +8,12 @@
     formatrix margins SCENARIO|FILE --out DIR [--factors LIST] [--resolution R] [--t-end T]
     formatrix plot RESULT.nc --out DIR [--force] [--animation]
     formatrix report DIR... --out FILE.html [--force] [--title TITLE]
+    formatrix study STUDY|FILE --out DIR [--workers N | --scheduler ADDRESS] [--engine E] [--chunk-size N]
+    formatrix study --report DIR
 
 Exit codes: 0 success, 1 a run that did not complete (collision, solver failure,
-interrupt: the partial result is still written), 2 bad input. Errors are one line on
+interrupt: the partial result is still written), 2 bad input, 130 interrupted (a study keeps
+its finished chunks: the same command resumes it). Errors are one line on
 stderr (``formatrix: error: ...``); ``--debug`` shows the traceback.
 """
 
@@ -182,9 +185,73 @@ def _timing_text(timings) -> str:
 
 def _cmd_list(args, rep):
     from .scenarios import list_scenarios
+    from .studies import list_studies
 
     for name, desc in list_scenarios().items():
         print(f"{name:28s} {desc}")
+    print("\n# studies (formatrix study NAME --out DIR)")
+    for name, desc in list_studies().items():
+        print(f"{name:28s} {desc}")
+    return EXIT_OK
+
+
+def _duration(s: float) -> str:
+    if not s == s or s == float("inf"):
+        return "?"
+    s = int(round(s))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def _study_progress(rep, name):
+    state = {"last": 0.0}
+
+    def cb(info):
+        now = time.perf_counter()
+        if rep.quiet or (now - state["last"] < 2.0 and info["done"] < info["total"]):
+            return
+        state["last"] = now
+        counts = ", ".join(f"{k} {v}" for k, v in info["counts"].items() if v)
+        rep.info(f"study {name}: {info['done']}/{info['total']} runs ({100 * info['done'] / info['total']:.0f} %), "
+                 f"{info['rate']:.3g} runs/s, ETA {_duration(info['eta_s'])}; {counts}")
+    return cb
+
+
+def _cmd_study(args, rep):
+    from .studies import load_study, run_study
+    from .studies.summary import format_summary, write_study_outputs
+
+    if args.report is not None:
+        if args.study is not None or args.out is not None:
+            raise _UsageError("--report DIR redraws an existing study's outputs; give no STUDY and no --out with it")
+        summary = write_study_outputs(args.report)
+        print(format_summary(summary))
+        rep.info(f"formatrix: summary.json, figures/ and report.html redrawn in {args.report}")
+        return EXIT_OK
+    if args.study is None or args.out is None:
+        raise _UsageError("formatrix study needs STUDY|FILE and --out DIR (or --report DIR)")
+    if args.scheduler is not None and args.workers is not None:
+        raise _UsageError("--workers sizes the local cluster; with --scheduler the cluster is yours, give one of them")
+    if args.workers is not None and args.workers < 1:
+        raise _UsageError(f"--workers must be >= 1, got {args.workers}")
+    study = load_study(args.study, engine=args.engine, chunk_size=args.chunk_size)
+    where = args.scheduler or f"a local cluster of {args.workers or os.cpu_count()} processes"
+    rep.info(f"formatrix: study {study.name}: {study.n_runs} runs in {study.n_chunks} chunks of {study.chunk_size} "
+             f"({study.engine} engine) on {where} -> {os.path.abspath(args.out)}")
+    try:
+        res = run_study(study, out=args.out, scheduler=args.scheduler, workers=args.workers,
+                        progress=_study_progress(rep, study.name), force=args.force)
+    except KeyboardInterrupt:
+        print(f"formatrix: study {study.name} interrupted; finished chunks are kept in {args.out}/runs, "
+              "run the same command to resume", file=sys.stderr)
+        return 130
+    if res.chunks_kept:
+        rep.info(f"formatrix: resumed: {res.chunks_kept} finished chunks kept, {res.chunks_run} run now")
+    if res.chunks_run:
+        rep.info(f"formatrix: {res.chunks_run} chunks in {res.wall_time_s:.1f} s "
+                 f"({(res.n_runs * res.chunks_run / study.n_chunks) / res.wall_time_s:.3g} runs/s)")
+    summary = write_study_outputs(args.out, figures=not args.no_figures)
+    print(format_summary(summary))
+    rep.info(f"formatrix: table runs/, summary.json, figures/ and report.html in {os.path.abspath(args.out)}")
     return EXIT_OK
 
 
@@ -426,6 +493,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, metavar="DIR")
     s.add_argument("--force", action="store_true")
     s.set_defaults(func=_cmd_bondgraph)
+    s = sub.add_parser("study", parents=[common], help="run a study (many runs, outcome classes) on Dask; "
+                       "write the Parquet table, summary.json, figures, report.html",
+                       description="Run a study file (or a built-in study) as chunks of runs on Dask. A rerun "
+                       "with the same --out resumes: finished chunks are kept. Exit codes: 0 done, 2 bad input, "
+                       "130 interrupted (finished chunks kept).")
+    s.add_argument("study", nargs="?", metavar="STUDY|FILE", help="a built-in study name or a study TOML file")
+    s.add_argument("--out", metavar="DIR", help="output folder (study.json, runs/, summary.json, figures/, report.html)")
+    s.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="worker processes of the local cluster (default: one per core)")
+    s.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="connect to an existing Dask scheduler (e.g. tcp://10.0.0.5:8786) instead")
+    s.add_argument("--engine", choices=("auto", "numpy", "jax"), default=None,
+                   help="replace the study's engine (auto: jax when installed)")
+    s.add_argument("--chunk-size", type=int, default=None, metavar="N", help="runs per task")
+    s.add_argument("--force", action="store_true", help="start over in a folder of another study")
+    s.add_argument("--no-figures", action="store_true", help="write the table and summary.json only")
+    s.add_argument("--report", default=None, metavar="DIR",
+                   help="redraw summary.json, figures and report.html of DIR from its Parquet table")
+    s.set_defaults(func=_cmd_study)
     return p
 
 

@@ -59,9 +59,14 @@ def schema(study: Study):
                pa.field("final_positions", pa.list_(pa.float64()))]
     for f in study.grid + study.factors:
         fields.append(pa.field(f.key, pa.float64() if _numeric(f) else pa.string()))
-    n, d = np.shape(study.base_scenario().problem.initial.positions)
-    meta = {"formatrix.study_hash": study.hash, "formatrix.units": json.dumps(UNITS),
-            "formatrix.agents": json.dumps([n, d])}
+    sc = study.base_scenario()
+    n, d = np.shape(sc.problem.initial.positions)
+    meta = {"formatrix.study_hash": study.hash, "formatrix.study_name": study.name,
+            "formatrix.units": json.dumps(UNITS), "formatrix.agents": json.dumps([n, d]),
+            "formatrix.agent_names": json.dumps(list(sc.graph.names)),
+            "formatrix.edges": json.dumps(np.asarray(sc.graph.edges).tolist()),
+            "formatrix.shape": json.dumps(None if sc.shape is None else np.asarray(sc.shape).tolist()),
+            "formatrix.factors": json.dumps(study.factor_keys)}
     return pa.schema(fields, metadata=meta)
 
 
@@ -202,7 +207,13 @@ def read_table(out):
     if not os.path.isdir(folder) or not any(n.endswith(".parquet") for n in os.listdir(folder)):
         raise StudyError(f"{out}: no run table (no {os.path.join('runs', 'chunk-*.parquet')}); run the study first")
     table = pds.dataset(folder, format="parquet").to_table()
-    return table.to_pandas().sort_values("run", kind="stable").reset_index(drop=True)
+    df = table.to_pandas().sort_values("run", kind="stable").reset_index(drop=True)
+    for k, v in (table.schema.metadata or {}).items():
+        key = k.decode()
+        if key.startswith("formatrix."):
+            key = key.removeprefix("formatrix.")
+            df.attrs[key] = v.decode() if key in ("study_hash", "study_name") else json.loads(v)
+    return df
 
 
 @dataclass(frozen=True)

@@ -60,7 +60,7 @@ class Tolerances:
 
     distance: float = 0.01
     shape: float = 0.05
-    fold: float = 0.15
+    fold: float = 0.25
 
     def __post_init__(self):
         for name in ("distance", "shape", "fold"):
