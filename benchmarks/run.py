@@ -25,6 +25,9 @@ latency    torques from a measured state, 6-robot paper team: the controller alo
 solvers    the DOP853 loop against diffrax's Dopri8 + PIDController over 256 runs: throughput,
            compile time, steps (why DOP853 is the JAX default).
 sweep      how cost grows with n (rhs, numpy and JAX) and with the number of runs (JAX batch).
+study      a study of paper-leader (perturbed starts) on a LocalCluster of 1 and 2 worker processes
+           against simulate_batch on the same runs: the 1 -> 2 scaling and the machinery's
+           overhead (benchmarks/study.py).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ sys.path.insert(0, HERE)
 import numpy as np  # noqa: E402
 
 import formatrix as fx  # noqa: E402
+from study import bench_study  # noqa: E402
 
 TOL = {"simulation": {"rtol": 1e-6, "atol": 1e-9}}
 SEED = 2024
@@ -455,13 +459,17 @@ def table(out):
                      f"({sv['diffrax_mean_steps']:.0f} steps, {fmt(sv['diffrax_compile_s'])} compile) | DOP853 loop "
                      f"{fmt(sv['dop853_s'])} ({sv['dop853_mean_steps']:.0f} steps, {fmt(sv['dop853_compile_s'])} compile) | "
                      f"{sv['dop853_speedup']:.1f}x | keep DOP853 only if faster | {'yes' if sv['dop853_speedup'] > 1 else 'no'} |")
+    if out.get("study"):
+        from study import table_row
+
+        lines.append(table_row(out["study"]))
     return "\n".join(lines)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats and a 2,000-run batch")
-    ap.add_argument("--only", default="single,batch,rhs60k,run100k,latency,solvers,sweep")
+    ap.add_argument("--only", default="single,batch,rhs60k,run100k,latency,solvers,sweep,study")
     ap.add_argument("--runs", type=int, default=None, help="batch size (default 10,000; 2,000 with --quick)")
     ap.add_argument("--out", default=os.path.join(HERE, "results.json"))
     ap.add_argument("--child-run100k", default=None, help=argparse.SUPPRESS)
@@ -483,7 +491,8 @@ def main(argv=None):
              ("rhs60k", lambda: bench_rhs60k(10 if args.quick else 20, out)),
              ("latency", lambda: bench_latency(out)),
              ("solvers", lambda: bench_solvers(out) if have_jax() else None),
-             ("sweep", lambda: bench_sweep(args.quick, out))]
+             ("sweep", lambda: bench_sweep(args.quick, out)),
+             ("study", lambda: bench_study(out, runs=16 if args.quick else 32))]
     for name, fn in steps:
         if name not in only:
             continue

@@ -112,6 +112,7 @@ CASES = [
     ("study: grid too large", "a [grid] of 10^4 x 10^4 points, runs = 10", study(grid={"ecb.mu": list(range(1, 10001)), "ecb.damping": list(range(1, 10001))}), E.StudyError),
     ("study: scenario error", "`mu = -1` in [scenario.ecb]", study(scenario={"extends": "paper-leader", "ecb": {"mu": -1.0}}), E.StudyError),
     ("study: negative perturbation", "`positions = -0.3` in [perturb]", study(perturb={"positions": -0.3}), E.StudyError),
+    ("study: engine and method", "engine = \"jax\" with `method = \"RK45\"`", study(execution={"engine": "jax"}, scenario={"extends": "paper-leader", "simulation": {"method": "RK45"}}), E.StudyError),
     ("unknown study", "load_study(\"paper-leader-robustnes\")", lambda: fx.studies.load_study("paper-leader-robustnes"), E.StudyError),
 ]
 

@@ -221,3 +221,17 @@ def test_a_killed_worker_is_replaced_and_every_run_finishes(client, tmp_path):
     assert _table(tmp_path / "k")["run"].tolist() == list(range(6))
     serial = run_chunk(study_from_dict(_doc(runs=6, chunk=6, t_end=0.6)), 0).to_pandas().drop(columns=["wall_time_s"])
     pd.testing.assert_frame_equal(_table(tmp_path / "k"), serial)
+
+
+@pytest.mark.parametrize("doc", ["README.md", "docs/studies.md"])
+def test_the_documented_study_files_are_valid(doc):
+    import pathlib
+    import re
+    import tomllib
+
+    text = (pathlib.Path(__file__).resolve().parents[1] / doc).read_text()
+    blocks = re.findall(r"```toml\n(.*?)```", text, flags=re.S)
+    assert blocks
+    for block in blocks:
+        st = study_from_dict(tomllib.loads(block))
+        assert st.n_runs >= 1

@@ -442,8 +442,15 @@ def study_from_dict(doc: dict, *, label: str = "<dict>", base_dir=None, engine: 
     eng = engine if engine is not None else ex.get("engine", "auto")
     if eng not in ("auto", "numpy", "jax"):
         raise StudyError(f"{label}: the engine must be 'auto', 'numpy' or 'jax', got {eng!r}")
+    has_jax = importlib.util.find_spec("jax") is not None
     if eng == "auto":
-        eng = "jax" if importlib.util.find_spec("jax") and sc.problem.solver.method == "DOP853" else "numpy"
+        eng = "jax" if has_jax and sc.problem.solver.method == "DOP853" else "numpy"
+    elif eng == "jax" and not has_jax:
+        raise StudyError(f"{label}: engine 'jax' is not installed; install it with `pip install formatrix[jax]`, "
+                         "or use engine 'numpy'")
+    elif eng == "jax" and sc.problem.solver.method != "DOP853":
+        raise StudyError(f"{label}: engine 'jax' integrates with DOP853, the scenario asks for "
+                         f"[simulation].method = {sc.problem.solver.method!r}; use engine 'numpy' or method 'DOP853'")
     if perturb["angles_deg"] and sc.problem.initial.angles is None:
         raise StudyError(f"{label}: [perturb].angles_deg perturbs headings; the scenario's robots "
                          f"({sc.config.get('agents', {}).get('model', 'point_mass')}) have none")

@@ -187,7 +187,7 @@ def _histogram(df, column, xlabel, title):
     ax.set_xlabel(xlabel)
     ax.set_ylabel("runs")
     missing = int((~finite).sum())
-    ax.set_title(f"{title}: {column.replace('_', ' ')}" + (f" ({missing} runs: none)" if missing else ""))
+    ax.set_title(f"{title}: {column.replace('_', ' ')}" + (f" ({missing} runs have none)" if missing else ""))
     if present:
         ax.legend(fontsize=8)
     return fig

@@ -1,0 +1,111 @@
+"""The study row of the benchmarks: a study of paper-leader from perturbed starts run on a
+``distributed.LocalCluster`` of 1 and of 2 worker processes (throughput, the 1 -> 2 ratio), and
+the same runs through :func:`formatrix.simulate_batch` in this process (the overhead of the
+study machinery: Dask, the full results the outcome needs, the metrics, Parquet).
+
+    python benchmarks/study.py [--runs 32] [--t-end 5] [--engine numpy]
+
+Workers are started and warmed up (formatrix imported, the scenario built, one run done)
+before the clock starts, so the figures are steady-state rates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+import tempfile
+import time
+
+
+def _study(runs, t_end, engine, chunk):
+    from formatrix.studies import study_from_dict
+
+    return study_from_dict({"name": "bench-study", "runs": runs, "seed": 2024,
+                            "scenario": {"extends": "paper-leader", "simulation": {"t_end": t_end}},
+                            "perturb": {"positions": 0.3, "velocities": 0.1},
+                            "execution": {"engine": engine, "chunk_size": chunk}})
+
+
+def _warm_worker(study):
+    from formatrix.studies import run_chunk
+
+    run_chunk(study, 0)
+
+
+def _rss_bytes():
+    import psutil
+
+    return psutil.Process().memory_info().rss
+
+
+def _warm(client, study):
+    client.run(_warm_worker, _study(1, 0.2, study.engine, 1))
+
+
+def bench_study(out, runs=32, t_end=5.0, engine="numpy", chunk=2):
+    from distributed import Client, LocalCluster
+
+    import formatrix as fx
+
+    study = _study(runs, t_end, engine, chunk)
+    row = {"runs": runs, "t_end_s": t_end, "engine": engine, "chunk_size": chunk}
+    for workers in (1, 2):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
+        client = Client(cluster)
+        folder = tempfile.mkdtemp(prefix="formatrix-bench-study-")
+        try:
+            _warm(client, study)
+            t0 = time.perf_counter()
+            res = fx.run_study(study, client, out=folder)
+            row[f"workers{workers}_s"] = time.perf_counter() - t0
+            row[f"workers{workers}_runs_per_s"] = runs / row[f"workers{workers}_s"]
+            row[f"workers{workers}_counts"] = res.counts
+            row[f"workers{workers}_rss_bytes"] = max(client.run(_rss_bytes).values())
+        finally:
+            client.close()
+            cluster.close()
+            shutil.rmtree(folder, ignore_errors=True)
+    # the same runs, directly: one simulate_batch over the same perturbed initial states
+    sc = study.base_scenario()
+    initials = []
+    for q in range(runs):
+        values, rng = study.run_plan(q)
+        initials.append(study.initial_state(sc, rng, values))
+    fx.simulate_batch(sc, initials[:1], engine=engine, t_end=0.2)            # warm (jit for jax)
+    t0 = time.perf_counter()
+    fx.simulate_batch(sc, initials, engine=engine)
+    row["direct_s"] = time.perf_counter() - t0
+    row["scaling_1_to_2"] = row["workers1_s"] / row["workers2_s"]
+    row["overhead_vs_direct"] = row["workers1_s"] / row["direct_s"] - 1.0
+    out["study"] = row
+    return row
+
+
+def table_row(s) -> str:
+    return (f"| study: {s['runs']} paper-leader runs, {s['t_end_s']:g} s ({s['engine']}) | simulate_batch directly "
+            f"{s['direct_s']:.1f} s | 1 worker {s['workers1_runs_per_s']:.3g} runs/s, 2 workers "
+            f"{s['workers2_runs_per_s']:.3g} runs/s | {s['scaling_1_to_2']:.2f}x from 1 to 2, overhead "
+            f"{100 * s['overhead_vs_direct']:+.0f} % | >= 1.8x, <= 10 % | "
+            f"{'yes' if s['scaling_1_to_2'] >= 1.8 and s['overhead_vs_direct'] <= 0.10 else 'no'} |")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--runs", type=int, default=32)
+    ap.add_argument("--t-end", type=float, default=5.0)
+    ap.add_argument("--engine", default="numpy", choices=("numpy", "jax"))
+    ap.add_argument("--chunk-size", type=int, default=2)
+    args = ap.parse_args(argv)
+    out = {}
+    bench_study(out, args.runs, args.t_end, args.engine, args.chunk_size)
+    print(json.dumps(out["study"], indent=2))
+    print(table_row(out["study"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
