@@ -61,11 +61,14 @@ def test_fold_over_an_edge_is_folded_and_puts_two_agents_on_one_point():
     assert classify("success", 0.0, se, me) == "folded"
     # a run heading there stops on the contact of 3 and 4: folded, not a collision
     assert classify("collision", 0.02, se, me, contact_adjacent=False) == "folded"
-    # a fold of agent 6 over edge (3, 5), 30 % of the way, and nearly right edges: still folded at t_end
+    # agent 6 folded over edge (3, 5) onto agent 2, at t_end: folded once the edges are right,
+    # stalled while they are not (a transient is not a fold)
     r2 = SHAPE.copy()
     r2[5] = _reflect(SHAPE[5], SHAPE[2], SHAPE[4])
+    assert np.linalg.norm(r2[5] - r2[1]) < 1e-12
     se2, me2 = shape_errors(r2, SHAPE)
-    assert classify("success", 0.05, se2, me2) == "folded"
+    assert classify("success", 0.005, se2, me2) == "folded"
+    assert classify("success", 0.05, se2, me2) == "stalled"
 
 
 def test_collision_stalled_failed_invalid():

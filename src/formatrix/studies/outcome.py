@@ -12,9 +12,10 @@ outcome       rule
 invalid       the initial state is not admissible (status ``invalid``)
 failed        the solver gave up or the state broke (``solver_failure``, ``non_finite``,
               ``degenerate``, ``interrupted``)
-folded        stopped on the contact of two *non-adjacent* agents with ``e <= fold``;
-              or reached t_end with ``e <= fold`` at a shape congruent to neither the
-              target nor its mirror image
+folded        stopped on the contact of two *non-adjacent* agents with ``e <= fold``
+              (edges converging to right: a fold puts them on one point); or reached
+              t_end with ``e <= distance`` at a shape congruent to neither the target
+              nor its mirror image
 collision     stopped on a contact otherwise (an edge's agents, or ``e > fold``)
 converged     reached t_end, ``e <= distance`` and ``shape_error <= shape``
 mirror        reached t_end, ``e <= distance`` and only ``mirror_shape_error <= shape``
@@ -54,8 +55,8 @@ class Tolerances:
     shape : float [m]
         Largest RMS shape error (after rotation + translation) of a shape that matches.
     fold : float [m]
-        Largest final |zt| of a formation whose edges are "right or converging to right"
-        (folds, and the contacts they cause).
+        Largest |zt| at the contact of two non-adjacent agents for the edges to count as
+        "converging to right" (the contact a fold causes) rather than a collision.
     """
 
     distance: float = 0.01
@@ -163,7 +164,7 @@ def classify(status: str, final_max_abs_zt: float, shape_error: float, mirror_sh
         return "converged"
     if right and mirror:
         return "mirror"
-    if near and not match and not mirror:
+    if right and not match and not mirror:
         return "folded"
     return "stalled"
 
