@@ -82,6 +82,14 @@ def run_chunk(study: Study, index: int):
     """Run chunk ``index`` of ``study`` and return its rows as a ``pyarrow.Table`` sorted by run.
 
     Runs with the same factor values share one :func:`simulate_batch` call.
+
+    >>> from formatrix.studies import study_from_dict
+    >>> st = study_from_dict({"runs": 2, "scenario": {"extends": "paper-leader",
+    ...                       "simulation": {"t_end": 0.1, "rtol": 1e-6, "atol": 1e-8}},
+    ...                       "perturb": {"positions": 0.1}, "execution": {"engine": "numpy"}})
+    >>> table = run_chunk(st, 0)
+    >>> table.num_rows, table.column("run").to_pylist(), table.column("outcome").to_pylist()
+    (2, [0, 1], ['stalled', 'stalled'])
     """
     import pyarrow as pa
 

@@ -89,7 +89,18 @@ def summarize(df: pd.DataFrame) -> dict:
     and ``rates`` per outcome (``rate``, Wilson 95 % ``low`` / ``high``), quantiles of
     ``convergence_time`` [s] and ``min_pair_distance`` [m], ``folded_pairs`` (which agents met
     in folded runs), ``runs_per_s`` of the workers and, per factor, the outcome rates by value
-    (or by quintile bin)."""
+    (or by quintile bin).
+
+    >>> import pandas as pd
+    >>> df = pd.DataFrame({"run": [0, 1, 2], "outcome": ["converged", "converged", "folded"],
+    ...                    "convergence_time": [40.0, 42.0, float("nan")], "min_pair_distance": [0.9, 0.8, 0.05],
+    ...                    "min_pair_agents": ["1-2", "2-4", "3-4"], "wall_time_s": [1.0, 1.0, 1.0]})
+    >>> s = summarize(df)
+    >>> s["counts"]["converged"], round(s["rates"]["folded"]["rate"], 3), s["folded_pairs"]
+    (2, 0.333, {'3-4': 1})
+    >>> s["convergence_time_s"]["q50"], s["convergence_time_s"]["n_nan"]
+    (41.0, 1)
+    """
     counts = {o: int((df["outcome"] == o).sum()) for o in OUTCOMES}
     factors = list(df.attrs.get("factors", []))
     per_factor = {}
