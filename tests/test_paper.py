@@ -18,7 +18,8 @@ pytestmark = pytest.mark.slow
 def reproduced(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
     # two worker processes: the three runs are independent (the sequential path is the same function)
-    rc = main(["--quiet", "reproduce", "--out", str(out), "--force", "--no-animation", "--jobs", "2"])
+    rc = main(["--quiet", "reproduce", "--out", str(out), "--force", "--no-animation", "--jobs", "2",
+               "--study-runs", "0"])
     assert rc == 0
     return out
 

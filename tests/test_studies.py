@@ -3,6 +3,7 @@ plans, and real executions on a ``distributed.LocalCluster`` of two worker proce
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 
@@ -207,6 +208,16 @@ def test_interrupted_study_resumes_and_keeps_finished_chunks(client, tmp_path):
     with pytest.raises(fx.StudyError, match="chunk_size"):
         run_study(study_from_dict(_doc(chunk=3)), client, out=out)
     assert os.path.isfile(chunk_path(out, 0)) or os.path.isfile(chunk_path(out, 1))
+
+
+def test_the_study_section_of_reproduce(client, tmp_path):
+    from formatrix.cli import _Reporter, paper_study
+
+    entry = paper_study(tmp_path / "study", _Reporter(True), 1, t_end=0.3, engine="numpy", client=client)
+    assert ("summary.json", "study/summary.json") in entry.links
+    assert json.loads((tmp_path / "study" / "summary.json").read_text())["runs"] == 4      # 4 perturbation scales
+    assert [os.path.basename(f) for f in entry.figures][:2] == ["outcomes.png", "outcome_rate_vs_perturb.positions.png"]
+    assert all(os.path.isfile(f) for f in entry.figures)
 
 
 def test_a_killed_worker_is_replaced_and_every_run_finishes(client, tmp_path):

@@ -117,3 +117,4 @@ def test_usage_errors_and_help(tmp_path, capsys):
     assert "no study 'no-such-study'" in capsys.readouterr().err
     assert main(["study", "--report", str(tmp_path / "empty")]) == 2
     assert "no run table" in capsys.readouterr().err
+

@@ -223,7 +223,7 @@ def _cmd_study(args, rep):
     if args.report is not None:
         if args.study is not None or args.out is not None:
             raise _UsageError("--report DIR redraws an existing study's outputs; give no STUDY and no --out with it")
-        summary = write_study_outputs(args.report)
+        summary, _ = write_study_outputs(args.report)
         print(format_summary(summary))
         rep.info(f"formatrix: summary.json, figures/ and report.html redrawn in {args.report}")
         return EXIT_OK
@@ -249,7 +249,7 @@ def _cmd_study(args, rep):
     if res.chunks_run:
         rep.info(f"formatrix: {res.chunks_run} chunks in {res.wall_time_s:.1f} s "
                  f"({(res.n_runs * res.chunks_run / study.n_chunks) / res.wall_time_s:.3g} runs/s)")
-    summary = write_study_outputs(args.out, figures=not args.no_figures)
+    summary, _ = write_study_outputs(args.out, figures=not args.no_figures)
     print(format_summary(summary))
     rep.info(f"formatrix: table runs/, summary.json, figures/ and report.html in {os.path.abspath(args.out)}")
     return EXIT_OK
@@ -334,11 +334,36 @@ def _reproduce_one(name: str, out: str, shown_as: str, quiet: bool, animation: b
     return entry, result.success
 
 
+def paper_study(folder, rep, runs: int, *, t_end: float | None = None, workers: int | None = None,
+                engine: str | None = None, client=None):
+    """The study section of ``formatrix reproduce``: ``paper-leader-robustness`` with ``runs``
+    runs per perturbation scale (``t_end`` replaces its horizon, ``engine`` its engine), on a
+    local cluster of ``workers`` processes (or ``client``'s cluster), written to ``folder``;
+    returns its report entry."""
+    import dataclasses
+
+    from .studies import load_study, run_study
+    from .studies.summary import format_summary, write_study_outputs
+
+    study = load_study("paper-leader-robustness", engine=engine)
+    config = study.scenario_config
+    if t_end is not None:
+        config = {**config, "simulation": {**config.get("simulation", {}), "t_end": float(t_end)}}
+    study = dataclasses.replace(study, runs=runs, scenario_config=config)
+    rep.info(f"formatrix: study {study.name}: {study.n_runs} runs ({study.engine} engine) -> {folder}")
+    run_study(study, client, out=folder, workers=workers, progress=_study_progress(rep, study.name), force=True)
+    summary, entry = write_study_outputs(folder, link_prefix=os.path.basename(folder) + "/")
+    rep.info(format_summary(summary))
+    return entry
+
+
 def _cmd_reproduce(args, rep):
     from .report import write_report
 
     if args.jobs < 1:
         raise _UsageError(f"--jobs must be at least 1, got {args.jobs}")
+    if args.study_runs < 0:
+        raise _UsageError(f"--study-runs must be >= 0 (0: no study section), got {args.study_runs}")
     t_start = time.perf_counter()
     with _prepare_out(args.out, args.force) as folder_out:
         out = folder_out.staging
@@ -355,6 +380,8 @@ def _cmd_reproduce(args, rep):
                 done = list(pool.map(_reproduce_one, *zip(*work)))
         entries = [entry for entry, _ in done]
         failed = [name for name, (_, ok) in zip(PAPER_SCENARIOS, done) if not ok]
+        if args.study_runs:
+            entries.append(paper_study(os.path.join(out, "study"), rep, args.study_runs))
         staged = write_report(entries, os.path.join(out, "report.html"),
                               title="formatrix: the paper's scenarios reproduced")
     path = folder_out.final(staged)
@@ -466,6 +493,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-animation", action="store_true")
     s.add_argument("--jobs", "-j", type=int, default=1, metavar="N",
                    help="run the scenarios in N worker processes (default 1: one after the other)")
+    s.add_argument("--study-runs", type=int, default=50, metavar="N",
+                   help="runs per perturbation scale of the paper-leader-robustness study section (0: none)")
     s.set_defaults(func=_cmd_reproduce)
     s = sub.add_parser("plot", parents=[common], help="draw the figures (and optionally the animation) of a saved result")
     s.add_argument("result", metavar="RESULT.nc")

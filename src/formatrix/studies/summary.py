@@ -283,9 +283,11 @@ def _finite(obj):
     return obj
 
 
-def write_study_outputs(out, *, figures: bool = True) -> dict:
+def write_study_outputs(out, *, figures: bool = True, link_prefix: str = ""):
     """Read ``out/runs/`` and write ``out/summary.json``, ``out/figures/*.png`` and
-    ``out/report.html`` (self-contained); returns the summary."""
+    ``out/report.html`` (self-contained); returns (summary, the report's
+    :class:`~formatrix.report.ReportEntry`, its links prefixed by ``link_prefix`` for a page
+    elsewhere, e.g. ``"study/"``)."""
     from ..report import ReportEntry, write_report
 
     out = os.fspath(out)
@@ -299,9 +301,13 @@ def write_study_outputs(out, *, figures: bool = True) -> dict:
              "min pair distance [m]": summary["min_pair_distance_m"],
              "agents that met in folded runs": summary["folded_pairs"] or None,
              "worker time per run [s]": summary["worker_time_per_run_s"], "study hash": summary["hash"][:12]}
-    entry = ReportEntry(name=summary["study"] or "study", title=f"study {summary['study']}",
-                        description=f"{summary['runs']} runs; the table is runs/ (Parquet), one row per run.",
-                        figures=tuple(paths), summary=brief,
-                        links=(("summary.json", "summary.json"), ("study.json", "study.json"), ("runs/", "runs/")))
-    write_report([entry], os.path.join(out, "report.html"), title=f"formatrix study: {summary['study']}")
-    return summary
+    name = summary["study"] or "study"
+
+    def entry(prefix):
+        return ReportEntry(name=name, title=f"study {name}",
+                           description=f"{summary['runs']} runs; the table is {prefix}runs/ (Parquet), one row per run.",
+                           figures=tuple(paths), summary=brief,
+                           links=tuple((text, prefix + text) for text in ("summary.json", "study.json", "runs/")))
+
+    write_report([entry("")], os.path.join(out, "report.html"), title=f"formatrix study: {name}")
+    return summary, entry(link_prefix)
