@@ -259,13 +259,20 @@ def run_study(study, client=None, *, out=None, scheduler: str | None = None, wor
 
     Parameters
     ----------
-    study : Study (:func:`~formatrix.studies.load_study`), or a built-in study name or file path
-    out : folder of the results (``study.json``, ``runs/``); default ``./<study name>``
-    client : distributed.Client, optional; else one for ``scheduler`` (an address such as
-        ``"tcp://10.0.0.5:8786"``), else a ``LocalCluster`` of ``workers`` processes (default one
-        per core), one thread each, closed at the end.
-    progress : callable ``(info)``, optional, after each chunk; ``info`` holds ``done`` and
-        ``total`` runs, ``rate`` [runs/s], ``eta_s`` [s] and the outcome ``counts`` so far.
+    study : Study
+        :func:`~formatrix.studies.load_study`'s result, or a built-in study name or file path.
+    client : distributed.Client, optional
+        The cluster to use (left running). Without one: a client of ``scheduler``, else a
+        ``LocalCluster`` of ``workers`` processes, one thread each, closed at the end.
+    out : str or path, optional
+        Folder of the results (``study.json``, ``runs/``); default ``./<study name>``.
+    scheduler : str, optional
+        Address of a running Dask scheduler, e.g. ``"tcp://10.0.0.5:8786"``.
+    workers : int, optional
+        Worker processes of the local cluster (default: one per core).
+    progress : callable, optional
+        ``progress(info)`` after each chunk; ``info`` holds ``done`` and ``total`` runs,
+        ``rate`` [runs/s], ``eta_s`` [s] and the outcome ``counts`` so far.
     force : bool
         Start over: remove the finished chunks of another study in ``out`` first.
     """

@@ -203,6 +203,7 @@ class Study:
 
     @property
     def n_cells(self) -> int:
+        """Number of grid points (1 without a grid)."""
         return math.prod(len(g.params) for g in self.grid)
 
     @property
@@ -212,6 +213,7 @@ class Study:
 
     @property
     def n_chunks(self) -> int:
+        """Number of chunks (tasks) of ``chunk_size`` runs."""
         return -(-self.n_runs // self.chunk_size)
 
     @property
@@ -239,6 +241,7 @@ class Study:
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
 
     def base_scenario(self) -> Scenario:
+        """The ``[scenario]`` document built (cached per process)."""
         return _scenario_of(json.dumps(self.scenario_config, sort_keys=True))
 
     def rng(self, run: int) -> np.random.Generator:
@@ -314,7 +317,14 @@ def list_studies() -> dict[str, str]:
 def load_study(name_or_path, *, engine: str | None = None, chunk_size: int | None = None) -> Study:
     """Load a built-in study by name, or a study TOML file by path, validated.
 
-    ``engine`` and ``chunk_size`` replace the file's ``[execution]`` values.
+    Parameters
+    ----------
+    name_or_path : str or path
+        A built-in study (:func:`list_studies`) or a study TOML file.
+    engine : "auto", "numpy" or "jax", optional
+        Replaces the file's ``[execution].engine``.
+    chunk_size : int, optional
+        Replaces the file's ``[execution].chunk_size`` (runs per task).
 
     >>> st = load_study("paper-leader-robustness")
     >>> st.n_runs, st.factor_keys
@@ -391,7 +401,16 @@ def study_from_dict(doc: dict, *, label: str = "<dict>", base_dir=None, engine: 
                     chunk_size: int | None = None) -> Study:
     """Validate a parsed study document (see the module docstring) into a :class:`Study`.
 
-    ``base_dir`` is the folder a relative ``[scenario].extends`` path is read from.
+    Parameters
+    ----------
+    doc : dict
+        The parsed TOML document.
+    label : str
+        Names the document in error messages (the file path).
+    base_dir : str, optional
+        The folder a relative ``[scenario].extends`` path is read from.
+    engine, chunk_size : optional
+        Replace the document's ``[execution]`` values (see :func:`load_study`).
     """
     if not isinstance(doc, dict):
         raise StudyError(f"{label}: a study must be a table, got {type(doc).__name__}")
