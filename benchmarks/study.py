@@ -53,7 +53,7 @@ def bench_study(out, runs=32, t_end=5.0, engine="numpy", chunk=2):
     study = _study(runs, t_end, engine, chunk)
     row = {"runs": runs, "t_end_s": t_end, "engine": engine, "chunk_size": chunk}
     for workers in (1, 2):
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                                silence_logs=logging.ERROR)
         client = Client(cluster)
         folder = tempfile.mkdtemp(prefix="formatrix-bench-study-")
