@@ -206,12 +206,27 @@ def _histogram(df, column, xlabel, title):
 
 def _map(df, a, b, title):
     fig, ax = _figure((5.6, 4.4))
-    for o in _present(df):
-        sub = df[df["outcome"] == o]
-        ax.scatter(sub[a], sub[b], s=14, color=OUTCOME_COLORS[o], label=f"{o} ({len(sub)})", alpha=0.8)
+    present = _present(df)
+    discrete = df[a].nunique() <= 12 and df[b].nunique() <= 12
+    if discrete:
+        # a grid: one marker per (cell, outcome), its area the number of runs, outcomes side by side
+        span = float(df[a].max() - df[a].min()) or 1.0
+        counts = df.groupby([a, b, "outcome"]).size()
+        top = counts.max()
+        for k, o in enumerate(present):
+            sub = counts.xs(o, level="outcome") if o in counts.index.get_level_values("outcome") else None
+            if sub is None:
+                continue
+            x = sub.index.get_level_values(a).to_numpy(float) + (k - (len(present) - 1) / 2) * 0.025 * span
+            ax.scatter(x, sub.index.get_level_values(b), s=20 + 180 * sub.to_numpy() / top, color=OUTCOME_COLORS[o],
+                       label=f"{o} ({int(sub.sum())})", alpha=0.85)
+    else:
+        for o in present:
+            sub = df[df["outcome"] == o]
+            ax.scatter(sub[a], sub[b], s=14, color=OUTCOME_COLORS[o], label=f"{o} ({len(sub)})", alpha=0.8)
     ax.set_xlabel(_label(a))
     ax.set_ylabel(_label(b))
-    ax.set_title(f"{title}: outcome over {a} and {b}")
+    ax.set_title(f"{title}: outcome over two factors" + ("\n(marker area: runs at the grid point)" if discrete else ""))
     ax.legend(fontsize=8, loc="best")
     return fig
 
