@@ -222,7 +222,13 @@ class Study:
         return [g.key for g in self.grid] + [f.key for f in self.factors]
 
     def chunk_runs(self, index: int) -> range:
-        """Run indices of chunk ``index``."""
+        """Run indices of chunk ``index``.
+
+        Parameters
+        ----------
+        index : int
+            The chunk (0-based).
+        """
         return range(index * self.chunk_size, min(self.n_runs, (index + 1) * self.chunk_size))
 
     def to_dict(self) -> dict:
@@ -245,11 +251,23 @@ class Study:
         return _scenario_of(json.dumps(self.scenario_config, sort_keys=True))
 
     def rng(self, run: int) -> np.random.Generator:
-        """The generator of run ``run``: ``SeedSequence(seed, spawn_key=(run,))``."""
+        """The generator of run ``run``: ``SeedSequence(seed, spawn_key=(run,))``.
+
+        Parameters
+        ----------
+        run : int
+            The run index (0-based).
+        """
         return np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(int(run),)))
 
     def run_plan(self, run: int) -> tuple[dict, np.random.Generator]:
-        """(factor values by key path, the run's generator after drawing them)."""
+        """(factor values by key path, the run's generator after drawing them).
+
+        Parameters
+        ----------
+        run : int
+            The run index (0-based).
+        """
         if not 0 <= run < self.n_runs:
             raise StudyError(f"run {run} is out of range: the study has runs 0..{self.n_runs - 1}")
         values = {}
@@ -264,7 +282,13 @@ class Study:
         return values, rng
 
     def scenario_for(self, values: dict) -> Scenario:
-        """The scenario with the factor ``values`` set (raises a FormatrixError if invalid)."""
+        """The scenario with the factor ``values`` set (raises a FormatrixError if invalid).
+
+        Parameters
+        ----------
+        values : dict
+            Factor values by scenario key path.
+        """
         doc = self.scenario_config
         for key, v in values.items():
             if not key.startswith("perturb."):
@@ -273,7 +297,17 @@ class Study:
 
     def initial_state(self, scenario: Scenario, rng: np.random.Generator, values: dict | None = None) -> InitialState:
         """The scenario's initial state plus this run's Gaussian perturbations (standard
-        deviations from ``[perturb]``, or from factors ``perturb.*`` in ``values``)."""
+        deviations from ``[perturb]``, or from factors ``perturb.*`` in ``values``).
+
+        Parameters
+        ----------
+        scenario : Scenario
+            The run's scenario.
+        rng : numpy.random.Generator
+            The run's generator (:meth:`run_plan`).
+        values : dict, optional
+            The run's factor values.
+        """
         ini = scenario.problem.initial
         r = np.array(ini.positions, dtype=float)
         v = np.zeros_like(r) if ini.velocities is None else np.array(ini.velocities, dtype=float)
