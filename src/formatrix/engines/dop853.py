@@ -11,10 +11,15 @@ orbit and the Van der Pol oscillator.
 
 The solver knows nothing of formations: :func:`program` takes
 
-* ``fun(args, t, Y) -> Ydot``: the vector field, ``t`` (N,) [s] and ``Y`` (N, S) (runs along
-  the first axis, batch-first like every law of formatrix, each run with its own time);
-* ``event(args, Y) -> g`` (N,): a function whose sign change to ``<= 0`` stops a run (agents in
+* ``fun(args, t, y) -> ydot``: the vector field of one run, ``t`` () [s] and ``y`` (S,);
+* ``event(args, y) -> g`` (): a function whose sign change to ``<= 0`` stops a run (agents in
   contact, for formatrix) or None.
+
+and integrates N runs at once, each with its own time, step and status. Inside the loop the
+runs are the last (minor, contiguous) axis of every array, states (S, N): both functions are
+applied to all runs by :func:`formatrix.engines.batching.batch_last`, which keeps that layout
+through every intermediate (XLA on a CPU vectorises its loops over the minor axis). Inputs and
+outputs are batch-first, (N, S).
 
 The Butcher tableau is read from scipy's public ``scipy.integrate.DOP853`` class attributes.
 """
@@ -27,6 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.integrate import DOP853
+
+from .batching import batch_last
 
 __all__ = ["program", "dense_output", "RUNNING", "DONE", "EVENT", "STEP_TOO_SMALL", "NON_FINITE"]
 
@@ -43,12 +50,12 @@ _EXPONENT = -1.0 / (DOP853.error_estimator_order + 1)   # -1/8
 
 
 def _rms(x):
-    return jnp.sqrt(jnp.sum(x * x, axis=-1) / x.shape[-1])
+    return jnp.sqrt(jnp.sum(x * x, axis=0) / x.shape[0])
 
 
 def _c(v):
-    """A per-run value (N,) as a column against states (N, S)."""
-    return v[:, None]
+    """A per-run value (N,) as a row against states (S, N)."""
+    return v[None, :]
 
 
 def _combine(K, coef):
@@ -82,6 +89,11 @@ def dense_output(t_old: float, h: float, y_old: np.ndarray, F: np.ndarray):
     return sol
 
 
+def _runs_event(event):
+    """The event of one run, ``event(args, y)``, over runs: ``g(args, t (N,), Y (S, N)) -> (N,)``."""
+    return batch_last(lambda args, t, y: event(args, y))
+
+
 @functools.lru_cache(maxsize=64)
 def program(fun, event, mode: str):
     """The batched DOP853 loop ``run(args, Y0 (N, S), grid (G,), t_end, rtol, atol) -> carry``.
@@ -95,9 +107,20 @@ def program(fun, event, mode: str):
     state and dense-output coefficients) for an exact root search on the host.
     """
     check = event is not None
+    fun = batch_last(fun)
+    if check:
+        event = _runs_event(event)
 
     def run(args, Y0, grid, t_end, rtol, atol):
         N, S = Y0.shape
+        out = _loop(args, Y0.T, grid, t_end, rtol, atol)
+        for key in ("y", "f", "hit_y"):
+            out[key] = out[key].T
+        out["hit_F"] = jnp.swapaxes(out["hit_F"], 1, 2)                   # (7, N, S)
+        return out
+
+    def _loop(args, Y0, grid, t_end, rtol, atol):
+        S, N = Y0.shape
         G = grid.shape[0]
         t_end = jnp.asarray(t_end, dtype=Y0.dtype)
         t0 = jnp.zeros(N)
@@ -115,11 +138,11 @@ def program(fun, event, mode: str):
         c = {"t": t0, "y": Y0, "f": f0, "h": h_abs, "rej": jnp.zeros(N, bool), "status": jnp.zeros(N, jnp.int32),
              "gi": jnp.ones(N, jnp.int32), "nacc": jnp.zeros(N, jnp.int32), "natt": jnp.zeros(N, jnp.int32),
              "hit_a": jnp.zeros(N), "hit_b": jnp.zeros(N), "hit_t": jnp.zeros(N), "hit_h": jnp.ones(N),
-             "hit_y": jnp.zeros_like(Y0), "hit_F": jnp.zeros((7,) + Y0.shape)}      # (7, N, S)
+             "hit_y": jnp.zeros_like(Y0), "hit_F": jnp.zeros((7,) + Y0.shape)}      # (7, S, N)
         if mode == "full":
-            c["out"] = jnp.zeros((G,) + Y0.shape).at[0].set(Y0)
+            c["out"] = jnp.zeros((G, N, S)).at[0].set(Y0.T)
         else:
-            c["gmin"] = event(args, Y0) if check else jnp.full(N, jnp.inf)
+            c["gmin"] = event(args, t0, Y0) if check else jnp.full(N, jnp.inf)
             c["gmin_index"] = jnp.zeros(N, jnp.int32)
 
         def body(c):
@@ -139,8 +162,8 @@ def program(fun, event, mode: str):
             f_new = fun(args, t + h, y_new)
             K.append(f_new)
             sc_ = atol + jnp.maximum(jnp.abs(y), jnp.abs(y_new)) * rtol
-            e5 = jnp.sum((_combine(K, _E5) / sc_) ** 2, axis=-1)
-            e3 = jnp.sum((_combine(K, _E3) / sc_) ** 2, axis=-1)
+            e5 = jnp.sum((_combine(K, _E5) / sc_) ** 2, axis=0)
+            e3 = jnp.sum((_combine(K, _E3) / sc_) ** 2, axis=0)
             den = jnp.sqrt((e5 + 0.01 * e3) * S)
             err = jnp.where((e5 == 0) & (e3 == 0), 0.0, h_abs * e5 / jnp.where(den == 0, 1.0, den))
             err = jnp.where(jnp.isfinite(err), err, jnp.inf)
@@ -156,9 +179,9 @@ def program(fun, event, mode: str):
                 K.append(fun(args, t + _C[st] * h, y + _combine(K, _A[st, :st]) * hc))
             dy = y_new - y
             F = [dy, hc * f - dy, 2 * dy - hc * (f_new + f)] + [hc * _combine(K, _D[i]) for i in range(_D.shape[0])]
-            finite = jnp.all(jnp.isfinite(y_new), axis=-1)
+            finite = jnp.all(jnp.isfinite(y_new), axis=0)
             for Fi in F:
-                finite &= jnp.all(jnp.isfinite(Fi), axis=-1)
+                finite &= jnp.all(jnp.isfinite(Fi), axis=0)
             nonfin = acc & ~finite
             acc = acc & finite
             new = dict(c)
@@ -176,7 +199,7 @@ def program(fun, event, mode: str):
                 yk = _interpolate(F, y, _c((tk - t) / hs))
                 s = dict(s)
                 if check:
-                    g = event(args, yk)
+                    g = event(args, tk, yk)
                     hit = pend & (g <= 0)
                     s["hit"] = s["hit"] | hit
                     s["a"] = jnp.where(hit, s["tprev"], s["a"])
@@ -186,7 +209,8 @@ def program(fun, event, mode: str):
                     keep = pend
                 if mode == "full":
                     cur = s["out"][jnp.minimum(gi, G - 1), jnp.arange(N)]             # (N, S)
-                    s["out"] = s["out"].at[jnp.minimum(gi, G - 1), jnp.arange(N)].set(jnp.where(_c(keep), yk, cur))
+                    s["out"] = s["out"].at[jnp.minimum(gi, G - 1), jnp.arange(N)].set(jnp.where(keep[:, None], yk.T,
+                                                                                                  cur))
                 elif check:
                     better = keep & (g < s["gmin"])
                     s["gmin"] = jnp.where(better, g, s["gmin"])
@@ -203,7 +227,7 @@ def program(fun, event, mode: str):
             s1 = jax.lax.while_loop(lambda s: jnp.any(pending(s)), inner_body, s0)
             hit = s1["hit"]
             if check:      # the step end (scipy's solver.y) is checked too
-                end_hit = acc & ~hit & (event(args, y_new) <= 0)
+                end_hit = acc & ~hit & (event(args, t_new, y_new) <= 0)
                 s1["a"] = jnp.where(end_hit, s1["tprev"], s1["a"])
                 s1["b"] = jnp.where(end_hit, t_new, s1["b"])
                 hit = hit | end_hit

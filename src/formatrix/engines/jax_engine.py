@@ -92,9 +92,9 @@ def vector_field(closed_loop, t, y):
     return closed_loop.rhs(t, y)
 
 
-def _runs(args, t, Y):
-    """The vector field over many runs, Y (N, S), t (N,): the closed loop's own batch axis."""
-    return args[0].rhs(t, Y)
+def _runs(args, t, y):
+    """The vector field of one run for the DOP853 loop, y (S,), t () (the loop batches it)."""
+    return args[0].rhs(t, y)
 
 
 #: Up to this many pairs the all-pairs distance is written out pair by pair (fused, no gathers).
@@ -102,7 +102,7 @@ UNROLL_PAIRS = 256
 
 
 def _min_pair(closed_loop, Y):
-    """Smallest distance over all pairs of agents, Y (N, S) -> (N,) [m].
+    """Smallest distance over all pairs of agents, Y (..., S) -> (...) [m].
 
     The event function of every run, evaluated at every output sample and step end: for small
     teams written out pair by pair on the state's coordinates (one fused loop; gathers of agent
@@ -124,7 +124,7 @@ def _min_pair(closed_loop, Y):
 
 
 def _contact(args, Y):
-    """The event function: smallest pair distance minus the collision distance, (N,) [m]."""
+    """The event function: smallest pair distance minus the collision distance, Y (..., S) -> (...) [m]."""
     return _min_pair(args[0], Y) - args[1]
 
 

@@ -1,0 +1,196 @@
+"""Batch-last vectorisation of a one-run JAX function: the runs as the minor, contiguous axis.
+
+:func:`batch_last` turns ``f(args, t (), y (S,))`` (one run) into ``F(args, t (N,), Y (S, N))``
+(N runs, the run index last). It is ``jax.vmap(f, in_axes=(None, 0, -1), out_axes=-1)`` with one
+difference that matters on a CPU: every intermediate keeps the runs as its last axis. vmap's
+batching rules move the batch axis to the front as soon as a batched array meets an unbatched
+one (a law's parameter, say), so for formatrix's laws (arrays (..., n, d), d = 2 the minor axis)
+XLA's loops then run over axes of 2 or 3 and vectorise poorly. Here the one-run function is
+traced once to a jaxpr and re-emitted primitive by primitive on arrays shaped
+``one_run_shape + (N,)``: elementwise primitives broadcast their unbatched operands along the
+new last axis; structural ones (slices, reshapes, concatenations, broadcasts, transposes,
+reductions) get the last axis appended to their parameters; nested jaxprs (``jit``,
+``custom_jvp_call``) are entered; any other primitive falls back to ``jax.vmap`` of that one
+primitive with the runs last (correct for every primitive, only its speed is vmap's).
+
+The arithmetic is the one-run function's, primitive for primitive, so each run gets what the
+one-run function gives it (to XLA's rounding choices). The laws stay written once, batch-first
+and array-API generic; only the JAX engine's solver uses this.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.extend import core as jcore
+
+__all__ = ["batch_last"]
+
+#: Primitives applied element by element to operands of one shape (and one output of it).
+ELEMENTWISE = frozenset("""
+    abs acos acosh add and asin asinh atan atan2 atanh cbrt ceil clamp convert_element_type copy copy_p cos cosh
+    div eq erf erf_inv erfc exp exp2 expm1 floor ge gt imag integer_pow is_finite le log log1p logistic lt max min
+    mul ne neg nextafter not or pow real reduce_precision rem round rsqrt select_n sign sin sinh sqrt square
+    stop_gradient sub tan tanh xor
+""".split())
+_CALL_KEYS = ("jaxpr", "call_jaxpr", "fun_jaxpr")
+
+
+def batch_last(f):
+    """``F(args, t, Y)``: ``f(args, t, y)`` of one run applied to N runs, t (N,), Y (S, N) -> (..., N).
+
+    ``f`` returns one array (any shape); ``F`` returns it with a last axis of N. The one-run
+    jaxpr is traced once per structure and shapes of ``args`` (kept with ``F``).
+    """
+    cache: dict = {}
+
+    def F(args, t, Y):
+        N = Y.shape[-1]
+        if N == 1:       # one run: the function itself (XLA compiles it as written)
+            t1 = jnp.reshape(jnp.asarray(t, Y.dtype), (-1,))[0]
+            return f(args, t1, Y[..., 0])[..., None]
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        key = (treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves), Y.shape[:-1], Y.dtype)
+        if key not in cache:
+            def one(leaves_, t_, y_):
+                return f(jax.tree_util.tree_unflatten(treedef, leaves_), t_, y_)
+            specs = [jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)) for x in leaves]
+            cache[key] = jax.make_jaxpr(one)(specs, jax.ShapeDtypeStruct((), Y.dtype),
+                                             jax.ShapeDtypeStruct(Y.shape[:-1], Y.dtype))
+        closed = cache[key]
+        t = jnp.broadcast_to(jnp.asarray(t, Y.dtype), (N,))
+        vals = [(x, False) for x in leaves] + [(t, True), (Y, True)]
+        (out,) = _eval(closed.jaxpr, closed.consts, vals, N)
+        x, batched = out
+        return x if batched else _bcast(x, N)
+
+    return F
+
+
+def _bcast(x, N):
+    """An unbatched value (shape s) as a batched one (s + (N,))."""
+    x = jnp.asarray(x)
+    return lax.broadcast_in_dim(x, x.shape + (N,), tuple(range(x.ndim)))
+
+
+def _eval(jaxpr, consts, args, N):
+    """Evaluate ``jaxpr`` on (value, batched) pairs; returns the outputs as pairs."""
+    env = {}
+
+    def read(v):
+        if isinstance(v, jcore.Literal):
+            return v.val, False
+        return env[v]
+
+    for v, c in zip(jaxpr.constvars, consts):
+        env[v] = (c, False)
+    for v, a in zip(jaxpr.invars, args):
+        env[v] = a
+    for eqn in jaxpr.eqns:
+        ins = [read(v) for v in eqn.invars]
+        if not any(b for _, b in ins):
+            outs = eqn.primitive.bind(*[x for x, _ in ins], **eqn.params)
+            outs = outs if eqn.primitive.multiple_results else [outs]
+            outs = [(o, False) for o in outs]
+        else:
+            outs = _batched(eqn, ins, N)
+        for v, o in zip(eqn.outvars, outs):
+            env[v] = o
+    return [read(v) for v in jaxpr.outvars]
+
+
+def _batched(eqn, ins, N):
+    """One equation with at least one batched input: a list of (value, batched) outputs."""
+    prim, params = eqn.primitive, dict(eqn.params)
+    name = prim.name
+    xs = [x for x, _ in ins]
+    if name in ELEMENTWISE and not prim.multiple_results:
+        shape = eqn.outvars[0].aval.shape
+        ops = [x if b else _bcast(lax.broadcast_in_dim(jnp.asarray(x), shape, ()) if jnp.ndim(x) == 0 and shape
+                                  else x, N) for x, b in ins]
+        return [(prim.bind(*ops, **params), True)]
+    for key in _CALL_KEYS:
+        inner = params.get(key)
+        if isinstance(inner, jcore.ClosedJaxpr) and name in ("jit", "pjit", "closed_call", "core_call",
+                                                            "custom_jvp_call", "custom_vjp_call",
+                                                            "custom_vjp_call_jaxpr", "remat", "checkpoint"):
+            return _eval(inner.jaxpr, inner.consts, ins, N)
+    if len(ins) == 1 or name in ("concatenate", "stack"):
+        rule = _STRUCTURAL.get(name)
+        if rule is not None:
+            ops = [x if b else _bcast(x, N) for x, b in ins]
+            return [(rule(ops, params, N), True)]
+    return _fallback(eqn, ins)
+
+
+def _fallback(eqn, ins):
+    """``jax.vmap`` of one primitive with the runs last (any primitive)."""
+    prim, params = eqn.primitive, eqn.params
+
+    def one(*a):
+        out = prim.bind(*a, **params)
+        return tuple(out) if prim.multiple_results else (out,)
+
+    outs = jax.vmap(one, in_axes=tuple(-1 if b else None for _, b in ins), out_axes=-1)(*[x for x, _ in ins])
+    return [(o, True) for o in outs]
+
+
+def _broadcast_in_dim(ops, p, N):
+    (x,) = ops
+    shape = tuple(p["shape"]) + (N,)
+    dims = tuple(p["broadcast_dimensions"]) + (len(p["shape"]),)
+    return lax.broadcast_in_dim(x, shape, dims)
+
+
+def _reshape(ops, p, N):
+    (x,) = ops
+    if p.get("dimensions") is not None:
+        x = lax.transpose(x, tuple(p["dimensions"]) + (x.ndim - 1,))
+    return lax.reshape(x, tuple(p["new_sizes"]) + (N,))
+
+
+def _slice(ops, p, N):
+    (x,) = ops
+    strides = p.get("strides")
+    return lax.slice(x, tuple(p["start_indices"]) + (0,), tuple(p["limit_indices"]) + (N,),
+                     None if strides is None else tuple(strides) + (1,))
+
+
+def _squeeze(ops, p, N):
+    (x,) = ops
+    return lax.squeeze(x, tuple(d % (x.ndim - 1) for d in p["dimensions"]))
+
+
+def _concatenate(ops, p, N):
+    return lax.concatenate(ops, p["dimension"])
+
+
+def _stack(ops, p, N):
+    return lax.stack_p.bind(*ops, **p)
+
+
+def _transpose(ops, p, N):
+    (x,) = ops
+    return lax.transpose(x, tuple(p["permutation"]) + (x.ndim - 1,))
+
+
+def _reduce(name):
+    fn = {"reduce_sum": lax.reduce_sum_p, "reduce_max": lax.reduce_max_p, "reduce_min": lax.reduce_min_p,
+          "reduce_prod": lax.reduce_prod_p, "reduce_and": lax.reduce_and_p, "reduce_or": lax.reduce_or_p}[name]
+
+    def rule(ops, p, N):
+        (x,) = ops
+        return fn.bind(x, **p)
+    return rule
+
+
+def _rev(ops, p, N):
+    (x,) = ops
+    return lax.rev(x, tuple(p["dimensions"]))
+
+
+_STRUCTURAL = {"broadcast_in_dim": _broadcast_in_dim, "reshape": _reshape, "slice": _slice, "squeeze": _squeeze,
+               "concatenate": _concatenate, "stack": _stack, "transpose": _transpose, "rev": _rev,
+               **{k: _reduce(k) for k in ("reduce_sum", "reduce_max", "reduce_min", "reduce_prod", "reduce_and",
+                                          "reduce_or")}}
