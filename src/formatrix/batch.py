@@ -164,7 +164,7 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
     progress : callable ``(done, total)``, optional: after each run (numpy) or each compiled
         chunk of runs (jax).
     chunk : int, optional
-        jax engine: runs per compiled call (default 4096).
+        jax engine: at most this many runs per compiled call (default 4096; the runs go in equal chunks).
     **overrides
         Fields of the Problem to replace (e.g. ``t_end=10``).
 

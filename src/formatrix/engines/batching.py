@@ -42,8 +42,11 @@ def batch_last(f):
 
     ``f`` returns one array (any shape); ``F`` returns it with a last axis of N. The one-run
     jaxpr is traced once per structure and shapes of ``args`` (kept with ``F``).
+    ``F.fallbacks`` names the primitives that went through ``jax.vmap`` (none for formatrix's
+    closed loops).
     """
     cache: dict = {}
+    fallbacks: set = set()
 
     def F(args, t, Y):
         N = Y.shape[-1]
@@ -61,10 +64,11 @@ def batch_last(f):
         closed = cache[key]
         t = jnp.broadcast_to(jnp.asarray(t, Y.dtype), (N,))
         vals = [(x, False) for x in leaves] + [(t, True), (Y, True)]
-        (out,) = _eval(closed.jaxpr, closed.consts, vals, N)
+        (out,) = _eval(closed.jaxpr, closed.consts, vals, N, fallbacks)
         x, batched = out
         return x if batched else _bcast(x, N)
 
+    F.fallbacks = fallbacks
     return F
 
 
@@ -74,7 +78,7 @@ def _bcast(x, N):
     return lax.broadcast_in_dim(x, x.shape + (N,), tuple(range(x.ndim)))
 
 
-def _eval(jaxpr, consts, args, N):
+def _eval(jaxpr, consts, args, N, fallbacks):
     """Evaluate ``jaxpr`` on (value, batched) pairs; returns the outputs as pairs."""
     env = {}
 
@@ -94,13 +98,13 @@ def _eval(jaxpr, consts, args, N):
             outs = outs if eqn.primitive.multiple_results else [outs]
             outs = [(o, False) for o in outs]
         else:
-            outs = _batched(eqn, ins, N)
+            outs = _batched(eqn, ins, N, fallbacks)
         for v, o in zip(eqn.outvars, outs):
             env[v] = o
     return [read(v) for v in jaxpr.outvars]
 
 
-def _batched(eqn, ins, N):
+def _batched(eqn, ins, N, fallbacks):
     """One equation with at least one batched input: a list of (value, batched) outputs."""
     prim, params = eqn.primitive, dict(eqn.params)
     name = prim.name
@@ -115,12 +119,13 @@ def _batched(eqn, ins, N):
         if isinstance(inner, jcore.ClosedJaxpr) and name in ("jit", "pjit", "closed_call", "core_call",
                                                             "custom_jvp_call", "custom_vjp_call",
                                                             "custom_vjp_call_jaxpr", "remat", "checkpoint"):
-            return _eval(inner.jaxpr, inner.consts, ins, N)
+            return _eval(inner.jaxpr, inner.consts, ins, N, fallbacks)
     if len(ins) == 1 or name in ("concatenate", "stack"):
         rule = _STRUCTURAL.get(name)
         if rule is not None:
             ops = [x if b else _bcast(x, N) for x, b in ins]
             return [(rule(ops, params, N), True)]
+    fallbacks.add(name)
     return _fallback(eqn, ins)
 
 

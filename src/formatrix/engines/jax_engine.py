@@ -324,7 +324,8 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     full : bool
         True: also return every sampled trajectory (memory N x n_t x size; for small N).
     chunk : int, optional
-        Runs per compiled call (default min(N, 4096)), split evenly over the JAX devices.
+        At most this many runs per compiled call (default 4096): the N runs go in equal chunks
+        (10,000 runs: three of 3,334), each split evenly over the JAX devices.
     progress : callable ``(done, total)``, optional
         Called after each chunk.
 
@@ -351,7 +352,9 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     devices = jax.devices()
     ndev = len(devices)
     chunk = max(1, min(chunk or 4096, N))
-    per = -(-chunk // ndev) * ndev
+    # equal chunks (one compiled shape, and no last chunk padded with copies of a run)
+    per = -(-N // -(-N // chunk))
+    per = -(-per // ndev) * ndev
     mode = "full" if full else "summary"
     fn = _dop853_jitted(mode, check)
     gp = _padded(grid)
