@@ -72,14 +72,21 @@ def batch_last(f):
     return F
 
 
-def _bcast(x, N):
-    """An unbatched value (shape s) as a batched one (s + (N,))."""
-    x = jnp.asarray(x)
-    return lax.broadcast_in_dim(x, x.shape + (N,), tuple(range(x.ndim)))
+def _bcast(x, N, memo=None):
+    """An unbatched value (shape s) as a batched one (s + (N,)), once per value (``memo``)."""
+    if memo is not None and id(x) in memo:
+        return memo[id(x)][1]
+    out = lax.broadcast_in_dim(jnp.asarray(x), jnp.shape(x) + (N,), tuple(range(jnp.ndim(x))))
+    if memo is not None:
+        memo[id(x)] = (x, out)          # x kept alive: its id stays its own
+    return out
 
 
-def _eval(jaxpr, consts, args, N, fallbacks):
-    """Evaluate ``jaxpr`` on (value, batched) pairs; returns the outputs as pairs."""
+def _eval(jaxpr, consts, args, N, fallbacks, memo=None):
+    """Evaluate ``jaxpr`` on (value, batched) pairs; returns the outputs as pairs.
+
+    ``memo`` keeps the broadcasts of unbatched values (each is broadcast once per call)."""
+    memo = {} if memo is None else memo
     env = {}
 
     def read(v):
@@ -98,13 +105,13 @@ def _eval(jaxpr, consts, args, N, fallbacks):
             outs = outs if eqn.primitive.multiple_results else [outs]
             outs = [(o, False) for o in outs]
         else:
-            outs = _batched(eqn, ins, N, fallbacks)
+            outs = _batched(eqn, ins, N, fallbacks, memo)
         for v, o in zip(eqn.outvars, outs):
             env[v] = o
     return [read(v) for v in jaxpr.outvars]
 
 
-def _batched(eqn, ins, N, fallbacks):
+def _batched(eqn, ins, N, fallbacks, memo):
     """One equation with at least one batched input: a list of (value, batched) outputs."""
     prim, params = eqn.primitive, dict(eqn.params)
     name = prim.name
@@ -112,14 +119,14 @@ def _batched(eqn, ins, N, fallbacks):
     if name in ELEMENTWISE and not prim.multiple_results:
         shape = eqn.outvars[0].aval.shape
         ops = [x if b else _bcast(lax.broadcast_in_dim(jnp.asarray(x), shape, ()) if jnp.ndim(x) == 0 and shape
-                                  else x, N) for x, b in ins]
+                                  else x, N, memo) for x, b in ins]
         return [(prim.bind(*ops, **params), True)]
     for key in _CALL_KEYS:
         inner = params.get(key)
         if isinstance(inner, jcore.ClosedJaxpr) and name in ("jit", "pjit", "closed_call", "core_call",
                                                             "custom_jvp_call", "custom_vjp_call",
                                                             "custom_vjp_call_jaxpr", "remat", "checkpoint"):
-            return _eval(inner.jaxpr, inner.consts, ins, N, fallbacks)
+            return _eval(inner.jaxpr, inner.consts, ins, N, fallbacks, memo)
     if len(ins) == 1 or name in ("concatenate", "stack"):
         rule = _STRUCTURAL.get(name)
         if rule is not None:
