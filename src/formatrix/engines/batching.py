@@ -64,7 +64,7 @@ def batch_last(f):
         closed = cache[key]
         t = jnp.broadcast_to(jnp.asarray(t, Y.dtype), (N,))
         vals = [(x, False) for x in leaves] + [(t, True), (Y, True)]
-        (out,) = _eval(closed.jaxpr, closed.consts, vals, N, fallbacks)
+        (out,) = _interpret(closed.jaxpr, closed.consts, vals, N, fallbacks)
         x, batched = out
         return x if batched else _bcast(x, N)
 
@@ -82,7 +82,7 @@ def _bcast(x, N, memo=None):
     return out
 
 
-def _eval(jaxpr, consts, args, N, fallbacks, memo=None):
+def _interpret(jaxpr, consts, args, N, fallbacks, memo=None):
     """Evaluate ``jaxpr`` on (value, batched) pairs; returns the outputs as pairs.
 
     ``memo`` keeps the broadcasts of unbatched values (each is broadcast once per call)."""
@@ -126,7 +126,7 @@ def _batched(eqn, ins, N, fallbacks, memo):
         if isinstance(inner, jcore.ClosedJaxpr) and name in ("jit", "pjit", "closed_call", "core_call",
                                                             "custom_jvp_call", "custom_vjp_call",
                                                             "custom_vjp_call_jaxpr", "remat", "checkpoint"):
-            return _eval(inner.jaxpr, inner.consts, ins, N, fallbacks, memo)
+            return _interpret(inner.jaxpr, inner.consts, ins, N, fallbacks, memo)
     if len(ins) == 1 or name in ("concatenate", "stack"):
         rule = _STRUCTURAL.get(name)
         if rule is not None:
