@@ -92,9 +92,9 @@ def vector_field(closed_loop, t, y):
     return closed_loop.rhs(t, y)
 
 
-def _runs(args, t, Y):
-    """The vector field over many runs, Y (N, S), t (N,): the closed loop's own batch axis."""
-    return args[0].rhs(t, Y)
+def _runs(args, t, y):
+    """The vector field of one run for the DOP853 loop, y (S,), t () (the loop batches it)."""
+    return args[0].rhs(t, y)
 
 
 #: Up to this many pairs the all-pairs distance is written out pair by pair (fused, no gathers).
@@ -102,7 +102,7 @@ UNROLL_PAIRS = 256
 
 
 def _min_pair(closed_loop, Y):
-    """Smallest distance over all pairs of agents, Y (N, S) -> (N,) [m].
+    """Smallest distance over all pairs of agents, Y (..., S) -> (...) [m].
 
     The event function of every run, evaluated at every output sample and step end: for small
     teams written out pair by pair on the state's coordinates (one fused loop; gathers of agent
@@ -124,7 +124,7 @@ def _min_pair(closed_loop, Y):
 
 
 def _contact(args, Y):
-    """The event function: smallest pair distance minus the collision distance, (N,) [m]."""
+    """The event function: smallest pair distance minus the collision distance, Y (..., S) -> (...) [m]."""
     return _min_pair(args[0], Y) - args[1]
 
 
@@ -324,7 +324,8 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     full : bool
         True: also return every sampled trajectory (memory N x n_t x size; for small N).
     chunk : int, optional
-        Runs per compiled call (default min(N, 4096)), split evenly over the JAX devices.
+        At most this many runs per compiled call (default 4096): the N runs go in equal chunks
+        (10,000 runs: three of 3,334), each split evenly over the JAX devices.
     progress : callable ``(done, total)``, optional
         Called after each chunk.
 
@@ -351,7 +352,9 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     devices = jax.devices()
     ndev = len(devices)
     chunk = max(1, min(chunk or 4096, N))
-    per = -(-chunk // ndev) * ndev
+    # equal chunks (one compiled shape, and no last chunk padded with copies of a run)
+    per = -(-N // -(-N // chunk))
+    per = -(-per // ndev) * ndev
     mode = "full" if full else "summary"
     fn = _dop853_jitted(mode, check)
     gp = _padded(grid)
