@@ -200,9 +200,10 @@ class ClosedLoop:
         return "formation"
 
     # ------------------------------------------------------------------ hot path
-    def _step(self, t, y, external_forces=None):
+    def _step(self, t, y, external_forces=None, *, commands_only=False):
         """Everything the right-hand side computes, at time t and state y (external forces on
-        the agents (..., n, d) [N] optional: disturbances, the inputs of a linearisation).
+        the agents (..., n, d) [N] optional: disturbances, the inputs of a linearisation);
+        ``commands_only`` stops once the actuator commands are known (the controller alone).
 
         Vectorised over edges and agents; y may also carry leading batch axes (B, size) with
         t of shape (B,) (the time series of a run, or many runs), for which every output gains
@@ -216,6 +217,8 @@ class ClosedLoop:
         out = {"formation": fo, "external": ext, "u_r": u_r}
         ori = self.orientation.evaluate(t, phi, w) if self.orientation is not None else None
         commands = self.plant.inverse_dynamics(phi, v, w, u_r, None if ori is None else ori["u_phi"])
+        if commands_only:
+            return {"commands": commands}
         acc, alpha = self.plant.dynamics(phi, v, w, commands, external_forces)
         if ori is not None:
             out.update(orientation=ori, torques=commands)
@@ -243,7 +246,7 @@ class ClosedLoop:
         y : (size,) or (B, size) array
             The flat state (:class:`StateLayout`), or a batch of them.
         """
-        return self._step(t, y)["commands"]
+        return self._step(t, y, commands_only=True)["commands"]
 
     def plant_rhs(self, t, y, commands) -> np.ndarray:
         """``dy/dt`` of the plant alone under given actuator ``commands`` (held between the samples
