@@ -308,3 +308,26 @@ def test_jax_edge_helpers_equal_numpy_on_large_graphs(je, large_graphs, branch):
                                    _backend.edge_difference(xs, g.heads, g.tails), rtol=0, atol=1e-14)
         np.testing.assert_allclose(np.asarray(_backend.scatter_edges(jnp.asarray(ws), g.heads, g.tails, g.n)),
                                    _backend.scatter_edges(ws, g.heads, g.tails, g.n), rtol=0, atol=1e-12)
+
+
+def test_compiled_programs_persist_between_processes(tmp_path):
+    """The persistent compilation cache: a run fills the folder $FORMATRIX_JAX_CACHE names (a real
+    second process then loads the program instead of compiling it); "off" disables it."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import formatrix as fx; from formatrix.engines import jax_engine as je; import jax; "
+            "print(je.compilation_cache_dir(), jax.config.jax_compilation_cache_dir); "
+            "sc = fx.load_scenario('paper-leader', overrides={'simulation': {'t_end': 0.5}}); "
+            "print(fx.simulate(sc, engine='jax').status)")
+    cache = tmp_path / "jaxcache"
+    env = {**os.environ, "FORMATRIX_JAX_CACHE": str(cache)}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[:2] == [str(cache), str(cache)] and out.stdout.split()[-1] == "success"
+    assert any(cache.iterdir())                       # the paper-leader program, written once compiled
+    off = subprocess.run([sys.executable, "-c", "from formatrix.engines import jax_engine as je; import jax; "
+                          "print(je.compilation_cache_dir(), jax.config.jax_compilation_cache_dir)"],
+                         env={**os.environ, "FORMATRIX_JAX_CACHE": "off"}, capture_output=True, text=True, timeout=300)
+    assert off.stdout.split() == ["None", "None"], off.stderr[-2000:]

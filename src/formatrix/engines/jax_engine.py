@@ -51,6 +51,31 @@ except ImportError as exc:  # pragma: no cover - the extra is missing
 jax.config.update("jax_enable_x64", True)
 
 
+def compilation_cache_dir() -> str | None:
+    """Where compiled JAX programs are kept between processes: ``$FORMATRIX_JAX_CACHE`` if set
+    (``"off"`` disables the cache), else ``$XDG_CACHE_HOME/formatrix/jax`` (``~/.cache/formatrix/jax``).
+    A second run of a scenario with the same structure (team size, graph, laws, solver) then loads
+    its program instead of compiling it; the programs depend on parameter *shapes*, not values."""
+    env = os.environ.get("FORMATRIX_JAX_CACHE")
+    if env is not None:
+        return None if env.strip().lower() in ("", "off", "0", "none") else os.path.abspath(os.path.expanduser(env))
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "formatrix", "jax")
+
+
+_CACHE = compilation_cache_dir()
+if _CACHE is not None:
+    try:
+        os.makedirs(_CACHE, exist_ok=True)
+    except OSError:          # an unwritable location: run without the cache rather than fail
+        _CACHE = None
+if _CACHE is not None and jax.config.jax_compilation_cache_dir is None:
+    # JAX's persistent compilation cache (keyed by the program and the compile options); only
+    # programs that took over a second to compile are written
+    jax.config.update("jax_compilation_cache_dir", _CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def _cpu_devices_wanted() -> int:
     env = os.environ.get("FORMATRIX_JAX_CPU_DEVICES")
     if env:
