@@ -44,6 +44,8 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
+# compile times are measured, not loaded from the persistent cache (child processes inherit this)
+os.environ.setdefault("FORMATRIX_JAX_CACHE", "off")
 
 import numpy as np  # noqa: E402
 
