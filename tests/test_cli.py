@@ -220,3 +220,12 @@ def test_show_toml_loads_back_to_the_same_scenario(name, tmp_path, capsys):
     np.testing.assert_array_equal(pa.closed_loop.rhs(0.5, pa.y0()), pb.closed_loop.rhs(0.5, pb.y0()))
     assert pa.solver == pb.solver and pa.t_end == pb.t_end and a.outputs == b.outputs
     assert pa.snapshot_times == pb.snapshot_times and pa.collision_distance == pb.collision_distance
+
+
+def test_dropped_snapshots_are_named(tmp_path, capsys):
+    # paper-position lists snapshots at 4, 10, 30 and 80 s; a 5 s run draws the 4 s one and says so of the rest
+    assert main(["run", "paper-position", "--out", str(tmp_path / "d"), "--t-end", "5", "--no-animation"]) == 0
+    err = capsys.readouterr().err
+    for t in (10, 30, 80):
+        assert f"no plane snapshot at t = {t} s for paper-position: the run ends at 5 s" in err
+    assert (tmp_path / "d" / "figures" / "plane_t=4s.png").exists()

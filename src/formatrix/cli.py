@@ -168,6 +168,11 @@ def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True, 
 
         t0 = time.perf_counter()
         figures = write_figures(result, os.path.join(out, "figures"))
+        t_last = float(result.t[-1])
+        for ts in scenario.problem.snapshot_times:
+            if ts > t_last + 1e-9:
+                rep.info(f"formatrix: no plane snapshot at t = {ts:g} s for {scenario.name}: the run ends at "
+                         f"{t_last:g} s" + ("" if result.success else f" ({result.status})"))
         if prediction is not None and result.positions.shape[2] == 2:
             from .plots import _save
 
