@@ -249,6 +249,25 @@ def edge_difference(x, heads: np.ndarray, tails: np.ndarray):
     return xp.take(x, heads, axis=-2) - xp.take(x, tails, axis=-2)
 
 
+def edge_lists(heads: np.ndarray, tails: np.ndarray, n: int):
+    """The edge lists as a (2, m) int32 array for a law to hold as DATA, or None to keep them static.
+
+    Small and medium graphs use the static numpy index arrays (static slices, a dense incidence
+    matrix). For a large graph, the gather / ``segment_sum`` branches, a static index array would
+    be embedded in the compiled program as a literal: at n = 100,000 (m = 298,701) that made the
+    program text 10 MB and its compilation 400 MB larger than with the indices as arguments. A law
+    that holds this array as a pytree leaf passes it to the program as an argument instead; numpy
+    takes the same values (bit for bit the same sums).
+
+    >>> edge_lists(np.array([1]), np.array([0]), 2) is None
+    True
+    """
+    m = heads.shape[0]
+    if m <= UNROLL_EDGES or n * m <= DENSE_INCIDENCE:
+        return None
+    return np.stack([heads, tails]).astype(np.int32)
+
+
 def scatter_edges(w, heads: np.ndarray, tails: np.ndarray, n: int):
     """``sum_k (e_j - e_i) w_k`` onto the agents: w (..., m, d) -> (..., n, d).
 

@@ -23,7 +23,8 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _validate
-from ._backend import agent_rows, edge_difference, is_numpy, linear, namespace, pytree, scatter_edges, stack, sum_last
+from ._backend import (agent_rows, edge_difference, edge_lists, is_numpy, linear, namespace, pytree, scatter_edges, stack,
+                       sum_last)
 from .couplings import Coupling
 from .exceptions import DegenerateConfigurationError, FormatrixValueError, GraphError, RigidityError
 from .geometry import _units, transformation_matrix, wrap_angle
@@ -41,7 +42,7 @@ __all__ = [
 ]
 
 
-@pytree(data=("coupling", "damping"), static=("graph", "dynamic"))
+@pytree(data=("coupling", "damping", "edge_index"), static=("graph", "dynamic"))
 @dataclass(frozen=True, eq=False, kw_only=True)
 class FormationLaw:
     """The CbI formation law on a graph with ECBs (spring ``coupling``, dampers ``damping``).
@@ -63,6 +64,7 @@ class FormationLaw:
     coupling: Coupling
     damping: np.ndarray
     dynamic: bool = False
+    edge_index: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self):
         _require(self.graph, Graph, "graph")
@@ -71,6 +73,7 @@ class FormationLaw:
             raise FormatrixValueError(f"`coupling` is defined on {self.coupling.m} edges, the graph has {self.graph.m}")
         object.__setattr__(self, "damping", _validate.per_item(self.damping, "damping", self.graph.m,
                                                                  nonnegative=True, unit="N s/m"))
+        object.__setattr__(self, "edge_index", edge_lists(self.graph.heads, self.graph.tails, self.graph.n))
 
     def on_graph(self, graph: Graph, keep, z_star_new) -> "FormationLaw":
         """The law on another graph of the same agents (a topology change): new edge k is old
@@ -114,7 +117,7 @@ class FormationLaw:
             The controller state (dynamic law; the static law computes it).
         """
         g = self.graph
-        heads, tails = g.heads, g.tails
+        heads, tails = (g.heads, g.tails) if self.edge_index is None else (self.edge_index[0], self.edge_index[1])
         z, u = _units(edge_difference(positions, heads, tails), g.edges)
         zdot = sum_last(u * edge_difference(velocities, heads, tails))
         if zt is None:
