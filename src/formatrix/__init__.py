@@ -41,6 +41,8 @@ from .geometry import (
     formation_sparse,
     formation_transpose_product,
     leader_angle,
+    leader_attitude,
+    leader_frame,
     leader_matrix,
     transformation_matrix,
     unit_vectors,
@@ -57,7 +59,7 @@ from .graph import (
     triangular_lattice,
 )
 from .porthamiltonian import IPSModel, casimir
-from .references import ConstantReference, PaperPath, Reference, StackedReference, WaypointSpline
+from .references import ConstantReference, HelixPath, PaperPath, Reference, StackedReference, WaypointSpline
 from .rigidity import (RigidityReport, generic_rank, is_minimally_rigid, is_rigid, rigidity_repair, rigidity_report,
                        trivial_motions)
 from .simulation import Deployment, InitialState, Problem, Result, SolverOptions, TopologyChange, min_pair_distance, simulate

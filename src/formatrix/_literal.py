@@ -29,7 +29,7 @@ import numpy as np
 from .agents import omni_input_matrix
 from .closedloop import ClosedLoop
 from .controllers import LeaderControl, PositionControl, sliding_term
-from .geometry import beta_matrix, dense_incidence_kron, leader_matrix, wrap_angle
+from .geometry import beta_matrix, dense_incidence_kron, leader_attitude, leader_matrix, wrap_angle
 
 __all__ = ["LiteralModel"]
 
@@ -52,10 +52,10 @@ class LiteralModel:
         self.B = np.diag(closed_loop.formation.damping)                    # (m, m)
         ext = closed_loop.external
         if isinstance(ext, PositionControl):
-            k = 2 * self.n
-            self.Q = ext.Q_matrix()                                         # (4n, 4n)
-            self.Dxi = np.vstack([np.zeros((k, k)), np.diag(1.0 / np.repeat(ext.masses, 2))])  # (4n, 2n)
-            self.M2 = np.diag(np.repeat(ext.masses, 2))
+            k = self.d * self.n
+            self.Q = ext.Q_matrix()                                         # (2dn, 2dn)
+            self.Dxi = np.vstack([np.zeros((k, k)), np.diag(1.0 / np.repeat(ext.masses, self.d))])  # (2dn, dn)
+            self.M2 = np.diag(np.repeat(ext.masses, self.d))
             self.KPs = np.diag(ext.KPs) if ext.KPs.ndim == 1 else ext.KPs
             self.KDs = np.diag(ext.KDs) if ext.KDs.ndim == 1 else ext.KDs
 
@@ -76,7 +76,15 @@ class LiteralModel:
         u = -F.T @ f
         nu = np.zeros_like(u)
         ext = cl.external
-        if isinstance(ext, LeaderControl):
+        if isinstance(ext, LeaderControl) and ext.third is not None:
+            A = leader_matrix(r, ext.leader, ext.neighbour, ext.third)     # (6, 3n)
+            a_ref, a_ref_dot, _ = ext.reference.evaluate(t)
+            a = np.concatenate([r[ext.leader], leader_attitude(r, ext.leader, ext.neighbour, ext.third)])
+            at = a_ref - a
+            at[3:] = wrap_angle(at[3:])
+            atdot = a_ref_dot - A @ vv
+            nu = A.T @ (ext.KPa @ atdot + ext.KIa @ at)
+        elif isinstance(ext, LeaderControl):
             A = leader_matrix(r, ext.leader, ext.neighbour)                # (3, 2n)
             a_ref, a_ref_dot, _ = ext.reference.evaluate(t)
             dv = r[ext.leader] - r[ext.neighbour]

@@ -21,20 +21,22 @@ def leader_index(result) -> int:
 
 
 def leader_formation_target(result) -> np.ndarray | None:
-    """The desired formation of leader control (n_t, n, 2) [m], or None when the run has no
+    """The desired formation of leader control (n_t, n, d) [m], or None when the run has no
     target shape: the shape placed so that the leader sits at a*(t) and the leader edge
-    points at alpha*(t) (the angle of r_L - r_j), from the result's metadata.
+    points at alpha*(t) (the angle of r_L - r_j; in space the attitude (psi*, theta*, gamma*)
+    with the third agent ``attrs["third"]``), from the result's metadata.
     """
     ds = result.dataset
     if "shape" not in ds or "neighbour" not in ds.attrs or "leader_reference" not in ds:
         return None
+    third = int(ds.attrs["third"]) if "third" in ds.attrs else None
     return place_shape(ds["shape"].values, leader_index(result), int(ds.attrs["neighbour"]),
-                       ds["leader_reference"].values)
+                       ds["leader_reference"].values, third=third)
 
 
 def leader_target(result) -> np.ndarray:
-    """``a*(t)`` (n_t, 3): leader position and leader-edge angle targets (the stored reference;
-    reconstructed from the error ``at`` for older result files)."""
+    """``a*(t)`` (n_t, 3) (in space (n_t, 6)): leader position and leader-edge angle targets (the
+    stored reference; reconstructed from the error ``at`` for older result files)."""
     ds = result.dataset
     if "leader_reference" in ds:
         return ds["leader_reference"].values
@@ -99,8 +101,10 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
         out["final_max_abs_angle_error"] = float(np.max(np.abs(ds["angle_error"].values[-1])))
     if result.controller == "leader":
         at = result.leader_error[-1]
-        out["final_leader_position_error"] = float(np.hypot(at[0], at[1]))
-        out["final_leader_angle_error"] = float(abs(at[2]))
+        d = result.positions.shape[2]
+        # the leader's distance to a*, and the largest of its angle errors (one in the plane, three in space)
+        out["final_leader_position_error"] = float(np.hypot(at[0], at[1]) if d == 2 else np.linalg.norm(at[:d]))
+        out["final_leader_angle_error"] = float(abs(at[2]) if d == 2 else np.max(np.abs(at[d:])))
         form = leader_formation_target(result)
         # the formation may meet every z* and a* yet be a mirror image (paper Remark 7)
         out["final_formation_error"] = (None if form is None else

@@ -133,8 +133,12 @@ class ClosedLoop:
         check_plant(self.plant, g.n, self.plant.d)
         if self.external is not None and not isinstance(self.external, (LeaderControl, PositionControl)):
             raise FormatrixTypeError(f"`external` must be LeaderControl, PositionControl or None, got {type(self.external).__name__}")
-        if self.external is not None and self.plant.d != 2:
-            raise FormatrixValueError(f"leader and position control are planar (d = 2), the plant has d = {self.plant.d}")
+        if self.external is not None:
+            d_ext = self.external.dimension if isinstance(self.external, LeaderControl) else self.external.d
+            if d_ext != self.plant.d:
+                kind = "leader" if isinstance(self.external, LeaderControl) else "position"
+                raise FormatrixValueError(f"the {kind} control is set up for d = {d_ext}, the plant moves in d = {self.plant.d}"
+                                          + ("; leader control in space needs a `third` agent" if self.plant.d == 3 and d_ext == 2 else ""))
         if isinstance(self.external, PositionControl) and self.external.n != g.n:
             raise FormatrixValueError(f"the VRS has {self.external.n} points, the graph has {g.n} agents")
         if isinstance(self.external, LeaderControl) and self.external.graph.n != g.n:

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
 import numpy as np
 import scipy.linalg as sla
 
@@ -27,10 +29,10 @@ from ._backend import (agent_rows, edge_difference, edge_lists, is_numpy, linear
                        sum_last)
 from .couplings import Coupling
 from .exceptions import DegenerateConfigurationError, FormatrixValueError, GraphError, RigidityError
-from .geometry import _units, transformation_matrix, wrap_angle
+from .geometry import _leader_geometry3, _units, place_shape, transformation_matrix, wrap_angle
 from .graph import Graph
 from .references import Reference
-from .rigidity import is_minimally_rigid, rigidity_report
+from .rigidity import is_minimally_rigid, is_rigid, rigidity_report
 
 __all__ = [
     "FormationLaw",
@@ -128,7 +130,34 @@ class FormationLaw:
         return {"u": forces, "z": z, "zt": zt, "zdot": zdot, "f_r": f_r, "f": f, "units": u}
 
 
-def _target_check(graph: Graph, leader: int, neighbour: int, target) -> None:
+#: Leader control in space refuses a target within this angle [deg] of a singular case of
+#: A(r): the leader edge within 1 deg of vertical, or the third agent within 1 deg of the line
+#: of the leader edge (seen from the leader) (``docs/leader3d.md``).
+SINGULAR_MARGIN_DEG = 1.0
+
+
+def _spatial_target_check(graph: Graph, L: int, j: int, k: int, target) -> None:
+    """Raise RigidityError if the spatial leader coordinates are singular (or nearly) at the target."""
+    e = target[L] - target[j]
+    w = target[k] - target[L]
+    elevation = math.degrees(math.atan2(abs(e[2]), math.hypot(e[0], e[1])))
+    if elevation > 90.0 - SINGULAR_MARGIN_DEG:
+        raise RigidityError(
+            f"the leader edge ({graph.label(L)}, {graph.label(j)}) is {elevation:.3g} deg from horizontal at the "
+            f"target, within {SINGULAR_MARGIN_DEG:g} deg of vertical: its azimuth is undefined there (a gimbal-like "
+            "singularity of A(r)); choose a target elevation between -89 and 89 deg or another leader edge")
+    nw, ne = float(np.linalg.norm(w)), float(np.linalg.norm(e))
+    if nw == 0.0:
+        raise RigidityError(f"the third agent {graph.label(k)} coincides with the leader {graph.label(L)} at the target")
+    off = math.degrees(math.asin(min(1.0, float(np.linalg.norm(np.cross(w, e))) / (nw * ne))))
+    if off < SINGULAR_MARGIN_DEG:
+        raise RigidityError(
+            f"the third agent {graph.label(k)} is {off:.3g} deg off the line of the leader edge ({graph.label(L)}, "
+            f"{graph.label(j)}) at the target, less than {SINGULAR_MARGIN_DEG:g} deg: the rotation about the leader "
+            "edge is (nearly) undefined; choose a third agent off that line")
+
+
+def _target_check(graph: Graph, leader: int, neighbour: int, target, third: int | None = None) -> None:
     """Raise RigidityError if F(r*) or T(r*) = [F(r*); A(r*)] is rank deficient at the target."""
     rep = rigidity_report(target, graph.edges)
     if rep.rank is not None and rep.rank < graph.m:
@@ -137,24 +166,30 @@ def _target_check(graph: Graph, leader: int, neighbour: int, target) -> None:
             f"(expected {rep.expected_rank} for an infinitesimally rigid configuration); "
             "the target shape is degenerate for this graph (collinear or otherwise special points)"
         )
-    T = transformation_matrix(target, graph.edges, leader, neighbour)
+    d = target.shape[1]
+    if third is not None:
+        _spatial_target_check(graph, leader, neighbour, third, target)
+    T = transformation_matrix(target, graph.edges, leader, neighbour, third)
     rank = int(np.linalg.matrix_rank(T))
     if rank < T.shape[0]:
         raise RigidityError(
-            f"T(r*) = [F(r*); A(r*)] is singular at the target (rank {rank} < 2n = {2 * graph.n}) although "
+            f"T(r*) = [F(r*); A(r*)] is singular at the target (rank {rank} < {d}n = {d * graph.n}) although "
             f"rank F(r*) = {rep.rank}: the leader edge ({graph.label(leader)}, {graph.label(neighbour)}) "
             "adds no independent direction at this target"
         )
 
 
-@pytree(data=("KPa", "KIa", "reference"), static=("graph", "leader", "neighbour", "target", "require_rigidity"))
+@pytree(data=("KPa", "KIa", "reference"), static=("graph", "leader", "neighbour", "target", "require_rigidity", "third"))
 @dataclass(frozen=True, eq=False, kw_only=True)
 class LeaderControl:
     """Leader-agent control (Section VII): place the formation by its leader and one leader edge.
 
-    ``a = (x_L, y_L, alpha)`` with alpha the direction of ``r_L - r_j`` (j the neighbour),
-    ``at = a* - a`` (angle wrapped to (-pi, pi]) and
-    ``nu = A(r)^T (K_Pa d(at)/dt + K_Ia at)``, ``d(at)/dt = a*' - A(r) rdot``.
+    In the plane ``a = (x_L, y_L, alpha)`` with alpha the direction of ``r_L - r_j`` (j the
+    neighbour); in space (``third`` k given) ``a = (x_L, y_L, z_L, psi, theta, gamma)``: the
+    azimuth and elevation of ``r_L - r_j`` and the twist about it fixed by agent k
+    (:func:`~formatrix.geometry.leader_attitude`, ``docs/leader3d.md``). ``at = a* - a``
+    (angles wrapped to (-pi, pi]) and ``nu = A(r)^T (K_Pa d(at)/dt + K_Ia at)``,
+    ``d(at)/dt = a*' - A(r) rdot``.
 
     Parameters
     ----------
@@ -162,11 +197,15 @@ class LeaderControl:
         Must be minimally rigid (Proposition 3 needs T(r) square and full rank).
     leader, neighbour : int
         The leader agent and its neighbour on the leader edge (an edge of the graph).
-    KPa, KIa : scalar, (3,) or (3, 3), symmetric positive definite [N/m, N/m / N/rad ...]
-    reference : Reference of size 3
+    KPa, KIa : scalar, (p,) or (p, p), symmetric positive definite [N/m, N/m / N/rad ...]
+        p = 3 in the plane, 6 in space.
+    reference : Reference of size 3 (plane) or 6 (space)
         ``a*(t)`` with exact derivatives.
-    target : (n, 2) array, optional [m]
-        The desired configuration r*; if given, T(r*) must be nonsingular.
+    target : (n, d) array, optional [m]
+        The desired shape r*; if given, T(r*) must be nonsingular (in space: at the shape
+        placed at the attitude ``a*(0)``, which must keep 1 deg from the singular cases).
+    third : int, optional
+        The third agent k (space only, required there; any agent but L and j).
     require_rigidity : bool
         True (default): the graph must be minimally rigid, the leader edge one of its edges and
         T(r*) nonsingular (Proposition 3's hypotheses). False: the law is built without them,
@@ -181,12 +220,13 @@ class LeaderControl:
     reference: Reference
     target: np.ndarray | None = None
     require_rigidity: bool = True
+    third: int | None = None
 
     def __post_init__(self):
         _require(self.graph, Graph, "graph")
         _require(self.reference, Reference, "reference")
         g = self.graph
-        for name in ("leader", "neighbour"):
+        for name in ("leader", "neighbour") + (("third",) if self.third is not None else ()):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
                 raise GraphError(f"`{name}` must be an agent index, got {v!r}")
@@ -202,22 +242,45 @@ class LeaderControl:
                 f"the leader edge ({g.label(L)}, {g.label(j)}) is not an edge of the graph; "
                 f"edges incident to the leader {g.label(L)}: {[(g.label(a), g.label(b)) for a, b in inc]}"
             )
-        if self.require_rigidity and not is_minimally_rigid(g):
+        d, p = self.dimension, self.size
+        if d == 3 and int(self.third) in (L, j):
+            raise GraphError(f"the third agent {g.label(int(self.third))} must differ from the leader "
+                             f"{g.label(L)} and its neighbour {g.label(j)}")
+        if self.require_rigidity and not is_minimally_rigid(g, d=d):
+            m_min = d * g.n - d * (d + 1) // 2
             raise RigidityError(
-                f"leader control needs a minimally rigid graph (m = 2n - 3 = {2 * g.n - 3} edges, Laman), "
-                f"got n = {g.n}, m = {g.m}, which is "
-                + ("rigid with redundant edges" if g.m > 2 * g.n - 3 else "not rigid")
+                f"leader control needs a minimally rigid graph (m = {d}n - {d * (d + 1) // 2} = {m_min} edges, "
+                + ("Laman" if d == 2 else "generic rank in space") + f"), got n = {g.n}, m = {g.m}, which is "
+                + ("rigid with redundant edges" if g.m > m_min and is_rigid(g, d=d) else "not rigid")
                 + "; T(r) = [F; A] must be square and invertible (Proposition 3)"
             )
-        object.__setattr__(self, "KPa", _validate.gain_matrix(self.KPa, "KPa", 3))
-        object.__setattr__(self, "KIa", _validate.gain_matrix(self.KIa, "KIa", 3))
-        if self.reference.size != 3:
-            raise FormatrixValueError(f"the leader reference a*(t) must have 3 components (x, y, alpha), got {self.reference.size}")
+        object.__setattr__(self, "KPa", _validate.gain_matrix(self.KPa, "KPa", p))
+        object.__setattr__(self, "KIa", _validate.gain_matrix(self.KIa, "KIa", p))
+        if self.reference.size != p:
+            what = "(x, y, alpha)" if d == 2 else "(x, y, z, azimuth, elevation, twist) in space"
+            raise FormatrixValueError(f"the leader reference a*(t) must have {p} components {what}, got {self.reference.size}")
         if self.target is not None:
             tgt = _validate.positions(self.target, "target", n=g.n)
+            if tgt.shape[1] != d:
+                raise FormatrixValueError(f"`target` has {tgt.shape[1]} coordinates per agent; leader control "
+                                          + ("without a `third` agent is planar (d = 2)" if d == 2 else "with a `third` agent is spatial (d = 3)"))
             object.__setattr__(self, "target", tgt)
             if self.require_rigidity:
-                _target_check(g, L, j, tgt)
+                if d == 3:
+                    # the vertical axis is special: check T at the shape turned to the attitude a*(0)
+                    a0 = np.asarray(self.reference.evaluate(0.0)[0], dtype=float)
+                    tgt = place_shape(tgt, L, j, a0, third=int(self.third))
+                _target_check(g, L, j, tgt, None if d == 2 else int(self.third))
+
+    @property
+    def dimension(self) -> int:
+        """2 (plane) or 3 (space: a `third` agent is given)."""
+        return 2 if self.third is None else 3
+
+    @property
+    def size(self) -> int:
+        """Number of leader coordinates: 3 in the plane, 6 in space."""
+        return 3 if self.third is None else 6
 
     def state(self, positions, velocities):
         """``a`` (..., 3) and ``adot = A(r) rdot`` (..., 3), without forming A, and the leader
@@ -257,6 +320,8 @@ class LeaderControl:
         velocities : (..., n, d) array [m/s]
             Agent velocities.
         """
+        if self.third is not None:
+            return self._evaluate3(t, positions, velocities)
         xp = namespace(positions)
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
         a, adot, dv, z2 = self.state(positions, velocities)
@@ -271,12 +336,36 @@ class LeaderControl:
                                        (self.neighbour, stack([-gx, -gy]))])
         return {"nu": nu, "leader_error": at, "leader_error_rate": atdot}
 
+    def _geometry3(self, positions):
+        return _leader_geometry3(positions[..., self.leader, :], positions[..., self.neighbour, :],
+                                 positions[..., self.third, :])
+
+    def _evaluate3(self, t, positions, velocities) -> dict:
+        """:meth:`evaluate` in space: ``nu = A^T w`` with ``w = K_Pa at' + K_Ia at`` (6 rows)."""
+        xp = namespace(positions)
+        L, j, k = self.leader, self.neighbour, self.third
+        a_ref, a_ref_dot, _ = self.reference.evaluate(t)
+        angles, g = self._geometry3(positions)
+        vL, vj, vk = velocities[..., L, :], velocities[..., j, :], velocities[..., k, :]
+        dvel = vL - vj
+        rates = stack([sum_last(g["psi_L"] * dvel), sum_last(g["theta_L"] * dvel),
+                       sum_last(g["gamma_L"] * vL + g["gamma_j"] * vj + g["gamma_k"] * vk)])
+        at = a_ref - xp.concat([positions[..., L, :], angles], axis=-1)
+        at = xp.concat([at[..., :3], wrap_angle(at[..., 3:])], axis=-1)
+        atdot = a_ref_dot - xp.concat([vL, rates], axis=-1)
+        w = linear(atdot, self.KPa) + linear(at, self.KIa)
+        turn = w[..., 3:4] * g["psi_L"] + w[..., 4:5] * g["theta_L"]
+        wg = w[..., 5:6]
+        nu = agent_rows(self.graph.n, [(L, w[..., :3] + turn + wg * g["gamma_L"]), (j, wg * g["gamma_j"] - turn),
+                                       (k, wg * g["gamma_k"])])
+        return {"nu": nu, "leader_error": at, "leader_error_rate": atdot}
+
     def lyapunov_extra(self, at):
         """``at^T K_Ia at / 2`` [J], the term that V adds to W (eq. lyap_leader); per sample for a batch.
 
         Parameters
         ----------
-        at : (..., 3) array [m, m, rad]
+        at : (..., p) array [m, ..., rad]
             The leader error.
         """
         v = 0.5 * np.einsum("...i,ij,...j->...", at, self.KIa, at)
@@ -377,38 +466,44 @@ def _apply(gain, x):
     return gain * x if gain.ndim == 1 else linear(x, gain)
 
 
-@pytree(data=("shape", "masses", "frame_position", "KPs", "KDs", "rho", "eps", "frame_angle", "P",
-              "_Q_data", "_m2", "_cp", "_cd"), static=("_Q_kind",))
+@pytree(data=("shape", "masses", "frame_position", "KPs", "KDs", "rho", "eps", "frame_angle", "P", "frame_rotation",
+              "_S", "_Q_data", "_m2", "_cp", "_cd"), static=("_Q_kind",))
 @dataclass(frozen=True, eq=False, kw_only=True)
 class PositionControl:
     """Position control against a Virtual Reference Structure (Section VIII).
 
-    ``r*_i(t) = r_S(t) + R(phi_S(t)) r_i^S``, ``rt = r* - r`` and
+    ``r*_i(t) = r_S(t) + R(phi_S(t)) R_0 r_i^S``, ``rt = r* - r`` and
     ``nu = M r*'' + K_Ds rt' + K_Ps rt + omega``, with the sliding term
     ``omega = rho lambda / max(|lambda|, eps)``, ``lambda = 2 D^T Q xi``, ``xi = (rt, rt')``,
     where Q solves ``H^T Q + Q H = -P`` for ``H = [[0, I], [-M^-1 K_Ps, -M^-1 K_Ds]]``.
+    In the plane (d = 2) R is the rotation by phi_S; in space (d = 3) it turns about the
+    vertical z axis (the yaw of the frame) after a constant attitude ``R_0``
+    (``frame_rotation``; from roll / pitch / yaw or a unit quaternion with
+    :func:`scipy.spatial.transform.Rotation`, see ``docs/leader3d.md``).
 
     Parameters
     ----------
-    shape : (n, 2) [m]
-        VRS points ``r_i^S`` in the structure frame.
+    shape : (n, d) [m]
+        VRS points ``r_i^S`` in the structure frame (d = 2 or 3).
     masses : (n,) [kg]
         Translational masses (M in the feed-forward and in H).
-    frame_position : Reference of size 2
+    frame_position : Reference of size d
         ``r_S(t)`` [m].
     frame_angle : Reference of size 1, optional
-        ``phi_S(t)`` [rad] (default constant 0).
-    KPs, KDs : scalar, (2n,) diagonal or (2n, 2n) SPD [N/m], [N s/m]
+        ``phi_S(t)`` [rad] (default constant 0): the frame's angle in the plane, its yaw in space.
+    frame_rotation : (3, 3) array, optional
+        A constant rotation ``R_0`` of the VRS (space only; default the identity).
+    KPs, KDs : scalar, (dn,) diagonal or (dn, dn) SPD [N/m], [N s/m]
     rho : float [N], >= 0
         Sliding gain (0 disables omega; the paper's stability condition is rho > |F^T f|).
     eps : float [N s/m ...], >= 0
         Boundary layer of the sliding term (0: the paper's discontinuous law).
-    P : scalar or (4n, 4n) SPD, optional
+    P : scalar or (2dn, 2dn) SPD, optional
         Right-hand side of the Lyapunov equation (default I).
 
     When the gains and P are diagonal per coordinate (the usual case), Q decouples into
     2x2 blocks, one per coordinate; each distinct block is solved with scipy and the
-    cost stays O(n). Otherwise the dense 4n x 4n equation is solved.
+    cost stays O(n). Otherwise the dense 2dn x 2dn equation is solved.
     """
 
     shape: np.ndarray
@@ -420,6 +515,8 @@ class PositionControl:
     eps: float = 0.0
     frame_angle: Reference | None = None
     P: np.ndarray | float | None = None
+    frame_rotation: np.ndarray | None = None
+    _S: np.ndarray = field(init=False, repr=False)
     _Q_kind: str = field(init=False, repr=False)
     _Q_data: np.ndarray = field(init=False, repr=False)
     _m2: np.ndarray = field(init=False, repr=False)
@@ -431,17 +528,30 @@ class PositionControl:
         if self.frame_angle is not None:
             _require(self.frame_angle, Reference, "frame_angle")
         shape = _validate.positions(self.shape, "shape")
-        if shape.shape[1] != 2:
-            raise FormatrixValueError(f"the VRS `shape` must be (n, 2), got {shape.shape}")
-        n = shape.shape[0]
+        if shape.shape[1] not in (2, 3):
+            raise FormatrixValueError(f"the VRS `shape` must be (n, 2) in the plane or (n, 3) in space, got {shape.shape}")
+        n, d = shape.shape
         object.__setattr__(self, "shape", shape)
+        if self.frame_rotation is None:
+            object.__setattr__(self, "_S", shape)
+        else:
+            if d != 3:
+                raise FormatrixValueError("`frame_rotation` (a constant attitude of the VRS) applies in space (d = 3); "
+                                          "in the plane use `frame_angle`")
+            R0 = _validate.float_array(self.frame_rotation, "frame_rotation", shape=(3, 3))
+            if not np.allclose(R0 @ R0.T, np.eye(3), atol=1e-9) or np.linalg.det(R0) < 0:
+                raise FormatrixValueError("`frame_rotation` must be a rotation matrix (orthonormal, det +1), got "
+                                          f"det {np.linalg.det(R0):.6g} and |R R^T - I| = {np.abs(R0 @ R0.T - np.eye(3)).max():.3g}")
+            object.__setattr__(self, "frame_rotation", R0)
+            object.__setattr__(self, "_S", shape @ R0.T)
         object.__setattr__(self, "masses", _validate.per_item(self.masses, "masses", n, positive=True, unit="kg"))
-        object.__setattr__(self, "KPs", _as_diag_or_matrix(self.KPs, "KPs", 2 * n))
-        object.__setattr__(self, "KDs", _as_diag_or_matrix(self.KDs, "KDs", 2 * n))
+        object.__setattr__(self, "KPs", _as_diag_or_matrix(self.KPs, "KPs", d * n))
+        object.__setattr__(self, "KDs", _as_diag_or_matrix(self.KDs, "KDs", d * n))
         object.__setattr__(self, "rho", _validate.scalar(self.rho, "rho", nonnegative=True, unit="N"))
         object.__setattr__(self, "eps", _validate.scalar(self.eps, "eps", nonnegative=True))
-        if self.frame_position.size != 2:
-            raise FormatrixValueError(f"`frame_position` r_S(t) must have 2 components, got {self.frame_position.size}")
+        if self.frame_position.size != d:
+            raise FormatrixValueError(f"`frame_position` r_S(t) must have {d} components (one per coordinate of the "
+                                      f"VRS), got {self.frame_position.size}")
         if self.frame_angle is not None and self.frame_angle.size != 1:
             raise FormatrixValueError(f"`frame_angle` phi_S(t) must have 1 component, got {self.frame_angle.size}")
         kind, data = self._solve_Q()
@@ -450,12 +560,12 @@ class PositionControl:
         # lambda = 2 D^T Q xi = 2 M^-1 (Q21 rt + Q22 rt') as lambda = c_p rt + c_d rt' per
         # coordinate (diagonal Q) or two dense (2n, 2n) products
         minv = self._minv()
-        object.__setattr__(self, "_m2", np.repeat(self.masses, 2))
+        object.__setattr__(self, "_m2", np.repeat(self.masses, d))
         if kind == "diag":
             object.__setattr__(self, "_cp", 2.0 * minv * data[:, 1, 0])
             object.__setattr__(self, "_cd", 2.0 * minv * data[:, 1, 1])
         else:
-            k = 2 * n
+            k = d * n
             object.__setattr__(self, "_cp", 2.0 * minv[:, None] * data[k:, :k])
             object.__setattr__(self, "_cd", 2.0 * minv[:, None] * data[k:, k:])
 
@@ -464,19 +574,24 @@ class PositionControl:
         """Number of agents (VRS points)."""
         return int(self.shape.shape[0])
 
+    @property
+    def d(self) -> int:
+        """Dimension of the VRS (2 or 3)."""
+        return int(self.shape.shape[1])
+
     def _minv(self):
-        return 1.0 / np.repeat(self.masses, 2)
+        return 1.0 / np.repeat(self.masses, self.d)
 
     def H_matrix(self) -> np.ndarray:
-        """The dense ``(4n, 4n)`` matrix H of Proposition 6 (analysis / tests)."""
-        k = 2 * self.n
+        """The dense ``(2dn, 2dn)`` matrix H of Proposition 6 (analysis / tests)."""
+        k = self.d * self.n
         Minv = np.diag(self._minv())
         KP = np.diag(self.KPs) if self.KPs.ndim == 1 else self.KPs
         KD = np.diag(self.KDs) if self.KDs.ndim == 1 else self.KDs
         return np.block([[np.zeros((k, k)), np.eye(k)], [-Minv @ KP, -Minv @ KD]])
 
     def _P_dense(self):
-        k = 4 * self.n
+        k = 2 * self.d * self.n
         if self.P is None:
             return np.eye(k)
         P = _validate.float_array(self.P, "P")
@@ -487,7 +602,7 @@ class PositionControl:
         return _validate.gain_matrix(P, "P", k)
 
     def _solve_Q(self):
-        k = 2 * self.n
+        k = self.d * self.n
         P_scalar = None
         if self.P is None:
             P_scalar = 1.0
@@ -503,22 +618,22 @@ class PositionControl:
             return ("diag", blk)
         if k > 2000:
             raise FormatrixValueError(
-                f"a dense Lyapunov solve for 2n = {k} is too large; use diagonal KPs, KDs and a scalar P"
+                f"a dense Lyapunov solve for dn = {k} is too large; use diagonal KPs, KDs and a scalar P"
             )
         Q = lyapunov_matrix(self.H_matrix(), self._P_dense())
         return ("dense", Q)
 
     @property
     def _Q(self) -> tuple:
-        """``(kind, data)``: ``("diag", blocks (2n, 2, 2))`` or ``("dense", Q (4n, 4n))``."""
+        """``(kind, data)``: ``("diag", blocks (dn, 2, 2))`` or ``("dense", Q (2dn, 2dn))``."""
         return self._Q_kind, self._Q_data
 
     def Q_matrix(self) -> np.ndarray:
-        """The dense Lyapunov solution Q, (4n, 4n)."""
+        """The dense Lyapunov solution Q, (2dn, 2dn)."""
         kind, data = self._Q
         if kind == "dense":
             return data
-        k = 2 * self.n
+        k = self.d * self.n
         Q = np.zeros((2 * k, 2 * k))
         idx = np.arange(k)
         Q[idx, idx] = data[:, 0, 0]
@@ -528,7 +643,7 @@ class PositionControl:
         return Q
 
     def target(self, t):
-        """``r*(t)``, ``r*'(t)``, ``r*''(t)``, each (..., n, 2) [m, m/s, m/s^2] for t (...).
+        """``r*(t)``, ``r*'(t)``, ``r*''(t)``, each (..., n, d) [m, m/s, m/s^2] for t (...).
 
         Parameters
         ----------
@@ -537,13 +652,21 @@ class PositionControl:
         """
         p, v, acc = self.frame_position.evaluate(t)
         xp = namespace(p)
-        S = self.shape
+        S = self._S
         p, v, acc = p[..., None, :], v[..., None, :], acc[..., None, :]
         if self.frame_angle is None:
             full = tuple(p.shape[:-2]) + tuple(S.shape)
             return p + S, xp.broadcast_to(v, full), xp.broadcast_to(acc, full)
         ph, w, al = (x[..., 0:1] for x in self.frame_angle.evaluate(t))   # each (..., 1)
         c, s = xp.cos(ph), xp.sin(ph)
+        if S.shape[1] == 3:
+            # the yaw turns the x-y components about the vertical axis; z stays
+            x, y = S[:, 0] * c - S[:, 1] * s, S[:, 0] * s + S[:, 1] * c
+            zero = xp.zeros_like(x)
+            RS = stack([x, y, xp.broadcast_to(xp.asarray(S[:, 2]), x.shape)])
+            JRS = stack([-y, x, zero])                                       # d/dphi (R r^S)
+            w, al = w[..., None], al[..., None]
+            return p + RS, v + w * JRS, acc + al * JRS - w**2 * stack([x, y, zero])
         RS = stack([S[:, 0] * c - S[:, 1] * s, S[:, 0] * s + S[:, 1] * c])   # R(phi) r^S
         JRS = stack([-RS[..., 1], RS[..., 0]])                               # d/dphi (R r^S)
         w, al = w[..., None], al[..., None]
@@ -551,15 +674,15 @@ class PositionControl:
 
     @property
     def _coefficients(self):
-        """Per coordinate (2n,): the masses, and lambda = c_p rt + c_d rt' (diagonal Q)."""
+        """Per coordinate (dn,): the masses, and lambda = c_p rt + c_d rt' (diagonal Q)."""
         if self._Q_kind == "diag":
             return self._m2, self._cp, self._cd
         return self._m2, None, None
 
     def evaluate(self, t, positions, velocities) -> dict:
-        """``nu`` (..., n, 2) [N] and the errors ``rt``, ``rtdot``, the sliding term ``omega``, ``lambda``.
+        """``nu`` (..., n, d) [N] and the errors ``rt``, ``rtdot``, the sliding term ``omega``, ``lambda``.
 
-        A batch: t (B,), positions and velocities (B, n, 2) give every output with a leading B.
+        A batch: t (B,), positions and velocities (B, n, d) give every output with a leading B.
 
         Parameters
         ----------
@@ -573,7 +696,7 @@ class PositionControl:
         xp = namespace(positions)
         rs, vs, acc = self.target(t)
         lead = tuple(positions.shape[:-2])
-        k = 2 * self.n
+        k = self.d * self.n
         rt = xp.reshape(rs - positions, lead + (k,))
         rtd = xp.reshape(vs - velocities, lead + (k,))
         if self._Q_kind == "diag":
@@ -582,7 +705,7 @@ class PositionControl:
             lam = linear(rt, self._cp) + linear(rtd, self._cd)
         omega = _sliding(lam, self.rho, self.eps)
         nu = self._m2 * xp.reshape(acc, lead + (k,)) + _apply(self.KDs, rtd) + _apply(self.KPs, rt) + omega
-        shp = lead + (self.n, 2)
+        shp = lead + (self.n, self.d)
         return {"nu": xp.reshape(nu, shp), "position_error": xp.reshape(rt, shp),
                 "position_error_rate": xp.reshape(rtd, shp), "omega": xp.reshape(omega, shp),
                 "lambda": xp.reshape(lam, shp), "target": rs}
@@ -590,11 +713,11 @@ class PositionControl:
     def lyapunov(self, rt, rtd, spring_energy):
         """``V_p = rt'^T M rt' / 2 + rt^T K_Ps rt / 2 + H_c(zt)`` [J] (eq. Lyapunov_function_2).
 
-        A batch (rt, rtd (B, n, 2), spring_energy (B,)) gives (B,).
+        A batch (rt, rtd (B, n, d), spring_energy (B,)) gives (B,).
 
         Parameters
         ----------
-        rt, rtd : (..., n, 2) arrays [m], [m/s]
+        rt, rtd : (..., n, d) arrays [m], [m/s]
             Position error and its rate.
         spring_energy : float or (...) array [J]
             H_c(zt).

@@ -19,7 +19,7 @@ from . import _validate
 from ._backend import as_float, namespace, pytree, stack
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
-__all__ = ["Reference", "ConstantReference", "PaperPath", "WaypointSpline", "StackedReference"]
+__all__ = ["Reference", "ConstantReference", "PaperPath", "HelixPath", "WaypointSpline", "StackedReference"]
 
 
 class Reference(ABC):
@@ -126,12 +126,7 @@ class PaperPath(Reference):
     def evaluate(self, t):
         t = as_float(t)
         xp = namespace(t)
-        T = float(self.duration)
-        tau = xp.minimum(xp.maximum(t / T, 0.0), 1.0)
-        inside = (t > 0) & (t < T)
-        s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-        ds = xp.where(inside, (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T, 0.0)
-        dds = xp.where(inside, (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2, 0.0)
+        s, ds, dds = _quintic_ramp(t, float(self.duration))
         x0, y0 = (float(v) for v in self.start)
         dx, dy = (float(v) for v in self.displacement)
         A, w = float(self.amplitude), 2 * np.pi
@@ -148,6 +143,78 @@ class PaperPath(Reference):
     def params(self) -> dict:
         return {"type": "paper_path", "start": list(self.start), "displacement": list(self.displacement),
                 "amplitude": self.amplitude, "duration": self.duration}
+
+
+def _quintic_ramp(t, T: float):
+    """``s = 10 tau^3 - 15 tau^4 + 6 tau^5``, ``tau = clip(t / T, 0, 1)``, with s' and s'' [1/s, 1/s^2]
+    (zero outside (0, T)): a C2 ramp from 0 to 1 that starts and ends at rest."""
+    xp = namespace(t)
+    tau = xp.minimum(xp.maximum(t / T, 0.0), 1.0)
+    inside = (t > 0) & (t < T)
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    ds = xp.where(inside, (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T, 0.0)
+    dds = xp.where(inside, (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2, 0.0)
+    return s, ds, dds
+
+
+@pytree(data=(), static=("center", "radius", "turns", "climb", "phase_deg", "duration"))
+@dataclass(frozen=True, eq=False, kw_only=True)
+class HelixPath(Reference):
+    """A climbing helix in space, at rest at both ends: with the ramp s(t) of :class:`PaperPath`,
+    ``phi = phase + 2 pi turns s``, ``x = cx + R cos phi``, ``y = cy + R sin phi``,
+    ``z = z0 + climb s``. Derivatives are exact (chain rule through s).
+
+    Parameters
+    ----------
+    center : (3,) [m]
+        ``(cx, cy, z0)``: the axis of the helix and the height it starts at.
+    radius : float [m], > 0
+        Radius R.
+    turns : float
+        Turns over the motion (negative: clockwise seen from above).
+    climb : float [m]
+        Height gained over the motion.
+    phase_deg : float [deg]
+        Angle phi of the start point about the axis (default 0: on the +x side).
+    duration : float [s], > 0
+        Time T of the motion.
+
+    >>> h = HelixPath(center=(0, 0, 1), radius=2.0, turns=1.0, climb=3.0, duration=10.0)
+    >>> h(0.0)[0].round(12) + 0.0, h(10.0)[0].round(12) + 0.0, h(12.0)[1]
+    (array([2., 0., 1.]), array([2., 0., 4.]), array([0., 0., 0.]))
+    """
+
+    center: tuple = (0.0, 0.0, 0.0)
+    radius: float = 1.0
+    turns: float = 1.0
+    climb: float = 0.0
+    phase_deg: float = 0.0
+    duration: float = 30.0
+    size = 3
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", tuple(float(v) for v in _validate.float_array(self.center, "center", shape=(3,))))
+        for name, kw in (("radius", {"positive": True, "unit": "m"}), ("turns", {}), ("climb", {"unit": "m"}),
+                         ("phase_deg", {"unit": "deg"}), ("duration", {"positive": True, "unit": "s"})):
+            object.__setattr__(self, name, _validate.scalar(getattr(self, name), name, **kw))
+
+    def evaluate(self, t):
+        t = as_float(t)
+        xp = namespace(t)
+        s, ds, dds = _quintic_ramp(t, float(self.duration))
+        cx, cy, z0 = self.center
+        R, k = float(self.radius), 2 * np.pi * float(self.turns)
+        phi = np.radians(float(self.phase_deg)) + k * s
+        c, sn = xp.cos(phi), xp.sin(phi)
+        w, al = k * ds, k * dds                                   # phi', phi''
+        pos = stack([cx + R * c, cy + R * sn, z0 + self.climb * s])
+        vel = stack([-R * sn * w, R * c * w, self.climb * ds])
+        acc = stack([-R * (sn * al + c * w * w), R * (c * al - sn * w * w), self.climb * dds])
+        return pos, vel, acc
+
+    def params(self) -> dict:
+        return {"type": "helix", "center": list(self.center), "radius": self.radius, "turns": self.turns,
+                "climb": self.climb, "phase_deg": self.phase_deg, "duration": self.duration}
 
 
 @pytree(data=("_breaks", "_coefficients"), static=("times", "points"))

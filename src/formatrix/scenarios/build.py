@@ -24,7 +24,8 @@ from ..controllers import FormationLaw, LeaderControl, OrientationControl, Posit
 from ..couplings import BarrierSpring, CompositeCoupling, QuadraticSpring
 from ..exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError, ScenarioError, suggest
 from ..graph import Graph, complete_graph, henneberg_graph, triangular_lattice
-from ..references import ConstantReference, PaperPath, StackedReference, WaypointSpline
+from ..geometry import leader_attitude
+from ..references import ConstantReference, HelixPath, PaperPath, StackedReference, WaypointSpline
 from ..simulation import Deployment, InitialState, Problem, SolverOptions, TopologyChange
 from ..simulation.problem import check_topology_changes
 from .schema import (MAX_AGENTS, OMNI_KEYS, STRENGTH, AgentsConfig, ControllerConfig, DeploymentConfig, EcbConfig, EventConfig,
@@ -235,6 +236,9 @@ def _build_initial(cfg: InitialConfig, plant, graph: Graph, shape) -> InitialSta
         base = shape * p.scale
         if d == 2:
             base = base @ np.array([[c, s], [-s, c]])
+        elif d == 3:
+            # in space the rotation turns the shape about the vertical z axis
+            base = base @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
         off = _per(p.offset, "[initial.positions].offset", d)
         if p.noise < 0:
             raise ScenarioError(f"[initial.positions].noise must be >= 0 m, got {p.noise}")
@@ -271,11 +275,68 @@ def _build_reference(cfg: ReferenceConfig, where: str, size: int):
             ref = PaperPath(**kw)
         elif cfg.type == "constant":
             ref = ConstantReference(value=_per(cfg.value, f"{where}.value", size))
+        elif cfg.type == "helix":
+            ref = HelixPath(center=tuple(_per(cfg.center, f"{where}.center", 3)), radius=cfg.radius, turns=cfg.turns,
+                            climb=0.0 if cfg.climb is None else cfg.climb,
+                            phase_deg=0.0 if cfg.phase_deg is None else cfg.phase_deg, duration=cfg.duration)
         else:
             ref = WaypointSpline(times=np.array(cfg.times, dtype=float), points=np.array(cfg.points, dtype=float))
     if ref.size != size:
         raise ScenarioError(f"{where} must have {size} components, got {ref.size}")
     return ref
+
+
+SPATIAL_LEADER_KEYS = ("third", "azimuth_deg", "elevation_deg", "twist_deg")
+
+
+def _leader_target_angles(lt, shape, L, j, k):
+    """The attitude targets (psi*, theta*, gamma*) [rad] of spatial leader control: the file's
+    ``azimuth_deg``, ``elevation_deg``, ``twist_deg``, each defaulting to the shape's value."""
+    w = "[controller.leader]"
+    given = {key: getattr(lt, key) for key in ("azimuth_deg", "elevation_deg", "twist_deg")}
+    if lt.elevation_deg is not None and not -90.0 < lt.elevation_deg < 90.0:
+        raise ScenarioError(f"{w}.elevation_deg must lie strictly between -90 and 90 deg (the leader edge's angle "
+                            f"above the horizontal), got {lt.elevation_deg:g}")
+    for key in ("azimuth_deg", "twist_deg"):
+        if given[key] is not None and not -360.0 <= given[key] <= 360.0:
+            raise ScenarioError(f"{w}.{key} must lie between -360 and 360 deg, got {given[key]:g}")
+    if any(v is None for v in given.values()):
+        if shape is None:
+            missing = [key for key, v in given.items() if v is None]
+            raise ScenarioError(f"{w}.{missing[0]} is required without a [shape] (the attitude targets default to the "
+                                "shape's)")
+        try:
+            own = np.degrees(leader_attitude(shape, L, j, k))
+        except FormatrixError as exc:
+            missing = [key for key, v in given.items() if v is None]
+            raise ScenarioError(f"{w}: the attitude targets default to the shape's, but {exc}; give "
+                                + ", ".join(f"`{key}`" for key in missing)) from None
+        given = {key: (float(own[q]) if v is None else v) for q, (key, v) in enumerate(given.items())}
+    return [math.radians(given[key]) for key in ("azimuth_deg", "elevation_deg", "twist_deg")]
+
+
+def _frame_rotation(pt, d):
+    """The VRS's constant attitude R_0 (3, 3) from ``frame_rpy_deg`` or ``frame_quaternion`` (None: none given)."""
+    from scipy.spatial.transform import Rotation
+
+    w = "[controller.position]"
+    key = "frame_rpy_deg" if pt.frame_rpy_deg is not None else "frame_quaternion" if pt.frame_quaternion is not None else None
+    if key is None:
+        return None
+    if d != 3:
+        raise ScenarioError(f"{w}.{key} is an attitude in space (d = 3); in the plane give frame_angle_deg")
+    if key == "frame_rpy_deg":
+        rpy = _per(pt.frame_rpy_deg, f"{w}.frame_rpy_deg", 3) if isinstance(pt.frame_rpy_deg, tuple) else None
+        if rpy is None:
+            raise ScenarioError(f"{w}.frame_rpy_deg must be [roll, pitch, yaw] in deg, got {pt.frame_rpy_deg!r}")
+        # roll about x, then pitch about y, then yaw about z (fixed axes): R = Rz(yaw) Ry(pitch) Rx(roll)
+        return Rotation.from_euler("xyz", rpy, degrees=True).as_matrix()
+    q = np.array(pt.frame_quaternion if isinstance(pt.frame_quaternion, tuple) else (pt.frame_quaternion,), dtype=float)
+    if q.shape != (4,):
+        raise ScenarioError(f"{w}.frame_quaternion must be [x, y, z, w] (scalar last), got {q.size} numbers")
+    if abs(np.linalg.norm(q) - 1.0) > 1e-6:
+        raise ScenarioError(f"{w}.frame_quaternion must be a unit quaternion [x, y, z, w], got norm {np.linalg.norm(q):.6g}")
+    return Rotation.from_quat(q).as_matrix()
 
 
 def _build_controller(cfg: ControllerConfig, graph: Graph, plant, shape, names: list[str]):
@@ -284,6 +345,25 @@ def _build_controller(cfg: ControllerConfig, graph: Graph, plant, shape, names: 
         lt = cfg.leader
         L = _agent_index(lt.agent, names, "[controller.leader].agent")
         j = _agent_index(lt.neighbour, names, "[controller.leader].neighbour")
+        if plant.d == 3:
+            if lt.third is None:
+                raise ScenarioError("[controller.leader].third is required in space (d = 3): the agent that fixes the "
+                                    "formation's rotation about the leader edge")
+            if lt.angle_deg is not None:
+                raise ScenarioError("[controller.leader].angle_deg is the planar leader-edge angle; in space give "
+                                    "azimuth_deg, elevation_deg and twist_deg (or leave them to the shape)")
+            k = _agent_index(lt.third, names, "[controller.leader].third")
+            if k in (L, j):
+                raise ScenarioError(f"[controller.leader].third = {lt.third!r} must differ from the leader and its neighbour")
+            angles = _leader_target_angles(lt, shape, L, j, k)
+            ref = StackedReference(parts=(_build_reference(lt.reference, "[controller.leader.reference]", 3),
+                                          ConstantReference(value=angles)))
+            with _ctx("[controller.leader]"):
+                return LeaderControl(graph=graph, leader=L, neighbour=j, third=k, KPa=_gain(lt.KPa), KIa=_gain(lt.KIa),
+                                     reference=ref, target=shape if lt.check_target else None)
+        for key in SPATIAL_LEADER_KEYS:
+            if getattr(lt, key) is not None:
+                raise ScenarioError(f"[controller.leader].{key} applies in space (d = 3); the agents move in d = {plant.d}")
         if lt.angle_deg is not None:
             alpha = math.radians(lt.angle_deg)
         elif shape is not None:
@@ -299,15 +379,16 @@ def _build_controller(cfg: ControllerConfig, graph: Graph, plant, shape, names: 
                                  target=shape if lt.check_target else None)
     if cfg.type == "position":
         pt = cfg.position
-        if plant.d != 2:
-            raise ScenarioError(f"position control is planar; the agents move in d = {plant.d}")
+        if plant.d not in (2, 3):
+            raise ScenarioError(f"position control works in the plane or in space; the agents move in d = {plant.d}")
+        rotation = _frame_rotation(pt, plant.d)
         with _ctx("[controller.position]"):
             return PositionControl(
                 shape=shape, masses=plant.translational_mass,
-                frame_position=_build_reference(pt.reference, "[controller.position.reference]", 2),
+                frame_position=_build_reference(pt.reference, "[controller.position.reference]", plant.d),
                 KPs=_gain(pt.KPs), KDs=_gain(pt.KDs), rho=pt.rho, eps=pt.eps,
                 frame_angle=None if pt.frame_angle_deg is None else ConstantReference(value=[math.radians(pt.frame_angle_deg)]),
-                P=pt.P)
+                P=pt.P, frame_rotation=rotation)
     return None
 
 

@@ -59,12 +59,15 @@ SCHEMA = {
                      "stiffness": "numbers", "z_star": "numbers"},
     "controller": {"type": ("leader", "position", "none"), "leader": "table", "position": "table"},
     "controller.leader": {"agent": _ANY, "neighbour": _ANY, "KPa": _ANY, "KIa": _ANY, "angle_deg": "number",
-                          "reference": "table", "check_target": "bool"},
+                          "reference": "table", "check_target": "bool", "third": _ANY, "azimuth_deg": "number",
+                          "elevation_deg": "number", "twist_deg": "number"},
     "controller.position": {"KPs": _ANY, "KDs": _ANY, "rho": "number", "eps": "number", "P": "number",
-                            "reference": "table", "frame_angle_deg": "number"},
-    "reference": {"type": ("paper_path", "constant", "waypoints"), "start": "numbers", "displacement": "numbers",
+                            "reference": "table", "frame_angle_deg": "number", "frame_rpy_deg": "numbers",
+                            "frame_quaternion": "numbers"},
+    "reference": {"type": ("paper_path", "constant", "waypoints", "helix"), "start": "numbers", "displacement": "numbers",
                   "amplitude": "number", "duration": "number", "value": "numbers", "times": "numbers",
-                  "points": "matrix"},
+                  "points": "matrix", "center": "numbers", "radius": "number", "turns": "number", "climb": "number",
+                  "phase_deg": "number"},
     "orientation": {"KP": "numbers", "KD": "numbers", "target_deg": "numbers", "wrap": "bool"},
     "simulation": {"t_end": "number", "method": ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA", "discrete-gradient"),
                    "rtol": "number", "atol": "number", "max_step": "number", "output_dt": "number",
@@ -78,7 +81,10 @@ SCHEMA = {
 
 #: The keys each reference type takes (besides ``type``).
 REFERENCE_KEYS = {"paper_path": ("start", "displacement", "amplitude", "duration"), "constant": ("value",),
-                  "waypoints": ("times", "points")}
+                  "waypoints": ("times", "points"),
+                  "helix": ("center", "radius", "turns", "climb", "phase_deg", "duration")}
+#: The keys a helix reference requires (``phase_deg`` defaults to 0, ``climb`` to 0).
+HELIX_REQUIRED = ("center", "radius", "turns", "duration")
 OMNI_KEYS = ("base_mass", "arm", "wheel_radius", "base_inertia", "wheel_inertia")
 #: The strength parameter of each Hamiltonian.
 STRENGTH = {"barrier": "mu", "quadratic": "stiffness"}
@@ -202,13 +208,19 @@ class ReferenceConfig:
     value: Numbers | None = None
     times: Numbers | None = None
     points: tuple | None = None
+    center: Numbers | None = None
+    radius: float | None = None
+    turns: float | None = None
+    climb: float | None = None
+    phase_deg: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
 class LeaderConfig:
     """``[controller.leader]``: leader and neighbour, gains ``KPa``, ``KIa`` (number, diagonal or
     matrix), ``angle_deg`` alpha* [deg] (None: the shape's direction of the leader edge), the
-    leader's path, and whether T(r*) is checked."""
+    leader's path, and whether T(r*) is checked. In space: the ``third`` agent and the attitude
+    targets ``azimuth_deg``, ``elevation_deg``, ``twist_deg`` [deg] (None: the shape's)."""
 
     agent: AgentRef
     neighbour: AgentRef
@@ -217,12 +229,18 @@ class LeaderConfig:
     angle_deg: float | None
     reference: ReferenceConfig
     check_target: bool = True
+    third: AgentRef | None = None
+    azimuth_deg: float | None = None
+    elevation_deg: float | None = None
+    twist_deg: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
 class PositionConfig:
     """``[controller.position]``: gains ``KPs`` [N/m], ``KDs`` [N s/m], sliding ``rho`` [N], ``eps``,
-    Lyapunov ``P`` (None: I), the frame path r_S(t) and ``frame_angle_deg`` phi_S [deg] (None: 0)."""
+    Lyapunov ``P`` (None: I), the frame path r_S(t) and ``frame_angle_deg`` phi_S [deg] (None: 0;
+    the yaw in space); in space a constant attitude as ``frame_rpy_deg`` (roll, pitch, yaw) [deg]
+    or ``frame_quaternion`` (x, y, z, w), unit."""
 
     KPs: Numbers
     KDs: Numbers
@@ -231,6 +249,8 @@ class PositionConfig:
     P: float | None = None
     reference: ReferenceConfig
     frame_angle_deg: float | None = None
+    frame_rpy_deg: Numbers | None = None
+    frame_quaternion: Numbers | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -578,6 +598,11 @@ def _parse_reference(t: dict, where: str) -> ReferenceConfig:
         raise ScenarioError(f"{where}.{k} does not apply to a {kind!r} reference{suggest(k, keys)}; it takes {', '.join(sorted(keys))}")
     if kind == "waypoints" and ("times" not in t or "points" not in t):
         raise ScenarioError(f"{where}: a 'waypoints' reference needs `times` and `points`")
+    if kind == "helix":
+        for k in HELIX_REQUIRED:
+            if k not in t:
+                raise ScenarioError(f"{where}: a 'helix' reference needs `{k}` ({', '.join(HELIX_REQUIRED)}; "
+                                    "`climb` and `phase_deg` default to 0)")
     return ReferenceConfig(type=kind, **{k: _opt(t, k, where) for k in keys})
 
 
@@ -591,7 +616,9 @@ def _parse_leader(t: dict) -> LeaderConfig:
                         KPa=_numbers(t["KPa"], f"{w}.KPa"), KIa=_numbers(t["KIa"], f"{w}.KIa"),
                         angle_deg=_opt(t, "angle_deg", w, _num),
                         reference=_parse_reference(t["reference"], "[controller.leader.reference]"),
-                        check_target=t.get("check_target", True))
+                        check_target=t.get("check_target", True),
+                        third=_agent_ref(t["third"], f"{w}.third") if "third" in t else None,
+                        **{k: _opt(t, k, w, _num) for k in ("azimuth_deg", "elevation_deg", "twist_deg")})
 
 
 def _parse_position(t: dict) -> PositionConfig:
@@ -600,10 +627,13 @@ def _parse_position(t: dict) -> PositionConfig:
     for k in ("KPs", "KDs", "reference"):
         if k not in t:
             raise ScenarioError(f"{w}.{k} is required")
+    if "frame_rpy_deg" in t and "frame_quaternion" in t:
+        raise ScenarioError(f"{w} gives both `frame_rpy_deg` and `frame_quaternion`; choose one attitude")
     return PositionConfig(KPs=_numbers(t["KPs"], f"{w}.KPs"), KDs=_numbers(t["KDs"], f"{w}.KDs"),
                           rho=_num(t.get("rho", 0.0), f"{w}.rho"), eps=_num(t.get("eps", 0.0), f"{w}.eps"),
                           P=_opt(t, "P", w, _num), reference=_parse_reference(t["reference"], "[controller.position.reference]"),
-                          frame_angle_deg=_opt(t, "frame_angle_deg", w, _num))
+                          frame_angle_deg=_opt(t, "frame_angle_deg", w, _num),
+                          frame_rpy_deg=_opt(t, "frame_rpy_deg", w), frame_quaternion=_opt(t, "frame_quaternion", w))
 
 
 def _parse_controller(t: dict) -> ControllerConfig:

@@ -98,8 +98,8 @@ class Result:
 
     Views: ``t`` (n_t,), ``positions``/``velocities`` (n_t, n, d), ``angles``
     (n_t, n), ``distances``/``distance_errors`` (n_t, m), ``min_pair_distance`` (float,
-    over all pairs) and ``min_pair_distance_time``, ``leader_error`` (n_t, 3) or
-    ``position_error`` (n_t, n, 2) and ``position_error_norm``, ``omega`` and
+    over all pairs) and ``min_pair_distance_time``, ``leader_error`` (n_t, 3; 6 in space) or
+    ``position_error`` (n_t, n, d) and ``position_error_norm``, ``omega`` and
     ``omega_norm``, ``wheel_torques`` (n_t, n, 3), ``kinetic_energy``, ``spring_energy``,
     ``total_energy`` (W), ``lyapunov``, ``power_balance_residual``, ``events``,
     ``status``/``message``, ``solver_stats`` and ``config``.
@@ -186,8 +186,9 @@ class Result:
             dv["wheel_torques"] = (("time", "agent", "wheel"), ser["wheel_torques"], {"units": "N m"})
             dv["angle_error"] = (("time", "agent"), ser["angle_error"], {"units": "rad"})
         if "leader_error" in ser:
-            coords["leader_component"] = ("leader_component", ["x", "y", "alpha"])
-            dv["leader_error"] = (("time", "leader_component"), ser["leader_error"], {"units": "m, m, rad"})
+            spatial = ser["leader_error"].shape[-1] == 6
+            coords["leader_component"] = ("leader_component", LEADER_COMPONENTS[spatial])
+            dv["leader_error"] = (("time", "leader_component"), ser["leader_error"], {"units": LEADER_UNITS[spatial]})
         if "position_error" in ser:
             dv["position_error"] = (("time", "agent", "axis"), ser["position_error"], {"units": "m"})
             dv["omega"] = (("time", "agent", "axis"), ser["omega"], {"units": "N"})
@@ -241,7 +242,7 @@ class Result:
     angular_velocities = _view("angular_velocities", "Turn rates (n_t, n) [rad/s] (rigid bodies only).")
     distances = _view("distances", "Edge lengths z (n_t, m) [m].")
     distance_errors = _view("distance_errors", "Edge length errors zt = z - z* (n_t, m) [m].")
-    leader_error = _view("leader_error", "Leader error at = a* - a (n_t, 3) [m, m, rad] (leader control only).")
+    leader_error = _view("leader_error", "Leader error at = a* - a (n_t, 3) [m, m, rad], in space (n_t, 6) [m, m, m, rad, rad, rad] (leader control only).")
     position_error = _view("position_error", "Position error rt = r* - r (n_t, n, 2) [m] (position control only).")
     omega = _view("omega", "Sliding term omega (n_t, n, 2) [N] (position control only).")
     wheel_torques = _view("wheel_torques", "Wheel torques (n_t, n, 3) [N m] (omni robots only).")
@@ -388,6 +389,10 @@ class Result:
         return cls(ds)
 
 
+#: The leader coordinates a (plane, space) and their units.
+LEADER_COMPONENTS = {False: ["x", "y", "alpha"], True: ["x", "y", "z", "azimuth", "elevation", "twist"]}
+LEADER_UNITS = {False: "m, m, rad", True: "m, m, m, rad, rad, rad"}
+
 #: Samples of the reference path kept with a result (for its figures), over [0, t_end].
 PATH_SAMPLES = 801
 
@@ -411,9 +416,11 @@ def _typed_metadata(cl: ClosedLoop, t, t_end: float, coords: dict, dv: dict) -> 
     plane = ["x", "y", "z"][:cl.plant.d]
     if isinstance(ext, LeaderControl):
         attrs["leader"], attrs["neighbour"] = int(ext.leader), int(ext.neighbour)
+        if ext.third is not None:
+            attrs["third"] = int(ext.third)
         dv["leader_reference"] = (("time", "leader_component"), np.asarray(ext.reference.evaluate(t)[0]),
-                                  {"units": "m, m, rad"})
-        path = np.asarray(ext.reference.evaluate(ts)[0])[:, :2]
+                                  {"units": LEADER_UNITS[ext.third is not None]})
+        path = np.asarray(ext.reference.evaluate(ts)[0])[:, :cl.plant.d]
         if ext.target is not None:
             dv["shape"] = (("agent", "axis"), np.asarray(ext.target, dtype=float), {"units": "m"})
     elif isinstance(ext, PositionControl):
