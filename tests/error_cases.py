@@ -53,6 +53,24 @@ def position(**overrides):
     return lambda: fx.load_scenario("paper-position", overrides=overrides)
 
 
+def space_leader(**leader_keys):
+    return lambda: fx.load_scenario("space-octahedron-leader", overrides={"controller": {"leader": leader_keys}})
+
+
+def space_without(name, section, key, **extra):
+    """A built-in spatial scenario with ``[controller.<section>].<key>`` removed and ``extra`` keys set there."""
+    def thunk():
+        doc = copy.deepcopy(fx.load_scenario(name).config)
+        del doc["controller"][section][key]
+        doc["controller"][section].update(extra)
+        return scenario_from_dict(doc, label=name)
+    return thunk
+
+
+def space_position(**position_keys):
+    return lambda: fx.load_scenario("space-cube-position", overrides={"controller": {"position": position_keys}})
+
+
 G1 = G1_EDGES_1BASED
 
 # (bad input, how it is provoked, thunk, exception type)
@@ -90,6 +108,21 @@ CASES = [
     ("leader graph not minimally rigid", "paper-leader on G1 plus edge (1, 5)", leader(graph={"edges": G1 + [[1, 5]]}, ecb={"z_star": "shape"}), E.RigidityError),
     ("leader edge not incident", "neighbour = \"6\" (no edge (1, 6) in G1)", leader(controller={"leader": {"neighbour": "6"}}), E.GraphError),
     ("F(r*) rank deficient", "leader control with a collinear target shape", leader(shape={"positions": [[0, 0], [1.5, 0], [3, 0], [4.5, 0], [6, 0], [7.5, 0]]}, ecb={"z_star": "shape"}), E.RigidityError),
+    ("3D leader: no third agent", "`third` missing in space-octahedron-leader",
+     space_without("space-octahedron-leader", "leader", "third"), E.ScenarioError),
+    ("3D leader: planar angle", "`angle_deg = 60` in space-octahedron-leader", space_leader(angle_deg=60.0), E.ScenarioError),
+    ("3D leader: elevation out of range", "`elevation_deg = 90`", space_leader(elevation_deg=90.0), E.ScenarioError),
+    ("3D leader: edge near vertical", "`elevation_deg = 89.5` (gimbal-like singularity of A)", space_leader(elevation_deg=89.5), E.RigidityError),
+    ("3D leader: third agent on the leader edge", "`third = \"top\"` (the leader)", space_leader(third="top"), E.ScenarioError),
+    ("3D leader key in the plane", "`third = \"3\"` in paper-leader", leader(controller={"leader": {"third": "3"}}), E.ScenarioError),
+    ("3D leader: singular twist (API)", "leader_matrix with r_k on the line of the leader edge",
+     lambda: fx.leader_matrix([[1.0, 0, 0], [0, 0, 0], [2, 0, 0]], 0, 1, 2), E.DegenerateConfigurationError),
+    ("VRS attitude: both forms", "`frame_rpy_deg` and `frame_quaternion` in space-cube-position",
+     space_position(frame_quaternion=[0.0, 0.0, 0.0, 1.0]), E.ScenarioError),
+    ("VRS attitude: not a unit quaternion", "`frame_quaternion = [0, 0, 0, 2]`",
+     space_without("space-cube-position", "position", "frame_rpy_deg", frame_quaternion=[0.0, 0.0, 0.0, 2.0]),
+     E.ScenarioError),
+    ("VRS attitude in the plane", "`frame_rpy_deg = [0, 0, 30]` in paper-position", position(controller={"position": {"frame_rpy_deg": [0.0, 0.0, 30.0]}}), E.ScenarioError),
     ("VRS contradicts z*", "`z_star = 1.5` for the complete graph on the VRS", position(ecb={"z_star": 1.5}), E.ScenarioError),
     ("unknown scenario", "load_scenario(\"paper-leadr\")", lambda: fx.load_scenario("paper-leadr"), E.ScenarioError),
     ("unknown solver", "`method = \"RK99\"` in [simulation]", tiny(simulation={"method": "RK99"}), E.ScenarioError),
@@ -137,7 +170,9 @@ def render(messages) -> str:
         "",
         "T(r*) = [F(r*); A(r*)] can only be singular where F(r*) is: the null space of a full-rank",
         "F(r*) holds the trivial motions, on which A(r*) is always invertible; so the leader check",
-        "reports the rank deficiency of F(r*) (row *F(r*) rank deficient*).",
+        "reports the rank deficiency of F(r*) (row *F(r*) rank deficient*). In space A(r) has two",
+        "singular cases of its own (a vertical leader edge, a third agent on the leader edge's line;",
+        "`docs/leader3d.md`), refused within 1 deg (rows *3D leader*).",
         "",
         "Faults during a run are not exceptions: the run stops cleanly and `result.status` says why",
         "(`collision`, `solver_failure`, `non_finite`, `degenerate`, `interrupted`); the partial",

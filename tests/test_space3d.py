@@ -310,3 +310,64 @@ def test_space_scenarios_are_listed_and_spatial(name):
     assert sc.problem.closed_loop.plant.d == 3
     # the TOML round trip of every built-in (these included) is tests/test_fuzz.py's
     assert sc.typed_config.agents.model == "point_mass"
+
+
+# --- figures, animation and claims in space ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def space_runs():
+    """Short runs of both spatial scenarios (2 s, coarse output)."""
+    ov = {"simulation": {"t_end": 2.0, "rtol": 1e-5, "atol": 1e-7, "output_dt": 0.1}, "outputs": {"snapshots": [0.0, 2.0]}}
+    return {name: fx.simulate(fx.load_scenario(name, overrides=ov)) for name in SPACE}
+
+
+def test_space_figures_are_written(space_runs, tmp_path):
+    from PIL import Image
+
+    from formatrix.plots import write_figures
+
+    res = space_runs["space-octahedron-leader"]
+    paths = write_figures(res, tmp_path, dpi=40)
+    names = [p.rsplit("/", 1)[1] for p in paths]
+    assert "altitude.png" in names and "space_t=0s.png" in names and "space_t=2s.png" in names
+    assert not any(n.startswith("plane_t=") for n in names)
+    with Image.open(tmp_path / "space_t=2s.png") as im:
+        assert im.size[0] > im.size[1]            # the 3D view and its projections side by side
+
+
+def test_space_figure_draws_the_team_where_it_is(space_runs):
+    from formatrix.plots3d import plot_altitude, plot_space
+
+    res = space_runs["space-cube-position"]
+    fig = plot_space(res, 2.0)
+    ax3, top, side = fig.axes[:3]
+    k = res.at(2.0)
+    bodies = [ln for ln in ax3.get_lines() if ln.get_marker() == "o" and not isinstance(ln.get_markerfacecolor(), str)]
+    got = np.array([np.asarray(ln.get_data_3d()).ravel() for ln in bodies])
+    np.testing.assert_allclose(got, res.positions[k], atol=1e-12)
+    assert (top.get_xlabel(), top.get_ylabel(), side.get_ylabel()) == ("$x$ [m]", "$y$ [m]", "$z$ [m]")
+    alt = plot_altitude(res).axes[0]
+    np.testing.assert_array_equal(alt.get_lines()[0].get_ydata(), res.positions[:, 0, 2])
+    with pytest.raises(FormatrixValueError, match="d = 3"):
+        plot_space(fx.simulate(fx.load_scenario("paper-leader", overrides={"simulation": {"t_end": 0.2}})), 0.1)
+
+
+def test_space_animation_is_written(space_runs, tmp_path):
+    from PIL import Image
+
+    from formatrix.animation import frame_indices, write_animation
+
+    res = space_runs["space-octahedron-leader"]
+    path = write_animation(res, tmp_path / "space.gif", fps=4, duration=1.0, dpi=30)
+    with Image.open(path) as im:
+        assert im.n_frames == frame_indices(res.t, fps=4, duration=1.0).size
+
+
+def test_space_claims_table(space_runs):
+    from formatrix.report import paper_claims
+
+    rows = paper_claims("space-cube-position", space_runs["space-cube-position"])
+    assert [r.claim for r in rows] == ["the team converges to the VRS points r* in space",
+                                       "the distances between agents reach their desired values",
+                                       "no two agents come close (min pair distance)"]
+    assert rows[2].holds and not rows[0].holds          # 2 s is too short to converge to 1 mm

@@ -1,4 +1,5 @@
-"""An animation of the plane: the drawing of :func:`formatrix.plots.plot_plane`, per frame.
+"""An animation of the plane: the drawing of :func:`formatrix.plots.plot_plane`, per frame (for a
+team in space the 3D view with its projections of :func:`formatrix.plots3d.plot_space`).
 
 MP4 through matplotlib's ``FFMpegWriter`` when ffmpeg is available, otherwise an animated
 GIF through ``PillowWriter`` (pillow is a dependency). The artists are built once and moved
@@ -153,16 +154,27 @@ def write_animation(result, path, *, fps: float = 20.0, duration: float | None =
     out, writer_name = _choose(path)
     frames = frame_indices(result.t, fps=fps, duration=duration)
     t = result.t
+    spatial = result.positions.shape[2] == 3
+    if spatial:
+        from .plots3d import _space_figure, space_title
+    title_of = space_title if spatial else _plane_title
     with matplotlib.rc_context(_STYLE):
-        fig, ax, plane = _plane_figure(result)
+        if spatial:
+            fig, ax, title, plane = _space_figure(result)
+        else:
+            fig, ax, plane = _plane_figure(result)
         fig.set_dpi(dpi)
         _even_size(fig, dpi)
         plane.update(int(frames[-1]))  # the last frame's title and labels fix the layout
-        title = ax.set_title(_plane_title(result, t[frames[-1]], ".1f"))
+        if spatial:
+            title.set_text(title_of(result, t[frames[-1]], ".1f"))
+        else:
+            title = ax.set_title(title_of(result, t[frames[-1]], ".1f"))
         fig.canvas.draw()
         fig.set_layout_engine("none")
         if writer_name == "ffmpeg":
-            writer = _BlitFFMpegWriter(fps=fps, metadata={"title": f"{result.dataset.attrs.get('name', 'run')}: the plane"})
+            writer = _BlitFFMpegWriter(fps=fps, metadata={"title": f"{result.dataset.attrs.get('name', 'run')}: "
+                                                               + ("the team in space" if spatial else "the plane")})
         else:
             writer = _BlitPillowWriter(fps=fps)
         with atomic_path(out, suffix=os.path.splitext(out)[1]) as tmp:
@@ -170,7 +182,7 @@ def write_animation(result, path, *, fps: float = 20.0, duration: float | None =
                 writer.frames = _Frames(fig, ax, plane, title)
                 for done, k in enumerate(frames, start=1):
                     plane.update(int(k))
-                    title.set_text(_plane_title(result, t[k], ".1f"))
+                    title.set_text(title_of(result, t[k], ".1f"))
                     writer.grab_frame()
                     if progress is not None:
                         progress(done, len(frames))

@@ -180,8 +180,8 @@ def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True, 
             figures.append(_save(fig, os.path.join(out, "figures", "slowest_mode.png"), 150))
         timings["figures"] = time.perf_counter() - t0
     anim = None
-    if animation and scenario.outputs.get("animation", True) and result.positions.shape[2] != 2:
-        rep.info(f"formatrix: no animation for {scenario.name}: it is drawn in the plane, the team moves in d = {result.positions.shape[2]}")
+    if animation and scenario.outputs.get("animation", True) and result.positions.shape[2] not in (2, 3):
+        rep.info(f"formatrix: no animation for {scenario.name}: it is drawn in the plane or in space, the team moves in d = {result.positions.shape[2]}")
     elif animation and scenario.outputs.get("animation", True):
         from .animation import write_animation
 

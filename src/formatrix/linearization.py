@@ -183,7 +183,7 @@ def target_state(closed_loop: ClosedLoop, t: float = 0.0, shape=None) -> np.ndar
         if S is None:
             raise FormatrixValueError("leader control without a `target` shape: pass `state=` to linearise")
         a, adot, _ = ext.reference.evaluate(t)
-        r, v = place_shape(S, ext.leader, ext.neighbour, a, adot)
+        r, v = place_shape(S, ext.leader, ext.neighbour, a, adot, third=ext.third)
     else:
         if shape is None:
             raise FormatrixValueError("the formation law alone has no target position: pass a Scenario with a "

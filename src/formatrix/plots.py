@@ -281,20 +281,25 @@ def plot_distances(result) -> Figure:
 
 @_styled
 def plot_leader_error(result) -> Figure:
-    """Leader error ``at = a* - a``: x, y [m] on the left axis, alpha [deg] on a twin axis."""
+    """Leader error ``at = a* - a``: x, y [m] on the left axis, alpha [deg] on a twin axis (in
+    space x, y, z [m] and the azimuth, elevation and twist errors [deg])."""
     fig, ax = _figure()
     t, at = result.t, result.leader_error
-    ax.plot(t, at[:, 0], color="k", label=r"$\tilde x$ [m]")
-    ax.plot(t, at[:, 1], color="0.5", ls="--", label=r"$\tilde y$ [m]")
+    p = 2 if at.shape[1] == 3 else 3                     # position components
+    for c, (name, color, ls) in enumerate((("x", "k", "-"), ("y", "0.5", "--"), ("z", "tab:blue", ":"))[:p]):
+        ax.plot(t, at[:, c], color=color, ls=ls, label=rf"$\tilde {name}$ [m]")
     ax.axhline(0.0, color="k", lw=0.6)
-    ax.set_ylabel(r"position error $\tilde x$, $\tilde y$ [m]")
+    ax.set_ylabel(r"position error $\tilde x$, $\tilde y$ [m]" if p == 2 else r"position error $\tilde x$, $\tilde y$, $\tilde z$ [m]")
     tw = ax.twinx()
     tw.grid(False)
-    tw.plot(t, np.degrees(at[:, 2]), color="tab:red", lw=1.2, ls="-.", label=r"$\tilde\alpha$ [deg]")
-    tw.set_ylabel(r"angle error $\tilde\alpha$ [deg]", color="tab:red")
+    angles = ((r"\tilde\alpha", "-."),) if p == 2 else ((r"\tilde\psi", "-."), (r"\tilde\theta", "--"), (r"\tilde\gamma", ":"))
+    for c, (sym, ls) in enumerate(angles):
+        tw.plot(t, np.degrees(at[:, p + c]), color=("tab:red", "tab:orange", "tab:purple")[c], lw=1.2, ls=ls,
+                label=f"${sym}$ [deg]")
+    tw.set_ylabel(r"angle error $\tilde\alpha$ [deg]" if p == 2 else "angle errors [deg]", color="tab:red")
     tw.tick_params(axis="y", colors="tab:red")
     # zero on both axes at the same height
-    for a, v in ((ax, at[:, :2]), (tw, np.degrees(at[:, 2]))):
+    for a, v in ((ax, at[:, :p]), (tw, np.degrees(at[:, p:]))):
         m = _top(np.abs(v), 1.0) or 1.0
         a.set_ylim(-1.1 * m, 1.1 * m)
     _time_axis(ax, result)
@@ -742,7 +747,8 @@ def write_figures(result, folder, *, kind: str | None = None, dpi: int = 150) ->
     Names: ``x.png``, ``y.png``, ``distance_errors.png``, ``leader_error.png`` (leader);
     ``position_error_norm.png``, ``distance_errors.png``, ``distances.png``,
     ``omega_norm.png`` (position); ``distance_errors.png``, ``distances.png`` (formation);
-    then ``plane_t=<t>s.png`` per snapshot time inside the run (planar teams), ``energies.png`` and
+    then ``plane_t=<t>s.png`` per snapshot time inside the run (planar teams; a team in space gets
+    ``altitude.png`` and ``space_t=<t>s.png``, :mod:`formatrix.plots3d`), ``energies.png`` and
     ``lyapunov.png`` for every run. A stopped run gets the same set (status in the titles).
     """
     kind = result.controller if kind is None else kind
@@ -767,6 +773,13 @@ def write_figures(result, folder, *, kind: str | None = None, dpi: int = 150) ->
                  ("distances", lambda: plot_distances(result))]
     t_last = float(result.t[-1])
     planar = result.positions.shape[2] == 2  # plane snapshots draw the x-y plane of a planar team
+    if result.positions.shape[2] == 3:
+        from .plots3d import plot_altitude, plot_space
+
+        jobs.insert(2 if kind == "leader" else 1, ("altitude", lambda: plot_altitude(result)))
+        for s in _snapshot_times(result, kind):
+            if s <= t_last + 1e-9 and s >= result.t[0] - 1e-9:
+                jobs.append((f"space_t={_fmt_time(s)}s", lambda s=s: plot_space(result, s)))
     for s in (_snapshot_times(result, kind) if planar else ()):
         if s <= t_last + 1e-9 and s >= result.t[0] - 1e-9:
             jobs.append((f"plane_t={_fmt_time(s)}s", lambda s=s: plot_plane(result, s)))

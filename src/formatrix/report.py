@@ -19,7 +19,7 @@ import numpy as np
 from ._io import write_text
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
-__all__ = ["Claim", "ReportEntry", "paper_claims", "write_report", "entry_from_folder", "PAPER_SCENARIOS"]
+__all__ = ["Claim", "ReportEntry", "paper_claims", "space_claims", "write_report", "entry_from_folder", "PAPER_SCENARIOS"]
 
 #: The scenarios :func:`paper_claims` knows.
 PAPER_SCENARIOS = ("paper-leader", "paper-position", "paper-position-no-omega")
@@ -41,6 +41,8 @@ RECON_MIN_DISTANCE_M = 0.7  # what this reconstruction guarantees
 NO_OMEGA_WRONG_RT_M = 1.0   # a "wrong" equilibrium: final |rt| above this [m]
 NO_OMEGA_MIN_DISTANCE_M = 0.99  # "above 1 m"; the initial condition has a pair exactly 1.0 m apart
 LYAPUNOV_REL_TOL = 1e-9     # V "never increases": per-sample rise below this x V(0) [J/J]
+SPACE_FORMATION_M = 1e-3    # a run in space: final distance to the desired formation / VRS points [m]
+SPACE_MIN_DISTANCE_M = 0.25 # a run in space: no two agents closer than this [m]
 
 
 @dataclass(frozen=True)
@@ -124,14 +126,15 @@ def paper_claims(name: str, result) -> list[Claim]:
     equilibrium, distances stay above 1 m, V_p never increases. ``"paper-position"``: rt
     and zt -> 0, topology formed by 10 s, |omega| -> 0 without chattering, distances above
     0.9 m (the paper's figure) and above 0.7 m (this reconstruction). Any other name: no
-    claims (an empty list). A run that stopped early verifies nothing about its end: every
+    claims (an empty list), except a run in space, which gets :func:`space_claims`. A run that
+    stopped early verifies nothing about its end: every
     row then holds False and says why.
 
     >>> paper_claims("my-own-run", None)
     []
     """
     if name not in PAPER_SCENARIOS:
-        return []
+        return space_claims(name, result) if result is not None and result.positions.shape[2] == 3 else []
     rows = []
     t = result.t
     t_last = float(t[-1])
@@ -223,11 +226,51 @@ def paper_claims(name: str, result) -> list[Claim]:
     return rows
 
 
+def space_claims(name: str, result) -> list[Claim]:
+    """The claims checked for a run in space (leader or position control, ``docs/leader3d.md``):
+    the team converges to the desired formation (leader control: the shape placed at a*; position
+    control: the VRS points) within :data:`SPACE_FORMATION_M`, the distances reach z*, and no two
+    agents come closer than :data:`SPACE_MIN_DISTANCE_M` (min pair distance over the run).
+
+    Parameters
+    ----------
+    name : str
+        The scenario's name (the rows' first column).
+    result : Result
+        A run in d = 3.
+    """
+    from .analysis import summary
+
+    rows = []
+    t_last = float(result.t[-1])
+    complete = result.status == "success"
+    stopped = "" if complete else f" (run stopped at t = {t_last:.4g} s: {result.status})"
+    at_end = f"at t = {t_last:.4g} s"
+
+    def add(claim, measured, ok):
+        rows.append(Claim(name, claim, measured + stopped, bool(ok) and complete))
+
+    s = summary(result)
+    err = s.get("final_formation_error") if result.controller == "leader" else s.get("final_position_error_norm")
+    if err is not None:
+        what = "the formation placed at a*" if result.controller == "leader" else "the VRS points r*"
+        add(f"the team converges to {what} in space", f"largest distance {_g(err, 'm')} {at_end} "
+            f"(need < {_g(SPACE_FORMATION_M, 'm')})", err < SPACE_FORMATION_M)
+    zt = s["final_max_abs_distance_error"]
+    add("the distances between agents reach their desired values",
+        f"max |z̃| = {_g(zt, 'm')} {at_end} (need < {_g(SPACE_FORMATION_M, 'm')})", zt is not None and zt < SPACE_FORMATION_M)
+    dmin, tmin = result.min_pair_distance, result.min_pair_distance_time
+    add("no two agents come close (min pair distance)",
+        f"min distance over all pairs {dmin:.3f} m at t = {tmin:.4g} s (need ≥ {SPACE_MIN_DISTANCE_M:g} m)",
+        dmin >= SPACE_MIN_DISTANCE_M)
+    return rows
+
+
 # ---------------------------------------------------------------------- HTML
 _MIME = {".png": "image/png", ".gif": "image/gif", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".svg": "image/svg+xml"}
 
 _CAPTIONS = {
-    "x": "x-coordinate of every agent", "y": "y-coordinate of every agent",
+    "x": "x-coordinate of every agent", "y": "y-coordinate of every agent", "altitude": "altitude z of every agent",
     "distance_errors": "distance errors z̃", "distances": "distances z", "leader_error": "leader error ã",
     "position_error_norm": "position error norm |r̃|", "omega_norm": "sliding term |ω|",
     "energies": "energies", "lyapunov": "Lyapunov function and power balance residual",
@@ -258,6 +301,8 @@ def _caption(path: str) -> str:
     stem = os.path.splitext(os.path.basename(path))[0]
     if stem.startswith("plane_t=") and stem.endswith("s"):
         return f"the plane at t = {stem[len('plane_t='):-1]} s"
+    if stem.startswith("space_t=") and stem.endswith("s"):
+        return f"the team in space at t = {stem[len('space_t='):-1]} s (3D view, top and side projections)"
     return _CAPTIONS.get(stem, stem.replace("_", " "))
 
 
