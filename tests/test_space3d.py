@@ -76,6 +76,23 @@ def test_T_is_square_and_nonsingular_for_3d_henneberg_graphs_at_random_placement
     assert np.linalg.matrix_rank(T) == 3 * n
 
 
+def test_the_law_in_space_is_A_transpose_times_the_pi_term():
+    """LeaderControl in space: adot = A(r) rdot and nu = A^T (K_Pa at' + K_Ia at), without forming A."""
+    lc = _octahedron_leader(np.radians([170.0, 40.0, -140.0]))
+    rng = np.random.default_rng(2)
+    _, S = fx.polyhedron("octahedron", edge=1.5)
+    r, v = S + 0.2 * rng.standard_normal(S.shape), rng.standard_normal(S.shape)
+    A = fx.leader_matrix(r, 2, 0, 1)
+    a, adot, dv, z2 = lc.state(r, v)
+    np.testing.assert_allclose(adot, A @ v.ravel(), atol=1e-12)
+    np.testing.assert_allclose(a[3:], fx.leader_attitude(r, 2, 0, 1), atol=1e-15)
+    out = lc.evaluate(1.0, r, v)
+    w = lc.KPa @ out["leader_error_rate"] + lc.KIa @ out["leader_error"]
+    np.testing.assert_allclose(out["nu"].ravel(), A.T @ w, atol=1e-12)
+    batch = lc.evaluate(np.array([1.0, 1.0]), np.stack([r, r]), np.stack([v, v]))
+    np.testing.assert_allclose(batch["nu"][1], out["nu"], atol=1e-15)
+
+
 @pytest.mark.parametrize("kind", ["octahedron", "cube", "icosahedron"])
 def test_T_is_nonsingular_at_the_polyhedra_for_every_leader_edge(kind):
     """At the polyhedron itself (a special, symmetric placement), for every leader edge and a third

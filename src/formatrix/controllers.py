@@ -283,8 +283,9 @@ class LeaderControl:
         return 3 if self.third is None else 6
 
     def state(self, positions, velocities):
-        """``a`` (..., 3) and ``adot = A(r) rdot`` (..., 3), without forming A, and the leader
-        edge vector ``r_L - r_j`` (..., 2) with its squared length (...).
+        """``a`` (..., p) and ``adot = A(r) rdot`` (..., p), without forming A, and the leader
+        edge vector ``r_L - r_j`` (..., d) with its squared length (...); p = 3 in the plane,
+        6 in space.
 
         Parameters
         ----------
@@ -293,6 +294,10 @@ class LeaderControl:
         velocities : (..., n, d) array [m/s]
             Agent velocities.
         """
+        if self.third is not None:
+            a, adot, _ = self._state3(positions, velocities)
+            dv = positions[..., self.leader, :] - positions[..., self.neighbour, :]
+            return a, adot, dv, sum_last(dv * dv)
         L, j = self.leader, self.neighbour
         xp = namespace(positions)
         pL, vL = positions[..., L, :], velocities[..., L, :]
@@ -307,9 +312,10 @@ class LeaderControl:
         return a, adot, dv, z2
 
     def evaluate(self, t, positions, velocities) -> dict:
-        """``nu`` (..., n, 2) [N], the error ``at`` (..., 3) and its rate ``atdot`` (..., 3).
+        """``nu`` (..., n, d) [N], the error ``at`` (..., p) and its rate ``atdot`` (..., p)
+        (p = 3 in the plane, 6 in space).
 
-        A batch: t (B,), positions and velocities (B, n, 2) give nu (B, n, 2), at (B, 3).
+        A batch: t (B,), positions and velocities (B, n, d) give nu (B, n, d), at (B, p).
 
         Parameters
         ----------
@@ -336,23 +342,26 @@ class LeaderControl:
                                        (self.neighbour, stack([-gx, -gy]))])
         return {"nu": nu, "leader_error": at, "leader_error_rate": atdot}
 
-    def _geometry3(self, positions):
-        return _leader_geometry3(positions[..., self.leader, :], positions[..., self.neighbour, :],
-                                 positions[..., self.third, :])
+    def _state3(self, positions, velocities):
+        """``a``, ``adot = A(r) rdot`` (..., 6) in space, and the gradients of the angles."""
+        xp = namespace(positions)
+        L, j, k = self.leader, self.neighbour, self.third
+        angles, g = _leader_geometry3(positions[..., L, :], positions[..., j, :], positions[..., k, :])
+        vL, vj, vk = velocities[..., L, :], velocities[..., j, :], velocities[..., k, :]
+        dvel = vL - vj
+        rates = stack([sum_last(g["psi_L"] * dvel), sum_last(g["theta_L"] * dvel),
+                       sum_last(g["gamma_L"] * vL + g["gamma_j"] * vj + g["gamma_k"] * vk)])
+        return xp.concat([positions[..., L, :], angles], axis=-1), xp.concat([vL, rates], axis=-1), g
 
     def _evaluate3(self, t, positions, velocities) -> dict:
         """:meth:`evaluate` in space: ``nu = A^T w`` with ``w = K_Pa at' + K_Ia at`` (6 rows)."""
         xp = namespace(positions)
         L, j, k = self.leader, self.neighbour, self.third
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
-        angles, g = self._geometry3(positions)
-        vL, vj, vk = velocities[..., L, :], velocities[..., j, :], velocities[..., k, :]
-        dvel = vL - vj
-        rates = stack([sum_last(g["psi_L"] * dvel), sum_last(g["theta_L"] * dvel),
-                       sum_last(g["gamma_L"] * vL + g["gamma_j"] * vj + g["gamma_k"] * vk)])
-        at = a_ref - xp.concat([positions[..., L, :], angles], axis=-1)
+        a, adot, g = self._state3(positions, velocities)
+        at = a_ref - a
         at = xp.concat([at[..., :3], wrap_angle(at[..., 3:])], axis=-1)
-        atdot = a_ref_dot - xp.concat([vL, rates], axis=-1)
+        atdot = a_ref_dot - adot
         w = linear(atdot, self.KPa) + linear(at, self.KIa)
         turn = w[..., 3:4] * g["psi_L"] + w[..., 4:5] * g["theta_L"]
         wg = w[..., 5:6]

@@ -253,8 +253,10 @@ def space_claims(name: str, result) -> list[Claim]:
     s = summary(result)
     err = s.get("final_formation_error") if result.controller == "leader" else s.get("final_position_error_norm")
     if err is not None:
-        what = "the formation placed at a*" if result.controller == "leader" else "the VRS points r*"
-        add(f"the team converges to {what} in space", f"largest distance {_g(err, 'm')} {at_end} "
+        leader = result.controller == "leader"
+        what = "the formation placed at a*" if leader else "the VRS points r*"
+        measure = "largest distance to it" if leader else "position error norm |r̃|"
+        add(f"the team converges to {what} in space", f"{measure} {_g(err, 'm')} {at_end} "
             f"(need < {_g(SPACE_FORMATION_M, 'm')})", err < SPACE_FORMATION_M)
     zt = s["final_max_abs_distance_error"]
     add("the distances between agents reach their desired values",

@@ -54,6 +54,8 @@ def apply_change(closed_loop, change, positions, union):
     reason = rep["reason"]
     if cl.kind == "leader" and failed & {cl.external.leader, cl.external.neighbour}:
         broken, reason = True, "the leader or its neighbour failed"
+    elif cl.kind == "leader" and cl.external.third is not None and cl.external.third in failed:
+        broken, reason = True, "the third agent of leader control in space failed"
     graph = Graph(g.n, np.array(edges, dtype=np.int64), names=g.names, allow_disconnected=True)
     new = None
     if not broken:
