@@ -93,6 +93,17 @@ def test_the_law_in_space_is_A_transpose_times_the_pi_term():
     np.testing.assert_allclose(batch["nu"][1], out["nu"], atol=1e-15)
 
 
+@FEW
+@given(seeds, st.sampled_from(["octahedron", "cube", "icosahedron"]))
+def test_T_is_nonsingular_for_the_polyhedron_graphs_at_random_placements(seed, kind):
+    rng = np.random.default_rng(seed)
+    g, _ = fx.polyhedron(kind)
+    r = random_positions(rng, g.n, 3, min_separation=0.5)
+    L, j = (int(v) for v in g.edges[rng.integers(g.m)])
+    k = int(rng.choice([v for v in range(g.n) if v not in (L, j)]))
+    assert np.linalg.matrix_rank(fx.transformation_matrix(r, g.edges, L, j, k)) == 3 * g.n
+
+
 @pytest.mark.parametrize("kind", ["octahedron", "cube", "icosahedron"])
 def test_T_is_nonsingular_at_the_polyhedra_for_every_leader_edge(kind):
     """At the polyhedron itself (a special, symmetric placement), for every leader edge and a third
