@@ -25,6 +25,8 @@ latency    torques from a measured state, 6-robot paper team: the controller alo
 solvers    the DOP853 loop against diffrax's Dopri8 + PIDController over 256 runs: throughput,
            compile time, steps (why DOP853 is the JAX default).
 sweep      how cost grows with n (rhs, numpy and JAX) and with the number of runs (JAX batch).
+c_latency  the exported C controller (formatrix export-c, cc -O2) per call for the 6-robot paper teams,
+           beside the JAX and numpy controllers in the same run (benchmarks/c_latency.py).
 study      a study of paper-leader (perturbed starts) on a LocalCluster of 1 and 2 worker processes
            against simulate_batch on the same runs: the 1 -> 2 scaling and the machinery's
            overhead (benchmarks/study.py).
@@ -50,6 +52,7 @@ os.environ.setdefault("FORMATRIX_JAX_CACHE", "off")
 import numpy as np  # noqa: E402
 
 import formatrix as fx  # noqa: E402
+from c_latency import bench_c_latency  # noqa: E402
 from study import bench_study  # noqa: E402
 
 TOL = {"simulation": {"rtol": 1e-6, "atol": 1e-9}}
@@ -461,6 +464,10 @@ def table(out):
                      f"({sv['diffrax_mean_steps']:.0f} steps, {fmt(sv['diffrax_compile_s'])} compile) | DOP853 loop "
                      f"{fmt(sv['dop853_s'])} ({sv['dop853_mean_steps']:.0f} steps, {fmt(sv['dop853_compile_s'])} compile) | "
                      f"{sv['dop853_speedup']:.1f}x | keep DOP853 only if faster | {'yes' if sv['dop853_speedup'] > 1 else 'no'} |")
+    if out.get("c_latency"):
+        from c_latency import table_row as c_row
+
+        lines.append(c_row(out["c_latency"]))
     if out.get("study"):
         from study import table_row
 
@@ -471,7 +478,7 @@ def table(out):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats and a 2,000-run batch")
-    ap.add_argument("--only", default="single,batch,rhs60k,run100k,latency,solvers,sweep,study")
+    ap.add_argument("--only", default="single,batch,rhs60k,run100k,latency,c_latency,solvers,sweep,study")
     ap.add_argument("--runs", type=int, default=None, help="batch size (default 10,000; 2,000 with --quick)")
     ap.add_argument("--out", default=os.path.join(HERE, "results.json"))
     ap.add_argument("--child-run100k", default=None, help=argparse.SUPPRESS)
@@ -492,6 +499,7 @@ def main(argv=None):
              ("batch", lambda: bench_batch(args.runs or (2000 if args.quick else 10_000), 3 if args.quick else 5, out)),
              ("rhs60k", lambda: bench_rhs60k(10 if args.quick else 20, out)),
              ("latency", lambda: bench_latency(out)),
+             ("c_latency", lambda: bench_c_latency(out)),
              ("solvers", lambda: bench_solvers(out) if have_jax() else None),
              ("sweep", lambda: bench_sweep(args.quick, out)),
              ("study", lambda: bench_study(out, runs=16 if args.quick else 32))]

@@ -114,6 +114,14 @@ CASES = [
     ("study: negative perturbation", "`positions = -0.3` in [perturb]", study(perturb={"positions": -0.3}), E.StudyError),
     ("study: engine and method", "engine = \"jax\" with `method = \"RK45\"`", study(execution={"engine": "jax"}, scenario={"extends": "paper-leader", "simulation": {"method": "RK45"}}), E.StudyError),
     ("unknown study", "load_study(\"paper-leader-robustnes\")", lambda: fx.studies.load_study("paper-leader-robustnes"), E.StudyError),
+    ("export-c: reference not written in C", "`formatrix export-c` of paper-position with a `waypoints` reference",
+     lambda: fx.generate_c(position(controller={"position": {"reference": {"type": "waypoints", "times": [0.0, 5.0], "points": [[0.0, 0.0], [1.0, 1.0]]}}})()),
+     E.FormatrixValueError),
+    ("export-c: team too large", "`formatrix export-c lattice-position` on a 6 x 6 lattice (85 edges)",
+     lambda: fx.generate_c(fx.load_scenario("lattice-position", overrides={"agents": {"count": 36}, "shape": {"rows": 6, "cols": 6}})),
+     E.FormatrixValueError),
+    ("export-c: bad prefix", "`--prefix 2-bad`", lambda: fx.generate_c(fx.load_scenario("paper-leader"), prefix="2-bad"),
+     E.FormatrixValueError),
 ]
 
 

@@ -64,7 +64,7 @@ from .simulation import Deployment, InitialState, Problem, Result, SolverOptions
 from .linearization import ConvergencePrediction, Linearization, linearization, linearize, predict_convergence
 from .scenarios import Scenario, list_scenarios, load_scenario
 from .batch import simulate_batch
-from .control import Controller, controller, make_torque_law
+from .control import CCode, Controller, controller, export_c, generate_c, make_torque_law
 from . import studies
 from .studies import Study, load_study, run_study
 

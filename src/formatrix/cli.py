@@ -6,6 +6,7 @@
     formatrix reproduce --out DIR [--force] [--no-animation] [--jobs N]
     formatrix bondgraph SCENARIO|FILE --out DIR [--force]
     formatrix margins SCENARIO|FILE --out DIR [--factors LIST] [--resolution R] [--t-end T]
+    formatrix export-c SCENARIO|FILE --out DIR [--prefix NAME] [--force]
     formatrix plot RESULT.nc --out DIR [--force] [--animation]
     formatrix report DIR... --out FILE.html [--force] [--title TITLE]
     formatrix study STUDY|FILE --out DIR [--workers N | --scheduler ADDRESS] [--engine E] [--chunk-size N]
@@ -477,6 +478,19 @@ def _cmd_margins(args, rep):
     return EXIT_OK
 
 
+def _cmd_export_c(args, rep):
+    from .control import generate_c
+    from .scenarios import load_scenario
+
+    sc = load_scenario(args.scenario, overrides=_overrides(args))
+    code = generate_c(sc, prefix=args.prefix)
+    with _prepare_out(args.out, args.force) as out:
+        code.write(out.staging)
+    local = "team and per-robot functions" if code.neighbours is not None else f"team function ({code.not_local})"
+    rep.info(f"formatrix: C controller of {sc.name} ({local}) in {out.path}: {code.prefix}.h, {code.prefix}.c, README.md")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     # --quiet / --debug work before or after the command; SUPPRESS keeps a sub-command's
     # default from overwriting a value given before it
@@ -544,6 +558,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
     s.set_defaults(func=_cmd_margins)
+    s = sub.add_parser("export-c", parents=[common], help="write the team's controller as dependency-free C99 "
+                       "(PREFIX.h, PREFIX.c, README.md) for firmware")
+    s.add_argument("scenario", metavar="SCENARIO|FILE")
+    s.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    s.add_argument("--prefix", default=None, metavar="NAME",
+                   help="prefix of the C names and files (default: the scenario's name, e.g. paper_leader)")
+    s.add_argument("--force", action="store_true", help="replace the formatrix outputs of an existing folder")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
+    s.set_defaults(func=_cmd_export_c)
     s = sub.add_parser("bondgraph", parents=[common], help="write the IPS bond graph (JSON, DOT, picture, equations)")
     s.add_argument("scenario", metavar="SCENARIO|FILE")
     s.add_argument("--out", required=True, metavar="DIR")

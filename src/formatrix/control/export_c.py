@@ -1,0 +1,871 @@
+"""The controller alone as dependency-free C99 for firmware: :func:`generate_c`, :func:`export_c`.
+
+How the code is made (nothing here restates a law): :meth:`ClosedLoop.commands`, the one
+definition every engine integrates, is traced by ``jax.make_jaxpr`` with the closed loop's
+parameters as arguments, and the jaxpr is then evaluated once more, primitive by primitive, on
+numpy *object* arrays whose entries are nodes of an expression graph (:class:`_Graph`): every
+scalar of every intermediate array becomes one node, with common subexpressions shared and the
+array bookkeeping (slices, reshapes, broadcasts, concatenations) resolved at generation time.
+The graph is written out as straight-line C (one ``const double`` per node), with the
+parameters as named constants. The laws are written against the array API and, for small
+graphs, their JAX branches use static slices only (``formatrix._backend``), so a jaxpr of a
+team is a few hundred scalar operations: unrolled code is the natural C for it (no loops, no
+allocations, no libraries besides ``<math.h>``).
+
+Why a jaxpr and not sympy: the laws already run on JAX tracers (the JAX engine traces the same
+methods), while a sympy object namespace would need every ``_backend`` helper and every
+``xp`` call to grow a third branch. Why not a hand-written C template: it would be a copy of
+the law. The C is checked against the Python law to 1e-12 in the tests (compiled with
+``cc -std=c99 -Wall -Wextra -Werror`` and called through ctypes).
+
+A primitive the emitter does not write (a gather, a loop) is an error naming it, and the
+reference when the reference is where it comes from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..exceptions import FormatrixValueError
+from .controller import closed_loop_of
+
+__all__ = ["CCode", "generate_c", "export_c", "SUPPORTED_PRIMITIVES"]
+
+
+class _Ref:
+    """A node of the expression graph (an entry of an object array)."""
+
+    __slots__ = ("id",)
+
+    def __init__(self, i: int):
+        self.id = i
+
+    def __repr__(self):
+        return f"v{self.id}"
+
+
+def _key(a):
+    return ("r", a.id) if isinstance(a, _Ref) else (type(a).__name__, repr(a))
+
+
+_CTYPE = {"float64": "double", "bool": "int", "int32": "long", "int64": "long", "int8": "long", "uint8": "long"}
+
+
+def _ctype(dtype) -> str:
+    name = np.dtype(dtype).name
+    if name not in _CTYPE:
+        raise FormatrixValueError(f"the C exporter writes float64, integer and boolean values; the law has {name} "
+                                  "(JAX runs formatrix in float64: import formatrix.engines.jax_engine first)")
+    return _CTYPE[name]
+
+
+def _number(x, dtype):
+    name = np.dtype(dtype).name
+    if name == "bool":
+        return bool(x)
+    if name.startswith(("int", "uint")):
+        return int(x)
+    return float(x)
+
+
+# Element-wise primitives: name -> (C template, value on constants). Templates take C
+# expressions of the arguments; every argument is a variable, a constant or a literal, so a
+# template needs no parentheses around its arguments.
+_UNARY = {
+    "neg": ("-{0}", np.negative), "sin": ("sin({0})", np.sin), "cos": ("cos({0})", np.cos),
+    "tan": ("tan({0})", np.tan), "asin": ("asin({0})", np.arcsin), "acos": ("acos({0})", np.arccos),
+    "atan": ("atan({0})", np.arctan), "sinh": ("sinh({0})", np.sinh), "cosh": ("cosh({0})", np.cosh),
+    "tanh": ("tanh({0})", np.tanh), "exp": ("exp({0})", np.exp), "log": ("log({0})", np.log),
+    "log1p": ("log1p({0})", np.log1p), "expm1": ("expm1({0})", np.expm1), "sqrt": ("sqrt({0})", np.sqrt),
+    "rsqrt": ("1.0 / sqrt({0})", lambda a: 1.0 / np.sqrt(a)), "cbrt": ("cbrt({0})", np.cbrt),
+    "floor": ("floor({0})", np.floor), "ceil": ("ceil({0})", np.ceil), "abs": ("fabs({0})", np.abs),
+    "sign": ("(double)(({0} > 0.0) - ({0} < 0.0))", np.sign),
+    "square": ("{0} * {0}", lambda a: a * a), "not": ("!{0}", np.logical_not),
+    "logistic": ("1.0 / (1.0 + exp(-{0}))", lambda a: 1.0 / (1.0 + np.exp(-a))),
+}
+_BINARY = {
+    "add": ("{0} + {1}", np.add), "sub": ("{0} - {1}", np.subtract),
+    "mul": ("{0} * {1}", np.multiply), "div": ("{0} / {1}", np.divide),
+    "max": ("fmax({0}, {1})", np.maximum), "min": ("fmin({0}, {1})", np.minimum),
+    "atan2": ("atan2({0}, {1})", np.arctan2), "pow": ("pow({0}, {1})", np.power),
+    "rem": ("fmod({0}, {1})", np.fmod),
+    "lt": ("{0} < {1}", np.less), "le": ("{0} <= {1}", np.less_equal),
+    "gt": ("{0} > {1}", np.greater), "ge": ("{0} >= {1}", np.greater_equal),
+    "eq": ("{0} == {1}", np.equal), "ne": ("{0} != {1}", np.not_equal),
+    "and": ("{0} && {1}", np.logical_and), "or": ("{0} || {1}", np.logical_or),
+}
+_COMMUTATIVE = {"add", "mul", "max", "min", "eq", "ne", "and", "or"}
+_STRUCTURAL = {"slice", "reshape", "squeeze", "expand_dims", "broadcast_in_dim", "concatenate", "stack",
+               "transpose", "rev", "copy", "copy_p", "iota", "split", "pad"}
+_OTHER = {"integer_pow", "convert_element_type", "select_n", "clamp", "dot_general", "reduce_sum",
+          "reduce_max", "reduce_min", "jit", "pjit", "closed_call", "core_call", "custom_jvp_call",
+          "custom_vjp_call", "custom_vjp_call_jaxpr", "remat", "checkpoint"}
+#: The JAX primitives the C exporter writes.
+SUPPORTED_PRIMITIVES = tuple(sorted(set(_UNARY) | set(_BINARY) | _STRUCTURAL | _OTHER))
+
+
+class UnsupportedPrimitive(FormatrixValueError):
+    """A primitive of the traced law that the C exporter does not write."""
+
+    def __init__(self, name: str):
+        self.primitive = name
+        super().__init__(name)
+
+
+class _Graph:
+    """Scalar expression graph with common subexpressions shared (one node per distinct expression).
+
+    Leaves are inputs and parameters (``("input", c_name_key)``), numbers are Python constants
+    (folded on the spot, IEEE double arithmetic as in C). Simplifications for finite values only:
+    ``x + 0``, ``x - 0``, ``x * 1``, ``x / 1`` give x and ``x * 0`` gives 0 (what agent_rows'
+    0/1 masks need), a constant ``select_n`` predicate picks its case.
+    """
+
+    def __init__(self):
+        self.nodes: list[tuple] = []    # (op, args, ctype)
+        self.memo: dict = {}
+
+    def node(self, op, args, ctype):
+        key = (op, tuple(_key(a) for a in args))
+        ref = self.memo.get(key)
+        if ref is None:
+            ref = _Ref(len(self.nodes))
+            self.nodes.append((op, tuple(args), ctype))
+            self.memo[key] = ref
+        return ref
+
+    def leaf(self, kind, name, ctype="double"):
+        return self.node(kind, (name,), ctype)
+
+    def apply(self, op, args, dtype):
+        const = all(not isinstance(a, _Ref) for a in args)
+        if const:       # folded with C's IEEE semantics (NaN or inf, no exception)
+            with np.errstate(all="ignore"):
+                vals = [np.float64(a) if isinstance(a, float) else a for a in args]
+                return _number((_UNARY if op in _UNARY else _BINARY)[op][1](*vals), dtype)
+        if op in _UNARY:
+            a = args[0]
+            if op == "neg" and isinstance(a, _Ref) and self.nodes[a.id][0] == "neg":
+                return self.nodes[a.id][1][0]
+            return self.node(op, args, _ctype(dtype))
+        a, b = args
+        if op == "add":
+            if _is(b, 0):
+                return a
+            if _is(a, 0):
+                return b
+        elif op == "sub":
+            if _is(b, 0):
+                return a
+            if _is(a, 0):
+                return self.apply("neg", (b,), dtype)
+        elif op == "mul":
+            if _is(a, 0) or _is(b, 0):
+                return _number(0.0, dtype)
+            if _is(b, 1):
+                return a
+            if _is(a, 1):
+                return b
+            if _is(b, -1):
+                return self.apply("neg", (a,), dtype)
+            if _is(a, -1):
+                return self.apply("neg", (b,), dtype)
+        elif op == "div" and _is(b, 1):
+            return a
+        if op in _COMMUTATIVE and str(_key(a)) > str(_key(b)):
+            a, b = b, a
+        return self.node(op, (a, b), _ctype(dtype))
+
+    def select(self, pred, cases, dtype):
+        if not isinstance(pred, _Ref):
+            return cases[int(pred)]
+        if len(cases) == 2 and _key(cases[0]) == _key(cases[1]):
+            return cases[0]
+        return self.node("select_n", (pred,) + tuple(cases), _ctype(dtype))
+
+    def convert(self, x, dtype):
+        ct = _ctype(dtype)
+        if not isinstance(x, _Ref):
+            return _number(x, dtype)
+        if self.nodes[x.id][2] == ct:
+            return x
+        return self.node("convert", (x,), ct)
+
+
+def _is(a, value) -> bool:
+    return not isinstance(a, _Ref) and not isinstance(a, bool) and a == value
+
+
+# ---------------------------------------------------------------------------- the jaxpr, element by element
+def _objects(value) -> np.ndarray:
+    """A numeric array (a jaxpr constant or literal) as an object array of Python numbers."""
+    a = np.asarray(value)
+    out = np.empty(a.shape, dtype=object)
+    flat = a.reshape(-1)
+    for i in range(flat.size):
+        out.reshape(-1)[i] = _number(flat[i], a.dtype)
+    return out
+
+
+def _elementwise(fn, *arrays):
+    arrays = [np.asarray(a, dtype=object) for a in arrays]
+    shape = np.broadcast_shapes(*(a.shape for a in arrays))
+    arrays = [np.broadcast_to(a, shape) for a in arrays]
+    out = np.empty(shape, dtype=object)
+    for idx in np.ndindex(*shape):
+        out[idx] = fn(*(a[idx] for a in arrays))
+    return out
+
+
+def _fold(g, op, items, dtype):
+    acc = items[0]
+    for x in items[1:]:
+        acc = g.apply(op, (acc, x), dtype)
+    return acc
+
+
+def _reduce(g, op, x, axes, dtype):
+    axes = tuple(int(a) for a in axes)
+    keep = [i for i in range(x.ndim) if i not in axes]
+    moved = np.transpose(x, keep + list(axes))
+    lead = tuple(x.shape[i] for i in keep)
+    flat = moved.reshape(lead + (-1,))
+    out = np.empty(lead, dtype=object)
+    for idx in np.ndindex(*lead):
+        out[idx] = _fold(g, op, list(flat[idx]), dtype)
+    return out
+
+
+def _dot_general(g, lhs, rhs, params, dtype):
+    (lc, rc), (lb, rb) = params["dimension_numbers"]
+    lf = [i for i in range(lhs.ndim) if i not in lc and i not in lb]
+    rf = [i for i in range(rhs.ndim) if i not in rc and i not in rb]
+    L = np.transpose(lhs, list(lb) + lf + list(lc))
+    R = np.transpose(rhs, list(rb) + rf + list(rc))
+    bs = tuple(lhs.shape[i] for i in lb)
+    ls, rs = tuple(lhs.shape[i] for i in lf), tuple(rhs.shape[i] for i in rf)
+    L = L.reshape(bs + (int(np.prod(ls)), -1))
+    R = R.reshape(bs + (int(np.prod(rs)), -1))
+    out = np.empty(bs + (L.shape[-2], R.shape[-2]), dtype=object)
+    for b in np.ndindex(*bs):
+        for i in range(L.shape[-2]):
+            for j in range(R.shape[-2]):
+                prods = [g.apply("mul", (L[b + (i, k)], R[b + (j, k)]), dtype) for k in range(L.shape[-1])]
+                out[b + (i, j)] = _fold(g, "add", prods, dtype) if prods else _number(0, dtype)
+    return out.reshape(bs + ls + rs)
+
+
+def _sub_jaxpr(params):
+    for name in ("jaxpr", "call_jaxpr", "fun_jaxpr"):
+        j = params.get(name)
+        if j is not None:
+            return (j.jaxpr, j.consts) if hasattr(j, "consts") else (j, ())
+    return None
+
+
+def _eval(g: _Graph, jaxpr, consts, args):
+    env = {}
+
+    def read(v):
+        if type(v).__name__ == "Literal":
+            return _objects(v.val)
+        return env[v]
+
+    for v, c in zip(jaxpr.constvars, consts):
+        env[v] = _objects(c)
+    for v, a in zip(jaxpr.invars, args):
+        env[v] = a
+    for eqn in jaxpr.eqns:
+        outs = _primitive(g, eqn, [read(v) for v in eqn.invars])
+        for v, o in zip(eqn.outvars, outs):
+            if type(v).__name__ != "DropVar":
+                env[v] = np.asarray(o, dtype=object).reshape(v.aval.shape)
+    return [read(v) for v in jaxpr.outvars]
+
+
+def _primitive(g: _Graph, eqn, xs):
+    name, p = eqn.primitive.name, eqn.params
+    dtype = eqn.outvars[0].aval.dtype
+    if name in _UNARY:
+        return [_elementwise(lambda a: g.apply(name, (a,), dtype), xs[0])]
+    if name in _BINARY:
+        return [_elementwise(lambda a, b: g.apply(name, (a, b), dtype), xs[0], xs[1])]
+    if name == "integer_pow":
+        y = int(p["y"])
+
+        def power(a):
+            acc = 1.0
+            for _ in range(abs(y)):
+                acc = g.apply("mul", (acc, a), dtype)
+            return g.apply("div", (1.0, acc), dtype) if y < 0 else acc
+        return [_elementwise(power, xs[0])]
+    if name == "convert_element_type":
+        return [_elementwise(lambda a: g.convert(a, p["new_dtype"]), xs[0])]
+    if name == "select_n":
+        return [_elementwise(lambda pr, *cs: g.select(pr, cs, dtype), *xs)]
+    if name == "clamp":
+        return [_elementwise(lambda lo, x, hi: g.apply("min", (g.apply("max", (x, lo), dtype), hi), dtype), *xs)]
+    if name == "dot_general":
+        return [_dot_general(g, xs[0], xs[1], p, dtype)]
+    if name in ("reduce_sum", "reduce_max", "reduce_min"):
+        return [_reduce(g, {"reduce_sum": "add", "reduce_max": "max", "reduce_min": "min"}[name], xs[0], p["axes"], dtype)]
+    if name == "slice":
+        idx = tuple(slice(s, e, st) for s, e, st in zip(p["start_indices"], p["limit_indices"],
+                                                          p["strides"] or (1,) * len(p["start_indices"])))
+        return [xs[0][idx]]
+    if name == "reshape":
+        if p.get("dimensions") is not None:
+            raise UnsupportedPrimitive("reshape with dimensions")
+        return [np.reshape(xs[0], p["new_sizes"])]
+    if name == "squeeze":
+        return [np.squeeze(xs[0], axis=tuple(p["dimensions"]))]
+    if name == "expand_dims":
+        return [np.expand_dims(xs[0], tuple(p["dimensions"]))]
+    if name == "broadcast_in_dim":
+        shape = list(p["shape"])
+        tmp = [1] * len(shape)
+        for src, dst in enumerate(p["broadcast_dimensions"]):
+            tmp[dst] = xs[0].shape[src]
+        return [np.broadcast_to(np.reshape(xs[0], tmp), shape).copy()]
+    if name == "concatenate":
+        return [np.concatenate(xs, axis=p["dimension"])]
+    if name == "stack":
+        return [np.stack(xs, axis=p["axis"])]
+    if name == "transpose":
+        return [np.transpose(xs[0], p["permutation"])]
+    if name == "rev":
+        return [np.flip(xs[0], axis=tuple(p["dimensions"]))]
+    if name in ("copy", "copy_p"):
+        return [xs[0]]
+    if name == "iota":
+        shape, dim = tuple(p["shape"]), p["dimension"]
+        vals = np.broadcast_to(np.arange(shape[dim]).reshape([-1 if i == dim else 1 for i in range(len(shape))]), shape)
+        return [_objects(vals.astype(p["dtype"]))]
+    if name == "split":
+        cuts = np.cumsum(p["sizes"])[:-1]
+        return list(np.split(xs[0], cuts, axis=p["axis"]))
+    if name == "pad":
+        x, pad = xs
+        cfg = p["padding_config"]
+        if any(lo < 0 or hi < 0 or mid for lo, hi, mid in cfg):
+            raise UnsupportedPrimitive("pad (negative or interior)")
+        return [np.pad(x, [(lo, hi) for lo, hi, _ in cfg], constant_values=pad.item())]
+    sub = _sub_jaxpr(p)
+    if sub is not None and name in _OTHER:
+        return _eval(g, sub[0], sub[1], xs)
+    raise UnsupportedPrimitive(name)
+
+
+# ---------------------------------------------------------------------------- C text
+def _literal(x) -> str:
+    if isinstance(x, bool):
+        return "1" if x else "0"
+    if isinstance(x, int):
+        return f"{x}L" if x >= 0 else f"({x}L)"
+    if math.isnan(x):
+        return "NAN"
+    if math.isinf(x):
+        return "INFINITY" if x > 0 else "(-INFINITY)"
+    s = repr(float(x))
+    return s if x >= 0 and not s.startswith("-") else f"({s})"
+
+
+def _body(g: _Graph, outputs, names) -> list[str]:
+    """Straight-line C computing ``outputs`` (list of (lvalue, element)); ``names`` maps a leaf's
+    key to its C expression. Only the nodes the outputs need are written (topological order is
+    the graph's creation order)."""
+    need = set()
+    stack = [o.id for _, o in outputs if isinstance(o, _Ref)]
+    while stack:
+        i = stack.pop()
+        if i in need:
+            continue
+        need.add(i)
+        stack.extend(a.id for a in g.nodes[i][1] if isinstance(a, _Ref))
+    expr = {}
+    lines = []
+    for i in sorted(need):
+        op, args, ctype = g.nodes[i]
+        if op in ("input", "param"):
+            expr[i] = names[args[0]]
+            continue
+        cs = [expr[a.id] if isinstance(a, _Ref) else _literal(a) for a in args]
+        if op in _UNARY:
+            text = _UNARY[op][0].format(*cs)
+        elif op in _BINARY:
+            text = _BINARY[op][0].format(*cs)
+        elif op == "select_n":      # select_n(p, case0, case1, ...): case p
+            text = cs[-1]
+            for k in range(len(cs) - 2, 0, -1):
+                text = f"{cs[0]} == {k - 1} ? {cs[k]} : ({text})"
+        elif op == "convert":
+            text = f"({ctype}){cs[0]}"
+        else:   # pragma: no cover - every node op is one of the above
+            raise UnsupportedPrimitive(op)
+        lines.append(f"    const {ctype} v{i} = {text};")
+        expr[i] = f"v{i}"
+    for lhs, o in outputs:
+        lines.append(f"    {lhs} = {expr[o.id] if isinstance(o, _Ref) else _literal(float(o))};")
+    return lines
+
+
+# ---------------------------------------------------------------------------- the team's law
+def _named_leaves(obj, path=()):
+    """(name, value) of the pytree leaves of a parameter object, in JAX's flattening order."""
+    fields = getattr(type(obj), "_pytree_fields", None)
+    if fields is not None:
+        for f in fields[0]:
+            yield from _named_leaves(getattr(obj, f), path + (f,))
+    elif isinstance(obj, (tuple, list)):
+        for i, x in enumerate(obj):
+            yield from _named_leaves(x, path + (str(i),))
+    elif obj is not None:
+        yield "_".join(path), obj
+
+
+def _c_name(text: str) -> str:
+    s = re.sub(r"[^0-9A-Za-z_]", "_", text).strip("_").lower() or "fx"
+    return s if not s[0].isdigit() else "fx_" + s
+
+
+@dataclass(frozen=True, kw_only=True)
+class CCode:
+    """The generated C of a team's controller (see :func:`generate_c`).
+
+    Parameters
+    ----------
+    prefix : str
+        Prefix of every C name and of the file names (``PREFIX.h``, ``PREFIX.c``).
+    header, source, readme : str
+        The texts of ``PREFIX.h``, ``PREFIX.c`` and ``README.md``.
+    n, d, m : int
+        Robots, dimension, edges.
+    commands_kind : str
+        ``"forces"`` [N] (n, d) or ``"wheel_torques"`` [N m] (n, 3).
+    measurement : tuple of str
+        The per-robot measurement's entries, in order (``x``, ``y``, ``vx``, ``vy``[, ``phi``, ``omega``]).
+    neighbours : tuple of tuples, or None
+        Robot i's neighbours (0-based), in the order the per-robot function takes them; None
+        when the law is not local (no per-robot functions).
+    not_local : str
+        Why there are no per-robot functions ("" when there are).
+    dynamic : bool
+        Whether the law has the controller state zt (m,) [m] (dynamic formation law).
+    files : dict
+        File name -> path of the written files (:func:`export_c`; empty before writing).
+    """
+
+    prefix: str
+    header: str
+    source: str
+    readme: str
+    n: int
+    d: int
+    m: int
+    commands_kind: str
+    measurement: tuple
+    neighbours: tuple | None
+    not_local: str = ""
+    dynamic: bool = False
+    files: dict = field(default_factory=dict)
+
+    def write(self, folder) -> dict:
+        """Write ``PREFIX.h``, ``PREFIX.c`` and ``README.md`` into ``folder`` (created); returns their paths.
+
+        Parameters
+        ----------
+        folder : str or path
+            The output folder.
+        """
+        from .._io import write_text
+
+        os.makedirs(folder, exist_ok=True)
+        paths = {}
+        for name, text in ((f"{self.prefix}.h", self.header), (f"{self.prefix}.c", self.source),
+                           ("README.md", self.readme)):
+            paths[name] = os.path.join(folder, name)
+            write_text(paths[name], text)
+        return paths
+
+
+def _trace(cl):
+    """The jaxpr of the team's commands and of the dynamic law's zt rate, with the parameters as arguments."""
+    from ..engines import jax_engine  # noqa: F401 - float64, pytrees
+    import jax
+    import jax.numpy as jnp
+
+    leaves, treedef = jax.tree_util.tree_flatten(cl)
+    lay = cl.layout
+    n, d = lay.n, lay.d
+
+    def commands(params, t, r, v, phi, w, zt):
+        loop = jax.tree_util.tree_unflatten(treedef, params)
+        return loop.commands(t, loop.layout.pack(r, v, phi, w, zt))
+
+    def zt_rate(params, r, v, zt):
+        loop = jax.tree_util.tree_unflatten(treedef, params)
+        return loop.formation.evaluate(r, v, zt)["zdot"]
+
+    f64 = jnp.float64
+    pos = jax.ShapeDtypeStruct((n, d), f64)
+    ang = jax.ShapeDtypeStruct((n,), f64) if lay.rigid else None
+    zt = jax.ShapeDtypeStruct((lay.m_dynamic,), f64) if lay.m_dynamic else None
+    out = {"commands": jax.make_jaxpr(commands)(leaves, jax.ShapeDtypeStruct((), f64), pos, pos, ang, ang, zt)}
+    if lay.m_dynamic:
+        out["zt_rate"] = jax.make_jaxpr(zt_rate)(leaves, pos, pos, zt)
+        # zt on the Casimir leaf: the static law's zt (same leaves: `dynamic` is static structure)
+        static_def = jax.tree_util.tree_structure(
+            dataclasses.replace(cl, formation=dataclasses.replace(cl.formation, dynamic=False)))
+
+        def zt_initial(params, r):
+            loop = jax.tree_util.tree_unflatten(static_def, params)
+            return loop.formation.evaluate(r, jnp.zeros_like(r))["zt"]
+        out["zt_initial"] = jax.make_jaxpr(zt_initial)(leaves, pos)
+    return leaves, out
+
+
+def _unsupported_message(cl, prim: str) -> str:
+    what = "the law"
+    ext = cl.external
+    refs = []
+    for attr in ("reference", "frame_position", "frame_angle"):
+        r = getattr(ext, attr, None) if ext is not None else None
+        if r is not None:
+            refs.append(r)
+    for r in refs:
+        try:
+            import jax
+            import jax.numpy as jnp
+
+            jx = jax.make_jaxpr(lambda t: r.evaluate(t))(jnp.float64(0.0))
+            g = _Graph()
+            _eval(g, jx.jaxpr, jx.consts, [np.array(g.leaf("input", "t"), dtype=object)])
+        except UnsupportedPrimitive:
+            what = f"the reference {type(r).__name__}"
+            break
+    return (f"cannot export {what} to C: it uses the JAX primitive {prim!r}, which the C exporter does not write "
+            "(formatrix.control.export_c.SUPPORTED_PRIMITIVES lists those it writes; of the references, "
+            "ConstantReference and PaperPath are written)")
+
+
+def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
+    """The team's control law as dependency-free C99 (see the module docstring for how it is made).
+
+    Parameters
+    ----------
+    scenario_or_loop : Scenario, Problem or ClosedLoop
+        Any team of point masses or omni-wheel bases, static or dynamic formation law, leader,
+        position or no external control; references ConstantReference or PaperPath.
+    prefix : str, optional
+        Prefix of every C name and of the files (default: the scenario's name, as a C name).
+
+    Returns
+    -------
+    CCode
+        The header, the source and the README (``CCode.write(folder)`` writes them).
+
+    >>> import formatrix as fx
+    >>> code = fx.generate_c(fx.load_scenario("paper-leader"))
+    >>> code.prefix, code.commands_kind, code.neighbours[0]
+    ('paper_leader', 'wheel_torques', (1, 2))
+    >>> "void paper_leader_team_commands(" in code.header
+    True
+    """
+    cl = closed_loop_of(scenario_or_loop, "export_c")
+    name = getattr(scenario_or_loop, "name", None)
+    if prefix is None:
+        prefix = _c_name(name) if isinstance(name, str) and name else "fx"
+    elif not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", prefix):
+        raise FormatrixValueError(f"`prefix` must be a C identifier (letters, digits, _), got {prefix!r}")
+    p = prefix
+    from .._backend import UNROLL_EDGES
+
+    if cl.graph.m > UNROLL_EDGES:
+        raise FormatrixValueError(f"export-c writes unrolled code for teams of at most {UNROLL_EDGES} edges (where the "
+                                  f"laws' JAX form uses static slices); this team has {cl.graph.m}")
+    leaves, traced = _trace(cl)
+    lay = cl.layout
+    n, d, m = lay.n, lay.d, cl.graph.m
+    rigid, dynamic = lay.rigid, bool(lay.m_dynamic)
+    K = 3 if rigid else d
+    kind = "wheel_torques" if rigid else "forces"
+
+    g = _Graph()
+    # parameters: one named constant per pytree leaf
+    named = list(_named_leaves(cl))
+    if len(named) != len(leaves) or any(np.shape(a) != np.shape(b) for (_, a), b in zip(named, leaves)):
+        named = [(f"param{k}", x) for k, x in enumerate(leaves)]    # pragma: no cover - a pytree of another shape
+    params, param_args, param_names = [], [], {}
+    for (pname, value), _ in zip(named, leaves):
+        cname = f"{p}_{_c_name(pname)}"
+        arr = np.asarray(value, dtype=float)
+        obj = np.empty(arr.shape, dtype=object)
+        for k, idx in enumerate(np.ndindex(*arr.shape)):
+            key = f"{cname}[{k}]" if arr.ndim else cname
+            obj[idx] = g.leaf("param", key)
+            param_names[key] = key
+        params.append((cname, arr, pname))
+        param_args.append(obj)
+
+    def inputs(block, shape):
+        obj = np.empty(shape, dtype=object)
+        for k, idx in enumerate(np.ndindex(*shape)):
+            key = (block, idx) if shape else (block, ())
+            obj[idx] = g.leaf("input", key)
+        return obj
+
+    t = inputs("t", ())
+    r, v = inputs("positions", (n, d)), inputs("velocities", (n, d))
+    phi = inputs("angles", (n,)) if rigid else None
+    w = inputs("angular_velocities", (n,)) if rigid else None
+    zt = inputs("zt", (m,)) if dynamic else None
+    jx = traced["commands"]
+    args = list(param_args) + [t, r, v] + ([phi, w] if rigid else []) + ([zt] if dynamic else [])
+    try:
+        (U,) = _eval(g, jx.jaxpr, jx.consts, args)
+        extra = {}
+        if dynamic:
+            jr = traced["zt_rate"]
+            (extra["zt_rate"],) = _eval(g, jr.jaxpr, jr.consts, list(param_args) + [r, v, zt])
+            ji = traced["zt_initial"]
+            (extra["zt_initial"],) = _eval(g, ji.jaxpr, ji.consts, list(param_args) + [r])
+    except UnsupportedPrimitive as exc:
+        raise FormatrixValueError(_unsupported_message(cl, exc.primitive)) from None
+
+    # which robots' measurements each robot's commands need
+    robot_of = {}
+    for i, (op, a, _) in enumerate(g.nodes):
+        if op == "input" and a[0][0] in ("positions", "velocities", "angles", "angular_velocities", "zt"):
+            block, idx = a[0]
+            robot_of[i] = ("edge", idx[0]) if block == "zt" else ("robot", idx[0])
+    deps = [0] * len(g.nodes)
+    uses_edges = [0] * len(g.nodes)
+    for i, (op, a, _) in enumerate(g.nodes):
+        if i in robot_of:
+            kind_, j = robot_of[i]
+            if kind_ == "robot":
+                deps[i] = 1 << j
+            else:
+                uses_edges[i] = 1 << j
+            continue
+        for x in a:
+            if isinstance(x, _Ref):
+                deps[i] |= deps[x.id]
+                uses_edges[i] |= uses_edges[x.id]
+    graph = cl.graph
+    nbrs = [sorted({int(b) for a_, b in graph.edges if a_ == i} | {int(a_) for a_, b in graph.edges if b == i})
+            for i in range(n)]
+    not_local = ""
+    for i in range(n):
+        need = 0
+        for k in range(K):
+            o = U[i, k]
+            if isinstance(o, _Ref):
+                need |= deps[o.id]
+        outside = [j for j in range(n) if need >> j & 1 and j != i and j not in nbrs[i]]
+        if outside:
+            not_local = (f"robot {graph.label(i)}'s commands need the measurements of robot {graph.label(outside[0])}, "
+                         "which is not its neighbour")
+            break
+    if dynamic and not not_local:
+        not_local = "the dynamic law's state zt lives on the edges, shared by two robots: use the team function"
+
+    S = 2 * d + (2 if rigid else 0)
+    meas = tuple(["x", "y", "z"][:d] + ["vx", "vy", "vz"][:d] + (["phi", "omega"] if rigid else []))
+
+    def team_names():
+        names = dict(param_names)
+        names[("t", ())] = "t"
+        for i in range(n):
+            for a in range(d):
+                names[("positions", (i, a))] = f"positions[{i * d + a}]"
+                names[("velocities", (i, a))] = f"velocities[{i * d + a}]"
+            if rigid:
+                names[("angles", (i,))] = f"angles[{i}]"
+                names[("angular_velocities", (i,))] = f"angular_velocities[{i}]"
+        for k in range(m):
+            names[("zt", (k,))] = f"zt[{k}]"
+        return names
+
+    def robot_names(i):
+        names = dict(param_names)
+        names[("t", ())] = "t"
+        for j in [i] + nbrs[i]:
+            base = "own[{}]" if j == i else "neighbours[" + str(nbrs[i].index(j) * S) + " + {}]"
+            for a in range(d):
+                names[("positions", (j, a))] = base.format(a)
+                names[("velocities", (j, a))] = base.format(d + a)
+            if rigid:
+                names[("angles", (j,))] = base.format(2 * d)
+                names[("angular_velocities", (j,))] = base.format(2 * d + 1)
+        return names
+
+    P = p.upper()
+    unit = "N m" if rigid else "N"
+    team_args = ("double t, const double positions[], const double velocities[]"
+                 + (", const double angles[], const double angular_velocities[]" if rigid else "")
+                 + (", const double zt[]" if dynamic else "") + ", double commands[]")
+    H = [f"/* {p}.h: the controller of formatrix scenario {name or p!r}, generated by `formatrix export-c`.",
+         " * Generated from the one model definition (ClosedLoop.commands traced by JAX); do not edit.",
+         " * Units: SI. Arrays are flat, row-major. See README.md. */",
+         f"#ifndef {P}_H", f"#define {P}_H", "",
+         f"#define {P}_N {n}            /* robots */", f"#define {P}_D {d}            /* dimension */",
+         f"#define {P}_M {m}            /* edges (ECBs) */",
+         f"#define {P}_COMMANDS {K}     /* commands per robot: {kind.replace('_', ' ')} [{unit}] */",
+         f"#define {P}_MEASUREMENT {S}  /* per-robot measurement: {', '.join(meas)} */",
+         f"#define {P}_DYNAMIC {int(dynamic)}      /* 1: the law has the state zt[{P}_M] [m] */",
+         f"#define {P}_LOCAL {int(not not_local)}        /* 1: per-robot functions exist */", "",
+         "/* the scenario's parameters (the closed loop's, as the simulator uses them) */"]
+    C = [f"/* {p}.c: generated by `formatrix export-c` from the one model definition; do not edit. */",
+         f'#include "{p}.h"', "#include <math.h>", "",
+         f"const int {p}_edges[{m}][2] = {{{', '.join(f'{{{int(a_)}, {int(b)}}}' for a_, b in graph.edges)}}};"]
+    H.append(f"extern const int {p}_edges[{m}][2];   /* (tail i, head j), 0-based: z_k = |r_j - r_i| */")
+    for cname, arr, pname in params:
+        shape = "x".join(map(str, arr.shape)) or "scalar"
+        if arr.ndim:
+            H.append(f"extern const double {cname}[{arr.size}];   /* {pname}, shape {shape} */")
+            C.append(f"const double {cname}[{arr.size}] = {{{', '.join(_literal(float(x)) for x in arr.ravel())}}};")
+        else:
+            H.append(f"extern const double {cname};   /* {pname} */")
+            C.append(f"const double {cname} = {_literal(float(arr))};")
+    H += ["", f"/* The whole team: t [s]; positions, velocities [{P}_N * {P}_D] [m], [m/s]"
+          + ("; angles, angular_velocities [N] [rad], [rad/s]" if rigid else "")
+          + ("; zt [M] [m] (the controller state)" if dynamic else "")
+          + f";\n   commands [{P}_N * {P}_COMMANDS] {kind.replace('_', ' ')} [{unit}]. */",
+          f"void {p}_team_commands({team_args});"]
+    outs = [(f"commands[{i * K + k}]", U[i, k]) for i in range(n) for k in range(K)]
+    C += ["", f"void {p}_team_commands({team_args})", "{"] + _unused(team_args)
+    C += _body(g, outs, team_names()) + ["}"]
+    if dynamic:
+        zargs = "const double positions[], const double velocities[], const double zt[], double zt_rate[]"
+        H += ["", "/* The dynamic law's state: zt_rate[M] = dzt/dt [m/s] = F(r) rdot; zt_initial: zt on the",
+              "   Casimir leaf (|r_j - r_i| - z*), the state at the first step. */",
+              f"void {p}_zt_rate({zargs});", f"void {p}_zt_initial(const double positions[], double zt[]);",
+              "", "/* A stateful controller, as fx.controller: zt starts on the Casimir leaf at the first step",
+              "   and is integrated by the trapezoid rule between steps. */",
+              f"typedef struct {{ int started; double t; double zt[{m}]; double zt_rate[{m}]; }} {p}_state;",
+              f"void {p}_reset({p}_state *s);",
+              f"void {p}_step({p}_state *s, double t, const double positions[], const double velocities[], "
+              "double commands[]);"]
+        C += ["", f"void {p}_zt_rate({zargs})", "{"] + _unused(zargs)
+        C += _body(g, [(f"zt_rate[{k}]", extra["zt_rate"][k]) for k in range(m)], team_names()) + ["}"]
+        C += ["", f"void {p}_zt_initial(const double positions[], double zt[])", "{"]
+        C += _body(g, [(f"zt[{k}]", extra["zt_initial"][k]) for k in range(m)], team_names()) + ["}"]
+        C += ["", f"void {p}_reset({p}_state *s) {{ s->started = 0; }}", "",
+              f"void {p}_step({p}_state *s, double t, const double positions[], const double velocities[], "
+              "double commands[])", "{", f"    double rate[{m}];", "    int k;",
+              "    if (!s->started) {", f"        {p}_zt_initial(positions, s->zt);",
+              f"        {p}_zt_rate(positions, velocities, s->zt, rate);", "    } else {",
+              f"        {p}_zt_rate(positions, velocities, s->zt, rate);",
+              f"        for (k = 0; k < {m}; k++) s->zt[k] += 0.5 * (t - s->t) * (s->zt_rate[k] + rate[k]);",
+              "    }", f"    for (k = 0; k < {m}; k++) s->zt_rate[k] = rate[k];",
+              "    s->started = 1;", "    s->t = t;",
+              f"    {p}_team_commands(t, positions, velocities, s->zt, commands);", "}"]
+    neighbours = None
+    if not not_local:
+        neighbours = tuple(tuple(x) for x in nbrs)
+        rargs = "double t, const double own[], const double neighbours[], double commands[]"
+        H += ["", f"/* One robot: own[{P}_MEASUREMENT] its measurement ({', '.join(meas)}); neighbours[k * {P}_MEASUREMENT + .]",
+              f"   those of its neighbours in the order of {p}_neighbours_I; commands[{P}_COMMANDS] [{unit}]. */",
+              f"extern const int {p}_neighbour_count[{n}];"]
+        C += ["", f"const int {p}_neighbour_count[{n}] = {{{', '.join(str(len(x)) for x in nbrs)}}};"]
+        for i in range(n):
+            if nbrs[i]:
+                H.append(f"extern const int {p}_neighbours_{i}[{len(nbrs[i])}];   /* robot {graph.label(i)} */")
+                C.append(f"const int {p}_neighbours_{i}[{len(nbrs[i])}] = {{{', '.join(map(str, nbrs[i]))}}};")
+        for i in range(n):
+            H.append(f"void {p}_robot_{i}_commands({rargs});")
+            C += ["", f"void {p}_robot_{i}_commands({rargs})", "{"] + _unused(rargs)
+            C += _body(g, [(f"commands[{k}]", U[i, k]) for k in range(K)], robot_names(i)) + ["}"]
+        H += [f"/* robot 0..{n - 1}: returns 0, or -1 for another index */",
+              f"int {p}_robot_commands(int robot, {rargs});"]
+        C += ["", f"int {p}_robot_commands(int robot, {rargs})", "{", "    switch (robot) {"]
+        C += [f"    case {i}: {p}_robot_{i}_commands(t, own, neighbours, commands); return 0;" for i in range(n)]
+        C += ["    default: return -1;", "    }", "}"]
+    H += ["", f"#endif /* {P}_H */", ""]
+    C.append("")
+    code = CCode(prefix=p, header="\n".join(H), source="\n".join(C), readme="", n=n, d=d, m=m,
+                 commands_kind=kind, measurement=meas, neighbours=neighbours, not_local=not_local, dynamic=dynamic)
+    return dataclasses.replace(code, readme=_readme(code, name or p, graph))
+
+
+def _unused(args: str) -> list[str]:
+    """``(void)x;`` for every input parameter of a C signature: a law need not read all of them
+    (the formation law alone ignores t), and -Wextra would flag it."""
+    names = [a.split()[-1].rstrip("[]") for a in args.split(",")]
+    return [f"    (void){x};" for x in names if x not in ("commands", "zt_rate")]
+
+
+def _readme(code: CCode, name: str, graph) -> str:
+    p, n, d, m = code.prefix, code.n, code.d, code.m
+    rigid = code.commands_kind == "wheel_torques"
+    K = 3 if rigid else d
+    unit = "N m" if rigid else "N"
+    labels = ", ".join(f"{i} = {graph.label(i)}" for i in range(n))
+    lines = [f"# C controller of `{name}`", "",
+             "Generated by `formatrix export-c` from the one model definition (`ClosedLoop.commands`, traced by",
+             "JAX and written out scalar by scalar); the same law the simulator integrates. Do not edit: export again.",
+             "Plain C99, no dependency but `<math.h>`:", "", "```sh",
+             f"cc -std=c99 -O2 -c {p}.c        # link with -lm", "```", "",
+             "## Shapes and units", "",
+             f"* {n} robots ({labels}), dimension {d}, {m} edges (`{p}_edges`: tail, head, 0-based).",
+             "* Arrays are flat and row-major: `positions[i * D + a]` [m], `velocities[i * D + a]` [m/s]"
+             + (", `angles[i]` [rad], `angular_velocities[i]` [rad/s]" if rigid else "") + ".",
+             f"* `commands[i * {K} + k]`: " + ("the three wheel torques of robot i [N m]" if rigid
+                                               else f"the force on robot i [N], {d} components") + ".",
+             "* `t` [s]: the time since the start of the manoeuvre (time-varying references read it).", "",
+             "## The team in one call", "", "```c", f'#include "{p}.h"',
+             f"double positions[{n * d}], velocities[{n * d}]" + (f", angles[{n}], angular_velocities[{n}]" if rigid else "")
+             + f", commands[{n * K}];", "/* ... fill in the measurement ... */"]
+    if code.dynamic:
+        lines += [f"{p}_state s;", f"{p}_reset(&s);", "/* every sample: */",
+                  f"{p}_step(&s, t, positions, velocities, commands);", "```", "",
+                  "The dynamic formation law keeps the state `zt` (one per edge, [m]): `"
+                  f"{p}_step` starts it on the Casimir leaf (`{p}_zt_initial`) and integrates `zt' = F(r) rdot`",
+                  f"(`{p}_zt_rate`) by the trapezoid rule between steps, as `fx.controller` does;",
+                  f"`{p}_team_commands(t, positions, velocities, zt, commands)` is the law at a given zt."]
+    else:
+        lines += [f"{p}_team_commands(t, positions, velocities, " + ("angles, angular_velocities, " if rigid else "")
+                  + "commands);", "```", "",
+                  "The law has no state of its own: the leader's integral term `K_Ia at` acts on the measured position",
+                  "error, so the call depends only on `t` and the measurement."]
+    lines += [""]
+    if code.neighbours is not None:
+        lines += ["## One robot", "",
+                  f"The law is local: robot i's commands need only its own measurement and its neighbours'.",
+                  f"`own[{len(code.measurement)}]` = ({', '.join(code.measurement)}); `neighbours[k * {len(code.measurement)} + .]`"
+                  f" the same for its neighbours, in the order of `{p}_neighbours_i` (`{p}_neighbour_count[i]` of them):", "",
+                  "```c", f"{p}_robot_commands(i, t, own, neighbours, commands);   /* or {p}_robot_<i>_commands */", "```", "",
+                  "| robot | neighbours (0-based) |", "|---|---|"]
+        lines += [f"| {i} ({graph.label(i)}) | {', '.join(map(str, nb)) or '-'} |" for i, nb in enumerate(code.neighbours)]
+        lines.append("")
+    else:
+        lines += ["## One robot", "", f"No per-robot functions: {code.not_local}.", ""]
+    lines += ["## Parameters", "",
+              f"The scenario's parameters are the constants `{p}_...` of `{p}.h` (named after the closed loop's fields:",
+              "formation coupling, damping, external and orientation gains, references); the events of a scenario",
+              "(failures, topology changes) are not part of the exported law.", ""]
+    return "\n".join(lines)
+
+
+def export_c(scenario_or_loop, out, *, prefix: str | None = None) -> CCode:
+    """Write the team's controller as C99 into the folder ``out``: ``PREFIX.h``, ``PREFIX.c``, ``README.md``.
+
+    Parameters
+    ----------
+    scenario_or_loop : Scenario, Problem or ClosedLoop
+        As in :func:`generate_c`.
+    out : str or path
+        The output folder (created).
+    prefix : str, optional
+        As in :func:`generate_c`.
+    """
+    code = generate_c(scenario_or_loop, prefix=prefix)
+    files = code.write(out)
+    return dataclasses.replace(code, files=files)

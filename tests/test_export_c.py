@@ -1,0 +1,146 @@
+"""The controller as C99 (formatrix export-c): compiled by the system C compiler, called through
+ctypes at random states, equal to the Python law (ClosedLoop.commands, fx.controller) to 1e-12."""
+
+import ctypes
+import dataclasses
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+import formatrix as fx
+from formatrix.cli import main
+
+CC = shutil.which("cc") or shutil.which("gcc")
+FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", "-shared", "-fPIC"]
+RNG_SEED = 14
+
+
+def compile_c(code, folder):
+    """Write the generated C into ``folder`` and build it with the real compiler; the library and its prefix."""
+    files = code.write(folder)
+    lib = folder / f"lib{code.prefix}.so"
+    done = subprocess.run([CC, *FLAGS, "-o", str(lib), files[f"{code.prefix}.c"], "-lm"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    return ctypes.CDLL(str(lib))
+
+
+def _ptr(a):
+    return np.ascontiguousarray(a, dtype=np.float64).ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+
+def team(lib, code, t, r, v, phi=None, w=None, zt=None):
+    K = 3 if code.commands_kind == "wheel_torques" else code.d
+    out = np.zeros((code.n, K))
+    args = [ctypes.c_double(t), _ptr(r), _ptr(v)]
+    args += [_ptr(phi), _ptr(w)] if phi is not None else []
+    args += [_ptr(zt)] if zt is not None else []
+    getattr(lib, f"{code.prefix}_team_commands")(*args, out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+    return out
+
+
+def random_states(cl, rng, count, t_max):
+    """States around the initial ones: positions + N(0, 0.3^2) m, velocities, angles, rates at random."""
+    n, d = cl.layout.n, cl.layout.d
+    base = rng.normal(scale=3.0, size=(n, d))
+    for _ in range(count):
+        r = base + rng.normal(scale=0.3, size=(n, d))
+        v = rng.normal(scale=0.5, size=(n, d))
+        phi = rng.uniform(-4.0, 4.0, n) if cl.plant.rigid_body else None
+        w = rng.normal(scale=1.0, size=n) if cl.plant.rigid_body else None
+        yield float(rng.uniform(0.0, t_max)), r, v, phi, w
+
+
+def robot_measurement(code, i, r, v, phi, w):
+    rows = [np.concatenate([r[j], v[j]] + ([[phi[j], w[j]]] if phi is not None else [])) for j in range(code.n)]
+    own = rows[i]
+    nb = np.concatenate([rows[j] for j in code.neighbours[i]]) if code.neighbours[i] else np.zeros(1)
+    return own, nb
+
+
+def check_law(cl, lib, code, rng, t_max, per_robot=True):
+    K = 3 if code.commands_kind == "wheel_torques" else code.d
+    for t, r, v, phi, w in random_states(cl, rng, 20, t_max):
+        want = np.asarray(cl.commands(t, cl.layout.pack(r, v, phi, w)))
+        got = team(lib, code, t, r, v, phi, w)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+        if per_robot:
+            for i in range(code.n):
+                own, nb = robot_measurement(code, i, r, v, phi, w)
+                out = np.zeros(K)
+                rc = lib[f"{code.prefix}_robot_commands"](ctypes.c_int(i), ctypes.c_double(t), _ptr(own), _ptr(nb),
+                                                          out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+                assert rc == 0
+                np.testing.assert_allclose(out, got[i], rtol=1e-15, atol=1e-15)   # the team function's row
+
+
+@pytest.mark.parametrize("name", ["paper-leader", "paper-position"])
+def test_paper_laws_in_c_equal_the_python_law(name, tmp_path):
+    sc = fx.load_scenario(name)
+    code = fx.generate_c(sc)
+    lib = compile_c(code, tmp_path)
+    assert code.commands_kind == "wheel_torques" and code.neighbours is not None
+    # t up to 70 s: the paper path's moving phase and its end (a*(t) is evaluated in C from t)
+    check_law(sc.problem.closed_loop, lib, code, np.random.default_rng(RNG_SEED), 70.0)
+    out = np.zeros(3)
+    assert lib[f"{code.prefix}_robot_commands"](6, ctypes.c_double(0.0), _ptr(np.zeros(6)), _ptr(np.zeros(6)),
+                                                out.ctypes.data_as(ctypes.POINTER(ctypes.c_double))) == -1
+
+
+def test_formation_law_alone_point_masses_and_the_dynamic_law(tmp_path):
+    pr = fx.load_scenario("paper-leader").problem.as_point_masses(t_end=3.0)
+    cl = dataclasses.replace(pr.closed_loop, external=None)
+    code = fx.generate_c(cl, prefix="team")
+    assert code.prefix == "team" and code.commands_kind == "forces" and code.neighbours[0] == (1, 2)
+    check_law(cl, compile_c(code, tmp_path / "static"), code, np.random.default_rng(RNG_SEED), 1.0)
+
+    dyn = dataclasses.replace(cl, formation=dataclasses.replace(cl.formation, dynamic=True))
+    code = fx.generate_c(dyn, prefix="dyn")
+    assert code.dynamic and code.neighbours is None and "zt" in code.not_local
+    lib = compile_c(code, tmp_path / "dynamic")
+    ctl = fx.controller(dyn, engine="numpy")
+    state = ctypes.create_string_buffer(8 * (2 + 2 * code.m))       # dyn_state: int, double, 2 x zt[m]
+    lib.dyn_reset(state)
+    rng = np.random.default_rng(RNG_SEED)
+    for k, (_, r, v, _, _) in enumerate(random_states(dyn, rng, 6, 1.0)):
+        t = 0.02 * k
+        out = np.zeros((code.n, code.d))
+        lib.dyn_step(state, ctypes.c_double(t), _ptr(r), _ptr(v), out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+        # the C state machine is fx.controller's: Casimir leaf, then the trapezoid rule
+        np.testing.assert_allclose(out, ctl.step(t, positions=r, velocities=v), rtol=1e-12, atol=1e-12)
+    zt = ctl.state["zt"]
+    np.testing.assert_allclose(team(lib, code, t, r, v, zt=zt), dyn.commands(t, dyn.layout.pack(r, v, zt=zt)),
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_a_global_law_gets_no_per_robot_functions():
+    code = fx.generate_c(fx.load_scenario("lattice-position"))
+    # the sliding term's |lambda| is a norm over the whole team
+    assert code.neighbours is None and "not its neighbour" in code.not_local
+    assert "_robot_" not in code.header and "No per-robot functions" in code.readme
+
+
+def test_unsupported_references_are_named():
+    sc = fx.load_scenario("paper-position", overrides={"controller": {"position": {"reference": {
+        "type": "waypoints", "times": [0.0, 5.0, 10.0], "points": [[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]]}}}})
+    with pytest.raises(fx.FormatrixValueError, match="cannot export the reference WaypointSpline to C: it uses "
+                                                     "the JAX primitive '[a-z_]+'"):
+        fx.generate_c(sc)
+    with pytest.raises(fx.FormatrixValueError, match="`prefix` must be a C identifier"):
+        fx.generate_c(sc, prefix="2-bad")
+
+
+def test_export_c_cli(tmp_path, capsys):
+    out = tmp_path / "c"
+    assert main(["--quiet", "export-c", "paper-leader", "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == \
+        ["README.md", "paper_leader.c", "paper_leader.h"]
+    readme = (out / "README.md").read_text()
+    assert "paper_leader_team_commands(t, positions, velocities, angles, angular_velocities, commands)" in readme
+    assert main(["export-c", "no-such-scenario", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("formatrix: error:") and "no-such-scenario" in err
+    with pytest.raises(SystemExit) as exc:
+        main(["export-c", "--help"])
+    assert exc.value.code == 0 and "--prefix" in capsys.readouterr().out
