@@ -31,8 +31,7 @@ def _ptr(a):
 
 
 def team(lib, code, t, r, v, phi=None, w=None, zt=None):
-    K = 3 if code.commands_kind == "wheel_torques" else code.d
-    out = np.zeros((code.n, K))
+    out = np.zeros((code.n, code.commands_per_robot))
     args = [ctypes.c_double(t), _ptr(r), _ptr(v)]
     args += [_ptr(phi), _ptr(w)] if phi is not None else []
     args += [_ptr(zt)] if zt is not None else []
@@ -60,7 +59,7 @@ def robot_measurement(code, i, r, v, phi, w):
 
 
 def check_law(cl, lib, code, rng, t_max, per_robot=True):
-    K = 3 if code.commands_kind == "wheel_torques" else code.d
+    K = code.commands_per_robot
     for t, r, v, phi, w in random_states(cl, rng, 20, t_max):
         want = np.asarray(cl.commands(t, cl.layout.pack(r, v, phi, w)))
         got = team(lib, code, t, r, v, phi, w)
@@ -88,29 +87,38 @@ def test_paper_laws_in_c_equal_the_python_law(name, tmp_path):
                                                 out.ctypes.data_as(ctypes.POINTER(ctypes.c_double))) == -1
 
 
-def test_formation_law_alone_point_masses_and_the_dynamic_law(tmp_path):
+def test_formation_law_alone_on_point_masses(tmp_path):
     pr = fx.load_scenario("paper-leader").problem.as_point_masses(t_end=3.0)
     cl = dataclasses.replace(pr.closed_loop, external=None)
     code = fx.generate_c(cl, prefix="team")
     assert code.prefix == "team" and code.commands_kind == "forces" and code.neighbours[0] == (1, 2)
-    check_law(cl, compile_c(code, tmp_path / "static"), code, np.random.default_rng(RNG_SEED), 1.0)
+    check_law(cl, compile_c(code, tmp_path), code, np.random.default_rng(RNG_SEED), 1.0)
 
+
+@pytest.mark.parametrize("team_kind", ["point_masses", "omni"])
+def test_the_dynamic_law_steps_as_fx_controller(team_kind, tmp_path):
+    pr = fx.load_scenario("paper-leader").problem
+    if team_kind == "point_masses":
+        pr = pr.as_point_masses(t_end=3.0)
+    cl = pr.closed_loop
     dyn = dataclasses.replace(cl, formation=dataclasses.replace(cl.formation, dynamic=True))
     code = fx.generate_c(dyn, prefix="dyn")
     assert code.dynamic and code.neighbours is None and "zt" in code.not_local
-    lib = compile_c(code, tmp_path / "dynamic")
+    lib = compile_c(code, tmp_path)
     ctl = fx.controller(dyn, engine="numpy")
     state = ctypes.create_string_buffer(8 * (2 + 2 * code.m))       # dyn_state: int, double, 2 x zt[m]
     lib.dyn_reset(state)
     rng = np.random.default_rng(RNG_SEED)
-    for k, (_, r, v, _, _) in enumerate(random_states(dyn, rng, 6, 1.0)):
+    for k, (_, r, v, phi, w) in enumerate(random_states(dyn, rng, 6, 1.0)):
         t = 0.02 * k
-        out = np.zeros((code.n, code.d))
-        lib.dyn_step(state, ctypes.c_double(t), _ptr(r), _ptr(v), out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+        out = np.zeros((code.n, code.commands_per_robot))
+        blocks = [_ptr(r), _ptr(v)] + ([_ptr(phi), _ptr(w)] if phi is not None else [])
+        lib.dyn_step(state, ctypes.c_double(t), *blocks, out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
         # the C state machine is fx.controller's: Casimir leaf, then the trapezoid rule
-        np.testing.assert_allclose(out, ctl.step(t, positions=r, velocities=v), rtol=1e-12, atol=1e-12)
+        want = ctl.step(t, positions=r, velocities=v, angles=phi, angular_velocities=w)
+        np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-12)
     zt = ctl.state["zt"]
-    np.testing.assert_allclose(team(lib, code, t, r, v, zt=zt), dyn.commands(t, dyn.layout.pack(r, v, zt=zt)),
+    np.testing.assert_allclose(team(lib, code, t, r, v, phi, w, zt=zt), dyn.commands(t, dyn.layout.pack(r, v, phi, w, zt)),
                                rtol=1e-12, atol=1e-12)
 
 

@@ -100,6 +100,8 @@ _BINARY = {
     "eq": ("{0} == {1}", np.equal), "ne": ("{0} != {1}", np.not_equal),
     "and": ("{0} && {1}", np.logical_and), "or": ("{0} || {1}", np.logical_or),
 }
+#: Units of the plants' command kinds.
+_UNITS = {"forces": "N", "wheel_torques": "N m", "wheel_speeds": "rad/s"}
 _COMMUTATIVE = {"add", "mul", "max", "min", "eq", "ne", "and", "or"}
 _STRUCTURAL = {"slice", "reshape", "squeeze", "expand_dims", "broadcast_in_dim", "concatenate", "stack",
                "transpose", "rev", "copy", "copy_p", "iota", "split", "pad"}
@@ -447,7 +449,9 @@ class CCode:
     n, d, m : int
         Robots, dimension, edges.
     commands_kind : str
-        ``"forces"`` [N] (n, d) or ``"wheel_torques"`` [N m] (n, 3).
+        The plant's command kind: ``"forces"`` [N] (n, d), ``"wheel_torques"`` [N m] (n, 3), ...
+    commands_per_robot : int
+        Commands per robot (d for forces, 3 for omni wheel torques).
     measurement : tuple of str
         The per-robot measurement's entries, in order (``x``, ``y``, ``vx``, ``vy``[, ``phi``, ``omega``]).
     neighbours : tuple of tuples, or None
@@ -469,6 +473,7 @@ class CCode:
     d: int
     m: int
     commands_kind: str
+    commands_per_robot: int
     measurement: tuple
     neighbours: tuple | None
     not_local: str = ""
@@ -502,23 +507,22 @@ def _trace(cl):
 
     leaves, treedef = jax.tree_util.tree_flatten(cl)
     lay = cl.layout
-    n, d = lay.n, lay.d
 
     def commands(params, t, r, v, phi, w, zt):
         loop = jax.tree_util.tree_unflatten(treedef, params)
         return loop.commands(t, loop.layout.pack(r, v, phi, w, zt))
 
-    def zt_rate(params, r, v, zt):
+    def zt_rate(params, t, *blocks):
+        # the zt block of the one vector field (the plant's part is not reached by it, so not written)
         loop = jax.tree_util.tree_unflatten(treedef, params)
-        return loop.formation.evaluate(r, v, zt)["zdot"]
+        return loop.layout.unpack(loop.rhs(t, loop.layout.pack(*blocks)))[4]
 
     f64 = jnp.float64
-    pos = jax.ShapeDtypeStruct((n, d), f64)
-    ang = jax.ShapeDtypeStruct((n,), f64) if lay.rigid else None
-    zt = jax.ShapeDtypeStruct((lay.m_dynamic,), f64) if lay.m_dynamic else None
-    out = {"commands": jax.make_jaxpr(commands)(leaves, jax.ShapeDtypeStruct((), f64), pos, pos, ang, ang, zt)}
+    spec = [None if b is None else jax.ShapeDtypeStruct(b.shape, f64) for b in lay.unpack(np.zeros(lay.size))]
+    pos = spec[0]
+    out = {"commands": jax.make_jaxpr(commands)(leaves, jax.ShapeDtypeStruct((), f64), *spec)}
     if lay.m_dynamic:
-        out["zt_rate"] = jax.make_jaxpr(zt_rate)(leaves, pos, pos, zt)
+        out["zt_rate"] = jax.make_jaxpr(zt_rate)(leaves, jax.ShapeDtypeStruct((), f64), *spec)
         # zt on the Casimir leaf: the static law's zt (same leaves: `dynamic` is static structure)
         static_def = jax.tree_util.tree_structure(
             dataclasses.replace(cl, formation=dataclasses.replace(cl.formation, dynamic=False)))
@@ -592,9 +596,15 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
     leaves, traced = _trace(cl)
     lay = cl.layout
     n, d, m = lay.n, lay.d, cl.graph.m
-    rigid, dynamic = lay.rigid, bool(lay.m_dynamic)
-    K = 3 if rigid else d
-    kind = "wheel_torques" if rigid else "forces"
+    dynamic = bool(lay.m_dynamic)
+    kind = getattr(cl.plant, "commands_kind", "wheel_torques" if cl.plant.rigid_body else "forces")
+    # the measurement blocks, as the state layout has them: (name, shape, unit, per-robot labels)
+    shapes = [None if b is None else b.shape for b in lay.unpack(np.zeros(lay.size))]
+    xyz = ["x", "y", "z"][:d]
+    blocks = [(nm, sh, u, lab) for nm, sh, u, lab in (
+        ("positions", shapes[0], "m", xyz),
+        ("velocities", shapes[1], "m/s", ["v" + c for c in xyz] if len(shapes[1]) == 2 else ["v"]),
+        ("angles", shapes[2], "rad", ["phi"]), ("angular_velocities", shapes[3], "rad/s", ["omega"])) if sh is not None]
 
     g = _Graph()
     # parameters: one named constant per pytree leaf
@@ -621,18 +631,18 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
         return obj
 
     t = inputs("t", ())
-    r, v = inputs("positions", (n, d)), inputs("velocities", (n, d))
-    phi = inputs("angles", (n,)) if rigid else None
-    w = inputs("angular_velocities", (n,)) if rigid else None
+    measured = [inputs(nm, sh) for nm, sh, _, _ in blocks]
+    r, v = measured[0], measured[1]
     zt = inputs("zt", (m,)) if dynamic else None
     jx = traced["commands"]
-    args = list(param_args) + [t, r, v] + ([phi, w] if rigid else []) + ([zt] if dynamic else [])
+    args = list(param_args) + [t] + measured + ([zt] if dynamic else [])
     try:
         (U,) = _eval(g, jx.jaxpr, jx.consts, args)
+        K = U.shape[-1]
         extra = {}
         if dynamic:
             jr = traced["zt_rate"]
-            (extra["zt_rate"],) = _eval(g, jr.jaxpr, jr.consts, list(param_args) + [r, v, zt])
+            (extra["zt_rate"],) = _eval(g, jr.jaxpr, jr.consts, args)
             ji = traced["zt_initial"]
             (extra["zt_initial"],) = _eval(g, ji.jaxpr, ji.consts, list(param_args) + [r])
     except UnsupportedPrimitive as exc:
@@ -641,7 +651,7 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
     # which robots' measurements each robot's commands need
     robot_of = {}
     for i, (op, a, _) in enumerate(g.nodes):
-        if op == "input" and a[0][0] in ("positions", "velocities", "angles", "angular_velocities", "zt"):
+        if op == "input" and a[0][0] != "t":
             block, idx = a[0]
             robot_of[i] = ("edge", idx[0]) if block == "zt" else ("robot", idx[0])
     deps = [0] * len(g.nodes)
@@ -676,21 +686,15 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
     if dynamic and not not_local:
         not_local = "the dynamic law's state zt lives on the edges, shared by two robots: use the team function"
 
-    S = 2 * d + (2 if rigid else 0)
-    meas = tuple(["x", "y", "z"][:d] + ["vx", "vy", "vz"][:d] + (["phi", "omega"] if rigid else []))
+    meas = tuple(label for _, _, _, labels in blocks for label in labels)
+    S = len(meas)
 
     def team_names():
         names = dict(param_names)
         names[("t", ())] = "t"
-        for i in range(n):
-            for a in range(d):
-                names[("positions", (i, a))] = f"positions[{i * d + a}]"
-                names[("velocities", (i, a))] = f"velocities[{i * d + a}]"
-            if rigid:
-                names[("angles", (i,))] = f"angles[{i}]"
-                names[("angular_velocities", (i,))] = f"angular_velocities[{i}]"
-        for k in range(m):
-            names[("zt", (k,))] = f"zt[{k}]"
+        for nm, sh, _, _ in blocks + ([("zt", (m,), "", ())] if dynamic else []):
+            for k, idx in enumerate(np.ndindex(*sh)):
+                names[(nm, idx)] = f"{nm}[{k}]"
         return names
 
     def robot_names(i):
@@ -698,18 +702,16 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
         names[("t", ())] = "t"
         for j in [i] + nbrs[i]:
             base = "own[{}]" if j == i else "neighbours[" + str(nbrs[i].index(j) * S) + " + {}]"
-            for a in range(d):
-                names[("positions", (j, a))] = base.format(a)
-                names[("velocities", (j, a))] = base.format(d + a)
-            if rigid:
-                names[("angles", (j,))] = base.format(2 * d)
-                names[("angular_velocities", (j,))] = base.format(2 * d + 1)
+            o = 0
+            for nm, sh, _, labels in blocks:
+                for a in range(len(labels)):
+                    names[(nm, (j, a) if len(sh) == 2 else (j,))] = base.format(o + a)
+                o += len(labels)
         return names
 
     P = p.upper()
-    unit = "N m" if rigid else "N"
-    team_args = ("double t, const double positions[], const double velocities[]"
-                 + (", const double angles[], const double angular_velocities[]" if rigid else "")
+    unit = _UNITS.get(kind, "model units")
+    team_args = ("double t, " + ", ".join(f"const double {nm}[]" for nm, _, _, _ in blocks)
                  + (", const double zt[]" if dynamic else "") + ", double commands[]")
     H = [f"/* {p}.h: the controller of formatrix scenario {name or p!r}, generated by `formatrix export-c`.",
          " * Generated from the one model definition (ClosedLoop.commands traced by JAX); do not edit.",
@@ -734,16 +736,17 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
         else:
             H.append(f"extern const double {cname};   /* {pname} */")
             C.append(f"const double {cname} = {_literal(float(arr))};")
-    H += ["", f"/* The whole team: t [s]; positions, velocities [{P}_N * {P}_D] [m], [m/s]"
-          + ("; angles, angular_velocities [N] [rad], [rad/s]" if rigid else "")
-          + ("; zt [M] [m] (the controller state)" if dynamic else "")
+    H += ["", "/* The whole team: t [s]; " + "; ".join(f"{nm}[{int(np.prod(sh))}] [{u}]" for nm, sh, u, _ in blocks)
+          + (f"; zt[{m}] [m] (the controller state)" if dynamic else "")
           + f";\n   commands [{P}_N * {P}_COMMANDS] {kind.replace('_', ' ')} [{unit}]. */",
           f"void {p}_team_commands({team_args});"]
     outs = [(f"commands[{i * K + k}]", U[i, k]) for i in range(n) for k in range(K)]
     C += ["", f"void {p}_team_commands({team_args})", "{"] + _unused(team_args)
     C += _body(g, outs, team_names()) + ["}"]
     if dynamic:
-        zargs = "const double positions[], const double velocities[], const double zt[], double zt_rate[]"
+        zargs = team_args.replace("double commands[]", "double zt_rate[]")
+        sargs = team_args.replace(", const double zt[]", "")
+        call = "t, " + ", ".join(nm for nm, _, _, _ in blocks) + ", s->zt, "
         H += ["", "/* The dynamic law's state: zt_rate[M] = dzt/dt [m/s] = F(r) rdot; zt_initial: zt on the",
               "   Casimir leaf (|r_j - r_i| - z*), the state at the first step. */",
               f"void {p}_zt_rate({zargs});", f"void {p}_zt_initial(const double positions[], double zt[]);",
@@ -751,22 +754,20 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
               "   and is integrated by the trapezoid rule between steps. */",
               f"typedef struct {{ int started; double t; double zt[{m}]; double zt_rate[{m}]; }} {p}_state;",
               f"void {p}_reset({p}_state *s);",
-              f"void {p}_step({p}_state *s, double t, const double positions[], const double velocities[], "
-              "double commands[]);"]
+              f"void {p}_step({p}_state *s, {sargs});"]
         C += ["", f"void {p}_zt_rate({zargs})", "{"] + _unused(zargs)
         C += _body(g, [(f"zt_rate[{k}]", extra["zt_rate"][k]) for k in range(m)], team_names()) + ["}"]
         C += ["", f"void {p}_zt_initial(const double positions[], double zt[])", "{"]
         C += _body(g, [(f"zt[{k}]", extra["zt_initial"][k]) for k in range(m)], team_names()) + ["}"]
         C += ["", f"void {p}_reset({p}_state *s) {{ s->started = 0; }}", "",
-              f"void {p}_step({p}_state *s, double t, const double positions[], const double velocities[], "
-              "double commands[])", "{", f"    double rate[{m}];", "    int k;",
+              f"void {p}_step({p}_state *s, {sargs})", "{", f"    double rate[{m}];", "    int k;",
               "    if (!s->started) {", f"        {p}_zt_initial(positions, s->zt);",
-              f"        {p}_zt_rate(positions, velocities, s->zt, rate);", "    } else {",
-              f"        {p}_zt_rate(positions, velocities, s->zt, rate);",
+              f"        {p}_zt_rate({call}rate);", "    } else {",
+              f"        {p}_zt_rate({call}rate);",
               f"        for (k = 0; k < {m}; k++) s->zt[k] += 0.5 * (t - s->t) * (s->zt_rate[k] + rate[k]);",
               "    }", f"    for (k = 0; k < {m}; k++) s->zt_rate[k] = rate[k];",
               "    s->started = 1;", "    s->t = t;",
-              f"    {p}_team_commands(t, positions, velocities, s->zt, commands);", "}"]
+              f"    {p}_team_commands({call}commands);", "}"]
     neighbours = None
     if not not_local:
         neighbours = tuple(tuple(x) for x in nbrs)
@@ -791,8 +792,9 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
     H += ["", f"#endif /* {P}_H */", ""]
     C.append("")
     code = CCode(prefix=p, header="\n".join(H), source="\n".join(C), readme="", n=n, d=d, m=m,
-                 commands_kind=kind, measurement=meas, neighbours=neighbours, not_local=not_local, dynamic=dynamic)
-    return dataclasses.replace(code, readme=_readme(code, name or p, graph))
+                 commands_kind=kind, commands_per_robot=K, measurement=meas, neighbours=neighbours,
+                 not_local=not_local, dynamic=dynamic)
+    return dataclasses.replace(code, readme=_readme(code, name or p, graph, blocks, cl.kind == "leader"))
 
 
 def _unused(args: str) -> list[str]:
@@ -802,11 +804,11 @@ def _unused(args: str) -> list[str]:
     return [f"    (void){x};" for x in names if x not in ("commands", "zt_rate")]
 
 
-def _readme(code: CCode, name: str, graph) -> str:
+def _readme(code: CCode, name: str, graph, blocks, leader: bool) -> str:
     p, n, d, m = code.prefix, code.n, code.d, code.m
-    rigid = code.commands_kind == "wheel_torques"
-    K = 3 if rigid else d
-    unit = "N m" if rigid else "N"
+    K = code.commands_per_robot
+    unit = _UNITS.get(code.commands_kind, "model units")
+    names = ", ".join(nm for nm, _, _, _ in blocks)
     labels = ", ".join(f"{i} = {graph.label(i)}" for i in range(n))
     lines = [f"# C controller of `{name}`", "",
              "Generated by `formatrix export-c` from the one model definition (`ClosedLoop.commands`, traced by",
@@ -815,26 +817,24 @@ def _readme(code: CCode, name: str, graph) -> str:
              f"cc -std=c99 -O2 -c {p}.c        # link with -lm", "```", "",
              "## Shapes and units", "",
              f"* {n} robots ({labels}), dimension {d}, {m} edges (`{p}_edges`: tail, head, 0-based).",
-             "* Arrays are flat and row-major: `positions[i * D + a]` [m], `velocities[i * D + a]` [m/s]"
-             + (", `angles[i]` [rad], `angular_velocities[i]` [rad/s]" if rigid else "") + ".",
-             f"* `commands[i * {K} + k]`: " + ("the three wheel torques of robot i [N m]" if rigid
-                                               else f"the force on robot i [N], {d} components") + ".",
+             "* Arrays are flat and row-major: "
+             + ", ".join(f"`{nm}[{'i * ' + str(sh[1]) + ' + a' if len(sh) == 2 else 'i'}]` [{u}]" for nm, sh, u, _ in blocks) + ".",
+             f"* `commands[i * {K} + k]`: robot i's {code.commands_kind.replace('_', ' ')} [{unit}], {K} per robot.",
              "* `t` [s]: the time since the start of the manoeuvre (time-varying references read it).", "",
              "## The team in one call", "", "```c", f'#include "{p}.h"',
-             f"double positions[{n * d}], velocities[{n * d}]" + (f", angles[{n}], angular_velocities[{n}]" if rigid else "")
+             "double " + ", ".join(f"{nm}[{int(np.prod(sh))}]" for nm, sh, _, _ in blocks)
              + f", commands[{n * K}];", "/* ... fill in the measurement ... */"]
     if code.dynamic:
         lines += [f"{p}_state s;", f"{p}_reset(&s);", "/* every sample: */",
-                  f"{p}_step(&s, t, positions, velocities, commands);", "```", "",
+                  f"{p}_step(&s, t, {names}, commands);", "```", "",
                   "The dynamic formation law keeps the state `zt` (one per edge, [m]): `"
                   f"{p}_step` starts it on the Casimir leaf (`{p}_zt_initial`) and integrates `zt' = F(r) rdot`",
                   f"(`{p}_zt_rate`) by the trapezoid rule between steps, as `fx.controller` does;",
-                  f"`{p}_team_commands(t, positions, velocities, zt, commands)` is the law at a given zt."]
+                  f"`{p}_team_commands(t, {names}, zt, commands)` is the law at a given zt."]
     else:
-        lines += [f"{p}_team_commands(t, positions, velocities, " + ("angles, angular_velocities, " if rigid else "")
-                  + "commands);", "```", "",
-                  "The law has no state of its own: the leader's integral term `K_Ia at` acts on the measured position",
-                  "error, so the call depends only on `t` and the measurement."]
+        lines += [f"{p}_team_commands(t, {names}, commands);", "```", "",
+                  "The law has no state of its own: the call depends only on `t` and the measurement"
+                  + (" (the leader's integral term `K_Ia at` acts on the measured position error)." if leader else ".")]
     lines += [""]
     if code.neighbours is not None:
         lines += ["## One robot", "",
