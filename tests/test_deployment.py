@@ -67,3 +67,20 @@ def test_bad_deployments_are_named(problem):
         fx.load_scenario("paper-leader", overrides={"deployment": {"rate": 10, "loss": 2}})
     sc = fx.load_scenario("paper-leader", overrides={"deployment": {"rate": 25, "delay": 0.01, "seed": 3}})
     assert sc.problem.deployment == fx.Deployment(rate=25.0, delay=0.01, seed=3)
+
+
+def test_the_dynamic_law_sampled_converges_to_the_continuous_one():
+    pr = fx.load_scenario("paper-leader").problem.as_point_masses(t_end=1.0)
+    cl = pr.closed_loop
+    pr = dataclasses.replace(pr, closed_loop=dataclasses.replace(cl, formation=dataclasses.replace(cl.formation, dynamic=True)))
+    cont = fx.simulate(pr)
+    errs, zerrs = [], []
+    for rate in (50.0, 100.0):
+        res = fx.simulate(dataclasses.replace(pr, deployment=fx.Deployment(rate=rate)))
+        assert res.success
+        errs.append(np.max(np.abs(res.positions - cont.positions)))
+        # the controller's zt (held between samples) follows the continuous law's state
+        zerrs.append(np.max(np.abs(res.dataset["controller_zt"].values[-1] - cont.dataset["controller_zt"].values[-1])))
+    ratios = np.array(errs[:-1]) / np.array(errs[1:])
+    assert errs[-1] < 1e-2 and np.all((1.7 < ratios) & (ratios < 2.3)), (errs, ratios)   # zero-order hold: O(h)
+    assert zerrs[-1] < zerrs[0] < 1e-2, zerrs

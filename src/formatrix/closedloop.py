@@ -251,8 +251,8 @@ class ClosedLoop:
     def plant_rhs(self, t, y, commands) -> np.ndarray:
         """``dy/dt`` of the plant alone under given actuator ``commands`` (held between the samples
         of a sampled-data controller): forces (n, d) [N] or wheel torques (n, 3) [N m], through the
-        plants' ``dynamics``, the one definition :meth:`rhs` uses too. Static formation law only
-        (the dynamic law's zt is the controller's state).
+        plants' ``dynamics``, the one definition :meth:`rhs` uses too. Under the dynamic formation
+        law the zt block is the sampled controller's state, held between its samples: its rate is 0.
 
         Parameters
         ----------
@@ -264,9 +264,9 @@ class ClosedLoop:
             The held commands: forces (point masses) or wheel torques (omni bases).
         """
         lay = self.layout
-        r, v, phi, w, _ = lay.unpack(y)
+        r, v, phi, w, zt = lay.unpack(y)
         acc, alpha = self.plant.dynamics(phi, v, w, commands)
-        return lay.pack(v, acc, w, alpha)
+        return lay.pack(v, acc, w, alpha, None if zt is None else np.zeros_like(zt))
 
     def rhs(self, t, y, external_forces=None) -> np.ndarray:
         """``dy/dt`` at time t [s] and flat state y (or a batch: t (B,), y (B, size)); optional

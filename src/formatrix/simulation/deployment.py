@@ -9,6 +9,11 @@ per robot and sample), in which case the robot holds its last command. Between t
 commands are held (zero-order hold) and the plant alone (:meth:`ClosedLoop.plant_rhs`) is
 integrated by the same solvers as a continuous run. Every random draw comes from one
 ``numpy.random.Generator`` seeded by ``seed``, in a fixed order, so a run is reproducible.
+
+Under the dynamic formation law the controller's state zt is the sampled controller's own, as in
+:class:`~formatrix.control.Controller`: started on the Casimir leaf of the first (noisy)
+measurement and integrated by the trapezoid rule from sample to sample; the run's zt block holds it
+between samples.
 """
 
 from __future__ import annotations
@@ -103,7 +108,11 @@ def simulate_sampled(problem, progress=None) -> Result:
     dep = problem.deployment
     cl = problem.closed_loop
     lay = cl.layout
-    y, t_end, grid, prog, counters, wall0 = _begin(problem, progress, static_law_for="sampled controllers")
+    from ..control.controller import Controller
+
+    y, t_end, grid, prog, counters, wall0 = _begin(problem, progress)
+    # the dynamic law's zt is the controller's state: the controller alone keeps it (one definition)
+    stateful = Controller(cl, engine="numpy") if cl.formation.dynamic else None
     rng = np.random.default_rng(dep.seed)
     h = dep.period
     n_samples = int(math.floor(t_end / h + 1e-9)) + 1
@@ -136,7 +145,13 @@ def simulate_sampled(problem, progress=None) -> Result:
         # a sample: measure, compute, clip, send
         if k_sample < n_samples and abs(t_ev - sample_times[k_sample]) < 1e-12:
             meas = _measure(lay, y, dep, rng)
-            u = np.asarray(cl.commands(t_ev, meas), dtype=float)
+            if stateful is None:
+                u = np.asarray(cl.commands(t_ev, meas), dtype=float)
+            else:
+                r, v, phi, w, _ = lay.unpack(meas)
+                u = stateful.step(t_ev, positions=r, velocities=v, angles=phi, angular_velocities=w)
+                y = np.array(y, dtype=float)
+                lay.unpack(y)[4][:] = stateful.state["zt"]      # held until the next sample
             if sat is not None:
                 u = np.clip(u, -sat, sat)
             delivered = rng.random(shape[0]) >= dep.loss if dep.loss else np.ones(shape[0], dtype=bool)
