@@ -84,3 +84,32 @@ def test_the_dynamic_law_sampled_converges_to_the_continuous_one():
     ratios = np.array(errs[:-1]) / np.array(errs[1:])
     assert errs[-1] < 1e-2 and np.all((1.7 < ratios) & (ratios < 2.3)), (errs, ratios)   # zero-order hold: O(h)
     assert zerrs[-1] < zerrs[0] < 1e-2, zerrs
+
+
+def _limited(problem, limit):
+    """``problem`` with omni bases whose motors deliver at most ``limit`` [N m]."""
+    p = problem.closed_loop.plant
+    robot = fx.OmniRobot(base_mass=p.base_mass, arm=p.arm, wheel_radius=p.wheel_radius, base_inertia=p.base_inertia,
+                         wheel_inertia=p.wheel_inertia, max_wheel_torque=limit, n=p.n)
+    return dataclasses.replace(problem, closed_loop=dataclasses.replace(problem.closed_loop, plant=robot))
+
+
+def test_saturation_defaults_to_the_robot_models_limit(problem):
+    limited = _limited(problem, 0.05)
+    # the plant delivers at most its limit: its motion under any torques is that under the clipped ones
+    rng = np.random.default_rng(3)
+    phi, w, v = rng.uniform(-3, 3, 6), rng.normal(size=6), rng.normal(size=(6, 2))
+    tau = rng.normal(scale=0.2, size=(6, 3))
+    got = limited.closed_loop.plant.dynamics(phi, v, w, tau)
+    want = problem.closed_loop.plant.dynamics(phi, v, w, np.clip(tau, -0.05, 0.05))
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a, b)
+    res = fx.simulate(dataclasses.replace(limited, t_end=1.0, deployment=fx.Deployment(rate=50.0)))
+    u = res.dataset["sampled_commands"].values
+    assert np.max(np.abs(u)) == pytest.approx(0.05)          # the paper team's first commands exceed it
+    assert res.solver_stats["deployment"]["saturation"] == 0.05
+    # an explicit saturation takes precedence over the model's limit
+    res = fx.simulate(dataclasses.replace(limited, t_end=0.2, deployment=fx.Deployment(rate=50.0, saturation=0.02)))
+    assert np.max(np.abs(res.dataset["sampled_commands"].values)) == pytest.approx(0.02)
+    with pytest.raises(fx.FormatrixValueError, match=r"`max_wheel_torque` must be > 0 N m"):
+        _limited(problem, -1.0)

@@ -164,7 +164,7 @@ def omni_input_matrix_inverse(phi, wheel_radius, arm) -> np.ndarray:
 
 
 @pytree(data=("base_mass", "arm", "wheel_radius", "base_inertia", "wheel_inertia", "coriolis_coefficient",
-              "translational_mass", "rotational_inertia"), static=("n",))
+              "translational_mass", "rotational_inertia"), static=("n", "max_wheel_torque"))
 @dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class OmniRobot:
     """Omnidirectional bases with three omni-wheels at 120 deg (paper eq. MB_dynamic_equation).
@@ -180,6 +180,10 @@ class OmniRobot:
     wheel_radius : R [m], > 0
     base_inertia : I_b [kg m^2], > 0
     wheel_inertia : J_r [kg m^2], >= 0
+    max_wheel_torque : [N m], > 0, or None
+        The motors' torque limit (None, the default: none). The plant's wheels deliver at most
+        this torque, and a sampled controller (``[deployment]``) clips its commands to it unless
+        its ``saturation`` says otherwise.
     n : int
 
     >>> robot = OmniRobot(base_mass=1.5, arm=0.2, wheel_radius=0.024, base_inertia=0.0216,
@@ -193,13 +197,16 @@ class OmniRobot:
     wheel_radius: np.ndarray
     base_inertia: np.ndarray
     wheel_inertia: np.ndarray
+    max_wheel_torque: np.ndarray | None
     n: int
     d = 2
     rigid_body = True
 
-    def __init__(self, *, base_mass, arm, wheel_radius, base_inertia, wheel_inertia, n: int):
+    def __init__(self, *, base_mass, arm, wheel_radius, base_inertia, wheel_inertia, max_wheel_torque=None, n: int):
         n = _count(n, "n", 1)
         object.__setattr__(self, "n", n)
+        object.__setattr__(self, "max_wheel_torque", None if max_wheel_torque is None else _validate.per_item(
+            max_wheel_torque, "max_wheel_torque", n, positive=True, unit="N m"))
         for name, value, unit, pos in (
             ("base_mass", base_mass, "kg", True),
             ("arm", arm, "m", True),
@@ -347,6 +354,9 @@ class OmniRobot:
         external_forces : (..., n, d) array [N], optional
             Forces on the agents besides the commands (disturbances, linearisation inputs).
         """
+        if self.max_wheel_torque is not None:        # the motors deliver at most their limit
+            lim = self.max_wheel_torque[:, None]
+            commands = namespace(commands).clip(commands, -lim, lim)
         cw = self.coriolis_coefficient * angular_velocities
         w = matvec(_input_rows(angles, self.wheel_radius, self.arm), commands)
         acc = stack([w[..., 0] - cw * velocities[..., 1], w[..., 1] + cw * velocities[..., 0]])
@@ -358,7 +368,8 @@ class OmniRobot:
         """The parameters as plain data (for saving a configuration)."""
         return {"model": "omni", "base_mass": self.base_mass.tolist(), "arm": self.arm.tolist(),
                 "wheel_radius": self.wheel_radius.tolist(), "base_inertia": self.base_inertia.tolist(),
-                "wheel_inertia": self.wheel_inertia.tolist()}
+                "wheel_inertia": self.wheel_inertia.tolist(),
+                **({} if self.max_wheel_torque is None else {"max_wheel_torque": self.max_wheel_torque.tolist()})}
 
 
 def check_plant(plant, n: int, d: int) -> None:

@@ -51,7 +51,8 @@ class Deployment:
         Probability that a robot's command update is lost (it keeps its last command).
     saturation : float or None
         Limit on every actuator command, in the model's units (N for point masses, N m for wheel
-        torques); None (default): no limit (the models carry none yet).
+        torques); None (default): the robot model's own limit (``OmniRobot.max_wheel_torque``, or a
+        differential drive's), no limit when the model has none (point masses).
     seed : int
         Seed of every random draw.
     """
@@ -125,7 +126,8 @@ def simulate_sampled(problem, progress=None) -> Result:
         events = sorted(set(events) | {float(t + dep.delay) for t in sample_times if t + dep.delay < t_end})
     ts, ys, applied = [0.0], [y.copy()], []
     status, message, solver = "success", "the run reached t_end", None
-    sat = dep.saturation
+    sat = dep.saturation if dep.saturation is not None else model_limit(cl.plant)
+    lim = None if sat is None else (np.asarray(sat, dtype=float)[:, None] if np.ndim(sat) else float(sat))
     k_sample = 0
     t0 = 0.0
     for t_ev in events:
@@ -152,8 +154,8 @@ def simulate_sampled(problem, progress=None) -> Result:
                 u = stateful.step(t_ev, positions=r, velocities=v, angles=phi, angular_velocities=w)
                 y = np.array(y, dtype=float)
                 lay.unpack(y)[4][:] = stateful.state["zt"]      # held until the next sample
-            if sat is not None:
-                u = np.clip(u, -sat, sat)
+            if lim is not None:
+                u = np.clip(u, -lim, lim)
             delivered = rng.random(shape[0]) >= dep.loss if dep.loss else np.ones(shape[0], dtype=bool)
             pending.append((t_ev + dep.delay, u, delivered))
             k_sample += 1
@@ -170,8 +172,18 @@ def simulate_sampled(problem, progress=None) -> Result:
     prog(ts[-1], final=True)
     stats = _stats(problem, counters, solver, _time.perf_counter() - wall0)
     stats["deployment"] = dataclasses.asdict(dep)
+    if dep.saturation is None and sat is not None:      # the model's limit, as the figure and summary show it
+        stats["deployment"]["saturation"] = float(np.max(sat))
+        stats["deployment"]["saturation_from"] = "the robot model's limit"
     cmds = np.array([applied[0] if applied else held] + applied)
     return Result.from_run(problem, np.array(ts), np.array(ys), status, message, stats, sampled_commands=cmds)
+
+
+def model_limit(plant):
+    """The robot model's actuator limit [model units], (n,) per robot, or None: the wheel-torque limit
+    ``max_wheel_torque`` of models that carry one (omni bases, differential drives); point masses
+    have none."""
+    return getattr(plant, "max_wheel_torque", None)
 
 
 def _end_state(solver, y):
