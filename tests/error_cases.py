@@ -7,6 +7,7 @@ each row and that the document is up to date.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import pathlib
 import sys
 
@@ -54,6 +55,22 @@ def position(**overrides):
 
 
 G1 = G1_EDGES_1BASED
+
+
+@fx.pytree(data=("value",))
+@dataclasses.dataclass(frozen=True, eq=False, init=False, kw_only=True)
+class CumulativeReference(fx.ConstantReference):
+    """A (made-up) reference whose value is the running sum of its components: a JAX primitive
+    (cumsum) that the C exporter does not write."""
+
+    def evaluate(self, t):
+        v, z, _ = super().evaluate(t)
+        return fx.namespace(v).cumulative_sum(v, axis=-1), z, z
+
+
+def cumulative_reference_loop():
+    cl = fx.load_scenario("paper-position").problem.closed_loop
+    return dataclasses.replace(cl, external=dataclasses.replace(cl.external, frame_position=CumulativeReference(value=[0.0, 0.0])))
 
 # (bad input, how it is provoked, thunk, exception type)
 CASES = [
@@ -114,9 +131,8 @@ CASES = [
     ("study: negative perturbation", "`positions = -0.3` in [perturb]", study(perturb={"positions": -0.3}), E.StudyError),
     ("study: engine and method", "engine = \"jax\" with `method = \"RK45\"`", study(execution={"engine": "jax"}, scenario={"extends": "paper-leader", "simulation": {"method": "RK45"}}), E.StudyError),
     ("unknown study", "load_study(\"paper-leader-robustnes\")", lambda: fx.studies.load_study("paper-leader-robustnes"), E.StudyError),
-    ("export-c: reference not written in C", "`formatrix export-c` of paper-position with a `waypoints` reference",
-     lambda: fx.generate_c(position(controller={"position": {"reference": {"type": "waypoints", "times": [0.0, 5.0], "points": [[0.0, 0.0], [1.0, 1.0]]}}})()),
-     E.FormatrixValueError),
+    ("export-c: reference not written in C", "paper-position's VRS path replaced by a reference that uses `xp.cumulative_sum`",
+     lambda: fx.generate_c(cumulative_reference_loop()), E.FormatrixValueError),
     ("export-c: team too large", "`formatrix export-c lattice-position` on a 6 x 6 lattice (85 edges)",
      lambda: fx.generate_c(fx.load_scenario("lattice-position", overrides={"agents": {"count": 36}, "shape": {"rows": 6, "cols": 6}})),
      E.FormatrixValueError),

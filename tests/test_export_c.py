@@ -129,12 +129,18 @@ def test_a_global_law_gets_no_per_robot_functions():
     assert "_robot_" not in code.header and "No per-robot functions" in code.readme
 
 
-def test_unsupported_references_are_named():
+def test_spline_references_are_written_and_unsupported_ones_named(tmp_path):
     sc = fx.load_scenario("paper-position", overrides={"controller": {"position": {"reference": {
-        "type": "waypoints", "times": [0.0, 5.0, 10.0], "points": [[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]]}}}})
-    with pytest.raises(fx.FormatrixValueError, match="cannot export the reference WaypointSpline to C: it uses "
-                                                     "the JAX primitive '[a-z_]+'"):
-        fx.generate_c(sc)
+        "type": "waypoints", "times": [0.0, 5.0, 10.0, 12.0], "points": [[0.0, 0.0], [1.0, 1.0], [2.0, 0.0], [3.0, 1.0]]}}}})
+    code = fx.generate_c(sc)
+    # the segment look-up (searchsorted: a scan; take: a gather) unrolled; t before, inside and after the knots
+    check_law(sc.problem.closed_loop, compile_c(code, tmp_path), code, np.random.default_rng(RNG_SEED), 14.0,
+              per_robot=False)
+    import error_cases
+
+    with pytest.raises(fx.FormatrixValueError, match="cannot export the reference CumulativeReference to C: it uses "
+                                                     "the JAX primitive 'cumsum'"):
+        fx.generate_c(error_cases.cumulative_reference_loop())
     with pytest.raises(fx.FormatrixValueError, match="`prefix` must be a C identifier"):
         fx.generate_c(sc, prefix="2-bad")
 

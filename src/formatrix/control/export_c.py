@@ -18,8 +18,10 @@ methods), while a sympy object namespace would need every ``_backend`` helper an
 the law. The C is checked against the Python law to 1e-12 in the tests (compiled with
 ``cc -std=c99 -Wall -Wextra -Werror`` and called through ctypes).
 
-A primitive the emitter does not write (a gather, a loop) is an error naming it, and the
-reference when the reference is where it comes from.
+Table look-ups are written too: a ``scan`` of static length is unrolled, a gather with one
+dynamic index becomes a chain of comparisons (the waypoint spline's segment search). A
+primitive the emitter does not write (a ``while_loop``, a ``cumsum``) is an error naming it, and
+the reference when the reference is where it comes from.
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ def _key(a):
     return ("r", a.id) if isinstance(a, _Ref) else (type(a).__name__, repr(a))
 
 
-_CTYPE = {"float64": "double", "bool": "int", "int32": "long", "int64": "long", "int8": "long", "uint8": "long"}
+_CTYPE = {"float64": "double", "bool": "int", "int32": "long", "int64": "long", "int8": "long", "uint8": "long",
+          "uint32": "long", "int16": "long", "uint16": "long"}
 
 
 def _ctype(dtype) -> str:
@@ -99,13 +102,15 @@ _BINARY = {
     "gt": ("{0} > {1}", np.greater), "ge": ("{0} >= {1}", np.greater_equal),
     "eq": ("{0} == {1}", np.equal), "ne": ("{0} != {1}", np.not_equal),
     "and": ("{0} && {1}", np.logical_and), "or": ("{0} || {1}", np.logical_or),
+    # the total orders differ from < and <= only on NaN and on -0 vs +0
+    "lt_to": ("{0} < {1}", np.less), "le_to": ("{0} <= {1}", np.less_equal),
 }
 #: Units of the plants' command kinds.
 _UNITS = {"forces": "N", "wheel_torques": "N m", "wheel_speeds": "rad/s"}
 _COMMUTATIVE = {"add", "mul", "max", "min", "eq", "ne", "and", "or"}
 _STRUCTURAL = {"slice", "reshape", "squeeze", "expand_dims", "broadcast_in_dim", "concatenate", "stack",
                "transpose", "rev", "copy", "copy_p", "iota", "split", "pad"}
-_OTHER = {"integer_pow", "convert_element_type", "select_n", "clamp", "dot_general", "reduce_sum",
+_OTHER = {"integer_pow", "convert_element_type", "select_n", "clamp", "dot_general", "reduce_sum", "scan", "gather",
           "reduce_max", "reduce_min", "jit", "pjit", "closed_call", "core_call", "custom_jvp_call",
           "custom_vjp_call", "custom_vjp_call_jaxpr", "remat", "checkpoint"}
 #: The JAX primitives the C exporter writes.
@@ -147,6 +152,10 @@ class _Graph:
 
     def apply(self, op, args, dtype):
         const = all(not isinstance(a, _Ref) for a in args)
+        if const and op in ("div", "rem") and _ctype(dtype) == "long":   # C's integer division: toward zero
+            a, b = (int(x) for x in args)
+            q = abs(a) // abs(b) * (1 if (a >= 0) == (b >= 0) else -1)
+            return q if op == "div" else a - b * q
         if const:       # folded with C's IEEE semantics (NaN or inf, no exception)
             with np.errstate(all="ignore"):
                 vals = [np.float64(a) if isinstance(a, float) else a for a in args]
@@ -263,6 +272,63 @@ def _dot_general(g, lhs, rhs, params, dtype):
     return out.reshape(bs + ls + rs)
 
 
+def _gather(g, operand, indices, params, dtype):
+    """A gather whose indices hold at most one dynamic value (a table look-up, ``xp.take(x, i)``):
+    JAX's own gather, applied to the operand's element labels for each value the index can take,
+    says which element each output picks; the output is the select chain over those values. The
+    chain gives clip semantics outside the table (JAX's fill mode gives the fill value there: the
+    laws clamp their indices first)."""
+    import jax
+
+    dyn = {x.id: x for x in indices.reshape(-1) if isinstance(x, _Ref)}
+    if len(dyn) > 1:
+        raise UnsupportedPrimitive("gather with several dynamic indices")
+    labels = np.arange(operand.size, dtype=np.float64).reshape(operand.shape)
+    flat = operand.reshape(-1)
+    kw = dict(params)
+    kw["fill_value"] = np.nan
+
+    def picks(value):
+        ind = np.array([value if isinstance(x, _Ref) else x for x in indices.reshape(-1)],
+                       dtype=np.int64).reshape(indices.shape)
+        return np.asarray(jax.lax.gather_p.bind(labels, ind, **kw))
+
+    def chosen(lab):
+        return flat[int(lab)] if np.isfinite(lab) else _number(params.get("fill_value") or np.nan, dtype)
+
+    if not dyn:
+        lab = picks(0)
+        return _elementwise(chosen, _objects(lab))
+    (r,) = dyn.values()
+    options = [picks(v) for v in range(max(operand.shape))]
+    out = np.empty(options[0].shape, dtype=object)
+    for idx in np.ndindex(*out.shape):
+        acc = chosen(options[-1][idx])
+        for v in range(len(options) - 2, -1, -1):
+            pred = g.apply("le" if v == 0 else "eq", (r, v), np.bool_)
+            acc = g.select(pred, (acc, chosen(options[v][idx])), dtype)
+        out[idx] = acc
+    return out
+
+
+def _scan(g, eqn, xs):
+    """``lax.scan`` of a static length, unrolled: the body evaluated once per step on the carry."""
+    p = eqn.params
+    body, nc, nk, length = p["jaxpr"], p["num_consts"], p["num_carry"], p["length"]
+    consts, carry, seqs = list(xs[:nc]), list(xs[nc:nc + nk]), xs[nc + nk:]
+    steps = range(length - 1, -1, -1) if p["reverse"] else range(length)
+    ys = []
+    for i in steps:
+        out = _interpret(g, body.jaxpr, body.consts, consts + carry + [x[i] for x in seqs])
+        carry, y = out[:nk], out[nk:]
+        ys.append(y)
+    if p["reverse"]:
+        ys = ys[::-1]
+    stacked = [np.stack([y[j] for y in ys]) if ys else np.empty(v.aval.shape, dtype=object)
+               for j, v in enumerate(eqn.outvars[nk:])]
+    return carry + stacked
+
+
 def _sub_jaxpr(params):
     for name in ("jaxpr", "call_jaxpr", "fun_jaxpr"):
         j = params.get(name)
@@ -271,7 +337,7 @@ def _sub_jaxpr(params):
     return None
 
 
-def _eval(g: _Graph, jaxpr, consts, args):
+def _interpret(g: _Graph, jaxpr, consts, args):
     env = {}
 
     def read(v):
@@ -315,6 +381,10 @@ def _primitive(g: _Graph, eqn, xs):
         return [_elementwise(lambda lo, x, hi: g.apply("min", (g.apply("max", (x, lo), dtype), hi), dtype), *xs)]
     if name == "dot_general":
         return [_dot_general(g, xs[0], xs[1], p, dtype)]
+    if name == "gather":
+        return [_gather(g, xs[0], xs[1], p, dtype)]
+    if name == "scan":
+        return _scan(g, eqn, xs)
     if name in ("reduce_sum", "reduce_max", "reduce_min"):
         return [_reduce(g, {"reduce_sum": "add", "reduce_max": "max", "reduce_min": "min"}[name], xs[0], p["axes"], dtype)]
     if name == "slice":
@@ -360,7 +430,7 @@ def _primitive(g: _Graph, eqn, xs):
         return [np.pad(x, [(lo, hi) for lo, hi, _ in cfg], constant_values=pad.item())]
     sub = _sub_jaxpr(p)
     if sub is not None and name in _OTHER:
-        return _eval(g, sub[0], sub[1], xs)
+        return _interpret(g, sub[0], sub[1], xs)
     raise UnsupportedPrimitive(name)
 
 
@@ -400,6 +470,8 @@ def _body(g: _Graph, outputs, names) -> list[str]:
         cs = [expr[a.id] if isinstance(a, _Ref) else _literal(a) for a in args]
         if op in _UNARY:
             text = _UNARY[op][0].format(*cs)
+        elif op == "rem" and ctype == "long":
+            text = f"{cs[0]} % {cs[1]}"
         elif op in _BINARY:
             text = _BINARY[op][0].format(*cs)
         elif op == "select_n":      # select_n(p, case0, case1, ...): case p
@@ -535,27 +607,27 @@ def _trace(cl):
 
 
 def _unsupported_message(cl, prim: str) -> str:
+    """The error for a primitive the emitter does not write, naming the reference when it is the
+    reference's (each reference traced alone, its parameters as arguments, like the law)."""
+    import jax
+    import jax.numpy as jnp
+
     what = "the law"
     ext = cl.external
-    refs = []
-    for attr in ("reference", "frame_position", "frame_angle"):
-        r = getattr(ext, attr, None) if ext is not None else None
-        if r is not None:
-            refs.append(r)
+    refs = [getattr(ext, a) for a in ("reference", "frame_position", "frame_angle") if getattr(ext, a, None) is not None]
     for r in refs:
+        leaves, treedef = jax.tree_util.tree_flatten(r)
+        jx = jax.make_jaxpr(lambda ls, t: jax.tree_util.tree_unflatten(treedef, ls).evaluate(t))(leaves, jnp.float64(0.0))
+        g = _Graph()
+        args = [_objects(np.asarray(x, dtype=float)) for x in leaves] + [np.array(g.leaf("input", "t"), dtype=object)]
         try:
-            import jax
-            import jax.numpy as jnp
-
-            jx = jax.make_jaxpr(lambda t: r.evaluate(t))(jnp.float64(0.0))
-            g = _Graph()
-            _eval(g, jx.jaxpr, jx.consts, [np.array(g.leaf("input", "t"), dtype=object)])
+            _interpret(g, jx.jaxpr, jx.consts, args)
         except UnsupportedPrimitive:
             what = f"the reference {type(r).__name__}"
             break
     return (f"cannot export {what} to C: it uses the JAX primitive {prim!r}, which the C exporter does not write "
-            "(formatrix.control.export_c.SUPPORTED_PRIMITIVES lists those it writes; of the references, "
-            "ConstantReference and PaperPath are written)")
+            "(formatrix.control.export_c.SUPPORTED_PRIMITIVES lists those it writes; the references ConstantReference, "
+            "PaperPath and WaypointSpline are written)")
 
 
 def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
@@ -565,7 +637,7 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
     ----------
     scenario_or_loop : Scenario, Problem or ClosedLoop
         Any team of point masses or omni-wheel bases, static or dynamic formation law, leader,
-        position or no external control; references ConstantReference or PaperPath.
+        position or no external control; references ConstantReference, PaperPath, WaypointSpline.
     prefix : str, optional
         Prefix of every C name and of the files (default: the scenario's name, as a C name).
 
@@ -637,14 +709,14 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
     jx = traced["commands"]
     args = list(param_args) + [t] + measured + ([zt] if dynamic else [])
     try:
-        (U,) = _eval(g, jx.jaxpr, jx.consts, args)
+        (U,) = _interpret(g, jx.jaxpr, jx.consts, args)
         K = U.shape[-1]
         extra = {}
         if dynamic:
             jr = traced["zt_rate"]
-            (extra["zt_rate"],) = _eval(g, jr.jaxpr, jr.consts, args)
+            (extra["zt_rate"],) = _interpret(g, jr.jaxpr, jr.consts, args)
             ji = traced["zt_initial"]
-            (extra["zt_initial"],) = _eval(g, ji.jaxpr, ji.consts, list(param_args) + [r])
+            (extra["zt_initial"],) = _interpret(g, ji.jaxpr, ji.consts, list(param_args) + [r])
     except UnsupportedPrimitive as exc:
         raise FormatrixValueError(_unsupported_message(cl, exc.primitive)) from None
 
