@@ -158,3 +158,62 @@ def test_export_c_cli(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["export-c", "--help"])
     assert exc.value.code == 0 and "--prefix" in capsys.readouterr().out
+
+
+def _primitive_cases():
+    import jax
+    import jax.numpy as jnp
+
+    def scan(x):
+        carry, ys = jax.lax.scan(lambda c, xi: (0.5 * c + xi, c * xi), 0.0, x)
+        return jnp.concatenate([ys, carry[None]])
+
+    return {
+        "dot": (lambda a, b: a @ b, [(3, 4), (4, 2)], (-2, 2)),
+        "batched_dot": (lambda a, b: jnp.einsum("bij,bjk->bik", a, b), [(2, 2, 3), (2, 3, 2)], (-2, 2)),
+        "reductions": (lambda x: jnp.stack([jnp.sum(x, axis=0), jnp.max(x, axis=0), jnp.min(x, axis=0)]) + jnp.sum(x),
+                       [(3, 4)], (-2, 2)),
+        "structure": (lambda x: jnp.concatenate([jnp.flip(x.T, axis=0).reshape(-1), jnp.pad(x[0], (1, 2)),
+                                                 jnp.arange(3.0), *jnp.split(x[1], [1])[::-1],
+                                                 jnp.broadcast_to(x[:, :1], (2, 2)).reshape(-1)]), [(2, 3)], (-2, 2)),
+        "unary": (lambda x: jnp.stack([jnp.sin(x), jnp.cos(x), jnp.tan(x), jnp.arctan(x), jnp.sinh(x), jnp.cosh(x),
+                                       jnp.tanh(x), jnp.exp(x), jnp.expm1(x), jnp.abs(x), jnp.sign(x), jnp.floor(x),
+                                       jnp.ceil(x), jnp.cbrt(x), jnp.square(x), jax.nn.sigmoid(x), -x, jax.nn.relu(x) - 1.0,
+                                       jnp.copy(x) + jnp.arange(5.0) * jax.lax.iota(jnp.float64, 5)]), [(5,)], (-2, 2)),
+        "positive": (lambda x: jnp.stack([jnp.log(x), jnp.log1p(x), jnp.sqrt(x), jax.lax.rsqrt(x), x ** -2, x ** 3,
+                                          jnp.arcsin(x / (1 + x)), jnp.arccos(x / (1 + x))]), [(5,)], (0.1, 3)),
+        "binary": (lambda x, y: jnp.stack([jnp.arctan2(x, y), jnp.maximum(x, y), jnp.minimum(x, y),
+                                           jnp.power(jnp.abs(x) + 0.1, y), jnp.fmod(x, jnp.abs(y) + 0.5),
+                                           jnp.where(x > y, x, y), jnp.where(((x < y) & (x > 0)) | (x >= 1.5), 1.0, 0.0),
+                                           jax.lax.clamp(-0.5, x, 0.5), x / y,
+                                           jnp.where((x == y) | (x != 0.5) & (x <= y) & ~(y > 1.0), 1.0, 2.0)]),
+                   [(6,), (6,)], (-2, 2)),
+        "select3": (lambda x: jax.lax.select_n((x > 0).astype(jnp.int32) + (x > 1).astype(jnp.int32), x, 2 * x, 3 * x),
+                    [(6,)], (-2, 2)),
+        "lookup": (lambda table, t: jnp.take(table, jnp.clip(jnp.floor(t).astype(jnp.int32), 0, 3), axis=0),
+                   [(4, 2), (1,)], (-1, 5)),
+        "scan": (scan, [(4,)], (-2, 2)),
+    }
+
+
+def test_every_supported_primitive_in_c_equals_jax(tmp_path):
+    """The emitter primitive by primitive (the paper laws use only some): C against jax.jit at seeded random inputs."""
+    import jax
+
+    from formatrix.control.export_c import function_c
+
+    cases = _primitive_cases()
+    src = tmp_path / "prims.c"
+    src.write_text("".join(function_c(fn, shapes, name) for name, (fn, shapes, _) in cases.items()))
+    lib = tmp_path / "libprims.so"
+    done = subprocess.run([CC, *FLAGS, "-o", str(lib), str(src), "-lm"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    lib = ctypes.CDLL(str(lib))
+    rng = np.random.default_rng(RNG_SEED)
+    for name, (fn, shapes, (lo, hi)) in cases.items():
+        for _ in range(5):
+            xs = [rng.uniform(lo, hi, size=sh) for sh in shapes]
+            want = np.asarray(jax.jit(fn)(*xs))
+            got = np.zeros(want.shape)
+            lib[name](*[_ptr(x) for x in xs], got.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12, err_msg=name)

@@ -37,7 +37,7 @@ import numpy as np
 from ..exceptions import FormatrixValueError
 from .controller import closed_loop_of
 
-__all__ = ["CCode", "generate_c", "export_c", "SUPPORTED_PRIMITIVES"]
+__all__ = ["CCode", "generate_c", "export_c", "function_c", "SUPPORTED_PRIMITIVES"]
 
 
 class _Ref:
@@ -108,11 +108,10 @@ _BINARY = {
 #: Units of the plants' command kinds.
 _UNITS = {"forces": "N", "wheel_torques": "N m", "wheel_speeds": "rad/s"}
 _COMMUTATIVE = {"add", "mul", "max", "min", "eq", "ne", "and", "or"}
-_STRUCTURAL = {"slice", "reshape", "squeeze", "expand_dims", "broadcast_in_dim", "concatenate", "stack",
-               "transpose", "rev", "copy", "copy_p", "iota", "split", "pad"}
+_STRUCTURAL = {"slice", "reshape", "squeeze", "broadcast_in_dim", "concatenate", "stack",
+               "transpose", "rev", "copy", "iota", "split", "pad"}
 _OTHER = {"integer_pow", "convert_element_type", "select_n", "clamp", "dot_general", "reduce_sum", "scan", "gather",
-          "reduce_max", "reduce_min", "jit", "pjit", "closed_call", "core_call", "custom_jvp_call",
-          "custom_vjp_call", "custom_vjp_call_jaxpr", "remat", "checkpoint"}
+          "reduce_max", "reduce_min", "jit", "pjit", "custom_jvp_call"}
 #: The JAX primitives the C exporter writes.
 SUPPORTED_PRIMITIVES = tuple(sorted(set(_UNARY) | set(_BINARY) | _STRUCTURAL | _OTHER))
 
@@ -397,8 +396,6 @@ def _primitive(g: _Graph, eqn, xs):
         return [np.reshape(xs[0], p["new_sizes"])]
     if name == "squeeze":
         return [np.squeeze(xs[0], axis=tuple(p["dimensions"]))]
-    if name == "expand_dims":
-        return [np.expand_dims(xs[0], tuple(p["dimensions"]))]
     if name == "broadcast_in_dim":
         shape = list(p["shape"])
         tmp = [1] * len(shape)
@@ -413,7 +410,7 @@ def _primitive(g: _Graph, eqn, xs):
         return [np.transpose(xs[0], p["permutation"])]
     if name == "rev":
         return [np.flip(xs[0], axis=tuple(p["dimensions"]))]
-    if name in ("copy", "copy_p"):
+    if name == "copy":
         return [xs[0]]
     if name == "iota":
         shape, dim = tuple(p["shape"]), p["dimension"]
@@ -604,6 +601,52 @@ def _trace(cl):
             return loop.formation.evaluate(r, jnp.zeros_like(r))["zt"]
         out["zt_initial"] = jax.make_jaxpr(zt_initial)(leaves, pos)
     return leaves, out
+
+
+def function_c(fn, shapes, name: str = "f") -> str:
+    """C99 source of ``void NAME(const double in0[], ..., double out[])`` for a JAX-traceable
+    function of float64 arrays with the given shapes (flat row-major in and out): the emitter
+    :func:`generate_c` uses, for any function (tests check every supported primitive with it).
+
+    Parameters
+    ----------
+    fn : callable
+        ``fn(*arrays) -> array``, written with ``jax.numpy`` or the array API.
+    shapes : sequence of tuples
+        The shape of each argument.
+    name : str
+        The C function's name.
+
+    >>> import jax.numpy as jnp
+    >>> print(function_c(lambda x: jnp.sum(x * x), [(2,)], "sq"))   # doctest: +NORMALIZE_WHITESPACE
+    #include <math.h>
+    void sq(const double in0[], double out[])
+    {
+        (void)in0;
+        const double v2 = in0[0] * in0[0];
+        const double v3 = in0[1] * in0[1];
+        const double v4 = v2 + v3;
+        out[0] = v4;
+    }
+    <BLANKLINE>
+    """
+    from ..engines import jax_engine  # noqa: F401 - float64
+    import jax
+    import jax.numpy as jnp
+
+    jx = jax.make_jaxpr(fn)(*[jax.ShapeDtypeStruct(tuple(sh), jnp.float64) for sh in shapes])
+    g = _Graph()
+    args, names = [], {}
+    for k, sh in enumerate(shapes):
+        obj = np.empty(tuple(sh), dtype=object)
+        for j, idx in enumerate(np.ndindex(*sh)):
+            obj[idx] = g.leaf("input", (f"in{k}", idx))
+            names[(f"in{k}", idx)] = f"in{k}[{j}]"
+        args.append(obj)
+    (out,) = _interpret(g, jx.jaxpr, jx.consts, args)
+    sig = ", ".join([f"const double in{k}[]" for k in range(len(shapes))] + ["double out[]"])
+    outs = [(f"out[{j}]", out[idx]) for j, idx in enumerate(np.ndindex(*out.shape))]
+    return "\n".join(["#include <math.h>", f"void {name}({sig})", "{"] + _unused(sig) + _body(g, outs, names) + ["}"]) + "\n"
 
 
 def _unsupported_message(cl, prim: str) -> str:
@@ -873,7 +916,7 @@ def _unused(args: str) -> list[str]:
     """``(void)x;`` for every input parameter of a C signature: a law need not read all of them
     (the formation law alone ignores t), and -Wextra would flag it."""
     names = [a.split()[-1].rstrip("[]") for a in args.split(",")]
-    return [f"    (void){x};" for x in names if x not in ("commands", "zt_rate")]
+    return [f"    (void){x};" for x in names if x not in ("commands", "zt_rate", "out")]
 
 
 def _readme(code: CCode, name: str, graph, blocks, leader: bool) -> str:
@@ -937,6 +980,12 @@ def export_c(scenario_or_loop, out, *, prefix: str | None = None) -> CCode:
         The output folder (created).
     prefix : str, optional
         As in :func:`generate_c`.
+
+    >>> import tempfile
+    >>> import formatrix as fx
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     sorted(fx.export_c(fx.load_scenario("paper-position"), folder).files)
+    ['README.md', 'paper_position.c', 'paper_position.h']
     """
     code = generate_c(scenario_or_loop, prefix=prefix)
     files = code.write(out)
