@@ -217,3 +217,14 @@ def test_every_supported_primitive_in_c_equals_jax(tmp_path):
             got = np.zeros(want.shape)
             lib[name](*[_ptr(x) for x in xs], got.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
             np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12, err_msg=name)
+
+
+def test_the_models_actuator_limit_is_a_constant(tmp_path):
+    from test_deployment import _limited
+
+    pr = _limited(fx.load_scenario("paper-leader").problem, 0.05)
+    code = fx.generate_c(pr, prefix="lim")
+    assert "const double lim_command_limit[6] = {0.05, 0.05, 0.05, 0.05, 0.05, 0.05};" in code.source
+    assert "`lim_command_limit[i]` [N m]" in code.readme
+    lib = compile_c(code, tmp_path)
+    assert ctypes.c_double.in_dll(lib, "lim_command_limit").value == 0.05

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..exceptions import FormatrixValueError
+from ..simulation.deployment import model_limit
 from .controller import closed_loop_of
 
 __all__ = ["CCode", "generate_c", "export_c", "function_c", "SUPPORTED_PRIMITIVES"]
@@ -851,6 +852,10 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
         else:
             H.append(f"extern const double {cname};   /* {pname} */")
             C.append(f"const double {cname} = {_literal(float(arr))};")
+    limit = model_limit(cl.plant)
+    if limit is not None:       # the motors' limit: the law's commands are not clipped, the driver clips
+        H.append(f"extern const double {p}_command_limit[{n}];   /* the robot model's actuator limit [{unit}], per robot */")
+        C.append(f"const double {p}_command_limit[{n}] = {{{', '.join(_literal(float(x)) for x in limit)}}};")
     H += ["", "/* The whole team: t [s]; " + "; ".join(f"{nm}[{int(np.prod(sh))}] [{u}]" for nm, sh, u, _ in blocks)
           + (f"; zt[{m}] [m] (the controller state)" if dynamic else "")
           + f";\n   commands [{P}_N * {P}_COMMANDS] {kind.replace('_', ' ')} [{unit}]. */",
@@ -965,7 +970,9 @@ def _readme(code: CCode, name: str, graph, blocks, leader: bool) -> str:
     lines += ["## Parameters", "",
               f"The scenario's parameters are the constants `{p}_...` of `{p}.h` (named after the closed loop's fields:",
               "formation coupling, damping, external and orientation gains, references); the events of a scenario",
-              "(failures, topology changes) are not part of the exported law.", ""]
+              "(failures, topology changes) are not part of the exported law.",
+              "The commands are the law's, not clipped: the motor driver enforces its limits"
+              + (f" (the robot model's, `{p}_command_limit[i]` [{unit}])." if "_command_limit[" in code.header else "."), ""]
     return "\n".join(lines)
 
 
