@@ -4,7 +4,8 @@ The 6-robot paper teams' C (``fx.generate_c``) is compiled with ``cc -std=c99 -O
 small timing harness that calls the team function 1e5 times (the measured state nudged each call, so
 that nothing can be hoisted out of the loop; the function sits in its own translation unit, so it
 is not inlined), 7 times; the minimum per call is reported, beside the JAX controller
-(``fx.make_torque_law``, AOT-compiled) and the numpy one in the same run, alternated.
+(``fx.make_torque_law``, AOT-compiled), the numpy one and the C law called from Python through
+ctypes (``fx.controller(..., engine="c")``'s law) in the same run, alternated.
 """
 
 from __future__ import annotations
@@ -85,7 +86,11 @@ def bench_c_latency(out):
     for name in ("paper-leader", "paper-position"):
         sc = fx.load_scenario(name)
         laws = {"jax": fx.make_torque_law(sc, engine="jax"), "numpy": fx.make_torque_law(sc, engine="numpy")}
-        best = {"c": np.inf, "jax": np.inf, "numpy": np.inf}
+        cl = sc.problem.closed_loop
+        from formatrix.control.export_c import c_law
+
+        through_ctypes = c_law(cl)             # the C law called from Python (fx.controller(..., engine="c"))
+        best = {"c": np.inf, "jax": np.inf, "numpy": np.inf, "ctypes": np.inf}
         with tempfile.TemporaryDirectory() as tmp:
             for _ in range(3):                    # alternated: the machine's load changes
                 c_s, diff, (r, v, phi, w) = c_timing(sc, tmp)
@@ -97,7 +102,13 @@ def bench_c_latency(out):
                     for _ in range(calls):
                         law(1.3, q, qd)
                     best[eng] = min(best[eng], (time.perf_counter() - t0) / calls)
+                y = cl.layout.pack(r, v, phi, w)
+                t0 = time.perf_counter()
+                for _ in range(5000):
+                    through_ctypes(1.3, y)
+                best["ctypes"] = min(best["ctypes"], (time.perf_counter() - t0) / 5000)
         row[name] = {"c_us": 1e6 * best["c"], "jax_us": 1e6 * best["jax"], "numpy_us": 1e6 * best["numpy"],
+                     "c_through_ctypes_us": 1e6 * best["ctypes"],
                      "c_vs_python_max_abs_diff_Nm": diff, "jax_over_c": best["jax"] / best["c"]}
     out["c_latency"] = row
     return row
@@ -106,5 +117,6 @@ def bench_c_latency(out):
 def table_row(row) -> str:
     q = row["paper-leader"]
     return (f"| torques in C, paper team (leader) | JAX controller {q['jax_us']:.1f} us, numpy {q['numpy_us']:.0f} us "
-            f"per call | C (export-c, -O2) {q['c_us']:.2f} us per call (diff {q['c_vs_python_max_abs_diff_Nm']:.1e} N m) | "
+            f"per call | C (export-c, -O2) {q['c_us']:.2f} us per call (diff {q['c_vs_python_max_abs_diff_Nm']:.1e} N m; "
+            f"{q['c_through_ctypes_us']:.1f} us from Python through ctypes) | "
             f"{q['jax_over_c']:.0f}x vs JAX | <= 2 us | {'yes' if q['c_us'] <= 2 else 'no'} |")

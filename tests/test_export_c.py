@@ -228,3 +228,16 @@ def test_the_models_actuator_limit_is_a_constant(tmp_path):
     assert "`lim_command_limit[i]` [N m]" in code.readme
     lib = compile_c(code, tmp_path)
     assert ctypes.c_double.in_dll(lib, "lim_command_limit").value == 0.05
+
+
+@pytest.mark.parametrize("dynamic", [False, True])
+def test_fx_controller_runs_the_c_law(dynamic):
+    pr = fx.load_scenario("paper-position").problem
+    cl = pr.closed_loop
+    if dynamic:
+        cl = dataclasses.replace(cl, formation=dataclasses.replace(cl.formation, dynamic=True))
+    c, py = fx.controller(cl, engine="c"), fx.controller(cl, engine="numpy")
+    assert c.engine == "c"
+    for k, (_, r, v, phi, w) in enumerate(random_states(cl, np.random.default_rng(RNG_SEED), 4, 1.0)):
+        m = {"positions": r, "velocities": v, "angles": phi, "angular_velocities": w}
+        np.testing.assert_allclose(c.step(0.05 * k, m), py.step(0.05 * k, m), rtol=1e-12, atol=1e-12)

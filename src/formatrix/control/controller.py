@@ -40,7 +40,7 @@ class Controller:
     ----------
     closed_loop : ClosedLoop
         The team whose law the controller evaluates.
-    engine : "jax", "numpy" or None
+    engine : "jax", "numpy", "c" or None
         As in :func:`controller`.
 
     Attributes
@@ -50,7 +50,8 @@ class Controller:
     commands_shape : tuple
         ``(n, d)`` or ``(n, 3)``.
     engine : str
-        ``"numpy"`` or ``"jax"`` (the law compiled ahead of time by XLA for one state).
+        ``"numpy"``, ``"jax"`` (the law compiled ahead of time by XLA for one state) or ``"c"``
+        (the law as generated C99, compiled by the system compiler: :func:`~formatrix.export_c`).
     """
 
     def __init__(self, closed_loop: ClosedLoop, *, engine: str | None = None):
@@ -63,10 +64,15 @@ class Controller:
             from ..engines import available
 
             engine = "jax" if "jax" in available() else "numpy"
-        if engine not in ("numpy", "jax"):
-            raise FormatrixValueError(f"`engine` must be 'jax' or 'numpy', got {engine!r}")
+        if engine not in ("numpy", "jax", "c"):
+            raise FormatrixValueError(f"`engine` must be 'jax', 'numpy' or 'c', got {engine!r}")
         self.engine = engine
-        self._law = self._compiled() if engine == "jax" else (lambda t, y: np.asarray(cl.commands(t, y)))
+        if engine == "c":
+            from .export_c import c_law
+
+            self._law = c_law(cl)
+        else:
+            self._law = self._compiled() if engine == "jax" else (lambda t, y: np.asarray(cl.commands(t, y)))
         self.reset()
 
     def _compiled(self):
@@ -172,8 +178,9 @@ def controller(scenario_or_loop, *, engine: str | None = None) -> Controller:
     scenario_or_loop : Scenario, Problem or ClosedLoop
         Any team: point masses (commands: forces [N], (n, d)) or omni-wheel bases (wheel torques
         [N m], (n, 3)); static or dynamic formation law, leader, position or no external control.
-    engine : "jax", "numpy" or None
-        None: "jax" (compiled ahead of time) when the JAX extra is installed, else "numpy".
+    engine : "jax", "numpy", "c" or None
+        None: "jax" (compiled ahead of time) when the JAX extra is installed, else "numpy"; "c":
+        the law as generated C99 compiled by the system C compiler (needs JAX and ``cc``).
 
     >>> import formatrix as fx
     >>> sc = fx.load_scenario("paper-leader")

@@ -38,7 +38,7 @@ from ..exceptions import FormatrixValueError
 from ..simulation.deployment import model_limit
 from .controller import closed_loop_of
 
-__all__ = ["CCode", "generate_c", "export_c", "function_c", "SUPPORTED_PRIMITIVES"]
+__all__ = ["CCode", "generate_c", "export_c", "function_c", "c_law", "SUPPORTED_PRIMITIVES"]
 
 
 class _Ref:
@@ -997,3 +997,48 @@ def export_c(scenario_or_loop, out, *, prefix: str | None = None) -> CCode:
     code = generate_c(scenario_or_loop, prefix=prefix)
     files = code.write(out)
     return dataclasses.replace(code, files=files)
+
+
+def c_law(closed_loop):
+    """``law(t, y) -> commands``: the team function of :func:`generate_c`, compiled by the system C
+    compiler (``cc -std=c99 -O2``) and called through ctypes (``fx.controller(..., engine="c")``).
+
+    Parameters
+    ----------
+    closed_loop : ClosedLoop
+        The team; ``y`` is its flat state (:class:`~formatrix.closedloop.StateLayout`), zt included
+        under the dynamic law.
+    """
+    import ctypes
+    import shutil
+    import subprocess
+    import tempfile
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        raise FormatrixValueError("engine='c' needs a C compiler (cc or gcc) on the PATH")
+    code = generate_c(closed_loop, prefix="fx_law")
+    with tempfile.TemporaryDirectory(prefix="formatrix-c-") as folder:
+        files = code.write(folder)
+        lib_path = os.path.join(folder, "libfx_law.so")
+        done = subprocess.run([cc, "-std=c99", "-O2", "-shared", "-fPIC", "-o", lib_path, files["fx_law.c"], "-lm"],
+                              capture_output=True, text=True)
+        if done.returncode:
+            raise FormatrixValueError(f"the C compiler failed on the generated code: {done.stderr.strip()[:2000]}")
+        lib = ctypes.CDLL(lib_path)      # mapped: the file may go
+    fn = lib.fx_law_team_commands
+    lay = closed_loop.layout
+    n_args = sum(b is not None for b in lay.unpack(np.zeros(lay.size)))
+    fn.argtypes = [ctypes.c_double] + [ctypes.c_void_p] * (n_args + 1)
+    fn.restype = None
+    shape = (code.n, code.commands_per_robot)
+
+    def law(t, y):
+        blocks = [np.ascontiguousarray(b, dtype=np.float64) for b in lay.unpack(np.asarray(y, dtype=np.float64))
+                  if b is not None]
+        out = np.empty(shape)
+        fn(float(t), *[b.ctypes.data for b in blocks], out.ctypes.data)
+        return out
+
+    law.library = lib        # keeps the library loaded as long as the law lives
+    return law
