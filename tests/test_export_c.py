@@ -42,17 +42,19 @@ def team(lib, code, t, r, v, phi=None, w=None, zt=None):
 def random_states(cl, rng, count, t_max):
     """States around the initial ones: positions + N(0, 0.3^2) m, velocities, angles, rates at random."""
     n, d = cl.layout.n, cl.layout.d
+    v_shape = cl.layout.unpack(np.zeros(cl.layout.size))[1].shape     # (n, d), or (n,) forward speeds
     base = rng.normal(scale=3.0, size=(n, d))
     for _ in range(count):
         r = base + rng.normal(scale=0.3, size=(n, d))
-        v = rng.normal(scale=0.5, size=(n, d))
+        v = rng.normal(scale=0.5, size=v_shape)
         phi = rng.uniform(-4.0, 4.0, n) if cl.plant.rigid_body else None
         w = rng.normal(scale=1.0, size=n) if cl.plant.rigid_body else None
         yield float(rng.uniform(0.0, t_max)), r, v, phi, w
 
 
 def robot_measurement(code, i, r, v, phi, w):
-    rows = [np.concatenate([r[j], v[j]] + ([[phi[j], w[j]]] if phi is not None else [])) for j in range(code.n)]
+    rows = [np.concatenate([r[j], np.atleast_1d(v[j])] + ([[phi[j], w[j]]] if phi is not None else []))
+            for j in range(code.n)]
     own = rows[i]
     nb = np.concatenate([rows[j] for j in code.neighbours[i]]) if code.neighbours[i] else np.zeros(1)
     return own, nb
