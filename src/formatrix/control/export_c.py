@@ -764,26 +764,17 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
     except UnsupportedPrimitive as exc:
         raise FormatrixValueError(_unsupported_message(cl, exc.primitive)) from None
 
-    # which robots' measurements each robot's commands need
-    robot_of = {}
-    for i, (op, a, _) in enumerate(g.nodes):
-        if op == "input" and a[0][0] != "t":
-            block, idx = a[0]
-            robot_of[i] = ("edge", idx[0]) if block == "zt" else ("robot", idx[0])
+    # which robots' measurements each node needs (a bit per robot)
     deps = [0] * len(g.nodes)
-    uses_edges = [0] * len(g.nodes)
     for i, (op, a, _) in enumerate(g.nodes):
-        if i in robot_of:
-            kind_, j = robot_of[i]
-            if kind_ == "robot":
-                deps[i] = 1 << j
-            else:
-                uses_edges[i] = 1 << j
+        if op == "input":
+            block, idx = a[0]
+            if block not in ("t", "zt"):
+                deps[i] = 1 << int(idx[0])
             continue
         for x in a:
             if isinstance(x, _Ref):
                 deps[i] |= deps[x.id]
-                uses_edges[i] |= uses_edges[x.id]
     graph = cl.graph
     nbrs = [sorted({int(b) for a_, b in graph.edges if a_ == i} | {int(a_) for a_, b in graph.edges if b == i})
             for i in range(n)]
