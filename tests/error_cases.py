@@ -49,6 +49,14 @@ def study(**changes):
     return lambda: study_from_dict(d)
 
 
+def diffdrive(**agents):
+    """The small scenario with three TurtleBot3s (hand points 0.05 m ahead), ``agents`` changed
+    (None removes a key)."""
+    a = {"count": 3, "model": "diffdrive", "robot": "turtlebot3-burger", "mass": 1.0, "hand_offset": 0.05}
+    a.update(agents)
+    return tiny(agents={k: v for k, v in a.items() if v is not None})
+
+
 def position(**overrides):
     return lambda: fx.load_scenario("paper-position", overrides=overrides)
 
@@ -114,6 +122,24 @@ CASES = [
     ("study: negative perturbation", "`positions = -0.3` in [perturb]", study(perturb={"positions": -0.3}), E.StudyError),
     ("study: engine and method", "engine = \"jax\" with `method = \"RK45\"`", study(execution={"engine": "jax"}, scenario={"extends": "paper-leader", "simulation": {"method": "RK45"}}), E.StudyError),
     ("unknown study", "load_study(\"paper-leader-robustnes\")", lambda: fx.studies.load_study("paper-leader-robustnes"), E.StudyError),
+    ("differential drive without hand point", "`model = \"diffdrive\"` with no `hand_offset` in [agents]",
+     diffdrive(hand_offset=None), E.ScenarioError),
+    ("differential drive: missing parameter", "`model = \"diffdrive\"`, no `robot` preset, no `yaw_inertia`",
+     diffdrive(robot=None), E.ScenarioError),
+    ("differential drive: key of another model", "`arm = 0.2` with `model = \"diffdrive\"`",
+     lambda: fx.load_scenario("turtlebot-square", overrides={"agents": {"arm": 0.2}}), E.ScenarioError),
+    ("differential-drive key on another model", "`hand_offset = 0.1` with `model = \"point_mass\"`",
+     tiny(agents={"count": 3, "model": "point_mass", "mass": 1.0, "hand_offset": 0.1}), E.ScenarioError),
+    ("unknown robot preset", "`robot = \"turtlebot4\"` in [agents]",
+     lambda: fx.load_scenario("turtlebot-square", overrides={"agents": {"robot": "turtlebot4"}}), E.ScenarioError),
+    ("hand offset <= 0", "`hand_offset = 0` in turtlebot-square",
+     lambda: fx.load_scenario("turtlebot-square", overrides={"agents": {"hand_offset": 0.0}}), E.ScenarioError),
+    ("wheel-speed limit <= 0", "`max_wheel_speed = -1` in turtlebot-square",
+     lambda: fx.load_scenario("turtlebot-square", overrides={"agents": {"max_wheel_speed": -1.0}}), E.ScenarioError),
+    ("orientation targets for differential drives", "an [orientation] table with `model = \"diffdrive\"`",
+     lambda: fx.load_scenario("turtlebot-square", overrides={"orientation": {"KP": 1.0, "KD": 1.0}}), E.ScenarioError),
+    ("initial yaw rate of a differential drive", "`angular_velocities = 1` in [initial] of turtlebot-square",
+     lambda: fx.load_scenario("turtlebot-square", overrides={"initial": {"angular_velocities": 1.0}}), E.ScenarioError),
 ]
 
 

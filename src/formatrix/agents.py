@@ -29,9 +29,68 @@ from .graph import _count
 __all__ = ["PointMass", "OmniRobot", "omni_input_matrix", "omni_input_matrix_inverse"]
 
 
+class _Holonomic:
+    """What holonomic plants (point masses, omni bases) answer where a differential drive maps
+    its state to the controlled points: the positions and velocities are those points."""
+
+    holonomic = True
+
+    def controlled_points(self, positions, velocities, angles, angular_velocities):
+        """The controlled points and their velocities: the positions and velocities themselves.
+
+        Parameters
+        ----------
+        positions, velocities : (..., n, d) arrays [m], [m/s]
+            Agent positions and velocities.
+        angles, angular_velocities : (..., n) arrays [rad], [rad/s] or None
+            Headings and turn rates (unused).
+        """
+        return positions, velocities
+
+    def position_rates(self, angles, velocities):
+        """``rdot``: the velocities themselves.
+
+        Parameters
+        ----------
+        angles : (..., n) array [rad] or None
+            Headings (unused).
+        velocities : (..., n, d) array [m/s]
+            Agent velocities.
+        """
+        return velocities
+
+    def point_accelerations(self, angles, velocities, angular_velocities, acc, alpha):
+        """The controlled points' accelerations: ``acc`` itself.
+
+        Parameters
+        ----------
+        angles, velocities, angular_velocities : arrays
+            The state (unused).
+        acc : (..., n, d) array [m/s^2]
+            Translational accelerations.
+        alpha : (..., n) array [rad/s^2] or None
+            Angular accelerations (unused).
+        """
+        return acc
+
+    def state_velocities(self, angles, velocities, angular_velocities=None):
+        """The state's velocity blocks for initial velocities: ``(velocities, angular_velocities)``.
+
+        Parameters
+        ----------
+        angles : (n,) array [rad] or None
+            Headings (unused).
+        velocities : (n, d) array [m/s]
+            Agent velocities.
+        angular_velocities : (n,) array [rad/s] or None
+            Turn rates.
+        """
+        return velocities, angular_velocities
+
+
 @pytree(data=("masses",), static=("n", "d"))
 @dataclass(frozen=True, eq=False, init=False, kw_only=True)
-class PointMass:
+class PointMass(_Holonomic):
     """n point masses in d dimensions (paper eq. pto_mat_din): ``rdot = M^-1 p``, ``pdot = u``.
 
     Parameters
@@ -51,6 +110,7 @@ class PointMass:
     n: int
     d: int
     rigid_body = False
+    commands_kind = "forces"
 
     def __init__(self, *, masses, n: int, d: int = 2):
         object.__setattr__(self, "n", _count(n, "n", 1))
@@ -166,7 +226,7 @@ def omni_input_matrix_inverse(phi, wheel_radius, arm) -> np.ndarray:
 @pytree(data=("base_mass", "arm", "wheel_radius", "base_inertia", "wheel_inertia", "coriolis_coefficient",
               "translational_mass", "rotational_inertia"), static=("n",))
 @dataclass(frozen=True, eq=False, init=False, kw_only=True)
-class OmniRobot:
+class OmniRobot(_Holonomic):
     """Omnidirectional bases with three omni-wheels at 120 deg (paper eq. MB_dynamic_equation).
 
     ``M_b qddot + C(q, qdot) qdot = G(q) tau`` per robot, ``q = (x, y, phi)``, with
@@ -196,6 +256,7 @@ class OmniRobot:
     n: int
     d = 2
     rigid_body = True
+    commands_kind = "wheel_torques"
 
     def __init__(self, *, base_mass, arm, wheel_radius, base_inertia, wheel_inertia, n: int):
         n = _count(n, "n", 1)
@@ -221,6 +282,11 @@ class OmniRobot:
     translational_mass: np.ndarray
     #: ``I = I_b + 3 J_r L^2 / (2 R^2)`` [kg m^2], (n,).
     rotational_inertia: np.ndarray
+
+    @property
+    def body_radius(self) -> np.ndarray:
+        """The robot's size in the figures: the arm L (n,) [m]."""
+        return self.arm
 
     def mass_matrix(self) -> np.ndarray:
         """``M_b`` per robot, (n, 3, 3) [kg, kg m^2]."""

@@ -20,6 +20,7 @@ import numpy as np
 
 from ._backend import is_numpy, namespace, pytree
 from .agents import OmniRobot, PointMass, check_plant
+from .diffdrive import DiffDrive
 from .controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
@@ -32,6 +33,8 @@ class StateLayout:
 
     ``r`` (n, d) [m], ``v = rdot`` (n, d) [m/s], optionally ``phi`` (n,) [rad],
     ``w = phidot`` (n,) [rad/s] (rigid bodies) and ``zt`` (m,) [m] (dynamic formation law).
+    Nonholonomic robots (differential drives) keep a forward speed ``v`` (n,) [m/s] instead of
+    the velocity (n, d): their axle centres cannot move sideways.
 
     Parameters
     ----------
@@ -43,17 +46,25 @@ class StateLayout:
         Whether angles and turn rates are states (rigid bodies).
     m_dynamic : int
         Number of zt states (m for the dynamic law, else 0).
+    nonholonomic : bool
+        Whether the velocity block is a forward speed per agent (n,) (differential drives).
     """
 
     n: int
     d: int
     rigid: bool
     m_dynamic: int = 0
+    nonholonomic: bool = False
+
+    @property
+    def _kv(self) -> int:
+        """Size of the velocity block."""
+        return self.n if self.nonholonomic else self.n * self.d
 
     @property
     def size(self) -> int:
         """Length of the flat state vector."""
-        return 2 * self.n * self.d + (2 * self.n if self.rigid else 0) + self.m_dynamic
+        return self.n * self.d + self._kv + (2 * self.n if self.rigid else 0) + self.m_dynamic
 
     def pack(self, r, v, phi=None, w=None, zt=None) -> np.ndarray:
         """The flat state (size,); blocks with leading batch axes give (..., size).
@@ -61,7 +72,7 @@ class StateLayout:
         Parameters
         ----------
         r, v : (..., n, d) arrays [m], [m/s]
-            Positions and velocities.
+            Positions and velocities (v (..., n) forward speeds for nonholonomic robots).
         phi, w : (..., n) arrays [rad], [rad/s], optional
             Headings and turn rates (rigid bodies).
         zt : (..., m) array [m], optional
@@ -70,7 +81,7 @@ class StateLayout:
         blocks = [r, v] + ([phi, w] if self.rigid else []) + ([zt] if self.m_dynamic else [])
         blocks = [np.asarray(b, dtype=float) if isinstance(b, (list, tuple, int, float)) else b for b in blocks]
         xp = namespace(*blocks)
-        lead = tuple(blocks[1].shape[:-2])
+        lead = tuple(blocks[0].shape[:-2])
         out = xp.concat([xp.reshape(b, lead + (-1,)) for b in blocks], axis=-1)
         return out.astype(float, copy=False) if is_numpy(out) else out
 
@@ -89,8 +100,8 @@ class StateLayout:
         k = n * d
         lead = tuple(y.shape[:-1])
         r = xp.reshape(y[..., :k], lead + (n, d))
-        v = xp.reshape(y[..., k:2 * k], lead + (n, d))
-        o = 2 * k
+        o = k + self._kv
+        v = y[..., k:o] if self.nonholonomic else xp.reshape(y[..., k:o], lead + (n, d))
         phi = w = zt = None
         if self.rigid:
             phi, w = y[..., o:o + n], y[..., o + n:o + 2 * n]
@@ -107,7 +118,9 @@ class ClosedLoop:
 
     Parameters
     ----------
-    plant : PointMass or OmniRobot
+    plant : PointMass, OmniRobot, DiffDriveRobot or KinematicDiffDrive
+        Differential drives are controlled through their hand points (docs/diffdrive.md): the
+        laws see the hand points, the state holds the axle centres, headings and speeds.
     formation : FormationLaw
         The CbI law (static, or dynamic with zt as state).
     external : LeaderControl or PositionControl or None
@@ -118,15 +131,16 @@ class ClosedLoop:
         Agents that failed and stand still (a topology change): their state does not move.
     """
 
-    plant: PointMass | OmniRobot
+    plant: PointMass | OmniRobot | DiffDrive
     formation: FormationLaw
     external: LeaderControl | PositionControl | None = None
     orientation: OrientationControl | None = None
     stopped: tuple = ()
 
     def __post_init__(self):
-        if not isinstance(self.plant, (PointMass, OmniRobot)):
-            raise FormatrixTypeError(f"`plant` must be a PointMass or an OmniRobot, got {type(self.plant).__name__}")
+        if not isinstance(self.plant, (PointMass, OmniRobot, DiffDrive)):
+            raise FormatrixTypeError("`plant` must be a PointMass, an OmniRobot or a differential drive, "
+                                     f"got {type(self.plant).__name__}")
         if not isinstance(self.formation, FormationLaw):
             raise FormatrixTypeError(f"`formation` must be a FormationLaw, got {type(self.formation).__name__}")
         g = self.formation.graph
@@ -139,7 +153,10 @@ class ClosedLoop:
             raise FormatrixValueError(f"the VRS has {self.external.n} points, the graph has {g.n} agents")
         if isinstance(self.external, LeaderControl) and self.external.graph.n != g.n:
             raise FormatrixValueError("the leader control and the formation law use different graphs")
-        if self.plant.rigid_body and self.orientation is None:
+        if not self.plant.holonomic and self.orientation is not None:
+            raise FormatrixValueError("a differential drive takes no `orientation` control: under hand-point control "
+                                      "its heading is internal dynamics (docs/diffdrive.md)")
+        if self.plant.rigid_body and self.plant.holonomic and self.orientation is None:
             raise FormatrixValueError("an OmniRobot plant needs an `orientation` controller (OrientationControl)")
         if self.orientation is not None and not self.plant.rigid_body:
             raise FormatrixValueError("`orientation` control needs rigid-body robots (OmniRobot); point masses have no angle")
@@ -183,7 +200,8 @@ class ClosedLoop:
     @cached_property
     def layout(self) -> StateLayout:
         return StateLayout(n=self.graph.n, d=self.plant.d, rigid=self.plant.rigid_body,
-                           m_dynamic=self.graph.m if self.formation.dynamic else 0)
+                           m_dynamic=self.graph.m if self.formation.dynamic else 0,
+                           nonholonomic=not self.plant.holonomic)
 
     @property
     def masses(self) -> np.ndarray:
@@ -211,10 +229,11 @@ class ClosedLoop:
         """
         lay = self.layout
         r, v, phi, w, zt = lay.unpack(y)
-        fo = self.formation.evaluate(r, v, zt)
-        ext = self.external.evaluate(t, r, v) if self.external is not None else None
+        p, pdot = self.plant.controlled_points(r, v, phi, w)    # r, v themselves but for differential drives
+        fo = self.formation.evaluate(p, pdot, zt)
+        ext = self.external.evaluate(t, p, pdot) if self.external is not None else None
         u_r = fo["u"] if ext is None else fo["u"] + ext["nu"]
-        out = {"formation": fo, "external": ext, "u_r": u_r}
+        out = {"formation": fo, "external": ext, "u_r": u_r, "points": p, "point_velocities": pdot}
         ori = self.orientation.evaluate(t, phi, w) if self.orientation is not None else None
         commands = self.plant.inverse_dynamics(phi, v, w, u_r, None if ori is None else ori["u_phi"])
         if commands_only:
@@ -223,14 +242,16 @@ class ClosedLoop:
         if ori is not None:
             out.update(orientation=ori, torques=commands)
         out["commands"] = commands
+        rdot = self.plant.position_rates(phi, v)
         if self.stopped:
             # failed agents stand still: no motion of their positions or headings
             still = np.ones(lay.n)
             still[list(self.stopped)] = 0.0
-            v, acc = v * still[:, None], acc * still[:, None]
+            rdot, acc = rdot * still[:, None], acc * (still if lay.nonholonomic else still[:, None])
             if w is not None:
                 w, alpha = w * still, alpha * still
-        out["ydot"] = lay.pack(v, acc, w, alpha, fo["zdot"] if self.formation.dynamic else None)
+        out["alpha"] = alpha
+        out["ydot"] = lay.pack(rdot, acc, w, alpha, fo["zdot"] if self.formation.dynamic else None)
         out["acc"] = acc
         return out
 
@@ -299,9 +320,11 @@ class ClosedLoop:
             The dynamic law's controller state (default: on the Casimir leaf).
         """
         lay = self.layout
+        velocities, angular_velocities = self.plant.state_velocities(angles, velocities, angular_velocities)
         if lay.m_dynamic and zt is None:
             e = self.graph.edges
-            zt = np.linalg.norm(positions[e[:, 1]] - positions[e[:, 0]], axis=1) - self.formation.z_star
+            p = self.plant.controlled_points(positions, velocities, angles, angular_velocities)[0]
+            zt = np.linalg.norm(p[e[:, 1]] - p[e[:, 0]], axis=1) - self.formation.z_star
         return lay.pack(positions, velocities, angles, angular_velocities, zt)
 
     def diagnostics(self, t, y) -> dict:
@@ -329,6 +352,9 @@ class ClosedLoop:
         """
         s = self._step(t, Y)
         r, v, phi, w, _ = self.layout.unpack(Y)
+        if not self.plant.holonomic:    # the energies and powers of the hand points' point-mass dynamics
+            v = s["point_velocities"]
+            s["acc"] = self.plant.point_accelerations(phi, self.layout.unpack(Y)[1], w, s["acc"], s["alpha"])
         fo, ext = s["formation"], s["external"]
         m = self.masses
         kinetic = 0.5 * np.sum(m[:, None] * v**2, axis=(-2, -1))
@@ -349,7 +375,12 @@ class ClosedLoop:
             "power_balance_residual": dW - balance, "distances": fo["z"], "distance_errors": fo["zt"],
             "spring_forces": fo["f_r"], "ecb_forces": fo["f"], "nu": nu,
         }
-        if self.plant.rigid_body:
+        if not self.plant.holonomic:
+            d["hand_positions"] = s["points"]
+            d["hand_velocities"] = v
+            d["wheel_speeds"] = self.plant.wheel_speeds(self.layout.unpack(Y)[1], w)
+            d["wheel_commands"] = s["commands"]
+        elif self.plant.rigid_body:
             d["rotational_energy"] = 0.5 * np.sum(self.plant.rotational_inertia * w**2, axis=-1)
             d["wheel_torques"] = s["torques"]
             d["angle_error"] = s["orientation"]["angle_error"]

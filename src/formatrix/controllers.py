@@ -536,7 +536,7 @@ class PositionControl:
             Time (a batch: one time per sample).
         """
         p, v, acc = self.frame_position.evaluate(t)
-        xp = namespace(p)
+        xp = namespace(p, v, acc)    # a constant r_S is numpy, its zero rates JAX's under a JAX time
         S = self.shape
         p, v, acc = p[..., None, :], v[..., None, :], acc[..., None, :]
         if self.frame_angle is None:

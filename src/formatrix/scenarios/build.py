@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from ..agents import OmniRobot, PointMass
+from ..diffdrive import ROBOT_PRESETS, DiffDriveRobot, KinematicDiffDrive
 from ..closedloop import ClosedLoop
 from ..controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
 from ..couplings import BarrierSpring, CompositeCoupling, QuadraticSpring
@@ -27,7 +28,7 @@ from ..graph import Graph, complete_graph, henneberg_graph, triangular_lattice
 from ..references import ConstantReference, PaperPath, StackedReference, WaypointSpline
 from ..simulation import Deployment, InitialState, Problem, SolverOptions, TopologyChange
 from ..simulation.problem import check_topology_changes
-from .schema import (MAX_AGENTS, OMNI_KEYS, STRENGTH, AgentsConfig, ControllerConfig, DeploymentConfig, EcbConfig, EventConfig,
+from .schema import (DIFFDRIVE_KEYS, MAX_AGENTS, OMNI_KEYS, STRENGTH, AgentsConfig, ControllerConfig, DeploymentConfig, EcbConfig, EventConfig,
                      FromShapeConfig, GraphConfig, InitialConfig, OrientationConfig, ReferenceConfig, ScenarioConfig, ShapeConfig,
                      SimulationConfig)
 
@@ -125,9 +126,18 @@ def _build_team(agents: AgentsConfig, initial: InitialConfig, shape) -> list[str
 
 
 def _build_agents(cfg: AgentsConfig, n: int, shape):
-    """The plant: n omni robots, or n point masses in d dimensions."""
+    """The plant: n omni robots, n differential drives (a ``robot`` preset, the file's keys over it;
+    no wheel limits with ``saturation = false``) or n point masses in d dimensions."""
     with _ctx("[agents]", {"masses": "mass", "d": "dimension"}):
-        if cfg.model == "omni":
+        if cfg.model in DIFFDRIVE_KEYS:
+            keys = DIFFDRIVE_KEYS[cfg.model]
+            values = {k: v for k, v in ROBOT_PRESETS.get(cfg.robot, {}).items() if k in keys}
+            values.update({k: getattr(cfg, k) for k in keys if getattr(cfg, k) is not None})
+            if not cfg.saturation:
+                values.update({k: None for k in ("max_wheel_speed", "max_wheel_torque") if k in keys})
+            cls = DiffDriveRobot if cfg.model == "diffdrive" else KinematicDiffDrive
+            plant = cls(**values, n=n)
+        elif cfg.model == "omni":
             plant = OmniRobot(**{k: getattr(cfg, k) for k in OMNI_KEYS}, n=n)
         else:
             d = cfg.dimension if cfg.dimension is not None else (shape.shape[1] if shape is not None else 2)
@@ -252,8 +262,8 @@ def _build_initial(cfg: InitialConfig, plant, graph: Graph, shape) -> InitialSta
 
 
 def _build_orientation(cfg: OrientationConfig | None, plant) -> OrientationControl | None:
-    """The orientation PD of rigid-body robots (None for point masses)."""
-    if not plant.rigid_body:
+    """The orientation PD of rigid-body robots (None for point masses and differential drives)."""
+    if not plant.rigid_body or not plant.holonomic:
         return None
     target = np.radians(_per(cfg.target_deg, "[orientation].target_deg", plant.n))
     with _ctx("[orientation]", {"K_Pphi": "KP", "K_Dphi": "KD"}):

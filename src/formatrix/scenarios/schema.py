@@ -44,9 +44,12 @@ SCHEMA = {
     "": {"name": "str", "description": "str", "extends": "str", "agents": "table", "initial": "table",
          "graph": "table", "shape": "table", "ecb": "table", "controller": "table", "orientation": "table",
          "simulation": "table", "outputs": "table", "events": "list", "deployment": "table", "unset": "list"},
-    "agents": {"names": "list", "count": "int", "model": ("omni", "point_mass"), "dimension": "int",
-               "mass": "numbers", "base_mass": "numbers", "arm": "numbers", "wheel_radius": "numbers",
-               "base_inertia": "numbers", "wheel_inertia": "numbers"},
+    "agents": {"names": "list", "count": "int", "model": ("omni", "point_mass", "diffdrive", "diffdrive_kinematic"),
+               "dimension": "int", "mass": "numbers", "base_mass": "numbers", "arm": "numbers",
+               "wheel_radius": "numbers", "base_inertia": "numbers", "wheel_inertia": "numbers",
+               "robot": ("turtlebot3-burger", "gritsbot"), "yaw_inertia": "numbers", "track_width": "numbers",
+               "hand_offset": "numbers", "max_wheel_speed": "numbers", "max_wheel_torque": "numbers",
+               "saturation": "bool"},
     "initial": {"positions": _ANY, "velocities": "matrix", "angles_deg": "numbers",
                 "angular_velocities": "numbers", "zt": "numbers"},
     "initial.positions": {"from_shape": "bool", "scale": "number", "rotation_deg": "number", "offset": "numbers",
@@ -80,6 +83,13 @@ SCHEMA = {
 REFERENCE_KEYS = {"paper_path": ("start", "displacement", "amplitude", "duration"), "constant": ("value",),
                   "waypoints": ("times", "points")}
 OMNI_KEYS = ("base_mass", "arm", "wheel_radius", "base_inertia", "wheel_inertia")
+#: The keys of each differential-drive model (``robot`` presets fill the physical ones).
+DIFFDRIVE_KEYS = {"diffdrive": ("mass", "yaw_inertia", "wheel_radius", "track_width", "wheel_inertia", "hand_offset",
+                                "max_wheel_speed", "max_wheel_torque"),
+                  "diffdrive_kinematic": ("mass", "wheel_radius", "track_width", "hand_offset", "max_wheel_speed")}
+#: The keys a differential drive needs when no ``robot`` preset is named.
+DIFFDRIVE_REQUIRED = {"diffdrive": ("mass", "yaw_inertia", "wheel_radius", "track_width", "wheel_inertia"),
+                      "diffdrive_kinematic": ("mass", "wheel_radius", "track_width")}
 #: The strength parameter of each Hamiltonian.
 STRENGTH = {"barrier": "mu", "quadratic": "stiffness"}
 
@@ -98,7 +108,11 @@ class AgentsConfig:
 
     ``mass`` [kg] for point masses; ``base_mass`` [kg], ``arm`` L [m], ``wheel_radius`` R [m],
     ``base_inertia`` I_b [kg m^2], ``wheel_inertia`` J_r [kg m^2] for omni robots (the other
-    model's keys are None).
+    model's keys are None). Differential drives (``diffdrive``, ``diffdrive_kinematic``):
+    ``robot`` (a preset of published specifications), ``mass`` [kg], ``yaw_inertia`` [kg m^2],
+    ``wheel_radius`` [m], ``track_width`` [m], ``wheel_inertia`` [kg m^2], ``hand_offset`` l [m],
+    ``max_wheel_speed`` [rad/s], ``max_wheel_torque`` [N m] and ``saturation`` (the limits on,
+    default True).
     """
 
     names: tuple[str, ...] | None = None
@@ -111,6 +125,13 @@ class AgentsConfig:
     wheel_radius: Numbers | None = None
     base_inertia: Numbers | None = None
     wheel_inertia: Numbers | None = None
+    robot: str | None = None
+    yaw_inertia: Numbers | None = None
+    track_width: Numbers | None = None
+    hand_offset: Numbers | None = None
+    max_wheel_speed: Numbers | None = None
+    max_wheel_torque: Numbers | None = None
+    saturation: bool = True
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -468,6 +489,25 @@ def _parse_agents(t: dict) -> AgentsConfig:
     if "count" in t and names is not None and t["count"] != len(names):
         raise ScenarioError(f"[agents].count = {t['count']} but [agents].names lists {len(names)} agents")
     model = t.get("model", "point_mass")
+    dd = DIFFDRIVE_KEYS.get(model, ())
+    for k in set(SCHEMA["agents"]) - {"names", "count", "model", "dimension"} - set(OMNI_KEYS) - {"mass"}:
+        if k in t and not dd:
+            raise ScenarioError(f"[agents].{k} applies to the differential drives only (model = 'diffdrive' or "
+                                f"'diffdrive_kinematic'), not to model {model!r}")
+    if dd:
+        for k in sorted(set(t) - set(dd) - {"names", "count", "model", "robot", "saturation"}):
+            raise ScenarioError(f"[agents].{k} does not apply to model {model!r} (its keys: robot, "
+                                f"{', '.join(dd)}, saturation)")
+        if "hand_offset" not in t:
+            raise ScenarioError("[agents].hand_offset is required: the distance l [m] of the controlled hand point "
+                                "ahead of the axle (docs/diffdrive.md)")
+        if "robot" not in t:
+            for k in DIFFDRIVE_REQUIRED[model]:
+                if k not in t:
+                    raise ScenarioError(f"[agents].{k} is required (or name a `robot` preset: "
+                                        f"{', '.join(SCHEMA['agents']['robot'])})")
+        return AgentsConfig(names=names, count=t.get("count"), model=model, robot=t.get("robot"),
+                            saturation=t.get("saturation", True), **{k: _opt(t, k, "[agents]") for k in dd})
     if model == "omni":
         for k in ("mass", "dimension"):
             if k in t:
@@ -683,15 +723,26 @@ def _check_together(cfg: ScenarioConfig) -> None:
     if isinstance(cfg.initial.positions, FromShapeConfig) and not shape:
         raise ScenarioError("[initial.positions] as a table needs from_shape = true and a [shape]")
     omni = cfg.agents.model == "omni"
+    diffdrive = cfg.agents.model in DIFFDRIVE_KEYS
+    if diffdrive and cfg.orientation is not None:
+        raise ScenarioError("[orientation] does not apply to differential drives: under hand-point control the "
+                            "heading is internal dynamics, no orientation target can be held (docs/diffdrive.md); "
+                            "remove [orientation] (`unset = [\"orientation\"]` in a file that extends one)")
+    w0 = cfg.initial.angular_velocities
+    if diffdrive and w0 is not None and any(w != 0.0 for w in (w0 if isinstance(w0, tuple) else (w0,))):
+        raise ScenarioError("[initial].angular_velocities does not apply to differential drives: the yaw rate "
+                            "follows from the hand point's velocity, give [initial].velocities of the hand points")
+    if diffdrive:
+        omni = True    # headings are states; the orientation PD is what they lack
     if not omni and (cfg.initial.angles_deg is not None or cfg.initial.angular_velocities is not None):
         raise ScenarioError("[initial].angles_deg / angular_velocities need rigid-body robots ([agents].model = 'omni')")
     if cfg.initial.zt is not None and cfg.ecb.law != "dynamic":
         raise ScenarioError("[initial].zt is the controller state of the dynamic law; set [ecb].law = 'dynamic'")
-    if omni:
+    if omni and not diffdrive:
         for k in ("KP", "KD"):
             if cfg.orientation is None or getattr(cfg.orientation, k) is None:
                 raise ScenarioError(f"[orientation].{k} is required")
-    elif cfg.orientation is not None:
+    elif cfg.orientation is not None and not diffdrive:
         raise ScenarioError("[orientation] needs rigid-body robots ([agents].model = 'omni')")
     if cfg.controller.type == "position" and not shape:
         raise ScenarioError("position control needs the VRS: give [shape].positions")

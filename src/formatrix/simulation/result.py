@@ -156,7 +156,7 @@ class Result:
         t = np.asarray(t, dtype=float)
         Y = np.asarray(Y, dtype=float).reshape(len(t), lay.size)
         R_, V_, phi_, w_, zt_ = lay.unpack(Y)
-        R, V = np.array(R_), np.array(V_)
+        R, V = np.array(R_), np.array(cl.plant.position_rates(phi_, V_))
         coords = {"time": ("time", t, {"units": "s"}), "agent": ("agent", np.arange(n)),
                   "axis": ("axis", axes), "edge": ("edge", np.arange(g.m)),
                   "agent_name": ("agent", [g.label(i) for i in range(n)]),
@@ -166,6 +166,8 @@ class Result:
         if lay.rigid:
             dv["angles"] = (("time", "agent"), np.array(phi_), {"units": "rad"})
             dv["angular_velocities"] = (("time", "agent"), np.array(w_), {"units": "rad/s"})
+        if lay.nonholonomic:
+            dv["speeds"] = (("time", "agent"), np.array(V_), {"units": "m/s"})
         if lay.m_dynamic:
             dv["controller_zt"] = (("time", "edge"), np.array(zt_), {"units": "m"})
         ser = _series(cl, t, Y) if segments is None else _segment_series(segments, t, Y, g.m)
@@ -185,6 +187,14 @@ class Result:
             coords["wheel"] = ("wheel", [1, 2, 3])
             dv["wheel_torques"] = (("time", "agent", "wheel"), ser["wheel_torques"], {"units": "N m"})
             dv["angle_error"] = (("time", "agent"), ser["angle_error"], {"units": "rad"})
+        if "hand_positions" in ser:
+            coords["side"] = ("side", ["left", "right"])
+            dv["hand_positions"] = (("time", "agent", "axis"), ser["hand_positions"], {"units": "m"})
+            dv["hand_velocities"] = (("time", "agent", "axis"), ser["hand_velocities"], {"units": "m/s"})
+            dv["wheel_speeds"] = (("time", "agent", "side"), ser["wheel_speeds"], {"units": "rad/s"})
+            kind = cl.plant.commands_kind
+            dv[kind if kind == "wheel_torques" else "wheel_accelerations"] = (
+                ("time", "agent", "side"), ser["wheel_commands"], {"units": "N m" if kind == "wheel_torques" else "rad/s^2"})
         if "leader_error" in ser:
             coords["leader_component"] = ("leader_component", ["x", "y", "alpha"])
             dv["leader_error"] = (("time", "leader_component"), ser["leader_error"], {"units": "m, m, rad"})
@@ -196,7 +206,8 @@ class Result:
             k = np.shape(sampled_commands)[-1]
             coords["actuator"] = ("actuator", np.arange(1, k + 1))
             dv["sampled_commands"] = (("time", "agent", "actuator"), np.asarray(sampled_commands, dtype=float),
-                                      {"units": "N m" if lay.rigid else "N"})
+                                      {"units": "N" if cl.plant.commands_kind == "forces" else
+                                       "N m" if cl.plant.commands_kind == "wheel_torques" else "rad/s^2"})
         meta = _typed_metadata(cl, t, float(problem.t_end), coords, dv)
         # all-pairs minimum distance per sample
         mp = _pair_minima(R)
@@ -214,7 +225,7 @@ class Result:
                            "distance": float(mp[-1, 0])})
         attrs = {
             "name": problem.name, "status": status, "message": message, "controller": cl.kind,
-            "plant": "omni" if lay.rigid else "point_mass", "dynamic_formation_law": int(bool(lay.m_dynamic)),
+            "plant": cl.plant.params()["model"], "dynamic_formation_law": int(bool(lay.m_dynamic)),
             "t_end_requested": float(problem.t_end), "collision_distance": float(problem.collision_distance),
             "events": json.dumps(events), "solver_stats": json.dumps(stats),
             "config": json.dumps(problem.config, default=_json_default),
@@ -238,6 +249,10 @@ class Result:
     positions = _view("positions", "Positions (n_t, n, d) [m].")
     velocities = _view("velocities", "Velocities (n_t, n, d) [m/s].")
     angles = _view("angles", "Headings (n_t, n) [rad] (rigid bodies only).")
+    speeds = _view("speeds", "Forward speeds (n_t, n) [m/s] (differential drives only).")
+    hand_positions = _view("hand_positions", "The controlled hand points (n_t, n, 2) [m] (differential drives only).")
+    hand_velocities = _view("hand_velocities", "The hand points' velocities (n_t, n, 2) [m/s] (differential drives only).")
+    wheel_speeds = _view("wheel_speeds", "Wheel speeds (left, right) (n_t, n, 2) [rad/s] (differential drives only).")
     angular_velocities = _view("angular_velocities", "Turn rates (n_t, n) [rad/s] (rigid bodies only).")
     distances = _view("distances", "Edge lengths z (n_t, m) [m].")
     distance_errors = _view("distance_errors", "Edge length errors zt = z - z* (n_t, m) [m].")
@@ -426,7 +441,13 @@ def _typed_metadata(cl: ClosedLoop, t, t_end: float, coords: dict, dv: dict) -> 
         dv["reference_path"] = (("path_time", "plane"), path, {"units": "m"})
         coords["plane"] = ("plane", plane[:path.shape[1]])
     if cl.plant.rigid_body:
-        dv["body_radius"] = (("agent",), np.asarray(cl.plant.arm, dtype=float), {"units": "m"})
+        dv["body_radius"] = (("agent",), np.asarray(cl.plant.body_radius, dtype=float), {"units": "m"})
+    if not cl.plant.holonomic:
+        for key, unit in (("hand_offset", "m"), ("track_width", "m"), ("wheel_radius", "m"),
+                          ("max_wheel_speed", "rad/s"), ("max_wheel_torque", "N m")):
+            value = getattr(cl.plant, key, None)
+            if value is not None:
+                dv[key] = (("agent",), np.asarray(value, dtype=float), {"units": unit})
     return attrs
 
 
