@@ -287,7 +287,7 @@ class ClosedLoop:
         lay = self.layout
         r, v, phi, w, _ = lay.unpack(y)
         acc, alpha = self.plant.dynamics(phi, v, w, commands)
-        return lay.pack(v, acc, w, alpha)
+        return lay.pack(self.plant.position_rates(phi, v), acc, w, alpha)
 
     def rhs(self, t, y, external_forces=None) -> np.ndarray:
         """``dy/dt`` at time t [s] and flat state y (or a batch: t (B,), y (B, size)); optional

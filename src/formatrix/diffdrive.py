@@ -29,9 +29,9 @@ Two plants share that geometry and that law (:meth:`DiffDrive.inverse_dynamics`)
   integrates the commanded wheel speeds (a dynamic extension: ``v``, ``omega`` of the state are
   the commanded speeds, followed exactly by the robot) and its command is their rate.
 
-Wheel limits: ``max_wheel_speed`` [rad/s] (both plants) brakes the commanded wheel
-accelerations within ``SPEED_BAND`` of the limit, to zero at it (a continuous governor:
-wheel speeds that start within the limit stay within it for the kinematic plant);
+Wheel limits: ``max_wheel_speed`` [rad/s] (both plants) bounds each commanded wheel
+acceleration by ``SPEED_RATE`` times the wheel's headroom to its limit (a Lipschitz governor:
+wheel speeds that start within the limit stay within it);
 ``max_wheel_torque`` [N m] (dynamic plant) clips the torques.
 """
 
@@ -46,11 +46,14 @@ from ._backend import namespace, pytree, stack
 from .exceptions import FormatrixValueError
 from .graph import _count
 
-__all__ = ["DiffDriveRobot", "KinematicDiffDrive", "ROBOT_PRESETS", "SPEED_BAND"]
+__all__ = ["DiffDriveRobot", "KinematicDiffDrive", "ROBOT_PRESETS", "SPEED_RATE"]
 
-#: Fraction of the wheel-speed limit over which the governor brakes the wheel accelerations
-#: that push a wheel towards its limit (linearly from 1 to 0 at the limit).
-SPEED_BAND = 0.05
+#: Rate [1/s] of the wheel-speed governor: a wheel's acceleration towards its limit is at most
+#: ``SPEED_RATE`` times its headroom, ``|alpha| <= SPEED_RATE (w_max -+ w)``: a wheel approaches its
+#: limit with the time constant ``1 / SPEED_RATE`` and never passes it (past it by a solver's error,
+#: the bound turns negative and pulls it back); the bound is Lipschitz, so adaptive solvers keep
+#: their step (a bound that falls to zero within a narrow band instead is stiff).
+SPEED_RATE = 50.0
 
 #: Published specifications (docs/diffdrive.md cites each value; "estimate" marks the values
 #: no specification gives). Keys are the constructor's parameters.
@@ -213,13 +216,12 @@ class DiffDrive:
         return self._commands(vdot, wdot)
 
     def _govern(self, xp, v, w, vdot, wdot):
-        """Brake each wheel's acceleration that pushes it towards its speed limit within the band."""
+        """Bound each wheel's acceleration by SPEED_RATE times its headroom to the speed limit."""
         R, half = self.wheel_radius, 0.5 * self.track_width
         speeds = ((v - half * w) / R, (v + half * w) / R)
         accels = ((vdot - half * wdot) / R, (vdot + half * wdot) / R)
-        lim, band = self.max_wheel_speed, SPEED_BAND * self.max_wheel_speed
-        # past the limit (by the solver's error) the factor turns negative and brings the wheel back
-        left, right = (a * xp.clip((lim - xp.sign(a) * om) / band, -1.0, 1.0) for om, a in zip(speeds, accels))
+        lim = self.max_wheel_speed
+        left, right = (xp.clip(a, -SPEED_RATE * (lim + om), SPEED_RATE * (lim - om)) for om, a in zip(speeds, accels))
         return 0.5 * R * (left + right), R * (right - left) / self.track_width
 
     def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None):

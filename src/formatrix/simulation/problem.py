@@ -242,7 +242,9 @@ class Problem:
     def as_point_masses(self, **changes) -> "Problem":
         """The same problem with its robots replaced by point masses of their translational mass
         (no headings, no orientation control); ``changes`` replace further fields (``t_end=...``).
-        For omni bases under inverse dynamics the positions then follow the same law.
+        For omni bases under inverse dynamics the positions then follow the same law; differential
+        drives are replaced by point masses at their hand points (started with the hand points'
+        velocities), which follow the same law as the hand points under feedback linearisation.
 
         Parameters
         ----------
@@ -256,6 +258,10 @@ class Problem:
         cl = self.closed_loop
         loop = dataclasses.replace(cl, plant=PointMass(masses=cl.masses, n=cl.graph.n, d=cl.plant.d), orientation=None)
         ini = dataclasses.replace(self.initial, angles=None, angular_velocities=None)
+        if not cl.plant.holonomic:
+            r, v, phi, w, _ = cl.layout.unpack(self.y0())
+            p, pdot = cl.plant.controlled_points(r, v, phi, w)
+            ini = dataclasses.replace(ini, positions=p, velocities=pdot)
         return dataclasses.replace(self, closed_loop=loop, initial=ini, **changes)
 
     def y0(self) -> np.ndarray:
