@@ -172,3 +172,26 @@ def test_jax_engine_runs_the_same_rhs():
     assert np.abs(a.wheel_speeds).max() > 0.99 * ROBOT_PRESETS["turtlebot3-burger"]["max_wheel_speed"]
     np.testing.assert_allclose(b.positions, a.positions, atol=1e-9)
     np.testing.assert_allclose(b.angles, a.angles, atol=1e-8)
+
+
+def test_controller_alone_gives_wheel_commands():
+    """fx.controller: a dynamic team's wheel torques (n, 2) are ClosedLoop.commands; a kinematic
+    team's wheel speeds come from the commanded speeds it integrates (explicit Euler between steps)."""
+    sc = fx.load_scenario("turtlebot-square")
+    cl, y0 = sc.problem.closed_loop, sc.problem.y0()
+    r, s, th, w, _ = cl.layout.unpack(y0)
+    ctl = fx.controller(sc, engine="numpy")
+    assert (ctl.commands_kind, ctl.commands_shape) == ("wheel_torques", (4, 2))
+    tau = ctl.step(0.0, {"positions": r, "angles": th, "speeds": s, "angular_velocities": w})
+    np.testing.assert_array_equal(tau, cl.commands(0.0, y0))
+    with pytest.raises(fx.FormatrixValueError, match="speeds"):
+        ctl.step(0.1, positions=r, angles=th, velocities=np.zeros((4, 2)), angular_velocities=w)
+    kin = fx.load_scenario("turtlebot-square", overrides={"agents": {"model": "diffdrive_kinematic"}})
+    kl, k0 = kin.problem.closed_loop, kin.problem.y0()
+    kc = fx.controller(kin, engine="numpy")
+    assert (kc.commands_kind, kc.commands_shape) == ("wheel_speeds", (4, 2))
+    np.testing.assert_array_equal(kc.step(0.0, positions=r, angles=th), np.zeros((4, 2)))
+    dt = 0.02
+    y1 = k0 + dt * kl.rhs(0.0, k0)
+    _, s1, _, w1, _ = kl.layout.unpack(y1)
+    np.testing.assert_allclose(kc.step(dt, positions=r, angles=th), kl.plant.wheel_speeds(s1, w1), rtol=1e-12, atol=1e-15)
