@@ -138,6 +138,8 @@ CASES = [
      lambda: fx.load_scenario("turtlebot-square", overrides={"agents": {"max_wheel_speed": -1.0}}), E.ScenarioError),
     ("orientation targets for differential drives", "an [orientation] table with `model = \"diffdrive\"`",
      lambda: fx.load_scenario("turtlebot-square", overrides={"orientation": {"KP": 1.0, "KD": 1.0}}), E.ScenarioError),
+    ("linearising a differential drive", "fx.linearize(turtlebot-square)",
+     lambda: fx.linearize(fx.load_scenario("turtlebot-square")), E.FormatrixValueError),
     ("initial yaw rate of a differential drive", "`angular_velocities = 1` in [initial] of turtlebot-square",
      lambda: fx.load_scenario("turtlebot-square", overrides={"initial": {"angular_velocities": 1.0}}), E.ScenarioError),
 ]

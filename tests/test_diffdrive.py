@@ -195,3 +195,19 @@ def test_controller_alone_gives_wheel_commands():
     y1 = k0 + dt * kl.rhs(0.0, k0)
     _, s1, _, w1, _ = kl.layout.unpack(y1)
     np.testing.assert_allclose(kc.step(dt, positions=r, angles=th), kl.plant.wheel_speeds(s1, w1), rtol=1e-12, atol=1e-15)
+
+
+def test_figures_draw_the_differential_drives(tmp_path):
+    """write_figures adds the wheel-speed figure; the plane draws hand points and two wheels per robot."""
+    import formatrix.plots as fp
+
+    res = fx.simulate(_load("turtlebot-square", t_end=2.0))
+    paths = fp.write_figures(res, tmp_path)
+    assert any(p.endswith("wheel_speeds.png") for p in paths) and any("plane_t=2s" in p for p in paths)
+    fig = fp.plot_plane(res, 2.0)
+    ax = fig.axes[0]
+    wheels = [c for c in ax.collections if c.get_linewidth()[0] == 2.2][0]
+    assert len(wheels.get_segments()) == 2 * 4
+    np.testing.assert_allclose(np.linalg.norm(np.diff(wheels.get_segments()[0], axis=0)), 2 * 0.033)
+    with pytest.raises(fx.FormatrixValueError, match="no differential-drive"):
+        fp.plot_wheel_speeds(fx.simulate(fx.load_scenario("paper-leader", overrides={"simulation": {"t_end": 0.2}})))

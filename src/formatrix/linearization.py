@@ -280,6 +280,11 @@ def linearization(scenario_or_problem, state=None, *, t: float = 0.0, exact: boo
     """
     problem, shape = _problem_of(scenario_or_problem)
     cl = scenario_or_problem if problem is None else problem.closed_loop
+    if not cl.plant.holonomic:
+        raise FormatrixValueError(
+            "linearisation needs holonomic robots; a differential drive's heading is neutral internal dynamics "
+            "(any heading is an equilibrium): linearise its hand points, which follow the point-mass closed loop "
+            "exactly under feedback linearisation: `problem.as_point_masses()` (docs/diffdrive.md)")
     lay = cl.layout
     if not math.isfinite(t):
         raise FormatrixValueError(f"`t` must be a finite time [s], got {t}")

@@ -10,7 +10,8 @@ for a run that stopped early, its status.
 
 * leader control: ``x(t)``, ``y(t)``, ``zt(t)``, ``at(t)``, the plane at 2.5, 10, 30, 60 s;
 * position control: ``|rt|(t)``, ``zt(t)``, ``z(t)``, ``|omega|(t)``, the plane at 4, 10, 30, 80 s;
-* every run: energies and the Lyapunov function.
+* every run: energies and the Lyapunov function; differential drives: the wheel speeds (and
+  torques) against their limits.
 
 (The snapshot times come from ``dataset.attrs["snapshot_times"]`` when the run set them.)
 """
@@ -48,6 +49,7 @@ __all__ = [
     "plot_plane",
     "plot_slowest_mode",
     "plot_sampled_commands",
+    "plot_wheel_speeds",
     "plot_margins",
     "write_figures",
     "DEFAULT_SNAPSHOTS",
@@ -370,6 +372,43 @@ def plot_sampled_commands(result, *, t_max: float | None = 10.0) -> Figure:
     return fig
 
 
+@_styled
+def plot_wheel_speeds(result) -> Figure:
+    """A differential-drive team's wheel speeds [rad/s] against time, each robot's left (solid) and
+    right (dashed) wheel, with the wheel-speed limit; below, the wheel torques [N m] and their
+    limit (dynamic robots) or the commanded wheel accelerations [rad/s^2] (kinematic ones)."""
+    ds = result.dataset
+    if "wheel_speeds" not in ds:
+        raise FormatrixValueError("this run has no differential-drive robots: no wheel speeds to draw")
+    second = "wheel_torques" if "wheel_torques" in ds and "wheel_accelerations" not in ds else "wheel_accelerations"
+    fig = Figure(figsize=(6.4, 5.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax, bx = fig.subplots(2, 1, sharex=True)
+    t, names = result.t, result.agent_names
+    for a, key, limit_key in ((ax, "wheel_speeds", "max_wheel_speed"), (bx, second, "max_wheel_torque")):
+        values = ds[key].values
+        for i in range(values.shape[1]):
+            a.plot(t, values[:, i, 0], color=agent_color(i), lw=1.0, label=f"robot {names[i]} left")
+            a.plot(t, values[:, i, 1], color=agent_color(i), lw=1.0, ls="--", label=f"robot {names[i]} right")
+        if limit_key in ds and key != "wheel_accelerations":
+            lim = float(np.max(ds[limit_key].values))
+            for sign in (1.0, -1.0):
+                a.axhline(sign * lim, color="0.2", ls=":", lw=1.1, label="limit" if sign > 0 else None)
+        _time_axis(a, result)
+    ax.set_xlabel("")
+    ax.set_ylabel(r"wheel speed $\dot\varphi$ [rad/s]")
+    bx.set_ylabel("wheel torque $\\tau$ [N m]" if second == "wheel_torques" else
+                  r"wheel acceleration command [rad/s$^2$]")
+    ax.set_title(_title(result, "wheel speeds and their limits"))
+    handles, labels = ax.get_legend_handles_labels()
+    if len(handles) > 13:   # many robots: the styles, not every robot
+        handles = [Line2D([], [], color="0.3", lw=1.0), Line2D([], [], color="0.3", lw=1.0, ls="--"),
+                   Line2D([], [], color="0.2", ls=":", lw=1.1)]
+        labels = ["left wheels (robot colours)", "right wheels", "limit"]
+    fig.legend(handles, labels, loc="outside right center", handlelength=1.8, fontsize=7.5)
+    return fig
+
+
 _FACTOR_LABELS = {"delay": "delay [s]", "rate": "sample rate [Hz]", "noise_position": "position noise (std) [m]",
                   "loss": "message loss probability"}
 
@@ -481,6 +520,13 @@ class _Plane:
         self.names = result.agent_names
         self.edges = result.edges
         self.phi = result.angles if "angles" in result.dataset else None
+        ds = result.dataset
+        # differential drives: the formation acts on the hand points (edges, targets), the wheels sit
+        # on the axle at +-b/2
+        self.hand = ds["hand_positions"].values if "hand_positions" in ds else None
+        if self.hand is not None:
+            self.track = ds["track_width"].values
+            self.wheel_r = ds["wheel_radius"].values
         kind = result.controller
         self.targets = result.dataset["target_positions"].values if kind == "position" else None
         self.leader_target = leader_target(result)[:, :2] if kind == "leader" else None
@@ -491,7 +537,7 @@ class _Plane:
 
         # limits fixed over the run (snapshots comparable, no rescaling in the animation)
         if limits is None:
-            limits = _plane_limits(self.r, self.targets, self.leader_target, self.formation, path)
+            limits = _plane_limits(self.r, self.hand, self.targets, self.leader_target, self.formation, path)
         (x0, x1), (y0, y1) = limits
         ax.set_xlim(x0, x1)
         ax.set_ylim(y0, y1)
@@ -506,7 +552,7 @@ class _Plane:
         handles.append((Line2D([], [], color="0.4", lw=1.0, alpha=0.6), "path travelled"))
         self.edge_lines = LineCollection([], colors="0.55", linewidths=0.8, zorder=2)
         ax.add_collection(self.edge_lines)
-        handles.append((Line2D([], [], color="0.55", lw=0.8), "ECB edges"))
+        handles.append((Line2D([], [], color="0.55", lw=0.8), "ECB edges" + (" (hand points)" if self.hand is not None else "")))
         # hollow rings (data units, a little wider than a body: on target they circle it):
         # the VRS points of position control, or leader control's desired formation
         self.ring_pos = self.targets if self.targets is not None else self.formation
@@ -533,6 +579,11 @@ class _Plane:
         if self.phi is not None:
             ax.add_collection(self.headings)
             ax.add_collection(self.wheels)
+        self.hand_art = None
+        if self.hand is not None:
+            self.hand_art = ax.plot([], [], ls="", marker="o", ms=3.5, color="k", zorder=6)[0]
+            handles.append((Line2D([], [], ls="", marker="o", ms=3.5, color="k"), "hand points $p$ (controlled)"))
+            handles.append((Line2D([], [], color="k", lw=2.2), "wheels (differential drive)"))
         stroke = [patheffects.withStroke(linewidth=2.5, foreground="white")]
         self.labels = [ax.annotate(self.names[i], tuple(self.r[0, i]), xytext=(6, 6), textcoords="offset points",
                                    color=colors[i], fontsize=9, fontweight="bold", zorder=7, path_effects=stroke,
@@ -554,6 +605,8 @@ class _Plane:
             arts.append(self.leader_art)
         if self.phi is not None:
             arts += [self.headings, self.wheels]
+        if self.hand_art is not None:
+            arts.append(self.hand_art)
         return arts
 
     def update(self, k: int) -> None:
@@ -562,12 +615,15 @@ class _Plane:
             self.trails[i].set_data(self.r[: k + 1, i, 0], self.r[: k + 1, i, 1])
             self.bodies[i].center = (r[i, 0], r[i, 1])
             self.labels[i].xy = (r[i, 0], r[i, 1])
-        self.edge_lines.set_segments(np.stack([r[self.edges[:, 0]], r[self.edges[:, 1]]], axis=1))
+        ends = r if self.hand is None else self.hand[k]
+        self.edge_lines.set_segments(np.stack([ends[self.edges[:, 0]], ends[self.edges[:, 1]]], axis=1))
         for i, ring in enumerate(self.rings):
             ring.center = (self.ring_pos[k, i, 0], self.ring_pos[k, i, 1])
         if self.leader_art is not None:
             self.leader_art.set_data([self.leader_target[k, 0]], [self.leader_target[k, 1]])
-        if self.phi is not None:
+        if self.hand is not None:
+            self._diffdrive(k, r)
+        elif self.phi is not None:
             phi = self.phi[k]
             R = self.R
             head = np.stack([r, r + 1.35 * R * np.column_stack([np.cos(phi), np.sin(phi)])], axis=1)
@@ -578,6 +634,19 @@ class _Plane:
             pos = r[:, None, :] + R * np.stack([np.cos(drive - np.pi / 2), np.sin(drive - np.pi / 2)], axis=-1)
             half = 0.28 * R * np.stack([np.cos(drive), np.sin(drive)], axis=-1)
             self.wheels.set_segments(np.stack([pos - half, pos + half], axis=2).reshape(-1, 2, 2))
+
+    def _diffdrive(self, k, r):
+        """A differential drive: the heading from the axle centre to beyond the hand point, the hand
+        point, two wheels of diameter 2 R along the heading at +-b/2 on the axle."""
+        phi, hand = self.phi[k], self.hand[k]
+        e = np.column_stack([np.cos(phi), np.sin(phi)])
+        ep = np.column_stack([-e[:, 1], e[:, 0]])
+        reach = np.maximum(np.linalg.norm(hand - r, axis=1), 1.35 * self.R)[:, None]
+        self.headings.set_segments(np.stack([r, r + reach * e], axis=1))
+        self.hand_art.set_data(hand[:, 0], hand[:, 1])
+        half = (self.wheel_r[:, None] * e)[:, None, :]
+        pos = r[:, None, :] + np.stack([0.5 * self.track[:, None] * ep, -0.5 * self.track[:, None] * ep], axis=1)
+        self.wheels.set_segments(np.stack([pos - half, pos + half], axis=2).reshape(-1, 2, 2))
 
 
 def _plane_limits(*series, pad: float = 0.8):
@@ -631,7 +700,8 @@ def _plane_figure(result, *, body_radius=None):
     """Figure, axes and :class:`_Plane` with a fixed layout (no layout engine: the axes box
     has the data's aspect, so the plane fills it; the same geometry for every frame)."""
     kind = result.controller
-    limits = _plane_limits(result.positions,
+    ds = result.dataset
+    limits = _plane_limits(result.positions, ds["hand_positions"].values if "hand_positions" in ds else None,
                            result.dataset["target_positions"].values if kind == "position" else None,
                            leader_target(result)[:, :2] if kind == "leader" else None,
                            leader_formation_target(result) if kind == "leader" else None,
@@ -773,6 +843,8 @@ def write_figures(result, folder, *, kind: str | None = None, dpi: int = 150) ->
     jobs += [("energies", lambda: plot_energies(result)), ("lyapunov", lambda: plot_lyapunov(result))]
     if "sampled_commands" in result.dataset:
         jobs.append(("sampled_commands", lambda: plot_sampled_commands(result)))
+    if "wheel_speeds" in result.dataset:
+        jobs.append(("wheel_speeds", lambda: plot_wheel_speeds(result)))
     paths = []
     for name, make in jobs:
         fig = make()
