@@ -140,6 +140,9 @@ CASES = [
      lambda: fx.load_scenario("turtlebot-square", overrides={"orientation": {"KP": 1.0, "KD": 1.0}}), E.ScenarioError),
     ("linearising a differential drive", "fx.linearize(turtlebot-square)",
      lambda: fx.linearize(fx.load_scenario("turtlebot-square")), E.FormatrixValueError),
+    ("discrete gradient for differential drives", "`method = \"discrete-gradient\"` in turtlebot-square",
+     lambda: fx.simulate(fx.load_scenario("turtlebot-square", overrides={"simulation": {"method": "discrete-gradient"}})),
+     E.FormatrixValueError),
     ("initial yaw rate of a differential drive", "`angular_velocities = 1` in [initial] of turtlebot-square",
      lambda: fx.load_scenario("turtlebot-square", overrides={"initial": {"angular_velocities": 1.0}}), E.ScenarioError),
 ]

@@ -202,7 +202,7 @@ def test_figures_draw_the_differential_drives(tmp_path):
     import formatrix.plots as fp
 
     res = fx.simulate(_load("turtlebot-square", t_end=2.0))
-    paths = fp.write_figures(res, tmp_path)
+    paths = fp.write_figures(res, tmp_path, dpi=40)
     assert any(p.endswith("wheel_speeds.png") for p in paths) and any("plane_t=2s" in p for p in paths)
     fig = fp.plot_plane(res, 2.0)
     ax = fig.axes[0]

@@ -218,7 +218,7 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
             res = simulate(dataclasses.replace(problem, initial=initials[q]))
             status[q], message[q] = res.status, res.message
             t_final[q] = res.t[-1]
-            Y_final[q] = lay.pack(res.positions[-1], res.velocities[-1],
+            Y_final[q] = lay.pack(res.positions[-1], res.speeds[-1] if lay.nonholonomic else res.velocities[-1],
                                   res.angles[-1] if lay.rigid else None,
                                   res.angular_velocities[-1] if lay.rigid else None,
                                   res.dataset["controller_zt"].values[-1] if lay.m_dynamic else None)
@@ -255,7 +255,7 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
     wall = time.perf_counter() - wall0
     summaries = _summaries(problem, t_final, Y_final, status, message, mp, mpt, nsteps)
     r, v, phi, w, _ = lay.unpack(Y_final)
-    final = {"t": t_final, "positions": np.array(r), "velocities": np.array(v)}
+    final = {"t": t_final, "positions": np.array(r), "velocities": np.array(cl.plant.position_rates(phi, v))}
     if lay.rigid:
         final["angles"], final["angular_velocities"] = np.array(phi), np.array(w)
     return BatchResult(summaries=summaries, final=final, results=results, engine=engine, wall_time_s=wall,

@@ -32,6 +32,9 @@ def _closed_loop(scenario_or_loop) -> ClosedLoop:
     cl = closed_loop_of(scenario_or_loop, "make_torque_law")
     if not cl.plant.rigid_body:
         raise FormatrixValueError("wheel torques exist for omni-wheel robots only; this team is point masses")
+    if not cl.plant.holonomic:
+        raise FormatrixValueError("make_torque_law takes omni-wheel teams (q = (x, y, phi)); for differential drives "
+                                  "use fx.controller, which measures axle centres, headings and forward speeds")
     if cl.formation.dynamic:
         raise FormatrixValueError("the real-time law implements the static formation law (zt = F(r) r - z*); "
                                   "the dynamic law's controller state zt needs a stateful controller")

@@ -73,6 +73,9 @@ class DiscreteGradient(OdeSolver):
                  first_step=None, **extraneous):
         if extraneous:
             raise FormatrixValueError(f"the discrete-gradient method takes no options {sorted(extraneous)}")
+        if not closed_loop.plant.holonomic:
+            raise FormatrixValueError("`method = \"discrete-gradient\"` integrates the holonomic robots' (r, v) "
+                                      "form; a differential drive's state holds speeds and headings (use DOP853)")
         if closed_loop.formation.dynamic:
             raise FormatrixValueError("`method = \"discrete-gradient\"` covers the static formation law; the dynamic "
                                       "law keeps its spring energy in the controller state zt (use DOP853)")
