@@ -1,7 +1,7 @@
 """Shared fixtures: short real runs of the paper's three scenarios (3 s, cached per session).
 
 The closed loops are built here from the library's parts exactly as
-``shared/paper_scenarios.md`` defines them (independently of the scenario files), with
+``docs/paper_scenarios.md`` defines them (independently of the scenario files), with
 ``t_end = 3 s`` and a 0.05 s output grid, so that plots, the animation and the report are
 tested on real results in a few seconds.
 """

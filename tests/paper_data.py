@@ -1,5 +1,5 @@
 """The paper's scenario data, once, for every test: the tests' own copy of
-``shared/paper_scenarios.md`` (independent of the built-in scenario files, which
+``docs/paper_scenarios.md`` (independent of the built-in scenario files, which
 ``test_scenarios.py`` checks against it).
 
 Agents are 0-based here unless a name says 1-based; lengths [m], angles [rad], SI units.

@@ -165,5 +165,5 @@ def g1_graph() -> fx.Graph:
 
 
 def desired_shape() -> np.ndarray:
-    """The desired shape of paper_scenarios.md, (6, 2) [m]: side-1.5 m triangles, apex up."""
+    """The desired shape of docs/paper_scenarios.md, (6, 2) [m]: side-1.5 m triangles, apex up."""
     return SHAPE.copy()

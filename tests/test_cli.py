@@ -229,3 +229,35 @@ def test_dropped_snapshots_are_named(tmp_path, capsys):
     for t in (10, 30, 80):
         assert f"no plane snapshot at t = {t} s for paper-position: the run ends at 5 s" in err
     assert (tmp_path / "d" / "figures" / "plane_t=4s.png").exists()
+
+
+def test_new_writes_a_commented_scenario_that_runs(tmp_path, capsys):
+    f = tmp_path / "my-team.toml"
+    assert main(["new", str(f)]) == 0
+    assert "formatrix run" in capsys.readouterr().err
+    text = f.read_text()
+    assert text.count("#") > 20 and "[simulation]" in text and "[outputs]" in text
+    sc = fx.load_scenario(f)
+    assert sc.graph.n == 4 and sc.graph.names == ("A", "B", "C", "D")
+    out = tmp_path / "run"
+    assert main(["--quiet", "run", str(f), "--out", str(out), "--t-end", "2", "--no-animation"]) == 0
+    assert fx.Result.load(out / "result.nc").success
+    # never overwrites without --force (exit 2, the file unchanged)
+    f.write_text("# mine\n" + text)
+    assert main(["new", str(f)]) == 2
+    assert "exists; use --force" in capsys.readouterr().err and f.read_text().startswith("# mine")
+    assert main(["--quiet", "new", str(f), "--force"]) == 0 and f.read_text() == text
+    assert main(["new", str(tmp_path / "x.txt")]) == 2
+    assert main(["new", str(tmp_path / "y.toml"), "--from", "no-such-scenario"]) == 2
+    assert not (tmp_path / "y.toml").exists()
+
+
+def test_new_from_a_scenario_is_that_scenario_resolved(tmp_path):
+    f = tmp_path / "leader.toml"
+    assert main(["--quiet", "new", str(f), "--from", "paper-leader"]) == 0
+    text = f.read_text()
+    assert "extends" not in text and "# [N] barrier strength" in text
+    a, b = fx.load_scenario("paper-leader"), fx.load_scenario(f)
+    assert a.graph.edges.tolist() == b.graph.edges.tolist()
+    np.testing.assert_array_equal(a.problem.y0(), b.problem.y0())
+    np.testing.assert_array_equal(a.problem.closed_loop.rhs(0.5, a.problem.y0()), b.problem.closed_loop.rhs(0.5, b.problem.y0()))

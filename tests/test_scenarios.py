@@ -1,4 +1,4 @@
-"""Scenario files: the built-ins encode paper_scenarios.md exactly; validation names the key."""
+"""Scenario files: the built-ins encode docs/paper_scenarios.md exactly; validation names the key."""
 
 import numpy as np
 import pytest

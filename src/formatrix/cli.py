@@ -1,7 +1,8 @@
 """The ``formatrix`` command.
 
     formatrix list
-    formatrix show SCENARIO|FILE
+    formatrix show SCENARIO|FILE [--toml]
+    formatrix new FILE.toml [--from SCENARIO|FILE] [--force]
     formatrix run SCENARIO|FILE --out DIR [--force] [--no-animation] [--t-end T]
     formatrix reproduce --out DIR [--force] [--no-animation] [--jobs N]
     formatrix bondgraph SCENARIO|FILE --out DIR [--force]
@@ -296,6 +297,26 @@ def _cmd_show(args, rep):
     return EXIT_OK
 
 
+def _cmd_new(args, rep):
+    from ._io import write_text
+    from .scenarios.loader import load_scenario
+    from .scenarios.template import TEMPLATE, new_scenario_text
+
+    target = os.path.abspath(args.file)
+    if not target.endswith(".toml"):
+        raise _UsageError(f"{args.file!r}: a scenario file's name ends in .toml")
+    if os.path.isdir(target):
+        raise _UsageError(f"{args.file!r} is a folder; give the scenario's file name (e.g. my-team.toml)")
+    if os.path.exists(target) and not args.force:
+        raise _UsageError(f"{args.file!r} exists; use --force to replace it")
+    text = new_scenario_text(args.source)
+    write_text(target, text)
+    sc = load_scenario(target)          # what was written loads as is
+    rep.info(f"formatrix: wrote {args.file} ({sc.name}: {sc.graph.n} agents, {sc.graph.m} edges, "
+             f"{sc.problem.t_end:g} s, from {args.source or TEMPLATE}); run it with: formatrix run {args.file} --out DIR")
+    return EXIT_OK
+
+
 def _cmd_run(args, rep):
     from .scenarios import load_scenario
 
@@ -501,6 +522,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--toml", action="store_true",
                    help="print the fully resolved scenario as TOML (defaults and generated edges written out)")
     s.set_defaults(func=_cmd_show)
+    s = sub.add_parser("new", parents=[common], help="write a complete, commented scenario file to start from",
+                       description="Write a complete scenario file that runs as is: the commented four-robot team "
+                       "(default) or, with --from, any scenario fully resolved, the meaning of each key beside it. "
+                       "Exit codes: 0 written, 2 the file exists (without --force) or --from is not a scenario.")
+    s.add_argument("file", metavar="FILE.toml")
+    s.add_argument("--from", dest="source", default=None, metavar="SCENARIO|FILE",
+                   help="start from this built-in or file (default: the four-robots template)")
+    s.add_argument("--force", action="store_true", help="replace an existing file")
+    s.set_defaults(func=_cmd_new)
     s = sub.add_parser("run", parents=[common], help="simulate a scenario; write result.nc, summary.json, figures, animation")
     s.add_argument("scenario", metavar="SCENARIO|FILE")
     s.add_argument("--out", required=True, metavar="DIR", help="output folder")

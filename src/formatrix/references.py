@@ -88,7 +88,7 @@ class ConstantReference(Reference):
 @pytree(data=(), static=("start", "displacement", "amplitude", "duration"))
 @dataclass(frozen=True, eq=False, kw_only=True)
 class PaperPath(Reference):
-    """The reconstructed reference path of the paper's scenarios (``paper_scenarios.md``).
+    """The reconstructed reference path of the paper's scenarios (``docs/paper_scenarios.md``).
 
     With ``tau = clip(t / T, 0, 1)`` and ``s = 10 tau^3 - 15 tau^4 + 6 tau^5``:
     ``x = x0 + dx s``, ``y = y0 + dy s + A sin(2 pi s)``. Defaults: start (-6, 5),

@@ -258,11 +258,12 @@ class Scenario:
         doc["outputs"] = self.outputs
         return doc
 
-    def to_toml(self) -> str:
-        """:meth:`to_document` as TOML text (tomli-w)."""
-        import tomli_w
+    def to_toml(self, *, comments: bool = False) -> str:
+        """:meth:`to_document` as TOML text, each array on one line (``comments``: the meaning and
+        unit of every key beside it; :func:`formatrix.scenarios.template.dumps`)."""
+        from .template import dumps
 
-        return tomli_w.dumps(_plain(self.to_document()))
+        return dumps(_plain(self.to_document()), comments=comments)
 
     @property
     def outputs(self) -> dict:
