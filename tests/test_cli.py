@@ -261,3 +261,30 @@ def test_new_from_a_scenario_is_that_scenario_resolved(tmp_path):
     assert a.graph.edges.tolist() == b.graph.edges.tolist()
     np.testing.assert_array_equal(a.problem.y0(), b.problem.y0())
     np.testing.assert_array_equal(a.problem.closed_loop.rhs(0.5, a.problem.y0()), b.problem.closed_loop.rhs(0.5, b.problem.y0()))
+
+
+def test_seed_seeds_every_random_part(tmp_path, capsys):
+    from formatrix.cli import _load, _Reporter, _study, build_parser
+
+    f = tmp_path / "noisy.toml"
+    f.write_text('extends = "four-robots"\n[initial.positions]\nfrom_shape = true\nnoise = 0.3\nseed = 0\n')
+
+    def start(*seed):
+        args = build_parser().parse_args(["run", str(f), "--out", "o", *seed])
+        return _load(args, _Reporter(True)).problem.initial.positions
+    p0, p3, p3b, p4 = start(), start("--seed", "3"), start("--seed", "3"), start("--seed", "4")
+    np.testing.assert_array_equal(p3, p3b)
+    assert not np.allclose(p3, p4) and not np.allclose(p0, p3)
+    # end to end: the seed reaches the saved run
+    assert main(["--quiet", "run", str(f), "--out", str(tmp_path / "s3"), "--t-end", "0.2", "--no-animation",
+                 "--set", "outputs.figures=false", "--seed", "3"]) == 0
+    res = fx.Result.load(tmp_path / "s3" / "result.nc")
+    assert res.config["initial"]["positions"]["seed"] == 3
+    np.testing.assert_array_equal(res.positions[0], p3)
+    # a scenario with nothing random says so; a negative seed is bad input
+    _load(build_parser().parse_args(["run", "four-robots", "--out", "o", "--seed", "1"]), _Reporter(False))
+    assert "four-robots has nothing random" in capsys.readouterr().err
+    assert main(["--quiet", "run", str(f), "--out", str(tmp_path / "y"), "--seed", "-1"]) == 2
+    # a study's --seed replaces the study's seed
+    args = build_parser().parse_args(["study", "paper-leader-robustness", "--out", "o", "--seed", "5"])
+    assert _study(args).seed == 5 and _study(args).rng(0).random() != fx.load_study("paper-leader-robustness").rng(0).random()

@@ -92,6 +92,26 @@ def _overrides(args):
     return merge_overrides(*docs) if docs else None
 
 
+def _load(args, rep, name=None):
+    """The scenario of a command (``name`` or ``args.scenario``) with its ``--set``, ``--t-end`` and
+    ``--seed`` (every random part of the scenario seeded, ``scenarios.loader.SEED_KEYS``)."""
+    from .scenarios import load_scenario
+    from .scenarios.loader import merge_overrides, seed_overrides
+
+    name = args.scenario if name is None else name
+    overrides = _overrides(args)
+    sc = load_scenario(name, overrides=overrides)
+    seed = getattr(args, "seed", None)
+    if seed is None:
+        return sc
+    extra = seed_overrides(sc.config, seed)
+    if not extra:
+        rep.info(f"formatrix: --seed {seed}: {sc.name} has nothing random (no Henneberg graph, no noisy initial "
+                 "positions, no [deployment]); the run is the same with any seed")
+        return sc
+    return load_scenario(name, overrides=merge_overrides(overrides or {}, extra))
+
+
 def _write_json(path, obj):
     from ._io import write_text
 
@@ -232,8 +252,22 @@ def _study_progress(rep, name):
     return cb
 
 
+def _study(args):
+    """The study of ``formatrix study`` with ``--engine``, ``--chunk-size`` and ``--seed`` applied."""
+    import dataclasses
+
+    from .studies import load_study
+
+    study = load_study(args.study, engine=args.engine, chunk_size=args.chunk_size)
+    if args.seed is None:
+        return study
+    if args.seed < 0:
+        raise _UsageError(f"--seed must be an integer >= 0, got {args.seed}")
+    return dataclasses.replace(study, seed=args.seed)
+
+
 def _cmd_study(args, rep):
-    from .studies import load_study, run_study
+    from .studies import run_study
     from .studies.summary import format_summary, write_study_outputs
 
     if args.report is not None:
@@ -249,7 +283,7 @@ def _cmd_study(args, rep):
         raise _UsageError("--workers sizes the local cluster; with --scheduler the cluster is yours, give one of them")
     if args.workers is not None and args.workers < 1:
         raise _UsageError(f"--workers must be >= 1, got {args.workers}")
-    study = load_study(args.study, engine=args.engine, chunk_size=args.chunk_size)
+    study = _study(args)
     where = args.scheduler or f"a local cluster of {args.workers or os.cpu_count()} processes"
     rep.info(f"formatrix: study {study.name}: {study.n_runs} runs in {study.n_chunks} chunks of {study.chunk_size} "
              f"({study.engine} engine) on {where} -> {os.path.abspath(args.out)}")
@@ -318,10 +352,8 @@ def _cmd_new(args, rep):
 
 
 def _cmd_run(args, rep):
-    from .scenarios import load_scenario
-
     t_start = time.perf_counter()
-    sc = load_scenario(args.scenario, overrides=_overrides(args))
+    sc = _load(args, rep)
     with _prepare_out(args.out, args.force) as out:
         result, summ, figures, anim, timings = run_scenario(sc, out.staging, rep, animation=not args.no_animation,
                                                             shown_as=out.path)
@@ -346,15 +378,16 @@ def _cmd_bondgraph(args, rep):
     return EXIT_OK
 
 
-def _reproduce_one(name: str, out: str, shown_as: str, quiet: bool, animation: bool, rep: _Reporter | None = None):
-    """One paper scenario of ``reproduce``: its run, outputs and bond graph in ``out/name``
-    (``shown_as/name`` in messages); returns ``(report entry, whether the run completed)``.
-    Runs in a worker process with ``--jobs`` (then with its own reporter)."""
+def _reproduce_one(name: str, out: str, shown_as: str, quiet: bool, animation: bool, overrides: dict | None = None,
+                   rep: _Reporter | None = None):
+    """One paper scenario of ``reproduce``: its run (with ``overrides``: ``--set``, ``--seed``), outputs
+    and bond graph in ``out/name`` (``shown_as/name`` in messages); returns ``(report entry, whether the
+    run completed)``. Runs in a worker process with ``--jobs`` (then with its own reporter)."""
     from .report import ReportEntry, paper_claims
     from .scenarios import load_scenario
 
     rep = rep if rep is not None else _Reporter(quiet)
-    sc = load_scenario(name)
+    sc = load_scenario(name, overrides=overrides)
     folder = os.path.join(out, name)
     os.makedirs(folder, exist_ok=True)
     result, summ, figures, anim, _ = run_scenario(sc, folder, rep, animation=animation,
@@ -374,9 +407,10 @@ def _reproduce_one(name: str, out: str, shown_as: str, quiet: bool, animation: b
 
 
 def paper_study(folder, rep, runs: int, *, t_end: float | None = None, workers: int | None = None,
-                engine: str | None = None, client=None):
+                engine: str | None = None, client=None, seed: int | None = None):
     """The study section of ``formatrix reproduce``: ``paper-leader-robustness`` with ``runs``
-    runs per perturbation scale (``t_end`` replaces its horizon, ``engine`` its engine), on a
+    runs per perturbation scale (``t_end`` replaces its horizon, ``engine`` its engine, ``seed`` its
+    seed), on a
     local cluster of ``workers`` processes (or ``client``'s cluster), written to ``folder``;
     returns its report entry."""
     import dataclasses
@@ -388,7 +422,7 @@ def paper_study(folder, rep, runs: int, *, t_end: float | None = None, workers: 
     config = study.scenario_config
     if t_end is not None:
         config = {**config, "simulation": {**config.get("simulation", {}), "t_end": float(t_end)}}
-    study = dataclasses.replace(study, runs=runs, scenario_config=config)
+    study = dataclasses.replace(study, runs=runs, scenario_config=config, seed=study.seed if seed is None else seed)
     rep.info(f"formatrix: study {study.name}: {study.n_runs} runs ({study.engine} engine) -> {folder}")
     run_study(study, client, out=folder, workers=workers, progress=_study_progress(rep, study.name), force=True)
     summary, entry = write_study_outputs(folder, link_prefix=os.path.basename(folder) + "/")
@@ -406,7 +440,8 @@ def _cmd_reproduce(args, rep):
     t_start = time.perf_counter()
     with _prepare_out(args.out, args.force) as folder_out:
         out = folder_out.staging
-        work = [(name, out, folder_out.path, args.quiet, not args.no_animation) for name in PAPER_SCENARIOS]
+        overrides = _overrides(args)
+        work = [(name, out, folder_out.path, args.quiet, not args.no_animation, overrides) for name in PAPER_SCENARIOS]
         if args.jobs == 1:
             done = [_reproduce_one(*w, rep=rep) for w in work]
         else:
@@ -420,7 +455,7 @@ def _cmd_reproduce(args, rep):
         entries = [entry for entry, _ in done]
         failed = [name for name, (_, ok) in zip(PAPER_SCENARIOS, done) if not ok]
         if args.study_runs:
-            entries.append(paper_study(os.path.join(out, "study"), rep, args.study_runs))
+            entries.append(paper_study(os.path.join(out, "study"), rep, args.study_runs, seed=args.seed))
         staged = write_report(entries, os.path.join(out, "report.html"),
                               title="formatrix: the paper's scenarios reproduced")
     path = folder_out.final(staged)
@@ -539,6 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--t-end", type=float, default=None, metavar="T", help="override the horizon [s]")
     s.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
+    s.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="seed every random part of the scenario (Henneberg graph, noisy initial positions, "
+                   "[deployment] noise and losses; docs/scenarios.md)")
     s.set_defaults(func=_cmd_run)
     s = sub.add_parser("reproduce", parents=[common], help="run the paper's three scenarios and write DIR/report.html")
     s.add_argument("--out", required=True, metavar="DIR")
@@ -550,6 +588,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
     s.add_argument("--study-runs", type=int, default=50, metavar="N",
                    help="runs per perturbation scale of the paper-leader-robustness study section (0: none)")
+    s.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="seed of the study section (its perturbations; the paper scenarios have nothing random)")
     s.set_defaults(func=_cmd_reproduce)
     s = sub.add_parser("plot", parents=[common], help="draw the figures (and optionally the animation) of a saved result")
     s.add_argument("result", metavar="RESULT.nc")
@@ -593,6 +633,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--engine", choices=("auto", "numpy", "jax"), default=None,
                    help="replace the study's engine (auto: jax when installed)")
     s.add_argument("--chunk-size", type=int, default=None, metavar="N", help="runs per task")
+    s.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="replace the study's seed (run q draws from SeedSequence(seed, spawn_key=(q,)))")
     s.add_argument("--force", action="store_true", help="start over in a folder of another study")
     s.add_argument("--no-figures", action="store_true", help="write the table and summary.json only")
     s.add_argument("--report", default=None, metavar="DIR",

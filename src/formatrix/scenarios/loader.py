@@ -154,6 +154,35 @@ def parse_assignment(text: str) -> dict:
     return out
 
 
+#: The random parts of a scenario and the key that seeds each (``--seed`` sets those the scenario has).
+SEED_KEYS = {"graph.seed": "the Henneberg graph generator ([graph].generator = 'henneberg')",
+             "initial.positions.seed": "the noise of initial positions drawn from the shape ([initial.positions].noise)",
+             "deployment.seed": "the sampled controller's measurement noise and packet losses ([deployment])"}
+
+
+def seed_overrides(doc: dict, seed: int) -> dict:
+    """The overrides that give every random part of the resolved document ``doc`` the seed ``seed``
+    (``formatrix run --seed``): ``graph.seed`` of a Henneberg graph, ``initial.positions.seed`` of
+    positions drawn from the shape, ``deployment.seed`` of a sampled-data controller
+    (:data:`SEED_KEYS`); empty when the scenario has nothing random.
+
+    >>> seed_overrides({"graph": {"generator": "henneberg", "seed": 1}, "deployment": {"rate": 50}}, 7)
+    {'graph': {'seed': 7}, 'deployment': {'seed': 7}}
+    >>> seed_overrides({"graph": {"edges": [[1, 2]]}}, 7)
+    {}
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError(f"--seed must be an integer >= 0, got {seed!r}")
+    out = {}
+    if doc.get("graph", {}).get("generator") == "henneberg":
+        out["graph"] = {"seed": seed}
+    if isinstance(doc.get("initial", {}).get("positions"), dict):
+        out["initial"] = {"positions": {"seed": seed}}
+    if isinstance(doc.get("deployment"), dict):
+        out["deployment"] = {"seed": seed}
+    return out
+
+
 def merge_overrides(*docs) -> dict:
     """Several override documents merged in order (later ones win)."""
     out = {}
