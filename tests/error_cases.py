@@ -21,7 +21,7 @@ from paper_data import G1_EDGES_1BASED
 TINY = {
     "name": "tiny", "agents": {"count": 3, "model": "point_mass", "mass": 1.0},
     "initial": {"positions": [[0, 0], [2, 0], [1, 2]]},
-    "graph": {"edges": [[0, 1], [1, 2], [0, 2]]},
+    "graph": {"edges": [[1, 2], [2, 3], [1, 3]]},
     "ecb": {"mu": 5.0, "damping": 2.0, "z_star": 1.0},
     "simulation": {"t_end": 1.0},
 }
@@ -64,7 +64,9 @@ CASES = [
     ("wrong shape (file)", "[initial].velocities with one row for 3 agents", tiny(initial={"velocities": [[0, 0]]}), E.ScenarioError),
     ("wrong shape (API)", "formation_matrix(positions of shape (3,), ...)", lambda: fx.formation_matrix([1.0, 2.0, 3.0], [(0, 1)]), E.FormatrixValueError),
     ("wrong type (API)", "formation_matrix(\"abc\", ...)", lambda: fx.formation_matrix("abc", [(0, 1)]), E.FormatrixTypeError),
-    ("agent index out of range (file)", "edge [1, 7] with 3 agents", tiny(graph={"edges": [[0, 1], [1, 7]]}), E.ScenarioError),
+    ("agent index out of range (file)", "edge [2, 7] with 3 agents", tiny(graph={"edges": [[1, 2], [2, 7]]}), E.ScenarioError),
+    ("integer reference with names (file)", "`names = [\"A\", \"B\", \"C\"]` and `edges = [[1, 2], ...]`",
+     tiny(agents={"names": ["A", "B", "C"], "model": "point_mass", "mass": 1.0}), E.ScenarioError),
     ("agent index out of range (API)", "Graph(3, [(0, 1), (1, 3)])", lambda: fx.Graph(3, [(0, 1), (1, 3)]), E.GraphError),
     ("self-loop", "Graph(3, [(0, 1), (1, 1)])", lambda: fx.Graph(3, [(0, 1), (1, 1), (1, 2)]), E.GraphError),
     ("duplicate edge", "Graph(3, [(0, 1), (1, 0), (1, 2)])", lambda: fx.Graph(3, [(0, 1), (1, 0), (1, 2)]), E.GraphError),
@@ -85,7 +87,7 @@ CASES = [
     ("NaN (file)", "`mu = nan` in [ecb]", tiny(ecb={"mu": float("nan")}), E.ScenarioError),
     ("inf (file)", "`t_end = inf` in [simulation]", tiny(simulation={"t_end": float("inf")}), E.ScenarioError),
     ("NaN (API)", "distances with a NaN coordinate", lambda: fx.distances([[0, 0], [np.nan, 1]], [(0, 1)]), E.FormatrixValueError),
-    ("coincident initial positions", "agents 0 and 1 both at (0, 0)", tiny(initial={"positions": [[0, 0], [0, 0], [1, 2]]}), E.DegenerateConfigurationError),
+    ("coincident initial positions", "agents 1 and 2 both at (0, 0)", tiny(initial={"positions": [[0, 0], [0, 0], [1, 2]]}), E.DegenerateConfigurationError),
     ("coincident agents (API)", "formation_matrix with r_0 = r_1", lambda: fx.formation_matrix([[0, 0], [0, 0], [1, 1]], [(0, 1), (1, 2)]), E.DegenerateConfigurationError),
     ("leader graph not minimally rigid", "paper-leader on G1 plus edge (1, 5)", leader(graph={"edges": G1 + [[1, 5]]}, ecb={"z_star": "shape"}), E.RigidityError),
     ("leader edge not incident", "neighbour = \"6\" (no edge (1, 6) in G1)", leader(controller={"leader": {"neighbour": "6"}}), E.GraphError),

@@ -55,10 +55,33 @@ def test_a_failed_write_leaves_nothing(leader_result, tmp_path):
 def test_frame_indices_subsample_evenly():
     t = np.linspace(0.0, 80.0, 4001)
     idx = animation.frame_indices(t)
-    assert idx.size == animation.MAX_FRAMES
+    assert idx.size == 201                       # 80 s at 4x real time: 20 s of video at 10 frames/s
     assert idx[0] == 0 and idx[-1] == t.size - 1 and np.all(np.diff(idx) > 0)
     assert np.allclose(np.diff(t[idx]), 80.0 / (idx.size - 1), atol=0.03)
-    assert animation.frame_indices(np.linspace(0, 3, 61), fps=20).size == 61  # never more than the samples
+    assert animation.frame_indices(np.linspace(0, 3, 61), fps=40).size == 61  # never more than the samples
+    assert animation.frame_indices(t, fps=40, speed=1).size == animation.MAX_FRAMES
+
+
+def test_default_speed_is_real_time_or_stated(leader_result, tmp_path):
+    assert animation.playback_speed(15.0) == 1 and animation.playback_speed(80.0) == 4
+    assert animation.playback_speed(21.0) == 2 and animation.playback_speed(80.0, 8.0) == 8.0
+    span = float(leader_result.t[-1] - leader_result.t[0])
+    path = animation.write_animation(leader_result, tmp_path / "a.gif", speed=2.0)
+    with Image.open(path) as im:
+        frames = im.n_frames
+        ms = sum(im.info["duration"] for _ in _each(im))
+    # the frames play the run at the stated speed: (frames - 1) intervals cover span / 2 s of video
+    assert ms * (frames - 1) / frames == pytest.approx(1000 * span / 2.0, rel=0.05)
+    with pytest.raises(FormatrixValueError, match="`speed`"):
+        animation.playback_speed(10.0, 0.0)
+    with pytest.raises(FormatrixValueError, match="not both"):
+        animation.write_animation(leader_result, tmp_path / "b.gif", speed=2.0, duration=3.0)
+
+
+def _each(im):
+    for k in range(im.n_frames):
+        im.seek(k)
+        yield k
 
 
 def test_bad_arguments(leader_result, tmp_path):

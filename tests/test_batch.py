@@ -12,7 +12,9 @@ T_END = 3.0
 
 
 def _scenario():
-    return fx.load_scenario("paper-leader", overrides={"simulation": {"rtol": 1e-6, "atol": 1e-9}})
+    # points (radius 0): the perturbed starts below keep their centres apart, not the robots' 0.224 m bodies
+    return fx.load_scenario("paper-leader", overrides={"simulation": {"rtol": 1e-6, "atol": 1e-9},
+                                                       "agents": {"radius": 0.0}})
 
 
 def _perturbed(sc, N, seed=3):

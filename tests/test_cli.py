@@ -59,7 +59,7 @@ mass = 1.0
 positions = [[0, 0], [1, 0.001], [0.5, 2]]
 velocities = [[5, 0], [-5, 0], [0, 0]]
 [graph]
-edges = [[0, 2], [1, 2]]
+edges = [[1, 3], [2, 3]]
 [ecb]
 hamiltonian = "quadratic"
 stiffness = 1.0

@@ -87,7 +87,7 @@ def _doc():
     return {
         "name": "tiny", "agents": {"count": 3, "model": "point_mass", "mass": 1.0},
         "initial": {"positions": [[0, 0], [2, 0], [1, 2]]},
-        "graph": {"edges": [[0, 1], [1, 2], [0, 2]]},
+        "graph": {"edges": [[1, 2], [2, 3], [1, 3]]},
         "ecb": {"mu": 5.0, "damping": 2.0, "z_star": 1.0},
         "simulation": {"t_end": 1.0},
     }
@@ -104,9 +104,13 @@ def test_scenario_from_dict_runs():
     (lambda d: d["ecb"].update(mu=-1.0), r"`mu` must be > 0"),
     (lambda d: d["ecb"].update(z_star=0.0), r"\[ecb\]: `z_star` must be > 0"),
     (lambda d: d["simulation"].update(t_end=0.0), r"`t_end` must be > 0"),
-    (lambda d: d["graph"].update(edges=[[0, 1], [1, 7]]), r"refers to agent 7, but the scenario has 3 agents"),
-    (lambda d: d["graph"].update(edges=[[0, 1], [1, 1]]), r"self-loop"),
-    (lambda d: d["graph"].update(edges=[[0, 1], [1, 0], [1, 2]]), r"twice"),
+    (lambda d: d["graph"].update(edges=[[1, 2], [2, 7]]), r"refers to agent 7, which is not one of the 3 agents \(1, 2, 3\)"),
+    (lambda d: d["graph"].update(edges=[[0, 1], [1, 2]]), r"refers to agent 0, which is not one of the 3 agents"),
+    (lambda d: d["agents"].update(names=["A", "B", "C"], count=None) or d["agents"].pop("count"),
+     r"\[graph\].edges\[0\]\[0\] refers to agent 1, which is not one of the 3 agents \(A, B, C\): agents are referred to "
+     r"by name: \[agents\].names, or 1..n when the file gives no names; an integer stands for the name it spells"),
+    (lambda d: d["graph"].update(edges=[[1, 2], [2, 2]]), r"self-loop"),
+    (lambda d: d["graph"].update(edges=[[1, 2], [2, 1], [2, 3]]), r"twice"),
     (lambda d: d["initial"].update(positions=[[0, 0], [0, 0], [1, 2]]), r"coincide"),
     (lambda d: d["agents"].update(model="omnii"), r"did you mean 'omni'"),
     (lambda d: d["ecb"].update(mu="abc"), r"\[ecb\].mu must be a number"),
@@ -160,7 +164,7 @@ def test_invalid_toml_file(tmp_path):
 
 def test_ecb_override_mixes_hamiltonians():
     d = _doc()
-    d["ecb"]["override"] = [{"edges": [[0, 1]], "hamiltonian": "quadratic", "stiffness": 3.0}]
+    d["ecb"]["override"] = [{"edges": [[1, 2]], "hamiltonian": "quadratic", "stiffness": 3.0}]
     sc = scenario_from_dict(d)
     c = sc.problem.closed_loop.formation.coupling
     assert isinstance(c, fx.CompositeCoupling)

@@ -199,7 +199,8 @@ def test_near_miss_events_recorded():
     res = fx.simulate(fx.Problem(closed_loop=_leader_loop(_robot()), initial=_initial(), t_end=3.0, solver=FAST,
                                  near_distance=1.2))
     assert any(e["kind"] == "near_miss" for e in res.events)
-    assert all(e["distance"] < 1.2 for e in res.events)
+    # measured between bodies: the centre distance minus the two radii (L + R = 0.224 m each)
+    assert all(e["gap"] < 1.2 and e["distance"] == pytest.approx(e["gap"] + 2 * 0.224) for e in res.events)
 
 
 def test_min_pair_distance_over_all_pairs():

@@ -62,6 +62,11 @@ class PointMass:
         """Mass m_i that multiplies the translational acceleration, (n,) [kg]."""
         return self.masses
 
+    @property
+    def body_radius(self) -> np.ndarray:
+        """The default body radius, (n,) [m]: 0, a point (a scenario's ``[agents].radius`` gives a size)."""
+        return np.zeros(self.n)
+
     def acceleration(self, forces) -> np.ndarray:
         """``rddot = M^-1 u`` for forces (..., n, d) [N] -> (..., n, d) [m/s^2].
 
@@ -221,6 +226,11 @@ class OmniRobot:
     translational_mass: np.ndarray
     #: ``I = I_b + 3 J_r L^2 / (2 R^2)`` [kg m^2], (n,).
     rotational_inertia: np.ndarray
+
+    @property
+    def body_radius(self) -> np.ndarray:
+        """The default body radius ``L + R``, (n,) [m]: the centre to the wheels' outer edge."""
+        return self.arm + self.wheel_radius
 
     def mass_matrix(self) -> np.ndarray:
         """``M_b`` per robot, (n, 3, 3) [kg, kg m^2]."""

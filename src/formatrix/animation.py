@@ -1,5 +1,10 @@
 """An animation of the plane: the drawing of :func:`formatrix.plots.plot_plane`, per frame.
 
+Small by default: 10 frames per second at 60 dpi, real time for runs up to 20 s and a stated
+speed factor beyond ("4x real time" in the title of the paper's 80 s runs); a GIF of a few hundred
+kB. ``[outputs]`` ``animation_fps``, ``animation_speed`` and ``animation_dpi`` (or the arguments of
+:func:`write_animation`) change it.
+
 MP4 through matplotlib's ``FFMpegWriter`` when ffmpeg is available, otherwise an animated
 GIF through ``PillowWriter`` (pillow is a dependency). The artists are built once and moved
 each frame (``set_data``, ``set_offsets``, ``set_segments``); the layout is computed once.
@@ -7,6 +12,7 @@ each frame (``set_data``, ``set_offsets``, ``set_segments``); the layout is comp
 
 from __future__ import annotations
 
+import math
 import os
 
 import matplotlib
@@ -17,37 +23,84 @@ from ._io import atomic_path
 from .exceptions import FormatrixValueError
 from .plots import _STYLE, _plane_figure, _plane_title
 
-__all__ = ["write_animation", "frame_indices", "MAX_FRAMES"]
+__all__ = ["write_animation", "frame_indices", "playback_speed", "speed_text", "MAX_FRAMES", "FPS", "DPI", "MAX_VIDEO"]
 
 #: Upper bound on the number of frames of one animation.
 MAX_FRAMES = 400
-#: Video length [s] aimed at when ``duration`` is not given: the run's span / 4, clipped.
-TARGET_DURATION = (15.0, 25.0)
+#: Default frames per second [1/s], resolution [dots per inch] and longest default video [s]: an
+#: 80 s run plays in 20 s at 4x real time, 200 frames of 510 x 266 pixels, a GIF of about 470 kB.
+FPS, DPI, MAX_VIDEO = 10.0, 60, 20.0
+#: The playback speeds chosen by default (simulated seconds per second of video): the first that
+#: keeps the video within :data:`MAX_VIDEO`.
+SPEEDS = (1, 2, 4, 5, 10, 20, 50, 100, 200, 500, 1000)
 
 _EXTENSIONS = (".mp4", ".gif")
 
 
-def frame_indices(t, *, fps: float = 20.0, duration: float | None = None) -> np.ndarray:
-    """Sample indices of the frames: evenly spaced in time, at most :data:`MAX_FRAMES`,
-    never more than the samples, for ``duration`` [s] of video at ``fps`` [1/s]
-    (default duration: the run's span / 4, clipped to 15..25 s).
+def playback_speed(span: float, speed: float | None = None) -> float:
+    """The playback speed (simulated s per s of video) of a run lasting ``span`` [s]: ``speed`` when
+    given, else real time (1) when the run fits in :data:`MAX_VIDEO`, else the first of
+    :data:`SPEEDS` that makes it fit.
 
-    >>> frame_indices(np.linspace(0, 80, 4001)).size
-    400
+    >>> playback_speed(20.0), playback_speed(80.0), playback_speed(80.0, 2.0), playback_speed(600.0)
+    (1, 4, 2.0, 50)
+    """
+    if speed is not None:
+        if isinstance(speed, bool) or not (isinstance(speed, (int, float)) and math.isfinite(speed) and speed > 0):
+            raise FormatrixValueError(f"`speed` must be > 0 (simulated seconds per second of video), got {speed!r}")
+        return speed
+    return next((s for s in SPEEDS if span / s <= MAX_VIDEO), span / MAX_VIDEO)
+
+
+def speed_text(speed: float) -> str:
+    """How the title states the playback speed.
+
+    >>> speed_text(1), speed_text(4), speed_text(0.5)
+    ('real time', '4x real time', '0.5x real time')
+    """
+    return "real time" if speed == 1 else f"{speed:g}x real time"
+
+
+def frame_indices(t, *, fps: float = FPS, speed: float | None = None, duration: float | None = None) -> np.ndarray:
+    """Sample indices of the frames: evenly spaced in time, at most :data:`MAX_FRAMES`,
+    never more than the samples, for a video of the run at ``speed`` (:func:`playback_speed`;
+    or lasting ``duration`` [s]) at ``fps`` [1/s].
+
+    >>> frame_indices(np.linspace(0, 80, 4001)).size      # 80 s at 4x: 20 s of video at 10 frames/s
+    201
     >>> frame_indices(np.linspace(0, 3, 61), fps=10).tolist()[:3]
-    [0, 1, 2]
+    [0, 2, 4]
     """
     t = np.asarray(t, dtype=float)
-    if duration is None:
-        duration = float(np.clip((t[-1] - t[0]) / 4.0, *TARGET_DURATION))
-    if not (duration > 0):
-        raise FormatrixValueError(f"`duration` must be > 0 s, got {duration!r}")
-    n = int(max(1, min(MAX_FRAMES, t.size, round(fps * duration))))
+    n = _frame_count(t.size, _video_length(t, speed, duration), fps)
     want = np.linspace(t[0], t[-1], n)
     idx = np.clip(np.searchsorted(t, want), 0, t.size - 1)
     prev = np.clip(idx - 1, 0, t.size - 1)
     idx = np.where(np.abs(t[prev] - want) < np.abs(t[idx] - want), prev, idx)
     return np.unique(idx)
+
+
+def _centiseconds(fps: float) -> int:
+    """The frame interval in hundredths of a second (what a GIF stores), at least 2."""
+    return max(2, round(100.0 / fps))
+
+
+def _frame_count(samples: int, length: float, fps: float) -> int:
+    """Frames for ``length`` [s] of video: one per frame interval (whole centiseconds, so that a
+    GIF plays at the stated speed) plus the first, at most :data:`MAX_FRAMES` and the samples."""
+    return int(max(1, min(MAX_FRAMES, samples, round(100.0 * length / _centiseconds(fps)) + 1)))
+
+
+def _video_length(t, speed, duration) -> float:
+    """The video's length [s]: the run's span at ``speed``, or ``duration``."""
+    span = float(t[-1] - t[0])
+    if duration is not None:
+        if speed is not None:
+            raise FormatrixValueError("give `speed` or `duration` of the animation, not both")
+        if not (duration > 0):
+            raise FormatrixValueError(f"`duration` must be > 0 s, got {duration!r}")
+        return float(duration)
+    return max(span, 1e-9) / playback_speed(span, speed)
 
 
 def _choose(path: str) -> tuple[str, str]:
@@ -103,8 +156,13 @@ class _BlitPillowWriter(_mpl_animation.PillowWriter):
         _no_savefig_options(savefig_kwargs)
         buf = self.frames.render()
         im = Image.frombuffer("RGBA", self.frame_size, buf, "raw", "RGBA", 0, 1).convert("RGB")
-        # a fast octree palette per frame: GIF needs <= 256 colours, median cut is 7x slower
-        self._frames.append(im.quantize(256, method=Image.Quantize.FASTOCTREE))
+        # GIF needs <= 256 colours: the first frame's fast octree palette (median cut is 7x slower)
+        # for every frame, undithered, so that pillow stores each frame as its change from the last
+        # (a palette per frame made every frame whole: 3x the file size)
+        if not self._frames:
+            self._frames.append(im.quantize(256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE))
+        else:
+            self._frames.append(im.quantize(palette=self._frames[0], dither=Image.Dither.NONE))
 
 
 class _BlitFFMpegWriter(_mpl_animation.FFMpegWriter):
@@ -123,9 +181,12 @@ def _even_size(fig, dpi):
     fig.set_size_inches(2 * round(w * dpi / 2) / dpi, 2 * round(h * dpi / 2) / dpi)
 
 
-def write_animation(result, path, *, fps: float = 20.0, duration: float | None = None, dpi: int = 80,
-                    progress=None) -> str:
+def write_animation(result, path, *, fps: float = FPS, speed: float | None = None, duration: float | None = None,
+                    dpi: int = DPI, progress=None) -> str:
     """Write an animation of the plane of ``result``; returns the path actually written.
+
+    The title states the playback speed ("real time", "4x real time"); the frames are spaced so
+    that the video plays the run at that speed.
 
     Parameters
     ----------
@@ -134,13 +195,14 @@ def write_animation(result, path, *, fps: float = 20.0, duration: float | None =
         Target file. ``.mp4`` needs ffmpeg; without it (or with no extension given) the
         extension is chosen for the writer available: ``.mp4`` (ffmpeg) or ``.gif`` (pillow).
     fps : float [1/s]
-        Frames per second of the video.
+        Frames per second of the video (default 10; fewer when the run has fewer samples).
+    speed : float, optional
+        Simulated seconds per second of video; default :func:`playback_speed`: real time for
+        runs up to 20 s, else 2x, 4x, 5x, 10x, ... so that the video lasts at most 20 s.
     duration : float [s], optional
-        Length of the video; default: the run's span / 4, clipped to 15..25 s. Frames are
-        subsampled from the run (at most 400, never more than the run's samples), so a
-        short run gives a shorter video.
+        The video's length instead of ``speed`` (the speed is then the run's span / duration).
     dpi : int
-        Resolution of the frames.
+        Resolution of the frames (default 60: 510 x 266 pixels for the paper's runs).
     progress : callable ``(done, total)``, optional
         Called after each frame.
 
@@ -151,14 +213,20 @@ def write_animation(result, path, *, fps: float = 20.0, duration: float | None =
     if isinstance(dpi, bool) or not (isinstance(dpi, (int, float)) and dpi > 0):
         raise FormatrixValueError(f"`dpi` must be > 0, got {dpi!r}")
     out, writer_name = _choose(path)
-    frames = frame_indices(result.t, fps=fps, duration=duration)
     t = result.t
+    frames = frame_indices(t, fps=fps, speed=speed, duration=duration)
+    length = _video_length(t, speed, duration)
+    if frames.size > 1:
+        # the frames play the run at the stated speed: whole centiseconds per frame (a GIF's unit)
+        fps = 100.0 / max(2, round(100.0 * length / (frames.size - 1)))
+    shown = speed_text(round(float(t[-1] - t[0]) / length, 3) if duration is not None else playback_speed(
+        float(t[-1] - t[0]), speed))
     with matplotlib.rc_context(_STYLE):
         fig, ax, plane = _plane_figure(result)
         fig.set_dpi(dpi)
         _even_size(fig, dpi)
         plane.update(int(frames[-1]))  # the last frame's title and labels fix the layout
-        title = ax.set_title(_plane_title(result, t[frames[-1]], ".1f"))
+        title = ax.set_title(f"{_plane_title(result, t[frames[-1]], '.1f')} ({shown})")
         fig.canvas.draw()
         fig.set_layout_engine("none")
         if writer_name == "ffmpeg":
@@ -170,7 +238,7 @@ def write_animation(result, path, *, fps: float = 20.0, duration: float | None =
                 writer.frames = _Frames(fig, ax, plane, title)
                 for done, k in enumerate(frames, start=1):
                     plane.update(int(k))
-                    title.set_text(_plane_title(result, t[k], ".1f"))
+                    title.set_text(f"{_plane_title(result, t[k], '.1f')} ({shown})")
                     writer.grab_frame()
                     if progress is not None:
                         progress(done, len(frames))

@@ -208,7 +208,9 @@ def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True, 
 
         rep.info(f"formatrix: writing the animation of {scenario.name}")
         t0 = time.perf_counter()
-        anim = write_animation(result, os.path.join(out, "animation"), fps=int(scenario.outputs.get("animation_fps", 20)))
+        o = scenario.outputs
+        anim = write_animation(result, os.path.join(out, "animation"), fps=o["animation_fps"],
+                               speed=o.get("animation_speed"), dpi=o["animation_dpi"])
         timings["animation"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     return result, summ, figures, anim, timings

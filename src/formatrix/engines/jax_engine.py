@@ -258,12 +258,23 @@ def _finish(problem, c, k, grid):
     return t, "non_finite", non_finite_message(tt), None
 
 
+def _centre_contact(problem) -> float:
+    """The distance between centres [m] at which two bodies touch the collision distance: the
+    collision distance plus twice the body radius (the compiled event compares centre distances,
+    so the team's robots must share one body radius)."""
+    R = problem.body_radius
+    if R.max() != R.min():
+        raise FormatrixValueError(f"the jax engine needs one body radius for the whole team, got radii from {R.min():g} "
+                                  f"to {R.max():g} m; use the numpy engine (engine='numpy') for robots of different sizes")
+    return float(problem.collision_distance) + 2.0 * float(R[0])
+
+
 def _post_check(problem, t, Y):
     """Contact on the output samples (teams above EVENT_AGENTS): (t, Y, status, message) cut at the first."""
     cl = problem.closed_loop
     n, d = cl.graph.n, cl.plant.d
     for k in range(t.size):
-        if min_pair_distance(Y[k, :n * d].reshape(n, d))[0] <= problem.collision_distance:
+        if min_pair_distance(Y[k, :n * d].reshape(n, d))[0] <= _centre_contact(problem):
             return t[:k + 1], Y[:k + 1], "collision", collision_message(problem, Y[k], t[k], on_samples=True)
     return t, Y, None, None
 
@@ -293,7 +304,7 @@ def simulate(problem: Problem, progress=None, *, method: str | None = None) -> R
     y0 = problem.y0()
     prog = _Progress(progress, float(problem.t_end))
     prog(0.0, final=True)
-    args = (cl, jnp.asarray(float(problem.collision_distance)))
+    args = (cl, jnp.asarray(_centre_contact(problem)))
     if opts.method == "DOP853":
         c, wall, comp = _call("dop853-full", _dop853_jitted("full", check),
                               (args, jnp.asarray(y0[None, :]), _padded(grid)) + _scalars(problem))
@@ -383,7 +394,7 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     mode = "full" if full else "summary"
     fn = _dop853_jitted(mode, check)
     gp = _padded(grid)
-    contact = float(problem.collision_distance)
+    contact = _centre_contact(problem)
     args = (cl, jnp.asarray(contact))
     res = {"t": grid, "status": np.empty(N, dtype=object), "message": np.empty(N, dtype=object),
            "t_final": np.empty(N), "y_final": np.empty((N, S)), "min_pair_distance": np.empty(N),

@@ -75,16 +75,21 @@ def _gain(value):
     return np.array(value, dtype=float) if isinstance(value, tuple) else value
 
 
+#: The one rule for agent references in a scenario file (docs/scenarios.md, *Agents*).
+AGENT_RULE = ("agents are referred to by name: [agents].names, or 1..n when the file gives no names; "
+              "an integer stands for the name it spells (1 is the agent named \"1\")")
+
+
 def _agent_index(ref, names, where):
-    """The index of the agent a file names (by name, or by index when the names are 0..n-1)."""
-    n = len(names)
+    """The index of the agent a file names: a name, or an integer that spells one (:data:`AGENT_RULE`)."""
     key = str(ref)
     if key in names:
         return names.index(key)
-    if isinstance(ref, int) and names == [str(i) for i in range(n)] and 0 <= ref < n:
-        return ref
-    raise ScenarioError(f"{where} refers to agent {ref!r}, but the scenario has {n} agents "
-                        f"({names[0]}..{names[-1]}){suggest(key, names)}")
+    n = len(names)
+    team = f"{', '.join(names)}" if n <= 8 else f"{', '.join(names[:3])}, ..., {names[-1]}"
+    what = f"agent {ref}" if isinstance(ref, int) else f"agent {ref!r}"
+    raise ScenarioError(f"{where} refers to {what}, which is not one of the {n} agents ({team}): {AGENT_RULE}"
+                        f"{suggest(key, names)}")
 
 
 # --------------------------------------------------------------------------------------
@@ -104,7 +109,7 @@ def _build_shape(cfg: ShapeConfig) -> np.ndarray | None:
 
 
 def _build_team(agents: AgentsConfig, initial: InitialConfig, shape) -> list[str]:
-    """The agents' names (their count is the team size)."""
+    """The agents' names (their count is the team size): ``[agents].names``, else ``"1"`` .. ``"n"``."""
     if agents.names is not None:
         n, source = len(agents.names), "[agents].names"
     elif agents.count is not None:
@@ -121,7 +126,7 @@ def _build_team(agents: AgentsConfig, initial: InitialConfig, shape) -> list[str
         raise ScenarioError(f"at most {MAX_AGENTS:,} agents are supported in a scenario file, got {n:,} ({source})")
     if shape is not None and shape.shape[0] != n:
         raise ScenarioError(f"[shape] has {shape.shape[0]} points but the scenario has {n} agents")
-    return list(agents.names) if agents.names is not None else [str(i) for i in range(n)]
+    return list(agents.names) if agents.names is not None else [str(i + 1) for i in range(n)]
 
 
 def _build_agents(cfg: AgentsConfig, n: int, shape):
@@ -341,9 +346,12 @@ def _build_deployment(cfg: DeploymentConfig | None) -> Deployment | None:
 
 
 def _build_simulation(cfg: SimulationConfig, closed_loop: ClosedLoop, initial: InitialState, *, deployment, changes,
-                      snapshots, name, doc):
+                      snapshots, name, doc, radius):
+    kw = {} if radius is None else {"body_radius": _per(radius, "[agents].radius", closed_loop.graph.n)}
+    if radius is not None and (np.any(kw["body_radius"] < 0)):
+        raise ScenarioError(f"[agents].radius must be >= 0 m, got {float(np.min(kw['body_radius']))}")
     with _ctx("[simulation]"):
-        kw = {k: getattr(cfg, k) for k in ("collision_distance", "near_distance") if getattr(cfg, k) is not None}
+        kw.update({k: getattr(cfg, k) for k in ("collision_distance", "near_distance") if getattr(cfg, k) is not None})
         problem = Problem(closed_loop=closed_loop, topology_changes=changes, deployment=deployment, initial=initial,
                           t_end=cfg.t_end,
                           solver=SolverOptions(**cfg.solver_options()), snapshot_times=snapshots, name=name,
@@ -368,6 +376,9 @@ def build(cfg: ScenarioConfig, doc: dict):
         closed_loop = ClosedLoop(plant=plant, formation=formation, external=external, orientation=orientation)
     deployment = _build_deployment(cfg.deployment)
     changes = _build_events(cfg.events, graph, shape, names)
+    snapshots = cfg.outputs.snapshots
+    if snapshots is None:       # none listed: the start, the quarter times and the end
+        snapshots = tuple(float(cfg.simulation.t_end) * k / 4 for k in range(5))
     problem = _build_simulation(cfg.simulation, closed_loop, initial, deployment=deployment, changes=changes,
-                                snapshots=cfg.outputs.snapshots, name=cfg.name, doc=doc)
+                                snapshots=snapshots, name=cfg.name, doc=doc, radius=cfg.agents.radius)
     return graph, shape, problem

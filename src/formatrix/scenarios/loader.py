@@ -284,6 +284,9 @@ class Scenario:
         if pr.near_distance is not None:
             sim["near_distance"] = float(pr.near_distance)
         doc["simulation"] = sim
+        doc["agents"]["radius"] = np.asarray(pr.body_radius, dtype=float).tolist()
+        if len(set(doc["agents"]["radius"])) == 1:
+            doc["agents"]["radius"] = doc["agents"]["radius"][0]
         doc["outputs"] = self.outputs
         return doc
 
@@ -296,10 +299,15 @@ class Scenario:
 
     @property
     def outputs(self) -> dict:
-        """``[outputs]`` with its defaults: ``snapshots`` [s], ``figures``, ``animation``, ``animation_fps``."""
+        """``[outputs]`` with its defaults: ``snapshots`` [s] (without the key: the start, the quarter
+        times and the end), ``figures``, ``animation``, ``animation_fps``, ``animation_dpi`` and
+        ``animation_speed`` (when given; docs/scenarios.md)."""
         o = self.typed_config.outputs
-        return {"snapshots": list(o.snapshots), "figures": o.figures, "animation": o.animation,
-                "animation_fps": o.animation_fps}
+        out = {"snapshots": [float(t) for t in self.problem.snapshot_times], "figures": o.figures,
+               "animation": o.animation, "animation_fps": o.animation_fps, "animation_dpi": o.animation_dpi}
+        if o.animation_speed is not None:
+            out["animation_speed"] = o.animation_speed
+        return out
 
 
 def scenario_from_dict(doc: dict, *, label: str = "<dict>") -> Scenario:

@@ -46,7 +46,7 @@ SCHEMA = {
          "simulation": "table", "outputs": "table", "events": "list", "deployment": "table", "unset": "list"},
     "agents": {"names": "list", "count": "int", "model": ("omni", "point_mass"), "dimension": "int",
                "mass": "numbers", "base_mass": "numbers", "arm": "numbers", "wheel_radius": "numbers",
-               "base_inertia": "numbers", "wheel_inertia": "numbers"},
+               "base_inertia": "numbers", "wheel_inertia": "numbers", "radius": "numbers"},
     "initial": {"positions": _ANY, "velocities": "matrix", "angles_deg": "numbers",
                 "angular_velocities": "numbers", "zt": "numbers"},
     "initial.positions": {"from_shape": "bool", "scale": "number", "rotation_deg": "number", "offset": "numbers",
@@ -69,7 +69,8 @@ SCHEMA = {
     "simulation": {"t_end": "number", "method": ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA", "discrete-gradient"),
                    "rtol": "number", "atol": "number", "max_step": "number", "output_dt": "number",
                    "collision_distance": "number", "near_distance": "number"},
-    "outputs": {"snapshots": "numbers", "figures": "bool", "animation": "bool", "animation_fps": "int"},
+    "outputs": {"snapshots": "numbers", "figures": "bool", "animation": "bool", "animation_fps": "int",
+                "animation_speed": "number", "animation_dpi": "int"},
     "deployment": {"rate": "number", "delay": "number", "noise_position": "number", "noise_velocity": "number",
                    "noise_angle_deg": "number", "loss": "number", "saturation": "number", "seed": "int"},
     "events": {"at": "number", "remove_edges": "list", "add_edges": "list", "fail_agents": "list",
@@ -98,7 +99,8 @@ class AgentsConfig:
 
     ``mass`` [kg] for point masses; ``base_mass`` [kg], ``arm`` L [m], ``wheel_radius`` R [m],
     ``base_inertia`` I_b [kg m^2], ``wheel_inertia`` J_r [kg m^2] for omni robots (the other
-    model's keys are None).
+    model's keys are None); ``radius`` [m] the body radius (None: the robot model's, L + R for
+    omni robots, 0 for point masses).
     """
 
     names: tuple[str, ...] | None = None
@@ -111,6 +113,7 @@ class AgentsConfig:
     wheel_radius: Numbers | None = None
     base_inertia: Numbers | None = None
     wheel_inertia: Numbers | None = None
+    radius: Numbers | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -274,12 +277,17 @@ class SimulationConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class OutputsConfig:
-    """``[outputs]``: snapshot times [s] and what ``formatrix run`` writes."""
+    """``[outputs]``: snapshot times [s] (None when the file lists none: the builder takes the
+    start, the quarter times and the end) and what ``formatrix run`` writes; the animation's
+    frames per second, playback speed (simulated s per s of video; None: real time up to 20 s,
+    else a factor that keeps it within 20 s) and resolution [dpi]."""
 
-    snapshots: tuple[float, ...] = ()
+    snapshots: tuple[float, ...] | None = None
     figures: bool = True
     animation: bool = True
-    animation_fps: int = 20
+    animation_fps: int = 10
+    animation_speed: float | None = None
+    animation_dpi: int = 60
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -482,7 +490,7 @@ def _parse_agents(t: dict) -> AgentsConfig:
         if "mass" not in t:
             raise ScenarioError("[agents].mass is required")
     return AgentsConfig(names=names, count=t.get("count"), model=model, dimension=t.get("dimension"),
-                        **{k: _opt(t, k, "[agents]") for k in ("mass",) + OMNI_KEYS})
+                        **{k: _opt(t, k, "[agents]") for k in ("mass", "radius") + OMNI_KEYS})
 
 
 def _parse_shape(t: dict) -> ShapeConfig:
@@ -638,9 +646,13 @@ def _parse_simulation(t: dict) -> SimulationConfig:
 
 def _parse_outputs(t: dict) -> OutputsConfig:
     _check_table(t, "outputs", "[outputs].")
-    snaps = _numbers(t.get("snapshots", []), "[outputs].snapshots")
-    return OutputsConfig(snapshots=snaps if isinstance(snaps, tuple) else (snaps,), figures=t.get("figures", True),
-                         animation=t.get("animation", True), animation_fps=t.get("animation_fps", 20))
+    snaps = _numbers(t["snapshots"], "[outputs].snapshots") if "snapshots" in t else None
+    if snaps is not None and not isinstance(snaps, tuple):
+        snaps = (snaps,)
+    return OutputsConfig(snapshots=snaps, figures=t.get("figures", True),
+                         animation=t.get("animation", True), animation_fps=t.get("animation_fps", 10),
+                         animation_speed=_opt(t, "animation_speed", "[outputs]", _num),
+                         animation_dpi=t.get("animation_dpi", 60))
 
 
 def _parse_deployment(t: dict | None) -> DeploymentConfig | None:

@@ -10,19 +10,21 @@ import numpy as np
 from scipy.optimize import brentq
 from scipy.spatial import cKDTree
 
-from .problem import PAIRWISE_LIMIT, Problem, min_pair_distance
+from .problem import PAIRWISE_LIMIT, Problem, min_body_gap, min_pair_distance
 
 __all__ = ["output_grid", "contact_gap", "locate_contact", "collision_message", "failure_message",
            "non_finite_message"]
 
-def _near_pairs(r, radius):
+def _near_pairs(r, radius, radii):
+    """The pairs whose bodies are closer than ``radius`` [m] (centre distance minus the two radii)."""
     n = r.shape[0]
     if n <= PAIRWISE_LIMIT:
         i, j = np.triu_indices(n, 1)
-        dist = np.linalg.norm(r[i] - r[j], axis=1)
-        sel = dist < radius
+        gap = np.linalg.norm(r[i] - r[j], axis=1) - radii[i] - radii[j]
+        sel = gap < radius
         return set(zip(i[sel].tolist(), j[sel].tolist()))
-    return cKDTree(r).query_pairs(radius)
+    return {(a, b) for a, b in cKDTree(r).query_pairs(radius + 2.0 * float(radii.max()))
+            if float(np.linalg.norm(r[a] - r[b])) - radii[a] - radii[b] < radius}
 
 
 # ---------------------------------------------------------------------------- shared by every engine
@@ -35,10 +37,10 @@ def output_grid(problem: "Problem") -> np.ndarray:
 
 
 def contact_gap(problem: "Problem", y) -> float:
-    """The smallest pair distance minus the collision distance [m] at the flat state y."""
+    """The smallest gap between two bodies minus the collision distance [m] at the flat state y."""
     cl = problem.closed_loop
     n, d = cl.graph.n, cl.plant.d
-    return min_pair_distance(np.asarray(y)[:n * d].reshape(n, d))[0] - problem.collision_distance
+    return min_body_gap(np.asarray(y)[:n * d].reshape(n, d), problem.body_radius)[0] - problem.collision_distance
 
 
 def locate_contact(problem: "Problem", sol, a: float, b: float) -> float:
@@ -52,9 +54,13 @@ def collision_message(problem: "Problem", y, t: float, *, on_samples: bool = Fal
     """The message of a run that stopped because two agents met at time t [s], state y."""
     cl = problem.closed_loop
     n, d = cl.graph.n, cl.plant.d
-    dmin, i, j = min_pair_distance(np.asarray(y)[:n * d].reshape(n, d))
+    r = np.asarray(y)[:n * d].reshape(n, d)
+    gap, i, j = min_body_gap(r, problem.body_radius)
     where = f"by t = {t:.6g} s" if on_samples else f"at t = {t:.6g} s"
-    return (f"agents {cl.graph.label(i)} and {cl.graph.label(j)} met {where} (distance {dmin:.4g} m <= collision "
+    R = problem.body_radius
+    what = (f"gap between their bodies {gap:.4g} m (centres {np.linalg.norm(r[i] - r[j]):.4g} m apart, radii "
+            f"{R[i]:g} and {R[j]:g} m)" if R.any() else f"distance {gap:.4g} m")
+    return (f"agents {cl.graph.label(i)} and {cl.graph.label(j)} met {where} ({what} <= collision "
             f"distance {problem.collision_distance} m" + (", found on the output samples)" if on_samples else ")"))
 
 
@@ -68,17 +74,19 @@ def non_finite_message(t: float) -> str:
 
 
 class _ContactGuard:
-    """``gap(y)``: the smallest pair distance minus the contact distance [m], or a positive
-    lower bound of it when that suffices to show no pair is in contact.
+    """``gap(y)``: the smallest gap between two bodies minus the contact distance [m], or a
+    positive lower bound of it when that suffices to show no pair is in contact.
 
-    After an exact (all-pairs) check at positions r0 with minimum d0, every pair distance at
-    positions r is at least ``d0 - 2 max_i |r_i - r0_i|`` (triangle inequality). While that bound
-    stays above the contact distance the O(n log n) check is skipped; the sign of the returned
-    value is always the sign of the exact gap, so collisions are found exactly as before.
+    After an exact (all-pairs) check at positions r0 with smallest body gap d0, every pair's gap
+    at positions r is at least ``d0 - 2 max_i |r_i - r0_i|`` (triangle inequality; the radii are
+    fixed). While that bound stays above the contact distance the O(n log n) check is skipped;
+    the sign of the returned value is always the sign of the exact gap, so collisions are found
+    exactly as before.
     """
 
-    def __init__(self, n: int, d: int, contact: float):
+    def __init__(self, n: int, d: int, contact: float, radii):
         self.k, self.shape, self.contact = n * d, (n, d), float(contact)
+        self.radii = np.asarray(radii, dtype=float)
         self.r0 = None
         self.d0 = 0.0
 
@@ -89,7 +97,7 @@ class _ContactGuard:
             bound = self.d0 - 2.0 * math.sqrt(float(np.max(np.einsum("ij,ij->i", dr, dr))))
             if bound > self.contact:
                 return bound - self.contact
-        dmin = min_pair_distance(r)[0]
+        dmin = min_body_gap(r, self.radii)[0]
         self.r0, self.d0 = r.copy(), dmin
         return dmin - self.contact
 
@@ -128,24 +136,30 @@ def _pair_minima(R):
     return np.array([min_pair_distance(r) for r in R]).reshape(nt, 3)
 
 
-def _near_miss_events(graph, t, R, radius):
-    """A ``near_miss`` event each time a pair comes closer than ``radius`` [m] (at the samples)."""
+def _near_miss_events(graph, t, R, radius, radii, label=None):
+    """A ``near_miss`` event each time the bodies of a pair come closer than ``radius`` [m] (at the
+    samples): ``time`` [s], ``agents`` (names), ``distance`` between centres [m] and ``gap``
+    between bodies [m]."""
+    label = graph.label if label is None else label
+    radii = np.asarray(radii, dtype=float)
     events = []
     if R.shape[0] and R.shape[1] <= _VECTOR_PAIRS:
         i, j, dist = _pair_table(R)
-        inside = dist < radius
+        gap = dist - radii[i] - radii[j]
+        inside = gap < radius
         entered = inside & ~np.vstack([np.zeros((1, inside.shape[1]), bool), inside[:-1]])
         for k, p in zip(*np.nonzero(entered)):        # time-major, pairs in (a, b) order
             a, b = int(i[p]), int(j[p])
-            events.append({"kind": "near_miss", "time": float(t[k]), "agents": [graph.label(a), graph.label(b)],
-                           "distance": float(dist[k, p])})
+            events.append({"kind": "near_miss", "time": float(t[k]), "agents": [label(a), label(b)],
+                           "distance": float(dist[k, p]), "gap": float(gap[k, p])})
         return events
     inside = set()
     for ti, r in zip(t, R):
-        now = _near_pairs(r, radius)
+        now = _near_pairs(r, radius, radii)
         for (a, b) in sorted(now - inside):
-            events.append({"kind": "near_miss", "time": float(ti), "agents": [graph.label(a), graph.label(b)],
-                           "distance": float(np.linalg.norm(r[a] - r[b]))})
+            dist = float(np.linalg.norm(r[a] - r[b]))
+            events.append({"kind": "near_miss", "time": float(ti), "agents": [label(a), label(b)],
+                           "distance": dist, "gap": dist - float(radii[a] + radii[b])})
         inside = now
     return events
 

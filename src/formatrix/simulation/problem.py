@@ -15,7 +15,11 @@ from ..closedloop import ClosedLoop
 from ..exceptions import DegenerateConfigurationError, FormatrixValueError
 from .discrete_gradient import DiscreteGradient
 
-__all__ = ["SolverOptions", "InitialState", "TopologyChange", "Problem", "min_pair_distance", "METHODS"]
+__all__ = ["SolverOptions", "InitialState", "TopologyChange", "Problem", "min_pair_distance", "min_body_gap", "METHODS",
+           "NEAR_DISTANCE"]
+
+#: Default near-miss threshold [m]: a ``near_miss`` event each time two bodies come closer than this.
+NEAR_DISTANCE = 0.1
 
 METHODS = {"DOP853": si.DOP853, "RK45": si.RK45, "RK23": si.RK23, "Radau": si.Radau, "BDF": si.BDF, "LSODA": si.LSODA,
            "discrete-gradient": DiscreteGradient}
@@ -170,9 +174,14 @@ class Problem:
     """Everything one run needs: the closed loop, the initial state, the horizon and options.
 
     collision_distance : float [m]
-        The run stops when two agents come closer than this ("agents meet").
+        The run stops when the bodies of two agents come closer than this ("agents meet"): the
+        gap between bodies is the distance between centres minus the two body radii.
     near_distance : float [m] or None
-        Record an event each time a pair comes closer than this.
+        Record a ``near_miss`` event each time the gap between two bodies falls below this
+        (default :data:`NEAR_DISTANCE`, 0.1 m; None: none recorded).
+    body_radius : float or (n,) array [m] or None
+        Each robot's body radius; None: the robot model's (``plant.body_radius``: L + R for omni
+        bases, 0 for point masses).
     config : dict
         The configuration that produced the problem (kept in the result).
 
@@ -202,7 +211,8 @@ class Problem:
     t_end: float
     solver: SolverOptions = field(default_factory=SolverOptions)
     collision_distance: float = 0.05
-    near_distance: float | None = None
+    near_distance: float | None = NEAR_DISTANCE
+    body_radius: object = None
     snapshot_times: tuple = ()
     name: str = "run"
     config: dict = field(default_factory=dict)
@@ -214,6 +224,10 @@ class Problem:
         _validate.scalar(self.collision_distance, "collision_distance", nonnegative=True, unit="m")
         if self.near_distance is not None:
             _validate.scalar(self.near_distance, "near_distance", positive=True, unit="m")
+        plant = self.closed_loop.plant
+        radius = getattr(plant, "body_radius", 0.0) if self.body_radius is None else self.body_radius
+        object.__setattr__(self, "body_radius", _validate.per_item(radius, "body_radius", self.closed_loop.graph.n,
+                                                                   nonnegative=True, unit="m"))
         samples = self.t_end / self.solver.output_dt
         if samples > MAX_SAMPLES:
             raise FormatrixValueError(
@@ -272,14 +286,55 @@ class Problem:
             phi = np.zeros(n) if ini.angles is None else _validate.float_array(ini.angles, "initial angles", shape=(n,))
             w = np.zeros(n) if ini.angular_velocities is None else _validate.float_array(ini.angular_velocities, "initial angular velocities", shape=(n,))
         zt = None if ini.zt is None else _validate.float_array(ini.zt, "initial zt", shape=(cl.graph.m,))
-        dmin, i, j = min_pair_distance(r)
-        if dmin <= self.collision_distance:
+        gap, i, j = min_body_gap(r, self.body_radius)
+        if gap <= self.collision_distance:
+            dmin = float(np.linalg.norm(r[i] - r[j]))
+            bodies = "" if not self.body_radius.any() else (
+                f" (centres {dmin:.6g} m apart, body radii {self.body_radius[i]:g} and {self.body_radius[j]:g} m)")
             raise DegenerateConfigurationError(
-                f"initial positions of agents {cl.graph.label(i)} and {cl.graph.label(j)} are {dmin:.6g} m apart, "
-                f"at or below the collision distance {self.collision_distance} m"
-                + (" (they coincide)" if dmin == 0 else "")
+                f"initial positions of agents {cl.graph.label(i)} and {cl.graph.label(j)} are {gap:.6g} m apart"
+                f"{' between their bodies' if bodies else ''}, at or below the collision distance "
+                f"{self.collision_distance} m" + (" (they coincide)" if dmin == 0 else bodies)
             )
         return cl.initial_state(r, v, phi, w, zt)
+
+
+def min_body_gap(positions, radii) -> tuple[float, int, int]:
+    """Smallest gap between two bodies over ALL pairs, ``(|r_i - r_j| - R_i - R_j [m], i, j)``.
+
+    Parameters
+    ----------
+    positions : (n, d) array [m]
+        Body centres (n >= 2).
+    radii : (n,) array [m]
+        Body radii.
+
+    >>> min_body_gap(np.array([[0.0, 0], [3, 0], [0, 1]]), np.array([0.2, 0.2, 0.2]))
+    (0.6, 0, 2)
+    >>> min_body_gap(np.array([[0.0, 0], [3, 0], [0, 1]]), np.array([0.2, 1.5, 0.2]))
+    (0.6, 0, 2)
+    >>> min_body_gap(np.array([[0.0, 0], [3, 0], [0, 1]]), np.array([0.2, 2.5, 0.2]))
+    (0.3, 0, 1)
+    """
+    r = np.asarray(positions, dtype=float)
+    R = np.asarray(radii, dtype=float)
+    n = r.shape[0]
+    if R.max() == R.min():                         # one size for the team: the closest centres
+        d, i, j = min_pair_distance(r)
+        return d - 2.0 * float(R[0]), i, j
+    if n > PAIRWISE_LIMIT:
+        # any pair whose gap is below the closest centres' gap has its centres within that + 2 max R
+        d0, i0, j0 = min_pair_distance(r)
+        best = (d0 - R[i0] - R[j0], i0, j0)
+        for a, b in cKDTree(r).query_pairs(best[0] + 2.0 * float(R.max())):
+            g = float(np.linalg.norm(r[a] - r[b])) - R[a] - R[b]
+            if g < best[0]:
+                best = (g, min(a, b), max(a, b))
+        return float(best[0]), int(best[1]), int(best[2])
+    i, j = np.triu_indices(n, 1)
+    gaps = pdist(r) - R[i] - R[j]
+    k = int(np.argmin(gaps))
+    return float(gaps[k]), int(i[k]), int(j[k])
 
 
 def min_pair_distance(positions) -> tuple[float, int, int]:

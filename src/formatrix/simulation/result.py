@@ -198,13 +198,15 @@ class Result:
             dv["sampled_commands"] = (("time", "agent", "actuator"), np.asarray(sampled_commands, dtype=float),
                                       {"units": "N m" if lay.rigid else "N"})
         meta = _typed_metadata(cl, t, float(problem.t_end), coords, dv)
+        # the bodies contacts and near misses are measured between (figures draw them this size)
+        dv["body_radius"] = (("agent",), np.asarray(problem.body_radius, dtype=float), {"units": "m"})
         # all-pairs minimum distance per sample
         mp = _pair_minima(R)
         dv["pair_distance_min"] = (("time",), mp[:, 0], {"units": "m"})
         dv["pair_distance_min_agents"] = (("time", "pair"), mp[:, 1:].astype(np.int64))
         events = []
         if problem.near_distance is not None:
-            events = _near_miss_events(g, t, R, problem.near_distance)
+            events = _near_miss_events(g, t, R, problem.near_distance, problem.body_radius)
         for ch in topology_changes:
             events.append({"kind": "topology", **ch})
         events.sort(key=lambda e: e.get("time", 0.0))
@@ -401,7 +403,7 @@ def _typed_metadata(cl: ClosedLoop, t, t_end: float, coords: dict, dv: dict) -> 
       VRS of position control;
     * ``reference_path`` (path_sample, axis) [m]: the leader's a*(t) or the VRS frame origin
       r_S(t) on ``PATH_SAMPLES`` times over [0, t_end] (coordinate ``path_time``);
-    * ``body_radius`` (agent,) [m]: the omni base's arm L (the robot's size in the figures).
+    (``body_radius`` (agent,) [m], the problem's body radii, is added by :meth:`Result.from_run`.)
     """
     from ..controllers import LeaderControl, PositionControl
 
@@ -425,8 +427,6 @@ def _typed_metadata(cl: ClosedLoop, t, t_end: float, coords: dict, dv: dict) -> 
         coords["path_time"] = ("path_time", ts, {"units": "s"})
         dv["reference_path"] = (("path_time", "plane"), path, {"units": "m"})
         coords["plane"] = ("plane", plane[:path.shape[1]])
-    if cl.plant.rigid_body:
-        dv["body_radius"] = (("agent",), np.asarray(cl.plant.arm, dtype=float), {"units": "m"})
     return attrs
 
 

@@ -40,7 +40,7 @@ def _integrate(problem: Problem, y0, t0: float, t1: float, grid, prog, counters,
     status, message = "success", "the run reached t_end"
     ts, ys = [], []
     solver = None
-    gap = _ContactGuard(cl.graph.n, cl.plant.d, problem.collision_distance)
+    gap = _ContactGuard(cl.graph.n, cl.plant.d, problem.collision_distance, problem.body_radius)
     try:
         with np.errstate(divide="raise", invalid="raise", over="raise"):
             cls = METHODS[opts.method]
