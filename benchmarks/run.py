@@ -200,7 +200,7 @@ def bench_batch(N, subset, out):
         agree = [abs(a["min_pair_distance"] - c["min_pair_distance"]) for a, c in zip(loop.summaries, b.summaries[:subset])]
         row["subset_max_min_pair_diff_m"] = float(max(agree))
         row["subset_max_final_position_diff_m"] = float(np.max(np.abs(loop.final["positions"] - b.final["positions"][:subset])))
-        row["mean_steps"] = float(np.mean([s["nsteps"] for s in b.summaries]))
+        row["mean_steps"] = float(np.mean([s["solver"]["nsteps"] for s in b.summaries]))
     out["batch"] = row
     return row
 

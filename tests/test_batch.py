@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import formatrix as fx
+from formatrix.analysis import summary
 
 T_END = 3.0
 
@@ -36,8 +37,14 @@ def test_numpy_batch_summaries_match_single_runs():
         assert s["status"] == one.status
         assert s["min_pair_distance"] == one.min_pair_distance
         np.testing.assert_allclose(out.final["positions"][q], one.positions[-1])
-        np.testing.assert_allclose(s["max_distance_error"], np.max(np.abs(one.distance_errors[-1])), rtol=1e-12)
-        np.testing.assert_allclose(s["leader_error_norm"], np.linalg.norm(one.leader_error[-1][:2]), rtol=1e-12)
+        np.testing.assert_allclose(s["final_max_abs_distance_error"], np.max(np.abs(one.distance_errors[-1])), rtol=1e-12)
+        np.testing.assert_allclose(s["final_leader_position_error"], np.linalg.norm(one.leader_error[-1][:2]), rtol=1e-12)
+        # the same keys, names and values as the single run's summary.json
+        single = summary(one)
+        assert set(s) - {"run"} <= set(single)
+        for k in ("t_end", "min_pair_distance", "min_pair_distance_time", "final_max_abs_distance_error",
+                  "final_leader_position_error", "final_max_abs_angle_error", "final_kinetic_energy"):
+            assert s[k] == pytest.approx(single[k], rel=1e-12, abs=1e-15), k
         assert out.results[q].positions.shape == one.positions.shape
 
 
@@ -72,10 +79,10 @@ def test_jax_batch_equals_numpy_loop():
     assert a.status.tolist() == b.status.tolist()
     assert "collision" in a.status.tolist()
     for sa, sb in zip(a.summaries, b.summaries):
-        assert sa["nsteps"] == sb["nsteps"]
-        assert abs(sa["t_final"] - sb["t_final"]) < 1e-9
+        assert sa["solver"]["nsteps"] == sb["solver"]["nsteps"]
+        assert abs(sa["t_end"] - sb["t_end"]) < 1e-9
         assert abs(sa["min_pair_distance"] - sb["min_pair_distance"]) < 1e-9
-        assert abs(sa["max_distance_error"] - sb["max_distance_error"]) < 1e-9
+        assert abs(sa["final_max_abs_distance_error"] - sb["final_max_abs_distance_error"]) < 1e-9
     np.testing.assert_allclose(b.final["positions"], a.final["positions"], atol=1e-9)
     res = b.results[5]
-    assert res.status == "collision" and abs(res.t[-1] - a.summaries[5]["t_final"]) < 1e-9
+    assert res.status == "collision" and abs(res.t[-1] - a.summaries[5]["t_end"]) < 1e-9

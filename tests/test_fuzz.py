@@ -241,3 +241,41 @@ def test_builtins_round_trip_through_toml(name, tmp_path):
     assert again.typed_config == sc.typed_config
     assert again.name == sc.name and again.description == sc.description
     assert _fingerprint(again) == _fingerprint(sc)
+
+
+EXTREMES = (1e-320, 1e300, 1e308)
+
+
+def _numeric_leaves(doc):
+    """Paths to every number of a document (the first element of each list of numbers) and the key
+    the user wrote for it (the innermost table key)."""
+    for path in _leaves(doc):
+        target = doc
+        for key in path:
+            target = target[key]
+        if isinstance(target, (int, float)) and not isinstance(target, bool):
+            yield path, next(k for k in reversed(path) if isinstance(k, str))
+
+
+@pytest.mark.parametrize("name", sorted(list_scenarios()))
+def test_extreme_magnitudes_load_or_name_the_key(name):
+    """Every number of every built-in set to 1e-320 (subnormal), 1e300 and 1e308: the scenario
+    loads, or a ScenarioError names the key the user wrote; never a numpy warning (warnings are
+    errors here) and never an error about a key the file does not have."""
+    import warnings
+
+    base = fx.load_scenario(name).config
+    for path, key in _numeric_leaves(base):
+        for value in EXTREMES:
+            doc = copy.deepcopy(base)
+            target = doc
+            for k in path[:-1]:
+                target = target[k]
+            target[path[-1]] = value
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                try:
+                    scenario_from_dict(doc)
+                except fx.FormatrixError as exc:
+                    assert isinstance(exc, (ValueError, TypeError)), (path, value, exc)
+                    assert key in str(exc), (path, value, str(exc))

@@ -214,11 +214,26 @@ class OmniRobot:
         ):
             arr = _validate.per_item(value, name, n, positive=pos, nonnegative=not pos, unit=unit)
             object.__setattr__(self, name, arr)
-        # the lumped constants of the model, computed once (every evaluation uses them)
-        a = 1.5 * self.wheel_inertia / self.wheel_radius**2
+        # the lumped constants of the model, computed once (every evaluation uses them); extreme
+        # but finite parameters (R = 1e-320 m, L = 1e300 m) can overflow them: an error naming the
+        # parameters instead of a numpy warning and an infinite inertia
+        with np.errstate(over="ignore", divide="ignore", under="ignore", invalid="ignore"):
+            a = 1.5 * self.wheel_inertia / self.wheel_radius**2
+            m = self.base_mass + a
+            inertia = self.base_inertia + a * self.arm**2
+        for value, what, names in ((a, "the wheels' reflected mass 3 J_r / (2 R^2)", ("wheel_inertia", "wheel_radius")),
+                                   (m, "the translational mass m_b + 3 J_r / (2 R^2)", ("base_mass", "wheel_inertia", "wheel_radius")),
+                                   (inertia, "the rotational inertia I_b + 3 J_r L^2 / (2 R^2)",
+                                    ("base_inertia", "wheel_inertia", "arm", "wheel_radius"))):
+            bad = ~np.isfinite(value) | ((value <= 0) & (what != "the wheels' reflected mass 3 J_r / (2 R^2)"))
+            if np.any(bad):
+                k = int(np.argmax(bad))
+                given = ", ".join(f"`{p}` = {getattr(self, p)[k]:g}" for p in names)
+                raise FormatrixValueError(f"{given} give {what} = {value[k]:g} at index {k}, not a finite positive "
+                                          "number: the values are out of range")
         object.__setattr__(self, "coriolis_coefficient", a)
-        object.__setattr__(self, "translational_mass", self.base_mass + a)
-        object.__setattr__(self, "rotational_inertia", self.base_inertia + a * self.arm**2)
+        object.__setattr__(self, "translational_mass", m)
+        object.__setattr__(self, "rotational_inertia", inertia)
 
     #: ``a = 3 J_r / (2 R^2)`` [kg], (n,).
     coriolis_coefficient: np.ndarray

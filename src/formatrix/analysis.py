@@ -62,10 +62,13 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
     (position control; None otherwise), ``final_formation_error`` (leader control: largest
     distance to the shape placed at a*, which catches a mirrored formation),
     ``min_rho_margin`` and ``rho_condition_violated_until_s`` (position control: the
-    condition rho > |F^T f| of Proposition 6), ``final_max_speed``, ``final_max_abs_angle_error``,
+    condition rho > |F^T f| of Proposition 6), ``final_max_speed``, ``final_kinetic_energy``,
+    ``final_max_abs_angle_error``,
     ``max_power_balance_residual``, ``lyapunov_max_increase``, ``events``, ``topology_changes`` (time [s],
     change, needed, rigid, minimally_rigid, ok, repair: agent pairs or None, reason), ``solver``
-    (method, rtol, atol, nfev, nsteps) and ``wall_time_s``.
+    (method, rtol, atol, nfev, nsteps) and ``wall_time_s``. Units and meanings: the table
+    *summary.json* of docs/simulation.md; :func:`formatrix.simulate_batch` gives each run the
+    keys of this summary that its final state and samples determine, under the same names.
     """
     t = result.t
     ds = result.dataset
@@ -83,6 +86,7 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
         "min_pair_distance_time": result.min_pair_distance_time,
         "min_pair_agents": [names[i], names[j]],
         "final_max_speed": float(np.max(np.linalg.norm(result.velocities[-1], axis=1))),
+        "final_kinetic_energy": float(result.kinetic_energy[-1]),
         "final_leader_position_error": None,
         "final_leader_angle_error": None,
         "position_error_norm_at_10s": None,

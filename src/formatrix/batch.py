@@ -31,11 +31,14 @@ class BatchResult:
 
     Attributes
     ----------
-    summaries : list of dict, one per run: ``run``, ``status``, ``message``, ``t_final`` [s],
-        ``min_pair_distance`` [m] (over the output samples) and ``min_pair_time`` [s],
-        ``max_distance_error`` [m] (largest |zt| at the end), ``kinetic_energy`` [J] at the end,
-        ``leader_error_norm`` or ``position_error_norm`` [m] at the end (by controller),
-        ``max_angle_error`` [rad] at the end (omni robots), ``nsteps``.
+    summaries : list of dict, one per run, with the keys, names and units of a single run's
+        ``summary.json`` (:func:`formatrix.analysis.summary`, docs/simulation.md) that the final
+        state and the output samples give: ``run`` (its index), ``status``, ``message``,
+        ``t_end`` [s] (where the run ended), ``min_pair_distance`` [m] (over the output samples)
+        and ``min_pair_distance_time`` [s], ``final_max_abs_distance_error`` [m],
+        ``final_kinetic_energy`` [J], ``final_leader_position_error`` or
+        ``final_position_error_norm`` [m] (by controller), ``final_max_abs_angle_error`` [rad]
+        (omni robots), ``solver`` (``method``, ``rtol``, ``atol``, ``nsteps``).
     final : dict of stacked final states: ``t`` (N,), ``positions`` (N, n, d), ``velocities``,
         and ``angles``, ``angular_velocities`` (N, n) for omni robots.
     results : list of Result, or None (``full_results=False``).
@@ -69,6 +72,9 @@ class BatchResult:
         dv = {}
         for key in self.summaries[0] if N else ():
             if key == "run":
+                continue
+            if key == "solver":
+                dv["nsteps"] = (("run",), np.array([s["solver"]["nsteps"] for s in self.summaries]))
                 continue
             dv[key] = (("run",), np.array([s[key] for s in self.summaries]))
         axes = ("agent", "axis")
@@ -118,8 +124,10 @@ def _summaries(problem: Problem, t_final, Y_final, status, message, mp, mpt, nst
     """Per-run summary dicts from the final states (vectorised diagnostics)."""
     cl = problem.closed_loop
     N = len(status)
-    out = [{"run": q, "status": str(status[q]), "message": str(message[q]), "t_final": float(t_final[q]),
-            "min_pair_distance": float(mp[q]), "min_pair_time": float(mpt[q]), "nsteps": int(nsteps[q])}
+    opts = problem.solver
+    out = [{"run": q, "status": str(status[q]), "message": str(message[q]), "t_end": float(t_final[q]),
+            "min_pair_distance": float(mp[q]), "min_pair_distance_time": float(mpt[q]),
+            "solver": {"method": opts.method, "rtol": opts.rtol, "atol": opts.atol, "nsteps": int(nsteps[q])}}
            for q in range(N)]
     ok = [q for q in range(N) if np.all(np.isfinite(Y_final[q]))]
     diag = {}
@@ -132,15 +140,15 @@ def _summaries(problem: Problem, t_final, Y_final, status, message, mp, mpt, nst
     nan = float("nan")
     for p, q in enumerate(ok if diag else ()):
         s = out[q]
-        s["max_distance_error"] = float(np.max(np.abs(diag["distance_errors"][p])))
-        s["kinetic_energy"] = float(diag["kinetic_energy"][p])
+        s["final_max_abs_distance_error"] = float(np.max(np.abs(diag["distance_errors"][p])))
+        s["final_kinetic_energy"] = float(diag["kinetic_energy"][p])
         if "leader_error" in diag:
-            s["leader_error_norm"] = float(np.linalg.norm(diag["leader_error"][p][:2]))
+            s["final_leader_position_error"] = float(np.linalg.norm(diag["leader_error"][p][:2]))
         if "position_error" in diag:
-            s["position_error_norm"] = float(np.linalg.norm(diag["position_error"][p]))
+            s["final_position_error_norm"] = float(np.linalg.norm(diag["position_error"][p]))
         if "angle_error" in diag:
-            s["max_angle_error"] = float(np.max(np.abs(diag["angle_error"][p])))
-    keys = {"max_distance_error", "kinetic_energy"} | {k for s in out for k in s}
+            s["final_max_abs_angle_error"] = float(np.max(np.abs(diag["angle_error"][p])))
+    keys = {"final_max_abs_distance_error", "final_kinetic_energy"} | {k for s in out for k in s}
     for s in out:
         for k in keys:
             s.setdefault(k, nan)

@@ -17,6 +17,7 @@ controller alone all call these methods.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -312,8 +313,18 @@ def lyapunov_matrix(H, P) -> np.ndarray:
     eig = np.linalg.eigvals(H)
     if np.any(eig.real >= 0):
         raise FormatrixValueError(f"H must be Hurwitz for the Lyapunov equation to have a PD solution; max Re(eig) = {eig.real.max():.3g}")
-    Q = sla.solve_continuous_lyapunov(H.T, -np.asarray(P, dtype=float))
-    return 0.5 * (Q + Q.T)
+    # scipy warns (and perturbs the equation) when it is numerically singular, and extreme entries
+    # overflow: both are an error here, not a warning and an inaccurate or infinite Q
+    with warnings.catch_warnings(), np.errstate(over="raise", invalid="raise", divide="raise"):
+        warnings.simplefilter("error", RuntimeWarning)
+        try:
+            Q = sla.solve_continuous_lyapunov(H.T, -np.asarray(P, dtype=float))
+            Q = 0.5 * (Q + Q.T)
+        except (RuntimeWarning, FloatingPointError) as exc:
+            raise FormatrixValueError(f"the Lyapunov equation H^T Q + Q H = -P has no accurate solution: {exc}") from None
+    if not np.all(np.isfinite(Q)):
+        raise FormatrixValueError("the Lyapunov equation H^T Q + Q H = -P has no finite solution")
+    return Q
 
 
 def sliding_term(lam, rho: float, eps: float) -> np.ndarray:
@@ -487,6 +498,14 @@ class PositionControl:
         return _validate.gain_matrix(P, "P", k)
 
     def _solve_Q(self):
+        try:
+            with np.errstate(over="raise", invalid="raise", divide="raise", under="ignore"):
+                return self._solve_Q_unchecked()
+        except (FormatrixValueError, FloatingPointError) as exc:
+            raise FormatrixValueError(f"{exc}; H = [[0, I], [-M^-1 K_Ps, -M^-1 K_Ds]] and P come from `KPs`, `KDs`, "
+                                      "`masses` and `P`, which are out of range") from None
+
+    def _solve_Q_unchecked(self):
         k = 2 * self.n
         P_scalar = None
         if self.P is None:

@@ -178,12 +178,14 @@ def _log_floor(ax, values, decades=14.0):
 
 
 def _body_radius(result) -> float:
-    """The robots' size [m]: the omni base's arm L from the result's metadata, else 0.2 m."""
+    """The robots' size as drawn [m]: the omni base's arm L (where the wheels sit), else the body
+    radius, from the result's metadata; else 0.2 m."""
     ds = result.dataset
-    if "body_radius" in ds:
-        arm = float(np.max(ds["body_radius"].values))
-        if math.isfinite(arm) and arm > 0:
-            return arm
+    for key in ("arm", "body_radius"):
+        if key in ds:
+            arm = float(np.max(ds[key].values))
+            if math.isfinite(arm) and arm > 0:
+                return arm
     return BODY_RADIUS
 
 
@@ -690,9 +692,11 @@ def plot_slowest_mode(prediction, *, name: str = "") -> Figure:
     fig, ax = _figure((6.4, 5.2))
     segs = np.stack([r[g.edges[:, 0]], r[g.edges[:, 1]]], axis=1)
     ax.add_collection(LineCollection(segs, colors="0.6", linewidths=1.0, zorder=1, label="ECB edges"))
-    for i in range(g.n):
+    from .simulation.events import agent_labels
+
+    for i, name in enumerate(agent_labels(g)):
         ax.plot(*r[i], "o", color=agent_color(i), ms=9, zorder=3)
-        ax.annotate(g.label(i), r[i], xytext=(-10, 6), textcoords="offset points", fontsize=9)
+        ax.annotate(name, r[i], xytext=(-10, 6), textcoords="offset points", fontsize=9)
     ax.quiver(r[:, 0], r[:, 1], arrows[:, 0], arrows[:, 1], angles="xy", scale_units="xy", scale=1.0,
               color="tab:red", width=0.006, zorder=4, label="slowest mode (positions)")
     lo = np.minimum(r, r + arrows).min(axis=0) - 0.15 * size

@@ -22,7 +22,8 @@ from ..agents import OmniRobot, PointMass
 from ..closedloop import ClosedLoop
 from ..controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
 from ..couplings import BarrierSpring, CompositeCoupling, QuadraticSpring
-from ..exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError, ScenarioError, suggest
+from ..exceptions import (DegenerateConfigurationError, FormatrixError, FormatrixTypeError, FormatrixValueError, ScenarioError,
+                          suggest)
 from ..graph import Graph, complete_graph, henneberg_graph, triangular_lattice
 from ..references import ConstantReference, PaperPath, StackedReference, WaypointSpline
 from ..simulation import Deployment, InitialState, Problem, SolverOptions, TopologyChange
@@ -57,6 +58,27 @@ class _ctx:
         for param, key in self.rename.items():
             msg = msg.replace(f"`{param}`", f"`{key}`")
         raise cls(f"{self.where}: {msg}") from None
+
+
+class _finite:
+    """Quantities derived from the file's keys computed with numpy's floating-point errors raised:
+    an overflow (``spacing = 1e300``, ``scale = 1e308``) becomes a ScenarioError naming the keys,
+    never a numpy warning."""
+
+    def __init__(self, where, keys):
+        self.where, self.keys = where, keys
+        self._state = np.errstate(over="raise", divide="raise", invalid="raise")
+
+    def __enter__(self):
+        self._state.__enter__()
+        return self
+
+    def __exit__(self, et, exc, tb):
+        self._state.__exit__(et, exc, tb)
+        if isinstance(exc, FloatingPointError):
+            raise ScenarioError(f"{self.where}: a value derived from {self.keys} is not finite ({exc}); "
+                                "the values are out of range") from None
+        return False
 
 
 def _per(value, where, count):
@@ -102,7 +124,7 @@ def _build_shape(cfg: ShapeConfig) -> np.ndarray | None:
     if cfg.generator == "lattice":
         if cfg.spacing <= 0:
             raise ScenarioError(f"[shape].spacing must be > 0 m, got {cfg.spacing}")
-        with _ctx("[shape]"):
+        with _ctx("[shape]"), _finite("[shape]", "`spacing`"):
             _, shape = triangular_lattice(rows=cfg.rows, cols=cfg.cols, spacing=cfg.spacing)
         return shape
     return None
@@ -173,10 +195,12 @@ def _build_ecb(cfg: EcbConfig, graph: Graph, shape, names: list[str]) -> Formati
     """The ECB springs and dampers on every edge, and the formation law."""
     m = graph.m
     if cfg.z_star in (None, "shape"):
-        z_star = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
+        with _finite("[shape]", "`positions` (or `spacing`)"):
+            z_star = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
         if np.any(z_star == 0):
             k = int(np.argmax(z_star == 0))
-            raise ScenarioError(f"[shape]: agents {names[graph.edges[k, 0]]} and {names[graph.edges[k, 1]]} coincide, so edge {k} has z* = 0")
+            raise ScenarioError(f"[shape]: agents {names[graph.edges[k, 0]]} and {names[graph.edges[k, 1]]} coincide, "
+                                f"so edge {k} has z* = 0 (from `positions` or `spacing`)")
     elif isinstance(cfg.z_star, str):
         raise ScenarioError(f"[ecb].z_star must be a number, a list of {m} numbers or \"shape\", got {cfg.z_star!r}")
     else:
@@ -211,7 +235,8 @@ def _build_ecb(cfg: EcbConfig, graph: Graph, shape, names: list[str]) -> Formati
             coupling = CompositeCoupling(m=m, parts=parts)
     if shape is not None:
         # every z* (from [ecb] or an override) must agree with the distances in [shape]
-        zs_shape = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
+        with _finite("[shape]", "`positions`"):
+            zs_shape = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
         bad = np.flatnonzero(np.abs(zs_shape - coupling.z_star) > 1e-9 * np.maximum(1.0, zs_shape))
         if bad.size:
             k = int(bad[0])
@@ -237,13 +262,15 @@ def _build_initial(cfg: InitialConfig, plant, graph: Graph, shape) -> InitialSta
         rng = np.random.default_rng(p.seed)
         th = math.radians(p.rotation_deg)
         c, s = math.cos(th), math.sin(th)
-        base = shape * p.scale
+        with _finite("[initial.positions]", "`scale`"):
+            base = shape * p.scale
         if d == 2:
             base = base @ np.array([[c, s], [-s, c]])
         off = _per(p.offset, "[initial.positions].offset", d)
         if p.noise < 0:
             raise ScenarioError(f"[initial.positions].noise must be >= 0 m, got {p.noise}")
-        positions = base + off + p.noise * rng.standard_normal(base.shape)
+        with _finite("[initial.positions]", "`scale`, `offset` and `noise`"):
+            positions = base + off + p.noise * rng.standard_normal(base.shape)
     else:
         positions = np.array(cfg.positions, dtype=float)
     positions = _rows(positions, "[initial].positions", n, d)
@@ -306,7 +333,9 @@ def _build_controller(cfg: ControllerConfig, graph: Graph, plant, shape, names: 
         pt = cfg.position
         if plant.d != 2:
             raise ScenarioError(f"position control is planar; the agents move in d = {plant.d}")
-        with _ctx("[controller.position]"):
+        masses = ("[agents].base_mass, wheel_inertia, wheel_radius (m = m_b + 3 J_r / (2 R^2))" if plant.rigid_body
+                  else "[agents].mass")
+        with _ctx("[controller.position]", {"masses": f"masses` ({masses})`"}):
             return PositionControl(
                 shape=shape, masses=plant.translational_mass,
                 frame_position=_build_reference(pt.reference, "[controller.position.reference]", 2),
@@ -346,7 +375,7 @@ def _build_deployment(cfg: DeploymentConfig | None) -> Deployment | None:
 
 
 def _build_simulation(cfg: SimulationConfig, closed_loop: ClosedLoop, initial: InitialState, *, deployment, changes,
-                      snapshots, name, doc, radius):
+                      snapshots, name, doc, radius, initial_keys=None):
     kw = {} if radius is None else {"body_radius": _per(radius, "[agents].radius", closed_loop.graph.n)}
     if radius is not None and (np.any(kw["body_radius"] < 0)):
         raise ScenarioError(f"[agents].radius must be >= 0 m, got {float(np.min(kw['body_radius']))}")
@@ -357,7 +386,16 @@ def _build_simulation(cfg: SimulationConfig, closed_loop: ClosedLoop, initial: I
                           solver=SolverOptions(**cfg.solver_options()), snapshot_times=snapshots, name=name,
                           config=doc, **kw)
     with _ctx("[initial]"):
-        problem.y0()  # validates the initial state now (coincident agents, shapes)
+        try:
+            problem.y0()  # validates the initial state now (coincident agents, bodies in contact, shapes)
+        except DegenerateConfigurationError as exc:
+            if "collision distance" not in str(exc):
+                raise
+            start = initial_keys or "[initial].positions"
+            radii = "" if radius is not None else (" (default arm + wheel_radius)" if closed_loop.plant.rigid_body
+                                                   else " (default 0)")
+            raise DegenerateConfigurationError(f"{exc}; from {start}, [agents].radius{radii} and "
+                                               "[simulation].collision_distance") from None
     return problem
 
 
@@ -380,5 +418,7 @@ def build(cfg: ScenarioConfig, doc: dict):
     if snapshots is None:       # none listed: the start, the quarter times and the end
         snapshots = tuple(float(cfg.simulation.t_end) * k / 4 for k in range(5))
     problem = _build_simulation(cfg.simulation, closed_loop, initial, deployment=deployment, changes=changes,
-                                snapshots=snapshots, name=cfg.name, doc=doc, radius=cfg.agents.radius)
+                                snapshots=snapshots, name=cfg.name, doc=doc, radius=cfg.agents.radius,
+                                initial_keys=("[initial.positions] (scale, rotation_deg, offset, noise)"
+                                              if isinstance(cfg.initial.positions, FromShapeConfig) else None))
     return graph, shape, problem

@@ -13,7 +13,18 @@ from scipy.spatial import cKDTree
 from .problem import PAIRWISE_LIMIT, Problem, min_body_gap, min_pair_distance
 
 __all__ = ["output_grid", "contact_gap", "locate_contact", "collision_message", "failure_message",
-           "non_finite_message"]
+           "non_finite_message", "agent_labels"]
+
+
+def agent_labels(graph) -> list[str]:
+    """How results, figures, reports and run messages name the agents: the graph's names, else
+    ``"1"`` .. ``"n"`` (0-based indices appear only in arrays).
+
+    >>> from formatrix.graph import Graph
+    >>> agent_labels(Graph(3, [(0, 1), (1, 2)])), agent_labels(Graph(2, [(0, 1)], names=["a", "b"]))
+    (['1', '2', '3'], ['a', 'b'])
+    """
+    return [str(s) for s in graph.names] if graph.names is not None else [str(i + 1) for i in range(graph.n)]
 
 def _near_pairs(r, radius, radii):
     """The pairs whose bodies are closer than ``radius`` [m] (centre distance minus the two radii)."""
@@ -60,7 +71,8 @@ def collision_message(problem: "Problem", y, t: float, *, on_samples: bool = Fal
     R = problem.body_radius
     what = (f"gap between their bodies {gap:.4g} m (centres {np.linalg.norm(r[i] - r[j]):.4g} m apart, radii "
             f"{R[i]:g} and {R[j]:g} m)" if R.any() else f"distance {gap:.4g} m")
-    return (f"agents {cl.graph.label(i)} and {cl.graph.label(j)} met {where} ({what} <= collision "
+    names = agent_labels(cl.graph)
+    return (f"agents {names[i]} and {names[j]} met {where} ({what} <= collision "
             f"distance {problem.collision_distance} m" + (", found on the output samples)" if on_samples else ")"))
 
 
@@ -140,7 +152,7 @@ def _near_miss_events(graph, t, R, radius, radii, label=None):
     """A ``near_miss`` event each time the bodies of a pair come closer than ``radius`` [m] (at the
     samples): ``time`` [s], ``agents`` (names), ``distance`` between centres [m] and ``gap``
     between bodies [m]."""
-    label = graph.label if label is None else label
+    label = agent_labels(graph).__getitem__ if label is None else label
     radii = np.asarray(radii, dtype=float)
     events = []
     if R.shape[0] and R.shape[1] <= _VECTOR_PAIRS:

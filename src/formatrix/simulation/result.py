@@ -11,7 +11,7 @@ import xarray as xr
 
 from ..closedloop import ClosedLoop
 from ..exceptions import FormatrixError, FormatrixValueError
-from .events import _near_miss_events, _pair_minima
+from .events import _near_miss_events, _pair_minima, agent_labels
 from .problem import Problem
 
 __all__ = ["Result"]
@@ -159,7 +159,7 @@ class Result:
         R, V = np.array(R_), np.array(V_)
         coords = {"time": ("time", t, {"units": "s"}), "agent": ("agent", np.arange(n)),
                   "axis": ("axis", axes), "edge": ("edge", np.arange(g.m)),
-                  "agent_name": ("agent", [g.label(i) for i in range(n)]),
+                  "agent_name": ("agent", agent_labels(g)),
                   "edge_tail": ("edge", g.edges[:, 0]), "edge_head": ("edge", g.edges[:, 1])}
         dv = {"positions": (("time", "agent", "axis"), R, {"units": "m"}),
               "velocities": (("time", "agent", "axis"), V, {"units": "m/s"})}
@@ -212,7 +212,7 @@ class Result:
         events.sort(key=lambda e: e.get("time", 0.0))
         if status == "collision":
             a, b = (int(x) for x in mp[-1, 1:])
-            events.append({"kind": "collision", "time": float(t[-1]), "agents": [g.label(a), g.label(b)],
+            events.append({"kind": "collision", "time": float(t[-1]), "agents": [agent_labels(g)[a], agent_labels(g)[b]],
                            "distance": float(mp[-1, 0])})
         attrs = {
             "name": problem.name, "status": status, "message": message, "controller": cl.kind,
@@ -337,7 +337,7 @@ class Result:
 
     @property
     def agent_names(self) -> list[str]:
-        """The agent names, one per agent."""
+        """The agent names, one per agent: the scenario's names, else ``"1"`` .. ``"n"``."""
         return [str(s) for s in self.dataset["agent_name"].values]
 
     def at(self, time: float) -> int:
@@ -403,6 +403,8 @@ def _typed_metadata(cl: ClosedLoop, t, t_end: float, coords: dict, dv: dict) -> 
       VRS of position control;
     * ``reference_path`` (path_sample, axis) [m]: the leader's a*(t) or the VRS frame origin
       r_S(t) on ``PATH_SAMPLES`` times over [0, t_end] (coordinate ``path_time``);
+    * ``arm`` (agent,) [m]: the omni base's arm L (where the figures draw the wheels).
+
     (``body_radius`` (agent,) [m], the problem's body radii, is added by :meth:`Result.from_run`.)
     """
     from ..controllers import LeaderControl, PositionControl
@@ -427,6 +429,8 @@ def _typed_metadata(cl: ClosedLoop, t, t_end: float, coords: dict, dv: dict) -> 
         coords["path_time"] = ("path_time", ts, {"units": "s"})
         dv["reference_path"] = (("path_time", "plane"), path, {"units": "m"})
         coords["plane"] = ("plane", plane[:path.shape[1]])
+    if cl.plant.rigid_body:
+        dv["arm"] = (("agent",), np.asarray(cl.plant.arm, dtype=float), {"units": "m"})
     return attrs
 
 

@@ -235,7 +235,7 @@ def _gallery(df, title, per=3):
     present = _present(df)
     n, d = df.attrs.get("agents", [0, 2])
     edges = np.asarray(df.attrs.get("edges", []), dtype=int).reshape(-1, 2)
-    names = df.attrs.get("agent_names", [str(i) for i in range(n)])
+    names = df.attrs.get("agent_names", [str(i + 1) for i in range(n)])
     fig = Figure(figsize=(2.6 * per, 2.5 * max(1, len(present)) + 0.4), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(max(1, len(present)), per, squeeze=False)
