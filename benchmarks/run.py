@@ -166,6 +166,11 @@ def bench_single(repeats, out):
     return row
 
 
+#: The batch benchmarks' perturbed starts (N(0, 0.3^2) m) keep the agents' centres apart, as they were
+#: measured before robots had bodies: points (radius 0), so the workload stays comparable.
+POINTS = {**TOL, "agents": {"radius": 0.0}}
+
+
 def perturbed(p, N, seed=SEED):
     rng = np.random.default_rng(seed)
     ini = p.initial
@@ -175,7 +180,7 @@ def perturbed(p, N, seed=SEED):
 
 
 def bench_batch(N, subset, out):
-    sc = fx.load_scenario("paper-leader", overrides=TOL)
+    sc = fx.load_scenario("paper-leader", overrides=POINTS)
     p = sc.problem
     ics = perturbed(p, N)
     row = {"runs": N, "t_end_s": p.t_end, "rtol": p.solver.rtol, "atol": p.solver.atol, "seed": SEED}
@@ -342,7 +347,7 @@ def bench_solvers(out, N=256):
 
     from formatrix.engines import jax_engine as je
 
-    sc = fx.load_scenario("paper-leader", overrides=TOL)
+    sc = fx.load_scenario("paper-leader", overrides=POINTS)
     p = sc.problem
     ics = perturbed(p, N, seed=SEED + 2)
     lay = p.closed_loop.layout
@@ -394,7 +399,7 @@ def bench_sweep(quick, out):
     row = {"rhs_vs_n": pts, "numpy_exponent": fit_exponent([q["n"] for q in pts[1:]], [q["numpy_s"] for q in pts[1:]])}
     if jax_ok:
         row["jax_exponent"] = fit_exponent([q["n"] for q in pts[1:]], [q["jax_s"] for q in pts[1:]])
-        sc = fx.load_scenario("paper-leader", overrides=TOL)
+        sc = fx.load_scenario("paper-leader", overrides=POINTS)
         runs = [256, 1024] + ([] if quick else [4096])
         bt = []
         for N in runs:
