@@ -92,3 +92,22 @@ def test_bad_arguments(leader_result, tmp_path):
     with pytest.raises(FormatrixValueError, match="`duration`"):
         animation.frame_indices(leader_result.t, duration=-1.0)
     assert os.listdir(tmp_path) == []
+
+
+def test_plot_command_uses_the_runs_animation_settings(leader_result, tmp_path):
+    import json
+
+    import formatrix as fx
+    from formatrix.cli import main
+
+    ds = leader_result.dataset.copy()
+    cfg = json.loads(ds.attrs["config"])
+    cfg["outputs"] = {**cfg.get("outputs", {}), "animation_speed": 3.0, "animation_fps": 5, "animation_dpi": 30}
+    ds.attrs["config"] = json.dumps(cfg)
+    path = fx.Result(ds).save(tmp_path / "r.nc")
+    assert main(["--quiet", "plot", str(path), "--out", str(tmp_path / "p"), "--animation"]) == 0
+    gif = next((tmp_path / "p").glob("animation.*"))
+    if gif.suffix == ".gif":
+        with Image.open(gif) as im:
+            span = float(leader_result.t[-1] - leader_result.t[0])
+            assert im.n_frames == round(span / 3.0 * 5) + 1 and im.info["duration"] == 200

@@ -486,7 +486,9 @@ def _cmd_plot(args, rep):
         if args.animation:
             from .animation import write_animation
 
-            anim = write_animation(result, os.path.join(out.staging, "animation"))
+            o = result.config.get("outputs", {})      # the run's own animation settings, else the defaults
+            anim = write_animation(result, os.path.join(out.staging, "animation"),
+                                   **{k: o[f"animation_{k}"] for k in ("fps", "speed", "dpi") if f"animation_{k}" in o})
     rep.info(f"formatrix: {len(figures)} figures" + (f" and {os.path.basename(anim)}" if anim else "")
              + f" in {out.path} ({time.perf_counter() - t_start:.1f} s)")
     return EXIT_OK

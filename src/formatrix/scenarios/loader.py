@@ -291,8 +291,14 @@ class Scenario:
         return doc
 
     def to_toml(self, *, comments: bool = False) -> str:
-        """:meth:`to_document` as TOML text, each array on one line (``comments``: the meaning and
-        unit of every key beside it; :func:`formatrix.scenarios.template.dumps`)."""
+        """:meth:`to_document` as TOML text, each array on one line
+        (:func:`formatrix.scenarios.template.dumps`).
+
+        Parameters
+        ----------
+        comments : bool
+            Write the meaning and unit of every key beside it.
+        """
         from .template import dumps
 
         return dumps(_plain(self.to_document()), comments=comments)
