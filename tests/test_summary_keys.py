@@ -80,3 +80,14 @@ def test_one_naming_of_agents_in_every_output():
     assert summary(res)["min_pair_agents"] == ["1", "2"]
     # a scenario without names: the same labels, and its files refer to agents by them
     assert fx.load_scenario("lattice-position").graph.names[:3] == ("1", "2", "3")
+
+
+def test_slowest_mode_figure_labels_agents_by_name():
+    from formatrix.linearization import predict_convergence
+    from formatrix.plots import plot_slowest_mode
+
+    sc = fx.load_scenario("four-robots")
+    fig = plot_slowest_mode(predict_convergence(sc), name=sc.name)
+    ax = fig.axes[0]
+    assert ax.get_title().startswith("four-robots: slowest mode")
+    assert [t.get_text() for t in ax.texts] == ["A", "B", "C", "D"]

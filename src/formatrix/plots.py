@@ -694,9 +694,9 @@ def plot_slowest_mode(prediction, *, name: str = "") -> Figure:
     ax.add_collection(LineCollection(segs, colors="0.6", linewidths=1.0, zorder=1, label="ECB edges"))
     from .simulation.events import agent_labels
 
-    for i, name in enumerate(agent_labels(g)):
+    for i, label in enumerate(agent_labels(g)):
         ax.plot(*r[i], "o", color=agent_color(i), ms=9, zorder=3)
-        ax.annotate(name, r[i], xytext=(-10, 6), textcoords="offset points", fontsize=9)
+        ax.annotate(label, r[i], xytext=(-10, 6), textcoords="offset points", fontsize=9)
     ax.quiver(r[:, 0], r[:, 1], arrows[:, 0], arrows[:, 1], angles="xy", scale_units="xy", scale=1.0,
               color="tab:red", width=0.006, zorder=4, label="slowest mode (positions)")
     lo = np.minimum(r, r + arrows).min(axis=0) - 0.15 * size
