@@ -59,7 +59,7 @@ mass = 1.0
 positions = [[0, 0], [1, 0.001], [0.5, 2]]
 velocities = [[5, 0], [-5, 0], [0, 0]]
 [graph]
-edges = [[0, 2], [1, 2]]
+edges = [[1, 3], [2, 3]]
 [ecb]
 hamiltonian = "quadratic"
 stiffness = 1.0
@@ -229,3 +229,62 @@ def test_dropped_snapshots_are_named(tmp_path, capsys):
     for t in (10, 30, 80):
         assert f"no plane snapshot at t = {t} s for paper-position: the run ends at 5 s" in err
     assert (tmp_path / "d" / "figures" / "plane_t=4s.png").exists()
+
+
+def test_new_writes_a_commented_scenario_that_runs(tmp_path, capsys):
+    f = tmp_path / "my-team.toml"
+    assert main(["new", str(f)]) == 0
+    assert "formatrix run" in capsys.readouterr().err
+    text = f.read_text()
+    assert text.count("#") > 20 and "[simulation]" in text and "[outputs]" in text
+    sc = fx.load_scenario(f)
+    assert sc.graph.n == 4 and sc.graph.names == ("A", "B", "C", "D")
+    out = tmp_path / "run"
+    assert main(["--quiet", "run", str(f), "--out", str(out), "--t-end", "2", "--no-animation"]) == 0
+    assert fx.Result.load(out / "result.nc").success
+    # never overwrites without --force (exit 2, the file unchanged)
+    f.write_text("# mine\n" + text)
+    assert main(["new", str(f)]) == 2
+    assert "exists; use --force" in capsys.readouterr().err and f.read_text().startswith("# mine")
+    assert main(["--quiet", "new", str(f), "--force"]) == 0 and f.read_text() == text
+    assert main(["new", str(tmp_path / "x.txt")]) == 2
+    assert main(["new", str(tmp_path / "y.toml"), "--from", "no-such-scenario"]) == 2
+    assert not (tmp_path / "y.toml").exists()
+
+
+def test_new_from_a_scenario_is_that_scenario_resolved(tmp_path):
+    f = tmp_path / "leader.toml"
+    assert main(["--quiet", "new", str(f), "--from", "paper-leader"]) == 0
+    text = f.read_text()
+    assert "extends" not in text and "# [N] barrier strength" in text
+    a, b = fx.load_scenario("paper-leader"), fx.load_scenario(f)
+    assert a.graph.edges.tolist() == b.graph.edges.tolist()
+    np.testing.assert_array_equal(a.problem.y0(), b.problem.y0())
+    np.testing.assert_array_equal(a.problem.closed_loop.rhs(0.5, a.problem.y0()), b.problem.closed_loop.rhs(0.5, b.problem.y0()))
+
+
+def test_seed_seeds_every_random_part(tmp_path, capsys):
+    from formatrix.cli import _load, _Reporter, _study, build_parser
+
+    f = tmp_path / "noisy.toml"
+    f.write_text('extends = "four-robots"\n[initial.positions]\nfrom_shape = true\nnoise = 0.3\nseed = 0\n')
+
+    def start(*seed):
+        args = build_parser().parse_args(["run", str(f), "--out", "o", *seed])
+        return _load(args, _Reporter(True)).problem.initial.positions
+    p0, p3, p3b, p4 = start(), start("--seed", "3"), start("--seed", "3"), start("--seed", "4")
+    np.testing.assert_array_equal(p3, p3b)
+    assert not np.allclose(p3, p4) and not np.allclose(p0, p3)
+    # end to end: the seed reaches the saved run
+    assert main(["--quiet", "run", str(f), "--out", str(tmp_path / "s3"), "--t-end", "0.2", "--no-animation",
+                 "--set", "outputs.figures=false", "--seed", "3"]) == 0
+    res = fx.Result.load(tmp_path / "s3" / "result.nc")
+    assert res.config["initial"]["positions"]["seed"] == 3
+    np.testing.assert_array_equal(res.positions[0], p3)
+    # a scenario with nothing random says so; a negative seed is bad input
+    _load(build_parser().parse_args(["run", "four-robots", "--out", "o", "--seed", "1"]), _Reporter(False))
+    assert "four-robots has nothing random" in capsys.readouterr().err
+    assert main(["--quiet", "run", str(f), "--out", str(tmp_path / "y"), "--seed", "-1"]) == 2
+    # a study's --seed replaces the study's seed
+    args = build_parser().parse_args(["study", "paper-leader-robustness", "--out", "o", "--seed", "5"])
+    assert _study(args).seed == 5 and _study(args).rng(0).random() != fx.load_study("paper-leader-robustness").rng(0).random()

@@ -1,7 +1,8 @@
 """The ``formatrix`` command.
 
     formatrix list
-    formatrix show SCENARIO|FILE
+    formatrix show SCENARIO|FILE [--toml]
+    formatrix new FILE.toml [--from SCENARIO|FILE] [--force]
     formatrix run SCENARIO|FILE --out DIR [--force] [--no-animation] [--t-end T]
     formatrix reproduce --out DIR [--force] [--no-animation] [--jobs N]
     formatrix bondgraph SCENARIO|FILE --out DIR [--force]
@@ -90,6 +91,26 @@ def _overrides(args):
     if getattr(args, "t_end", None) is not None:
         docs.append({"simulation": {"t_end": args.t_end}})
     return merge_overrides(*docs) if docs else None
+
+
+def _load(args, rep, name=None):
+    """The scenario of a command (``name`` or ``args.scenario``) with its ``--set``, ``--t-end`` and
+    ``--seed`` (every random part of the scenario seeded, ``scenarios.loader.SEED_KEYS``)."""
+    from .scenarios import load_scenario
+    from .scenarios.loader import merge_overrides, seed_overrides
+
+    name = args.scenario if name is None else name
+    overrides = _overrides(args)
+    sc = load_scenario(name, overrides=overrides)
+    seed = getattr(args, "seed", None)
+    if seed is None:
+        return sc
+    extra = seed_overrides(sc.config, seed)
+    if not extra:
+        rep.info(f"formatrix: --seed {seed}: {sc.name} has nothing random (no Henneberg graph, no noisy initial "
+                 "positions, no [deployment]); the run is the same with any seed")
+        return sc
+    return load_scenario(name, overrides=merge_overrides(overrides or {}, extra))
 
 
 def _write_json(path, obj):
@@ -188,7 +209,9 @@ def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True, 
 
         rep.info(f"formatrix: writing the animation of {scenario.name}")
         t0 = time.perf_counter()
-        anim = write_animation(result, os.path.join(out, "animation"), fps=int(scenario.outputs.get("animation_fps", 20)))
+        o = scenario.outputs
+        anim = write_animation(result, os.path.join(out, "animation"), fps=o["animation_fps"],
+                               speed=o.get("animation_speed"), dpi=o["animation_dpi"])
         timings["animation"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     return result, summ, figures, anim, timings
@@ -232,8 +255,22 @@ def _study_progress(rep, name):
     return cb
 
 
+def _study(args):
+    """The study of ``formatrix study`` with ``--engine``, ``--chunk-size`` and ``--seed`` applied."""
+    import dataclasses
+
+    from .studies import load_study
+
+    study = load_study(args.study, engine=args.engine, chunk_size=args.chunk_size)
+    if args.seed is None:
+        return study
+    if args.seed < 0:
+        raise _UsageError(f"--seed must be an integer >= 0, got {args.seed}")
+    return dataclasses.replace(study, seed=args.seed)
+
+
 def _cmd_study(args, rep):
-    from .studies import load_study, run_study
+    from .studies import run_study
     from .studies.summary import format_summary, write_study_outputs
 
     if args.report is not None:
@@ -249,7 +286,7 @@ def _cmd_study(args, rep):
         raise _UsageError("--workers sizes the local cluster; with --scheduler the cluster is yours, give one of them")
     if args.workers is not None and args.workers < 1:
         raise _UsageError(f"--workers must be >= 1, got {args.workers}")
-    study = load_study(args.study, engine=args.engine, chunk_size=args.chunk_size)
+    study = _study(args)
     where = args.scheduler or f"a local cluster of {args.workers or os.cpu_count()} processes"
     rep.info(f"formatrix: study {study.name}: {study.n_runs} runs in {study.n_chunks} chunks of {study.chunk_size} "
              f"({study.engine} engine) on {where} -> {os.path.abspath(args.out)}")
@@ -297,11 +334,29 @@ def _cmd_show(args, rep):
     return EXIT_OK
 
 
-def _cmd_run(args, rep):
-    from .scenarios import load_scenario
+def _cmd_new(args, rep):
+    from ._io import write_text
+    from .scenarios.loader import load_scenario
+    from .scenarios.template import TEMPLATE, new_scenario_text
 
+    target = os.path.abspath(args.file)
+    if not target.endswith(".toml"):
+        raise _UsageError(f"{args.file!r}: a scenario file's name ends in .toml")
+    if os.path.isdir(target):
+        raise _UsageError(f"{args.file!r} is a folder; give the scenario's file name (e.g. my-team.toml)")
+    if os.path.exists(target) and not args.force:
+        raise _UsageError(f"{args.file!r} exists; use --force to replace it")
+    text = new_scenario_text(args.source)
+    write_text(target, text)
+    sc = load_scenario(target)          # what was written loads as is
+    rep.info(f"formatrix: wrote {args.file} ({sc.name}: {sc.graph.n} agents, {sc.graph.m} edges, "
+             f"{sc.problem.t_end:g} s, from {args.source or TEMPLATE}); run it with: formatrix run {args.file} --out DIR")
+    return EXIT_OK
+
+
+def _cmd_run(args, rep):
     t_start = time.perf_counter()
-    sc = load_scenario(args.scenario, overrides=_overrides(args))
+    sc = _load(args, rep)
     with _prepare_out(args.out, args.force) as out:
         result, summ, figures, anim, timings = run_scenario(sc, out.staging, rep, animation=not args.no_animation,
                                                             shown_as=out.path)
@@ -326,15 +381,16 @@ def _cmd_bondgraph(args, rep):
     return EXIT_OK
 
 
-def _reproduce_one(name: str, out: str, shown_as: str, quiet: bool, animation: bool, rep: _Reporter | None = None):
-    """One paper scenario of ``reproduce``: its run, outputs and bond graph in ``out/name``
-    (``shown_as/name`` in messages); returns ``(report entry, whether the run completed)``.
-    Runs in a worker process with ``--jobs`` (then with its own reporter)."""
+def _reproduce_one(name: str, out: str, shown_as: str, quiet: bool, animation: bool, overrides: dict | None = None,
+                   rep: _Reporter | None = None):
+    """One paper scenario of ``reproduce``: its run (with ``overrides``: ``--set``, ``--seed``), outputs
+    and bond graph in ``out/name`` (``shown_as/name`` in messages); returns ``(report entry, whether the
+    run completed)``. Runs in a worker process with ``--jobs`` (then with its own reporter)."""
     from .report import ReportEntry, paper_claims
     from .scenarios import load_scenario
 
     rep = rep if rep is not None else _Reporter(quiet)
-    sc = load_scenario(name)
+    sc = load_scenario(name, overrides=overrides)
     folder = os.path.join(out, name)
     os.makedirs(folder, exist_ok=True)
     result, summ, figures, anim, _ = run_scenario(sc, folder, rep, animation=animation,
@@ -354,9 +410,10 @@ def _reproduce_one(name: str, out: str, shown_as: str, quiet: bool, animation: b
 
 
 def paper_study(folder, rep, runs: int, *, t_end: float | None = None, workers: int | None = None,
-                engine: str | None = None, client=None):
+                engine: str | None = None, client=None, seed: int | None = None):
     """The study section of ``formatrix reproduce``: ``paper-leader-robustness`` with ``runs``
-    runs per perturbation scale (``t_end`` replaces its horizon, ``engine`` its engine), on a
+    runs per perturbation scale (``t_end`` replaces its horizon, ``engine`` its engine, ``seed`` its
+    seed), on a
     local cluster of ``workers`` processes (or ``client``'s cluster), written to ``folder``;
     returns its report entry."""
     import dataclasses
@@ -368,7 +425,7 @@ def paper_study(folder, rep, runs: int, *, t_end: float | None = None, workers: 
     config = study.scenario_config
     if t_end is not None:
         config = {**config, "simulation": {**config.get("simulation", {}), "t_end": float(t_end)}}
-    study = dataclasses.replace(study, runs=runs, scenario_config=config)
+    study = dataclasses.replace(study, runs=runs, scenario_config=config, seed=study.seed if seed is None else seed)
     rep.info(f"formatrix: study {study.name}: {study.n_runs} runs ({study.engine} engine) -> {folder}")
     run_study(study, client, out=folder, workers=workers, progress=_study_progress(rep, study.name), force=True)
     summary, entry = write_study_outputs(folder, link_prefix=os.path.basename(folder) + "/")
@@ -386,7 +443,8 @@ def _cmd_reproduce(args, rep):
     t_start = time.perf_counter()
     with _prepare_out(args.out, args.force) as folder_out:
         out = folder_out.staging
-        work = [(name, out, folder_out.path, args.quiet, not args.no_animation) for name in PAPER_SCENARIOS]
+        overrides = _overrides(args)
+        work = [(name, out, folder_out.path, args.quiet, not args.no_animation, overrides) for name in PAPER_SCENARIOS]
         if args.jobs == 1:
             done = [_reproduce_one(*w, rep=rep) for w in work]
         else:
@@ -400,7 +458,7 @@ def _cmd_reproduce(args, rep):
         entries = [entry for entry, _ in done]
         failed = [name for name, (_, ok) in zip(PAPER_SCENARIOS, done) if not ok]
         if args.study_runs:
-            entries.append(paper_study(os.path.join(out, "study"), rep, args.study_runs))
+            entries.append(paper_study(os.path.join(out, "study"), rep, args.study_runs, seed=args.seed))
         staged = write_report(entries, os.path.join(out, "report.html"),
                               title="formatrix: the paper's scenarios reproduced")
     path = folder_out.final(staged)
@@ -429,7 +487,9 @@ def _cmd_plot(args, rep):
         if args.animation:
             from .animation import write_animation
 
-            anim = write_animation(result, os.path.join(out.staging, "animation"))
+            o = result.config.get("outputs", {})      # the run's own animation settings, else the defaults
+            anim = write_animation(result, os.path.join(out.staging, "animation"),
+                                   **{k: o[f"animation_{k}"] for k in ("fps", "speed", "dpi") if f"animation_{k}" in o})
     rep.info(f"formatrix: {len(figures)} figures" + (f" and {os.path.basename(anim)}" if anim else "")
              + f" in {out.path} ({time.perf_counter() - t_start:.1f} s)")
     return EXIT_OK
@@ -515,6 +575,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--toml", action="store_true",
                    help="print the fully resolved scenario as TOML (defaults and generated edges written out)")
     s.set_defaults(func=_cmd_show)
+    s = sub.add_parser("new", parents=[common], help="write a complete, commented scenario file to start from",
+                       description="Write a complete scenario file that runs as is: the commented four-robot team "
+                       "(default) or, with --from, any scenario fully resolved, the meaning of each key beside it. "
+                       "Exit codes: 0 written, 2 the file exists (without --force) or --from is not a scenario.")
+    s.add_argument("file", metavar="FILE.toml")
+    s.add_argument("--from", dest="source", default=None, metavar="SCENARIO|FILE",
+                   help="start from this built-in or file (default: the four-robots template)")
+    s.add_argument("--force", action="store_true", help="replace an existing file")
+    s.set_defaults(func=_cmd_new)
     s = sub.add_parser("run", parents=[common], help="simulate a scenario; write result.nc, summary.json, figures, animation")
     s.add_argument("scenario", metavar="SCENARIO|FILE")
     s.add_argument("--out", required=True, metavar="DIR", help="output folder")
@@ -523,6 +592,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--t-end", type=float, default=None, metavar="T", help="override the horizon [s]")
     s.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
+    s.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="seed every random part of the scenario (Henneberg graph, noisy initial positions, "
+                   "[deployment] noise and losses; docs/scenarios.md)")
     s.set_defaults(func=_cmd_run)
     s = sub.add_parser("reproduce", parents=[common], help="run the paper's three scenarios and write DIR/report.html")
     s.add_argument("--out", required=True, metavar="DIR")
@@ -534,6 +606,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
     s.add_argument("--study-runs", type=int, default=50, metavar="N",
                    help="runs per perturbation scale of the paper-leader-robustness study section (0: none)")
+    s.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="seed of the study section (its perturbations; the paper scenarios have nothing random)")
     s.set_defaults(func=_cmd_reproduce)
     s = sub.add_parser("plot", parents=[common], help="draw the figures (and optionally the animation) of a saved result")
     s.add_argument("result", metavar="RESULT.nc")
@@ -587,6 +661,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--engine", choices=("auto", "numpy", "jax"), default=None,
                    help="replace the study's engine (auto: jax when installed)")
     s.add_argument("--chunk-size", type=int, default=None, metavar="N", help="runs per task")
+    s.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="replace the study's seed (run q draws from SeedSequence(seed, spawn_key=(q,)))")
     s.add_argument("--force", action="store_true", help="start over in a folder of another study")
     s.add_argument("--no-figures", action="store_true", help="write the table and summary.json only")
     s.add_argument("--report", default=None, metavar="DIR",

@@ -23,7 +23,8 @@ from ..diffdrive import ROBOT_PRESETS, DiffDriveRobot, KinematicDiffDrive
 from ..closedloop import ClosedLoop
 from ..controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
 from ..couplings import BarrierSpring, CompositeCoupling, QuadraticSpring
-from ..exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError, ScenarioError, suggest
+from ..exceptions import (DegenerateConfigurationError, FormatrixError, FormatrixTypeError, FormatrixValueError, ScenarioError,
+                          suggest)
 from ..graph import Graph, complete_graph, henneberg_graph, triangular_lattice
 from ..geometry import leader_attitude
 from ..references import ConstantReference, HelixPath, PaperPath, StackedReference, WaypointSpline
@@ -61,6 +62,27 @@ class _ctx:
         raise cls(f"{self.where}: {msg}") from None
 
 
+class _finite:
+    """Quantities derived from the file's keys computed with numpy's floating-point errors raised:
+    an overflow (``spacing = 1e300``, ``scale = 1e308``) becomes a ScenarioError naming the keys,
+    never a numpy warning."""
+
+    def __init__(self, where, keys):
+        self.where, self.keys = where, keys
+        self._state = np.errstate(over="raise", divide="raise", invalid="raise")
+
+    def __enter__(self):
+        self._state.__enter__()
+        return self
+
+    def __exit__(self, et, exc, tb):
+        self._state.__exit__(et, exc, tb)
+        if isinstance(exc, FloatingPointError):
+            raise ScenarioError(f"{self.where}: a value derived from {self.keys} is not finite ({exc}); "
+                                "the values are out of range") from None
+        return False
+
+
 def _per(value, where, count):
     """A number (every item) or ``count`` numbers, as an array (count,)."""
     if value is None:
@@ -77,16 +99,21 @@ def _gain(value):
     return np.array(value, dtype=float) if isinstance(value, tuple) else value
 
 
+#: The one rule for agent references in a scenario file (docs/scenarios.md, *Agents*).
+AGENT_RULE = ("agents are referred to by name: [agents].names, or 1..n when the file gives no names; "
+              "an integer stands for the name it spells (1 is the agent named \"1\")")
+
+
 def _agent_index(ref, names, where):
-    """The index of the agent a file names (by name, or by index when the names are 0..n-1)."""
-    n = len(names)
+    """The index of the agent a file names: a name, or an integer that spells one (:data:`AGENT_RULE`)."""
     key = str(ref)
     if key in names:
         return names.index(key)
-    if isinstance(ref, int) and names == [str(i) for i in range(n)] and 0 <= ref < n:
-        return ref
-    raise ScenarioError(f"{where} refers to agent {ref!r}, but the scenario has {n} agents "
-                        f"({names[0]}..{names[-1]}){suggest(key, names)}")
+    n = len(names)
+    team = f"{', '.join(names)}" if n <= 8 else f"{', '.join(names[:3])}, ..., {names[-1]}"
+    what = f"agent {ref}" if isinstance(ref, int) else f"agent {ref!r}"
+    raise ScenarioError(f"{where} refers to {what}, which is not one of the {n} agents ({team}): {AGENT_RULE}"
+                        f"{suggest(key, names)}")
 
 
 # --------------------------------------------------------------------------------------
@@ -99,14 +126,14 @@ def _build_shape(cfg: ShapeConfig) -> np.ndarray | None:
     if cfg.generator == "lattice":
         if cfg.spacing <= 0:
             raise ScenarioError(f"[shape].spacing must be > 0 m, got {cfg.spacing}")
-        with _ctx("[shape]"):
+        with _ctx("[shape]"), _finite("[shape]", "`spacing`"):
             _, shape = triangular_lattice(rows=cfg.rows, cols=cfg.cols, spacing=cfg.spacing)
         return shape
     return None
 
 
 def _build_team(agents: AgentsConfig, initial: InitialConfig, shape) -> list[str]:
-    """The agents' names (their count is the team size)."""
+    """The agents' names (their count is the team size): ``[agents].names``, else ``"1"`` .. ``"n"``."""
     if agents.names is not None:
         n, source = len(agents.names), "[agents].names"
     elif agents.count is not None:
@@ -123,7 +150,7 @@ def _build_team(agents: AgentsConfig, initial: InitialConfig, shape) -> list[str
         raise ScenarioError(f"at most {MAX_AGENTS:,} agents are supported in a scenario file, got {n:,} ({source})")
     if shape is not None and shape.shape[0] != n:
         raise ScenarioError(f"[shape] has {shape.shape[0]} points but the scenario has {n} agents")
-    return list(agents.names) if agents.names is not None else [str(i) for i in range(n)]
+    return list(agents.names) if agents.names is not None else [str(i + 1) for i in range(n)]
 
 
 def _build_agents(cfg: AgentsConfig, n: int, shape):
@@ -179,10 +206,12 @@ def _build_ecb(cfg: EcbConfig, graph: Graph, shape, names: list[str]) -> Formati
     """The ECB springs and dampers on every edge, and the formation law."""
     m = graph.m
     if cfg.z_star in (None, "shape"):
-        z_star = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
+        with _finite("[shape]", "`positions` (or `spacing`)"):
+            z_star = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
         if np.any(z_star == 0):
             k = int(np.argmax(z_star == 0))
-            raise ScenarioError(f"[shape]: agents {names[graph.edges[k, 0]]} and {names[graph.edges[k, 1]]} coincide, so edge {k} has z* = 0")
+            raise ScenarioError(f"[shape]: agents {names[graph.edges[k, 0]]} and {names[graph.edges[k, 1]]} coincide, "
+                                f"so edge {k} has z* = 0 (from `positions` or `spacing`)")
     elif isinstance(cfg.z_star, str):
         raise ScenarioError(f"[ecb].z_star must be a number, a list of {m} numbers or \"shape\", got {cfg.z_star!r}")
     else:
@@ -217,7 +246,8 @@ def _build_ecb(cfg: EcbConfig, graph: Graph, shape, names: list[str]) -> Formati
             coupling = CompositeCoupling(m=m, parts=parts)
     if shape is not None:
         # every z* (from [ecb] or an override) must agree with the distances in [shape]
-        zs_shape = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
+        with _finite("[shape]", "`positions`"):
+            zs_shape = np.linalg.norm(shape[graph.edges[:, 1]] - shape[graph.edges[:, 0]], axis=1)
         bad = np.flatnonzero(np.abs(zs_shape - coupling.z_star) > 1e-9 * np.maximum(1.0, zs_shape))
         if bad.size:
             k = int(bad[0])
@@ -243,7 +273,8 @@ def _build_initial(cfg: InitialConfig, plant, graph: Graph, shape) -> InitialSta
         rng = np.random.default_rng(p.seed)
         th = math.radians(p.rotation_deg)
         c, s = math.cos(th), math.sin(th)
-        base = shape * p.scale
+        with _finite("[initial.positions]", "`scale`"):
+            base = shape * p.scale
         if d == 2:
             base = base @ np.array([[c, s], [-s, c]])
         elif d == 3:
@@ -252,7 +283,8 @@ def _build_initial(cfg: InitialConfig, plant, graph: Graph, shape) -> InitialSta
         off = _per(p.offset, "[initial.positions].offset", d)
         if p.noise < 0:
             raise ScenarioError(f"[initial.positions].noise must be >= 0 m, got {p.noise}")
-        positions = base + off + p.noise * rng.standard_normal(base.shape)
+        with _finite("[initial.positions]", "`scale`, `offset` and `noise`"):
+            positions = base + off + p.noise * rng.standard_normal(base.shape)
     else:
         positions = np.array(cfg.positions, dtype=float)
     positions = _rows(positions, "[initial].positions", n, d)
@@ -392,7 +424,9 @@ def _build_controller(cfg: ControllerConfig, graph: Graph, plant, shape, names: 
         if plant.d not in (2, 3):
             raise ScenarioError(f"position control works in the plane or in space; the agents move in d = {plant.d}")
         rotation = _frame_rotation(pt, plant.d)
-        with _ctx("[controller.position]"):
+        masses = ("[agents].base_mass, wheel_inertia, wheel_radius (m = m_b + 3 J_r / (2 R^2))" if plant.rigid_body
+                  else "[agents].mass")
+        with _ctx("[controller.position]", {"masses": f"masses` ({masses})`"}):
             return PositionControl(
                 shape=shape, masses=plant.translational_mass,
                 frame_position=_build_reference(pt.reference, "[controller.position.reference]", plant.d),
@@ -432,15 +466,27 @@ def _build_deployment(cfg: DeploymentConfig | None) -> Deployment | None:
 
 
 def _build_simulation(cfg: SimulationConfig, closed_loop: ClosedLoop, initial: InitialState, *, deployment, changes,
-                      snapshots, name, doc):
+                      snapshots, name, doc, radius, initial_keys=None):
+    kw = {} if radius is None else {"body_radius": _per(radius, "[agents].radius", closed_loop.graph.n)}
+    if radius is not None and (np.any(kw["body_radius"] < 0)):
+        raise ScenarioError(f"[agents].radius must be >= 0 m, got {float(np.min(kw['body_radius']))}")
     with _ctx("[simulation]"):
-        kw = {k: getattr(cfg, k) for k in ("collision_distance", "near_distance") if getattr(cfg, k) is not None}
+        kw.update({k: getattr(cfg, k) for k in ("collision_distance", "near_distance") if getattr(cfg, k) is not None})
         problem = Problem(closed_loop=closed_loop, topology_changes=changes, deployment=deployment, initial=initial,
                           t_end=cfg.t_end,
                           solver=SolverOptions(**cfg.solver_options()), snapshot_times=snapshots, name=name,
                           config=doc, **kw)
     with _ctx("[initial]"):
-        problem.y0()  # validates the initial state now (coincident agents, shapes)
+        try:
+            problem.y0()  # validates the initial state now (coincident agents, bodies in contact, shapes)
+        except DegenerateConfigurationError as exc:
+            if "collision distance" not in str(exc):
+                raise
+            start = initial_keys or "[initial].positions"
+            radii = "" if radius is not None else (" (default arm + wheel_radius)" if closed_loop.plant.rigid_body
+                                                   else " (default 0)")
+            raise DegenerateConfigurationError(f"{exc}; from {start}, [agents].radius{radii} and "
+                                               "[simulation].collision_distance") from None
     return problem
 
 
@@ -459,6 +505,11 @@ def build(cfg: ScenarioConfig, doc: dict):
         closed_loop = ClosedLoop(plant=plant, formation=formation, external=external, orientation=orientation)
     deployment = _build_deployment(cfg.deployment)
     changes = _build_events(cfg.events, graph, shape, names)
+    snapshots = cfg.outputs.snapshots
+    if snapshots is None:       # none listed: the start, the quarter times and the end
+        snapshots = tuple(float(cfg.simulation.t_end) * k / 4 for k in range(5))
     problem = _build_simulation(cfg.simulation, closed_loop, initial, deployment=deployment, changes=changes,
-                                snapshots=cfg.outputs.snapshots, name=cfg.name, doc=doc)
+                                snapshots=snapshots, name=cfg.name, doc=doc, radius=cfg.agents.radius,
+                                initial_keys=("[initial.positions] (scale, rotation_deg, offset, noise)"
+                                              if isinstance(cfg.initial.positions, FromShapeConfig) else None))
     return graph, shape, problem

@@ -154,6 +154,35 @@ def parse_assignment(text: str) -> dict:
     return out
 
 
+#: The random parts of a scenario and the key that seeds each (``--seed`` sets those the scenario has).
+SEED_KEYS = {"graph.seed": "the Henneberg graph generator ([graph].generator = 'henneberg')",
+             "initial.positions.seed": "the noise of initial positions drawn from the shape ([initial.positions].noise)",
+             "deployment.seed": "the sampled controller's measurement noise and packet losses ([deployment])"}
+
+
+def seed_overrides(doc: dict, seed: int) -> dict:
+    """The overrides that give every random part of the resolved document ``doc`` the seed ``seed``
+    (``formatrix run --seed``): ``graph.seed`` of a Henneberg graph, ``initial.positions.seed`` of
+    positions drawn from the shape, ``deployment.seed`` of a sampled-data controller
+    (:data:`SEED_KEYS`); empty when the scenario has nothing random.
+
+    >>> seed_overrides({"graph": {"generator": "henneberg", "seed": 1}, "deployment": {"rate": 50}}, 7)
+    {'graph': {'seed': 7}, 'deployment': {'seed': 7}}
+    >>> seed_overrides({"graph": {"edges": [[1, 2]]}}, 7)
+    {}
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError(f"--seed must be an integer >= 0, got {seed!r}")
+    out = {}
+    if doc.get("graph", {}).get("generator") == "henneberg":
+        out["graph"] = {"seed": seed}
+    if isinstance(doc.get("initial", {}).get("positions"), dict):
+        out["initial"] = {"positions": {"seed": seed}}
+    if isinstance(doc.get("deployment"), dict):
+        out["deployment"] = {"seed": seed}
+    return out
+
+
 def merge_overrides(*docs) -> dict:
     """Several override documents merged in order (later ones win)."""
     out = {}
@@ -255,21 +284,36 @@ class Scenario:
         if pr.near_distance is not None:
             sim["near_distance"] = float(pr.near_distance)
         doc["simulation"] = sim
+        doc["agents"]["radius"] = np.asarray(pr.body_radius, dtype=float).tolist()
+        if len(set(doc["agents"]["radius"])) == 1:
+            doc["agents"]["radius"] = doc["agents"]["radius"][0]
         doc["outputs"] = self.outputs
         return doc
 
-    def to_toml(self) -> str:
-        """:meth:`to_document` as TOML text (tomli-w)."""
-        import tomli_w
+    def to_toml(self, *, comments: bool = False) -> str:
+        """:meth:`to_document` as TOML text, each array on one line
+        (:func:`formatrix.scenarios.template.dumps`).
 
-        return tomli_w.dumps(_plain(self.to_document()))
+        Parameters
+        ----------
+        comments : bool
+            Write the meaning and unit of every key beside it.
+        """
+        from .template import dumps
+
+        return dumps(_plain(self.to_document()), comments=comments)
 
     @property
     def outputs(self) -> dict:
-        """``[outputs]`` with its defaults: ``snapshots`` [s], ``figures``, ``animation``, ``animation_fps``."""
+        """``[outputs]`` with its defaults: ``snapshots`` [s] (without the key: the start, the quarter
+        times and the end), ``figures``, ``animation``, ``animation_fps``, ``animation_dpi`` and
+        ``animation_speed`` (when given; docs/scenarios.md)."""
         o = self.typed_config.outputs
-        return {"snapshots": list(o.snapshots), "figures": o.figures, "animation": o.animation,
-                "animation_fps": o.animation_fps}
+        out = {"snapshots": [float(t) for t in self.problem.snapshot_times], "figures": o.figures,
+               "animation": o.animation, "animation_fps": o.animation_fps, "animation_dpi": o.animation_dpi}
+        if o.animation_speed is not None:
+            out["animation_speed"] = o.animation_speed
+        return out
 
 
 def scenario_from_dict(doc: dict, *, label: str = "<dict>") -> Scenario:

@@ -49,7 +49,7 @@ SCHEMA = {
                "wheel_radius": "numbers", "base_inertia": "numbers", "wheel_inertia": "numbers",
                "robot": ("turtlebot3-burger", "gritsbot"), "yaw_inertia": "numbers", "track_width": "numbers",
                "hand_offset": "numbers", "max_wheel_speed": "numbers", "max_wheel_torque": "numbers",
-               "saturation": "bool"},
+               "saturation": "bool", "radius": "numbers"},
     "initial": {"positions": _ANY, "velocities": "matrix", "angles_deg": "numbers",
                 "angular_velocities": "numbers", "zt": "numbers"},
     "initial.positions": {"from_shape": "bool", "scale": "number", "rotation_deg": "number", "offset": "numbers",
@@ -75,7 +75,8 @@ SCHEMA = {
     "simulation": {"t_end": "number", "method": ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA", "discrete-gradient"),
                    "rtol": "number", "atol": "number", "max_step": "number", "output_dt": "number",
                    "collision_distance": "number", "near_distance": "number"},
-    "outputs": {"snapshots": "numbers", "figures": "bool", "animation": "bool", "animation_fps": "int"},
+    "outputs": {"snapshots": "numbers", "figures": "bool", "animation": "bool", "animation_fps": "int",
+                "animation_speed": "number", "animation_dpi": "int"},
     "deployment": {"rate": "number", "delay": "number", "noise_position": "number", "noise_velocity": "number",
                    "noise_angle_deg": "number", "loss": "number", "saturation": "number", "seed": "int"},
     "events": {"at": "number", "remove_edges": "list", "add_edges": "list", "fail_agents": "list",
@@ -118,7 +119,8 @@ class AgentsConfig:
     ``robot`` (a preset of published specifications), ``mass`` [kg], ``yaw_inertia`` [kg m^2],
     ``wheel_radius`` [m], ``track_width`` [m], ``wheel_inertia`` [kg m^2], ``hand_offset`` l [m],
     ``max_wheel_speed`` [rad/s], ``max_wheel_torque`` [N m] and ``saturation`` (the limits on,
-    default True).
+    default True); ``radius`` [m] the body radius (None: the robot model's, L + R for
+    omni robots, 0 for point masses).
     """
 
     names: tuple[str, ...] | None = None
@@ -138,6 +140,7 @@ class AgentsConfig:
     max_wheel_speed: Numbers | None = None
     max_wheel_torque: Numbers | None = None
     saturation: bool = True
+    radius: Numbers | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -315,12 +318,17 @@ class SimulationConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class OutputsConfig:
-    """``[outputs]``: snapshot times [s] and what ``formatrix run`` writes."""
+    """``[outputs]``: snapshot times [s] (None when the file lists none: the builder takes the
+    start, the quarter times and the end) and what ``formatrix run`` writes; the animation's
+    frames per second, playback speed (simulated s per s of video; None: real time up to 20 s,
+    else a factor that keeps it within 20 s) and resolution [dpi]."""
 
-    snapshots: tuple[float, ...] = ()
+    snapshots: tuple[float, ...] | None = None
     figures: bool = True
     animation: bool = True
-    animation_fps: int = 20
+    animation_fps: int = 10
+    animation_speed: float | None = None
+    animation_dpi: int = 60
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -542,7 +550,7 @@ def _parse_agents(t: dict) -> AgentsConfig:
         if "mass" not in t:
             raise ScenarioError("[agents].mass is required")
     return AgentsConfig(names=names, count=t.get("count"), model=model, dimension=t.get("dimension"),
-                        **{k: _opt(t, k, "[agents]") for k in ("mass",) + OMNI_KEYS})
+                        **{k: _opt(t, k, "[agents]") for k in ("mass", "radius") + OMNI_KEYS})
 
 
 def _parse_shape(t: dict) -> ShapeConfig:
@@ -708,9 +716,13 @@ def _parse_simulation(t: dict) -> SimulationConfig:
 
 def _parse_outputs(t: dict) -> OutputsConfig:
     _check_table(t, "outputs", "[outputs].")
-    snaps = _numbers(t.get("snapshots", []), "[outputs].snapshots")
-    return OutputsConfig(snapshots=snaps if isinstance(snaps, tuple) else (snaps,), figures=t.get("figures", True),
-                         animation=t.get("animation", True), animation_fps=t.get("animation_fps", 20))
+    snaps = _numbers(t["snapshots"], "[outputs].snapshots") if "snapshots" in t else None
+    if snaps is not None and not isinstance(snaps, tuple):
+        snaps = (snaps,)
+    return OutputsConfig(snapshots=snaps, figures=t.get("figures", True),
+                         animation=t.get("animation", True), animation_fps=t.get("animation_fps", 10),
+                         animation_speed=_opt(t, "animation_speed", "[outputs]", _num),
+                         animation_dpi=t.get("animation_dpi", 60))
 
 
 def _parse_deployment(t: dict | None) -> DeploymentConfig | None:
