@@ -518,12 +518,12 @@ def _parse_agents(t: dict) -> AgentsConfig:
         raise ScenarioError(f"[agents].count = {t['count']} but [agents].names lists {len(names)} agents")
     model = t.get("model", "point_mass")
     dd = DIFFDRIVE_KEYS.get(model, ())
-    for k in set(SCHEMA["agents"]) - {"names", "count", "model", "dimension"} - set(OMNI_KEYS) - {"mass"}:
+    for k in set(SCHEMA["agents"]) - {"names", "count", "model", "dimension"} - set(OMNI_KEYS) - {"mass", "radius"}:
         if k in t and not dd:
             raise ScenarioError(f"[agents].{k} applies to the differential drives only (model = 'diffdrive' or "
                                 f"'diffdrive_kinematic'), not to model {model!r}")
     if dd:
-        for k in sorted(set(t) - set(dd) - {"names", "count", "model", "robot", "saturation"}):
+        for k in sorted(set(t) - set(dd) - {"names", "count", "model", "robot", "saturation", "radius"}):
             raise ScenarioError(f"[agents].{k} does not apply to model {model!r} (its keys: robot, "
                                 f"{', '.join(dd)}, saturation)")
         if "hand_offset" not in t:
@@ -535,7 +535,7 @@ def _parse_agents(t: dict) -> AgentsConfig:
                     raise ScenarioError(f"[agents].{k} is required (or name a `robot` preset: "
                                         f"{', '.join(SCHEMA['agents']['robot'])})")
         return AgentsConfig(names=names, count=t.get("count"), model=model, robot=t.get("robot"),
-                            saturation=t.get("saturation", True), **{k: _opt(t, k, "[agents]") for k in dd})
+                            saturation=t.get("saturation", True), **{k: _opt(t, k, "[agents]") for k in dd + ("radius",)})
     if model == "omni":
         for k in ("mass", "dimension"):
             if k in t:
