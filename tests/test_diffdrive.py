@@ -165,7 +165,7 @@ def test_jax_engine_runs_the_same_rhs():
         "name": "three-turtlebots", "agents": {"count": 3, "model": "diffdrive", "robot": "turtlebot3-burger",
                                                "hand_offset": 0.05},
         "initial": {"positions": [[0, 0], [0.5, 0], [0.2, 0.6]], "angles_deg": [0, 120, -90]},
-        "graph": {"edges": [[0, 1], [1, 2], [0, 2]]}, "ecb": {"mu": 1.0, "damping": 2.0, "z_star": 0.4},
+        "graph": {"edges": [[1, 2], [2, 3], [1, 3]]}, "ecb": {"mu": 1.0, "damping": 2.0, "z_star": 0.4},
         "simulation": {"t_end": 1.0, "rtol": 1e-10, "atol": 1e-12, "output_dt": 0.25}})
     a, b = fx.simulate(sc.problem), fx.simulate(sc.problem, engine="jax")
     assert a.status == b.status == "success"

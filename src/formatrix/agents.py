@@ -282,23 +282,16 @@ class OmniRobot(_Holonomic):
         ):
             arr = _validate.per_item(value, name, n, positive=pos, nonnegative=not pos, unit=unit)
             object.__setattr__(self, name, arr)
-        # the lumped constants of the model, computed once (every evaluation uses them); extreme
-        # but finite parameters (R = 1e-320 m, L = 1e300 m) can overflow them: an error naming the
-        # parameters instead of a numpy warning and an infinite inertia
+        # the lumped constants of the model, computed once (every evaluation uses them)
         with np.errstate(over="ignore", divide="ignore", under="ignore", invalid="ignore"):
             a = 1.5 * self.wheel_inertia / self.wheel_radius**2
             m = self.base_mass + a
             inertia = self.base_inertia + a * self.arm**2
-        for value, what, names in ((a, "the wheels' reflected mass 3 J_r / (2 R^2)", ("wheel_inertia", "wheel_radius")),
-                                   (m, "the translational mass m_b + 3 J_r / (2 R^2)", ("base_mass", "wheel_inertia", "wheel_radius")),
-                                   (inertia, "the rotational inertia I_b + 3 J_r L^2 / (2 R^2)",
-                                    ("base_inertia", "wheel_inertia", "arm", "wheel_radius"))):
-            bad = ~np.isfinite(value) | ((value <= 0) & (what != "the wheels' reflected mass 3 J_r / (2 R^2)"))
-            if np.any(bad):
-                k = int(np.argmax(bad))
-                given = ", ".join(f"`{p}` = {getattr(self, p)[k]:g}" for p in names)
-                raise FormatrixValueError(f"{given} give {what} = {value[k]:g} at index {k}, not a finite positive "
-                                          "number: the values are out of range")
+        check_lumped(self, ((a, "the wheels' reflected mass 3 J_r / (2 R^2)", ("wheel_inertia", "wheel_radius"), False),
+                            (m, "the translational mass m_b + 3 J_r / (2 R^2)", ("base_mass", "wheel_inertia", "wheel_radius"),
+                             True),
+                            (inertia, "the rotational inertia I_b + 3 J_r L^2 / (2 R^2)",
+                             ("base_inertia", "wheel_inertia", "arm", "wheel_radius"), True)))
         object.__setattr__(self, "coriolis_coefficient", a)
         object.__setattr__(self, "translational_mass", m)
         object.__setattr__(self, "rotational_inertia", inertia)
@@ -456,6 +449,23 @@ class OmniRobot(_Holonomic):
                 "wheel_radius": self.wheel_radius.tolist(), "base_inertia": self.base_inertia.tolist(),
                 "wheel_inertia": self.wheel_inertia.tolist(),
                 **({} if self.max_wheel_torque is None else {"max_wheel_torque": self.max_wheel_torque.tolist()})}
+
+
+def check_lumped(plant, checks) -> None:
+    """Raise FormatrixValueError naming the parameters when a lumped constant of a robot model is
+    not finite (or not positive): extreme but finite parameters (R = 1e-320 m, L = 1e300 m) can
+    overflow them, and the user gets the keys they wrote instead of a numpy warning.
+
+    ``checks``: ``(value (n,), what, parameter names, positive)`` for each constant (computed by
+    the caller under ``np.errstate(all="ignore")``).
+    """
+    for value, what, names, positive in checks:
+        bad = ~np.isfinite(value) | ((value <= 0) if positive else False)
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            given = ", ".join(f"`{p}` = {getattr(plant, p)[k]:g}" for p in names)
+            raise FormatrixValueError(f"{given} give {what} = {value[k]:g} at index {k}, not a finite positive "
+                                      "number: the values are out of range")
 
 
 def check_plant(plant, n: int, d: int) -> None:

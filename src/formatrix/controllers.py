@@ -269,8 +269,10 @@ class LeaderControl:
             if self.require_rigidity:
                 if d == 3:
                     # the vertical axis is special: check T at the shape turned to the attitude a*(0)
+                    # (with the leader at the origin: a translation changes no rank, and a far
+                    # reference point would only cost digits)
                     a0 = np.asarray(self.reference.evaluate(0.0)[0], dtype=float)
-                    tgt = place_shape(tgt, L, j, a0, third=int(self.third))
+                    tgt = place_shape(tgt, L, j, np.concatenate([np.zeros(3), a0[3:]]), third=int(self.third))
                 _target_check(g, L, j, tgt, None if d == 2 else int(self.third))
 
     @property

@@ -43,6 +43,7 @@ import numpy as np
 
 from . import _validate
 from ._backend import namespace, pytree, stack
+from .agents import check_lumped
 from .exceptions import FormatrixValueError
 from .graph import _count
 
@@ -171,7 +172,13 @@ class DiffDrive:
                                       "(omega = e_perp . pdot / l); give `velocities` of the hand points only")
         c, s = np.cos(angles), np.sin(angles)
         v = np.asarray(velocities, dtype=float)
-        return c * v[:, 0] + s * v[:, 1], (c * v[:, 1] - s * v[:, 0]) / self.hand_offset
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore", under="ignore"):
+            omega = (c * v[:, 1] - s * v[:, 0]) / self.hand_offset
+        if not np.all(np.isfinite(omega)):
+            k = int(np.argmax(~np.isfinite(omega)))
+            raise FormatrixValueError(f"the initial yaw rate e_perp . pdot / l of robot {k} is not finite: `velocities` "
+                                      f"{v[k].tolist()} m/s and `hand_offset` = {self.hand_offset[k]:g} m are out of range")
+        return c * v[:, 0] + s * v[:, 1], omega
 
     def wheel_speeds(self, velocities, angular_velocities):
         """``(omega_left, omega_right) = (v -+ omega b / 2) / R`` (..., n, 2) [rad/s].
@@ -313,9 +320,16 @@ class DiffDriveRobot(DiffDrive):
         object.__setattr__(self, "wheel_inertia", _validate.per_item(wheel_inertia, "wheel_inertia", n,
                                                                      nonnegative=True, unit="kg m^2"))
         object.__setattr__(self, "max_wheel_torque", _limit(max_wheel_torque, "max_wheel_torque", n, "N m"))
-        jr = self.wheel_inertia / self.wheel_radius**2
-        object.__setattr__(self, "translational_mass", self.mass + 2.0 * jr)
-        object.__setattr__(self, "rotational_inertia", self.yaw_inertia + 0.5 * jr * self.track_width**2)
+        with np.errstate(over="ignore", divide="ignore", under="ignore", invalid="ignore"):
+            jr = self.wheel_inertia / self.wheel_radius**2
+            mass_v = self.mass + 2.0 * jr
+            inertia_w = self.yaw_inertia + 0.5 * jr * self.track_width**2
+        check_lumped(self, ((mass_v, "the hand point's mass m + 2 J_w / R^2", ("mass", "wheel_inertia", "wheel_radius"),
+                             True),
+                            (inertia_w, "the yaw inertia I + J_w b^2 / (2 R^2)",
+                             ("yaw_inertia", "wheel_inertia", "track_width", "wheel_radius"), True)))
+        object.__setattr__(self, "translational_mass", mass_v)
+        object.__setattr__(self, "rotational_inertia", inertia_w)
 
     def _commands(self, vdot, wdot):
         force = self.translational_mass * vdot

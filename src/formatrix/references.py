@@ -197,6 +197,19 @@ class HelixPath(Reference):
         for name, kw in (("radius", {"positive": True, "unit": "m"}), ("turns", {}), ("climb", {"unit": "m"}),
                          ("phase_deg", {"unit": "deg"}), ("duration", {"positive": True, "unit": "s"})):
             object.__setattr__(self, name, _validate.scalar(getattr(self, name), name, **kw))
+        # extreme but finite values can overflow the path or its derivatives: an error naming the
+        # keys instead of a numpy warning and an infinite reference
+        try:
+            with np.errstate(all="ignore"):
+                samples = self.evaluate(np.linspace(0.0, self.duration, 9))
+            finite = all(np.all(np.isfinite(a)) for a in samples)
+        except OverflowError:
+            finite = False
+        if not finite:
+            raise FormatrixValueError(
+                f"the helix with `center` = {list(self.center)}, `radius` = {self.radius:g} m, `turns` = {self.turns:g}, "
+                f"`climb` = {self.climb:g} m, `phase_deg` = {self.phase_deg:g} and `duration` = {self.duration:g} s "
+                "has a position, velocity or acceleration that is not finite: the values are out of range")
 
     def evaluate(self, t):
         t = as_float(t)

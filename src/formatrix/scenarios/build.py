@@ -351,7 +351,7 @@ def _leader_target_angles(lt, shape, L, j, k):
             own = np.degrees(leader_attitude(shape, L, j, k))
         except FormatrixError as exc:
             missing = [key for key, v in given.items() if v is None]
-            raise ScenarioError(f"{w}: the attitude targets default to the shape's, but {exc}; give "
+            raise ScenarioError(f"{w}: the attitude targets default to the shape's ([shape].positions), but {exc}; give "
                                 + ", ".join(f"`{key}`" for key in missing)) from None
         given = {key: (float(own[q]) if v is None else v) for q, (key, v) in enumerate(given.items())}
     return [math.radians(given[key]) for key in ("azimuth_deg", "elevation_deg", "twist_deg")]
