@@ -58,7 +58,8 @@ def test_every_figure_has_units_legend_and_title(short_paper_results, name, kind
 def test_agent_colours_are_the_same_everywhere(leader_result, position_result):
     """Agent i is drawn in agent_color(i) in the time plots and in the plane."""
     for result in (leader_result, position_result):
-        lines = plots.plot_coordinate(result, "x").axes[0].get_lines()
+        lines = [ln for ln in plots.plot_coordinate(result, "x").axes[0].get_lines()
+                 if ln.get_label().startswith("agent ")]
         for i in range(6):
             assert mcolors.same_color(lines[i].get_color(), plots.agent_color(i))
         fig = plots.plot_plane(result, 1.0)
@@ -195,3 +196,68 @@ def test_log_and_linear_options(position_result, no_omega_result):
     assert plots.plot_energies(position_result, log=False).axes[0].get_yscale() == "linear"
     ax = plots.plot_omega_norm(position_result, t_max=2.0).axes[0]
     assert ax.get_xlim()[1] == pytest.approx(2.0)
+
+
+def test_overlapping_agents_stay_visible(leader_result):
+    """x(t): every agent its own dash pattern and marker (agents 1 and 5 share x = 6 m at the end),
+    markers at staggered samples, the leader's reference under the agents."""
+    ax = plots.plot_coordinate(leader_result, "x").axes[0]
+    agents = [ln for ln in ax.get_lines() if ln.get_label().startswith("agent ")]
+    ref = [ln for ln in ax.get_lines() if "reference" in ln.get_label()][0]
+    assert len({ln.get_marker() for ln in agents}) == 6
+    assert len({str(plots.agent_style(i)["ls"]) for i in range(10)}) == 10        # ten distinct dash patterns
+    marks = [set(np.arange(leader_result.t.size)[ln.get_markevery()[0]::ln.get_markevery()[1]]) for ln in agents]
+    assert all(not (a & b) for k, a in enumerate(marks) for b in marks[k + 1:])
+    assert all(ref.get_zorder() < ln.get_zorder() for ln in agents)
+
+
+def test_plane_legend_tells_paths_and_edges_apart(position_result):
+    fig = plots.plot_plane(position_result, 1.0)
+    legend = fig.legends[0]
+    entries = dict(zip([t.get_text() for t in legend.get_texts()], legend.legend_handles))
+    edges = entries["ECB edges"]
+    assert "paths travelled" in entries and "reference path $p(t)$" in entries
+    # the edges: one solid dark grey line; the paths: the agents' colours (not grey)
+    path_colours = {mcolors.to_hex(ln.get_color()) for ln in fig.axes[0].get_lines()[1:7]}
+    assert mcolors.to_hex(edges.get_color()) not in path_colours
+    assert path_colours == {mcolors.to_hex(plots.agent_color(i)) for i in range(6)}
+
+
+def test_a_constant_reference_has_no_reference_path(position_result):
+    ds = position_result.dataset.copy(deep=True)
+    ds["reference_path"].values[:] = ds["reference_path"].values[0]
+    texts = [t.get_text() for t in plots.plot_plane(Result(ds), 1.0).legends[0].get_texts()]
+    assert "reference path $p(t)$" not in texts and "paths travelled" in texts
+
+
+def test_reference_stop_time_from_the_reference_data(leader_result):
+    """a* stops moving where the path ends (PaperPath(duration=T)): read off the samples, not fixed."""
+    assert plots.reference_stop_time(leader_result) is None   # still moving at 3 s
+    ds = leader_result.dataset.copy(deep=True)
+    a = ds["leader_reference"].values
+    k = leader_result.at(1.2)
+    a[k:] = a[k]                                            # a reference that stops at 1.2 s
+    stopped = Result(ds)
+    assert plots.reference_stop_time(stopped) == pytest.approx(leader_result.t[k])
+    ax = plots.plot_lyapunov(stopped).axes[0]
+    assert any("constant from $t$ = 1.2 s" in ln.get_label() for ln in ax.get_lines())
+
+
+def test_noise_floor_is_shaded_and_clipped(position_result):
+    """Below sqrt(n d) atol the position error is the solver's noise: a shaded band, the curve clipped
+    at the floor, the axis a decade below it; V's floor is the largest V inside that noise."""
+    ds = position_result.dataset.copy(deep=True)
+    atol = position_result.solver_stats["atol"]
+    floor = np.sqrt(12) * atol
+    k = ds.sizes["time"] // 2
+    noise = np.random.default_rng(0).uniform(1e-3, 1.0, ds.sizes["time"] - k) * floor
+    ds["position_error"].values[k:] *= (noise / np.linalg.norm(ds["position_error"].values[k:], axis=(1, 2)))[:, None, None]
+    run = Result(ds)
+    assert plots.position_floor(run) == pytest.approx(floor)
+    ax = plots.plot_position_error_norm(run).axes[0]
+    curve = [ln for ln in ax.get_lines() if ln.get_label().startswith(r"$\|")][0]
+    assert np.min(curve.get_ydata()) == pytest.approx(floor)
+    assert ax.get_ylim()[0] == pytest.approx(floor / 10)
+    assert any("solver's resolution" in p.get_label() and "3.5e-" in p.get_label() for p in ax.patches)
+    V = run.lyapunov
+    assert plots.lyapunov_floor(run) == pytest.approx(np.max(V[k:][run.position_error_norm[k:] <= floor]))

@@ -27,6 +27,7 @@ from matplotlib import patheffects
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
+from matplotlib.legend_handler import HandlerTuple
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
@@ -58,6 +59,13 @@ AGENT_COLORS = tuple(matplotlib.colormaps["tab10"].colors)
 #: Edge palette (edges are not agents: a different, 20-colour palette).
 EDGE_COLORS = tuple(matplotlib.colormaps["tab20"].colors)
 _EDGE_STYLES = ("-", "--", ":", "-.")
+#: Per-agent dash patterns and markers of the time plots (with the colour, agent i -> entry
+#: i mod 10): two agents on the same curve stay visible, each through the other's gaps.
+AGENT_DASHES = ("-", (0, (6, 2)), (0, (1.5, 1.5)), (0, (7, 2, 1.5, 2)), (0, (3.5, 2)),
+                (0, (9, 2.5, 1.5, 2.5, 1.5, 2.5)), (0, (1.5, 3)), (0, (5, 1.5, 5, 4)), (0, (2.5, 1, 1, 1)), (0, (11, 3)))
+AGENT_MARKERS = ("o", "s", "^", "v", "D", "P", "X", "<", ">", "*")
+#: Markers per line in a time plot (placed at staggered samples, so they never coincide).
+_MARKS_PER_LINE = 7
 
 #: The paper's snapshot times [s] per controller kind (Figs. Sim_D_BM_plane, Sim_H_2).
 DEFAULT_SNAPSHOTS = {"leader": (2.5, 10.0, 30.0, 60.0), "position": (4.0, 10.0, 30.0, 80.0)}
@@ -90,6 +98,23 @@ def agent_color(i: int) -> tuple:
     True
     """
     return AGENT_COLORS[int(i) % len(AGENT_COLORS)]
+
+
+def agent_style(i: int, n_samples: int | None = None, n_agents: int = 1) -> dict:
+    """Line keywords of agent ``i`` (0-based) in a time plot: its colour, dash pattern and
+    marker; with ``n_samples`` (the line's length) markers at staggered samples, so the
+    markers of agents that share a curve never coincide.
+
+    >>> agent_style(0)["ls"], agent_style(1)["marker"]
+    ('-', 's')
+    """
+    k = int(i) % len(AGENT_COLORS)
+    style = {"color": agent_color(i), "ls": AGENT_DASHES[k], "marker": AGENT_MARKERS[k], "ms": 4.5,
+             "mfc": "white", "mew": 1.0}
+    if n_samples is not None:
+        step = max(1, int(n_samples) // _MARKS_PER_LINE)
+        style["markevery"] = (int(step * (0.5 + int(i) % max(1, n_agents)) / max(1, n_agents)) % step, step)
+    return style
 
 
 def edge_label(result, k: int) -> str:
@@ -162,8 +187,9 @@ def _top(values, default: float = 1.0) -> float:
     return float(v.max()) if v.size else default
 
 
-def _log_floor(ax, values, decades=14.0):
-    """Log y-axis whose bottom stops ``decades`` below the peak (solver noise is not data);
+def _log_floor(ax, values, decades: float | None = 14.0):
+    """Log y-axis whose bottom stops ``decades`` below the peak (solver noise is not data), or
+    at the smallest positive value when ``decades`` is None (limits from the data alone);
     stays linear (from 0) when nothing is positive or the values span under two decades."""
     v = np.asarray(values, dtype=float)
     pos = v[np.isfinite(v) & (v > 0)]
@@ -174,7 +200,8 @@ def _log_floor(ax, values, decades=14.0):
         ax.set_ylim(0.0, 1.08 * top)
         return
     ax.set_yscale("log")
-    ax.set_ylim(max(float(pos.min()), top * 10.0 ** (-decades)) / 2.0, top * 3.0)
+    low = float(pos.min()) if decades is None else max(float(pos.min()), top * 10.0 ** (-decades))
+    ax.set_ylim(low / 2.0, top * 3.0)
 
 
 def _body_radius(result) -> float:
@@ -201,6 +228,126 @@ def _reference_path(result) -> np.ndarray | None:
     return None
 
 
+def _leader_reference(result) -> np.ndarray | None:
+    """The leader's reference a*(t) (n_t, 3) [m, m, rad] on the result's time grid, or None."""
+    if result.controller != "leader":
+        return None
+    ds = result.dataset
+    if "leader_reference" in ds:
+        return ds["leader_reference"].values
+    return leader_target(result)
+
+
+def reference_stop_time(result) -> float | None:
+    """The time [s] from which the leader's reference a*(t) stays constant, read off the
+    reference's own samples: the first sample after its last change (changes below
+    1e-12 x the reference's range [m] or 1e-12 rad count as none). None when the run has no
+    leader reference, when a* is constant from the start, or when it still moves at the end.
+
+    For the paper's path (duration T = 50 s) this is 50 s on a grid that holds t = 50 s.
+    """
+    a = _leader_reference(result)
+    if a is None or a.shape[0] < 2:
+        return None
+    t = result.t
+    scale = np.ones(a.shape[1])
+    scale[:2] = max(1.0, float(np.max(np.ptp(a[:, :2], axis=0))))
+    moving = np.any(np.abs(np.diff(a, axis=0)) > 1e-12 * scale, axis=1)      # (n_t - 1,)
+    if not np.any(moving):
+        return None
+    last = int(np.flatnonzero(moving)[-1]) + 1                              # first sample of the rest
+    if last >= t.size - 1:
+        return None
+    return float(t[last])
+
+
+def _mark_reference_stop(ax, result):
+    """A vertical line where a*(t) stops moving (:func:`reference_stop_time`), in the legend."""
+    ts = reference_stop_time(result)
+    if ts is not None:
+        ax.axvline(ts, color="tab:olive", ls=(0, (2, 2)), lw=1.1, zorder=0.6,
+                   label=f"$a^*$ constant from $t$ = {ts:.4g} s")
+
+
+# ---------------------------------------------------------------------- solver resolution
+def _atol(result) -> float | None:
+    """The run's absolute tolerance atol (from its solver statistics), or None."""
+    stats = result.solver_stats or {}
+    atol = stats.get("atol")
+    try:
+        atol = float(np.max(atol))
+    except (TypeError, ValueError):
+        return None
+    return atol if math.isfinite(atol) and atol > 0 else None
+
+
+def position_floor(result) -> float | None:
+    """The smallest team position error norm |rt| [m] the solver resolves: ``sqrt(n d) atol``.
+
+    The solver keeps each step's error per state coordinate below ``atol + rtol |y|``; the
+    errors rt = r* - r are differences of nearby positions, so once they are small the
+    absolute part decides: each of the ``n d`` position coordinates is known to about atol,
+    and |rt| to ``sqrt(n d) atol``. Below that the curve is integration noise (the paper's
+    position run: atol = 1e-10, floor 3.5e-10 m; the noise lies between 1e-13 and 1e-10 m).
+    None when the result does not record atol.
+    """
+    atol = _atol(result)
+    if atol is None:
+        return None
+    n, d = result.positions.shape[1:]
+    return math.sqrt(n * d) * atol
+
+
+def _state_error(result):
+    """``(e(t), floor)``: a norm of the controller's error that V is quadratic in near the target,
+    and the smallest value of it the solver resolves [m] (see :func:`position_floor`):
+    position control |rt| with ``sqrt(n d) atol``; otherwise the distance errors (and leader
+    control's at_xy) as one norm, with ``sqrt(2 m (+ 2)) atol`` (each is a difference of positions)."""
+    atol = _atol(result)
+    if atol is None:
+        return None, None
+    if result.controller == "position":
+        return result.position_error_norm, position_floor(result)
+    parts = [np.asarray(result.distance_errors, dtype=float)]
+    if result.controller == "leader":
+        parts.append(np.asarray(result.leader_error, dtype=float)[:, :2])
+    e = np.sqrt(sum(np.sum(p ** 2, axis=1) for p in parts))
+    k = sum(2 * p.shape[1] for p in parts)
+    return e, math.sqrt(k) * atol
+
+
+def lyapunov_floor(result) -> float | None:
+    """The level [J] below which the run's Lyapunov function is integration noise, from the data:
+    the largest V at the samples where the state error e is below what the solver resolves
+    (:func:`_state_error`: |rt| under ``sqrt(n d) atol`` for position control). None when e never
+    gets there (or the result records no atol)."""
+    e, fl = _state_error(result)
+    if e is None or fl is None:
+        return None
+    V = np.asarray(result.lyapunov, dtype=float)
+    noise = np.isfinite(e) & np.isfinite(V) & (e <= fl)
+    if not np.any(noise):
+        return None
+    floor = float(np.max(V[noise]))
+    return floor if floor > 0 else None
+
+
+def _floor_band(ax, floor, bottom, label):
+    """Shade the band below ``floor`` down to ``bottom`` (log axis) and name it in the legend."""
+    ax.axhspan(bottom, floor, color="0.85", alpha=0.7, lw=0, zorder=0.4, label=label)
+    ax.axhline(floor, color="0.5", lw=0.8, ls=(0, (1, 1.5)), zorder=0.45)
+
+
+def _clipped_log(ax, values, floor):
+    """Log y-axis from a decade below ``floor`` to above the peak; the values clipped at the
+    floor (returned for plotting): what lies below it is not data."""
+    v = np.asarray(values, dtype=float)
+    top = _top(v[v > 0], 1.0) if np.any(v > 0) else 1.0
+    ax.set_yscale("log")
+    ax.set_ylim(floor / 10.0, max(top, floor * 10.0) * 3.0)
+    return np.where(np.isfinite(v), np.maximum(v, floor), v)
+
+
 # ---------------------------------------------------------------------- time plots
 @_styled
 def plot_coordinate(result, axis: str = "x") -> Figure:
@@ -211,13 +358,16 @@ def plot_coordinate(result, axis: str = "x") -> Figure:
     c = comps[axis]
     fig, ax = _figure()
     t, r = result.t, result.positions
-    for i, name in enumerate(result.agent_names):
-        ax.plot(t, r[:, i, c], color=agent_color(i), label=f"agent {name}")
-    if result.controller == "leader":
+    n = r.shape[1]
+    if result.controller == "leader":  # a wide pale band under the agents: the leader's line runs inside it
         L = leader_index(result)
-        ax.plot(t, leader_target(result)[:, c], "k--", lw=1.1,
-                label=f"leader reference ${axis}_{{{result.agent_names[L]}}}^*$")
+        ax.plot(t, leader_target(result)[:, c], color="0.55", lw=5.0, alpha=0.45, solid_capstyle="butt", zorder=1.5,
+                label=f"leader reference ${axis}_{{{result.agent_names[L]}}}^*$ [m]")
+    for i, name in enumerate(result.agent_names):
+        ax.plot(t, r[:, i, c], lw=1.3, zorder=2 + i / max(n, 1), label=f"agent {name}", **agent_style(i, t.size, n))
     _time_axis(ax, result)
+    if result.controller == "leader":
+        _mark_reference_stop(ax, result)
     ax.set_ylabel(f"${axis}$-coordinate [m]")
     ax.set_title(_title(result, f"${axis}$-coordinate of the agents"))
     _legend(fig, ax)
@@ -298,6 +448,7 @@ def plot_leader_error(result) -> Figure:
         m = _top(np.abs(v), 1.0) or 1.0
         a.set_ylim(-1.1 * m, 1.1 * m)
     _time_axis(ax, result)
+    _mark_reference_stop(ax, result)
     ax.set_title(_title(result, r"leader error $\tilde a = a^* - a$"))
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = tw.get_legend_handles_labels()
@@ -310,15 +461,22 @@ def plot_position_error_norm(result, *, log: bool = True) -> Figure:
     """Position error norm ``|rt|(t)`` [m] over the team (log y-axis by default)."""
     fig, ax = _figure()
     e = result.position_error_norm
-    ax.plot(result.t, e, color="k", label=r"$\|\tilde r\|$")
-    if log:
-        _log_floor(ax, e)
+    floor = position_floor(result) if log else None
+    if floor is not None and np.nanmin(e) < floor:
+        shown = _clipped_log(ax, e, floor)
+        _floor_band(ax, floor, floor / 10.0,
+                    f"below the solver's resolution\n$\\sqrt{{nd}}\\,$atol = {floor:.2g} m (curve clipped)")
+        ax.plot(result.t, shown, color="k", label=r"$\|\tilde r\|$ [m]")
     else:
-        ax.set_ylim(0.0, _top(e) * 1.05 or 1.0)
+        ax.plot(result.t, e, color="k", label=r"$\|\tilde r\|$ [m]")
+        if log:
+            _log_floor(ax, e)
+        else:
+            ax.set_ylim(0.0, _top(e) * 1.05 or 1.0)
     _time_axis(ax, result)
     ax.set_ylabel(r"position error norm $\|\tilde r\|$ [m]")
     ax.set_title(_title(result, r"position error norm $\|\tilde r\|$"))
-    _legend(fig, ax)
+    ax.legend(loc="upper right", frameon=True, framealpha=0.9)
     return fig
 
 
@@ -371,7 +529,7 @@ def plot_sampled_commands(result, *, t_max: float | None = 10.0) -> Figure:
 
 
 _FACTOR_LABELS = {"delay": "delay [s]", "rate": "sample rate [Hz]", "noise_position": "position noise (std) [m]",
-                  "loss": "message loss probability"}
+                  "loss": "message loss probability [1]"}
 
 
 @_styled
@@ -445,9 +603,17 @@ def plot_lyapunov(result, *, log: bool = True) -> Figure:
     ax, ax2 = fig.subplots(2, 1, sharex=True, height_ratios=(2.2, 1.0))
     label, name = _LYAPUNOV_NAMES.get(result.controller, _LYAPUNOV_NAMES["formation"])
     V = result.lyapunov
-    ax.plot(result.t, V, color="k", label=label)
-    if log:
-        _log_floor(ax, V)
+    floor = lyapunov_floor(result) if log else None
+    if floor is not None:
+        shown = _clipped_log(ax, V, floor)
+        _floor_band(ax, floor, floor / 10.0, f"below the solver's resolution\n({floor:.2g} J, curve clipped)")
+        ax.plot(result.t, shown, color="k", label=label + " [J]")
+    else:
+        ax.plot(result.t, V, color="k", label=label + " [J]")
+        if log:
+            _log_floor(ax, V, decades=None)
+    if result.controller == "leader":
+        _mark_reference_stop(ax, result)
     ax.set_ylabel(f"{name.split()[-1]} [J]")
     ax.set_title(_title(result, name))
     res = result.power_balance_residual
@@ -499,14 +665,16 @@ class _Plane:
         ax.set_xlabel("$x$ [m]")
         ax.set_ylabel("$y$ [m]")
 
-        if path is not None:
+        if path is not None and _moves(path):  # a constant reference has no path to draw (its rings show it)
             ax.plot(path[:, 0], path[:, 1], ls=":", color="k", lw=1.0, alpha=0.8, zorder=1)
             handles.append((Line2D([], [], ls=":", color="k", lw=1.0), "reference path $p(t)$"))
-        self.trails = [ax.plot([], [], color=colors[i], lw=1.0, alpha=0.45, zorder=1)[0] for i in range(self.n)]
-        handles.append((Line2D([], [], color="0.4", lw=1.0, alpha=0.6), "path travelled"))
-        self.edge_lines = LineCollection([], colors="0.55", linewidths=0.8, zorder=2)
+        # paths travelled: thin lines in the agents' colours; ECB edges: solid dark grey, thicker
+        self.trails = [ax.plot([], [], color=colors[i], lw=1.0, alpha=0.55, zorder=1)[0] for i in range(self.n)]
+        handles.append((tuple(Line2D([], [], color=colors[i], lw=1.0, alpha=0.8) for i in range(min(self.n, 3))),
+                        "paths travelled"))
+        self.edge_lines = LineCollection([], colors="0.3", linewidths=1.3, zorder=2)
         ax.add_collection(self.edge_lines)
-        handles.append((Line2D([], [], color="0.55", lw=0.8), "ECB edges"))
+        handles.append((Line2D([], [], color="0.3", lw=1.3), "ECB edges"))
         # hollow rings (data units, a little wider than a body: on target they circle it):
         # the VRS points of position control, or leader control's desired formation
         self.ring_pos = self.targets if self.targets is not None else self.formation
@@ -580,6 +748,13 @@ class _Plane:
             self.wheels.set_segments(np.stack([pos - half, pos + half], axis=2).reshape(-1, 2, 2))
 
 
+def _moves(path, tol: float = 1e-9) -> bool:
+    """Whether a sampled path (k, 2) [m] leaves its start by more than ``tol`` [m]."""
+    p = np.asarray(path, dtype=float)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    return bool(p.size) and float(np.max(np.abs(p - p[0]))) > tol
+
+
 def _plane_limits(*series, pad: float = 0.8):
     """``((x0, x1), (y0, y1))`` [m]: the box of every finite point of ``series`` plus ``pad``."""
     pts = [np.asarray(v, dtype=float).reshape(-1, 2) for v in series if v is not None]
@@ -642,14 +817,15 @@ def _plane_figure(result, *, body_radius=None):
     ax = fig.add_axes(rect)
     plane = _Plane(ax, result, body_radius=body_radius, limits=limits)
     h, l = zip(*plane.handles)
-    fig.legend(list(h), list(l), loc="center left", bbox_to_anchor=(rect[0] + rect[2] + 0.12 / size[0], 0.5))
+    fig.legend(list(h), list(l), loc="center left", bbox_to_anchor=(rect[0] + rect[2] + 0.12 / size[0], 0.5),
+               handler_map={tuple: HandlerTuple(ndivide=None, pad=0.0)})
     return fig, ax, plane
 
 
 @_styled
 def plot_plane(result, time: float, *, body_radius: float | None = None) -> Figure:
     """The plane at ``time`` [s]: each robot as an oriented omni base with its number, the
-    ECB edges (thin grey), the reference (the leader's target a*(t), or each agent's VRS
+    ECB edges (solid dark grey; the paths travelled in the agents' colours), the reference (the leader's target a*(t), or each agent's VRS
     point r*(t) as a hollow marker of its colour), the path travelled so far, and the
     reference path p(t) over [0, t_end] dotted. Equal aspect, axes in m.
 
