@@ -304,3 +304,76 @@ def test_markdown_for_a_derivative_case():
     b.bond("1", "I2")
     md = equations_markdown(b.build())
     assert "derivative causality: I2" in md and "No state equations" in md
+
+
+# --- the picture on the formation (the MTF as its junction structure) ----------------------------
+def test_junction_structure_has_the_same_equations():
+    """Per edge: MTF -u_k on i, MTF +u_k on j, a 0-junction: the state equations of the one-MTF IPS."""
+    import sympy as sp
+
+    from formatrix.bondgraph import derive_equations, ips_junction_structure
+
+    g = Graph(3, [(0, 1), (1, 2), (0, 2)])
+    for with_input in (False, True):
+        one, expanded = ips_bond_graph(g, with_input=with_input), ips_junction_structure(g, with_input=with_input)
+        report = assign_causality(expanded)
+        assert report.ok and not report.arbitrary and report.by_kind()["0"] == {"effort from 1": 3}
+        a, b = derive_equations(one), derive_equations(expanded, report)
+        assert a.states == b.states
+        assert all(sp.simplify(x - y) == 0 for x, y in zip(a.rhs_expanded, b.rhs_expanded))
+    assert expanded.counts() == {"I": 3, "Se": 3, "MTF": 6, "1": 6, "0": 3, "C": 3, "R": 3}
+    assert len(expanded.bonds) == 3 * 3 + 6 * 3
+
+
+def test_formation_picture_puts_the_agents_on_the_shape_and_draws_each_bond_once(g1):
+    """I elements at the target shape (scaled), each bond drawn once with one half arrow at its head and
+    one causal stroke at the end SCAP says receives the effort."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from formatrix.bondgraph import draw_formation_bond_graph, formation_layout, ips_junction_structure
+
+    shape = np.array([[0.0, 0.0], [-0.75, -1.299], [0.75, -1.299], [-1.5, -2.598], [0.0, -2.598], [1.5, -2.598]])
+    pos = formation_layout(g1, shape)
+    I = np.array([pos[f"I{i + 1}"] for i in range(6)])
+    scale = np.linalg.norm(I[1] - I[0]) / np.linalg.norm(shape[1] - shape[0])
+    assert np.allclose(I - I.mean(axis=0), scale * (shape - shape.mean(axis=0)), atol=1e-9)
+    bg = ips_junction_structure(g1, with_input=True)
+    assert set(pos) == {e.name for e in bg.elements}
+    for k, (i, j) in enumerate(g1.edges.tolist()):   # the 0-junction lies between its agents, near the edge
+        z = np.array(pos[f"0_e{k + 1}"])
+        assert np.linalg.norm(z - I[i]) > 1.0 and np.linalg.norm(z - I[j]) > 1.0
+    ax = draw_formation_bond_graph(g1, shape)
+    try:
+        report = assign_causality(bg)
+        drawn = {}
+        for line in ax.get_lines():
+            gid = line.get_gid() or ""
+            if ":" in gid:
+                drawn.setdefault(gid, []).append(np.column_stack(line.get_data()))
+        for what in ("bond", "half-arrow", "stroke"):
+            assert sorted(g.split(":", 1)[1] for g in drawn if g.startswith(what + ":")) == sorted(b.name for b in bg.bonds)
+        assert all(len(v) == 1 for v in drawn.values())
+        for b in bg.bonds:
+            mid = drawn[f"stroke:{b.name}"][0].mean(axis=0)
+            recv = report.stroke_at(b.name)
+            other = b.tail if recv == b.head else b.head
+            assert np.linalg.norm(mid - pos[recv]) < np.linalg.norm(mid - pos[other]), b.name
+            tip = drawn[f"half-arrow:{b.name}"][0][0]
+            assert np.linalg.norm(tip - pos[b.head]) < np.linalg.norm(tip - pos[b.tail]), b.name
+    finally:
+        plt.close(ax.figure)
+
+
+def test_formation_layout_errors():
+    from formatrix.bondgraph import formation_layout, ips_junction_structure
+
+    with pytest.raises(BondGraphError, match=r"\(n, 2\) array with n = 3"):
+        formation_layout(Graph(3, [(0, 1), (1, 2)]), np.zeros((2, 2)))
+    with pytest.raises(BondGraphError, match="distinct"):
+        formation_layout(Graph(2, [(0, 1)]), np.zeros((2, 2)))
+    square = Graph(4, [(0, 1), (1, 2), (2, 3), (3, 0)])
+    pos = formation_layout(square, with_input=False)        # no shape: the graph's own layout
+    assert set(pos) == {e.name for e in ips_junction_structure(square).elements}

@@ -111,7 +111,7 @@ def _bondgraph(scenario, folder):
     from .bondgraph import write_bondgraph_outputs
 
     cl = scenario.problem.closed_loop
-    return write_bondgraph_outputs(scenario.graph, folder, coupling=cl.formation.coupling,
+    return write_bondgraph_outputs(scenario.graph, folder, coupling=cl.formation.coupling, shape=scenario.shape,
                                    damping=cl.formation.damping, masses=cl.masses, with_input=cl.external is not None,
                                    name=scenario.name)
 

@@ -11,7 +11,7 @@
 See ``docs/bondgraph.md``.
 """
 
-from .build import ips_bond_graph, ips_symbols, mass_spring_damper
+from .build import ips_bond_graph, ips_junction_structure, ips_symbols, mass_spring_damper
 from .causality import CausalConflict, CausalityReport, assign_causality
 from .equations import (
     ControlLaw,
@@ -24,12 +24,15 @@ from .equations import (
 )
 from .export import (
     draw_bond_graph,
+    draw_formation_bond_graph,
     equations_markdown,
+    formation_layout,
     from_json,
     layout,
     to_dot,
     to_json,
     write_bondgraph_outputs,
+    write_formation_picture,
     write_picture,
 )
 from .model import ELEMENT_KINDS, Bond, BondGraph, BondGraphBuilder, BondGraphError, Displacement, Element
@@ -50,9 +53,12 @@ __all__ = [
     "control_law",
     "derive_equations",
     "draw_bond_graph",
+    "draw_formation_bond_graph",
     "equations_markdown",
+    "formation_layout",
     "from_json",
     "ips_bond_graph",
+    "ips_junction_structure",
     "ips_numeric",
     "ips_ph_rhs",
     "ips_symbols",
@@ -62,5 +68,6 @@ __all__ = [
     "to_dot",
     "to_json",
     "write_bondgraph_outputs",
+    "write_formation_picture",
     "write_picture",
 ]

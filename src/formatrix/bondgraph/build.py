@@ -30,7 +30,7 @@ from ..exceptions import FormatrixTypeError
 from ..graph import Graph
 from .model import BondGraph, BondGraphBuilder, BondGraphError, Displacement
 
-__all__ = ["ips_bond_graph", "ips_symbols", "mass_spring_damper"]
+__all__ = ["ips_bond_graph", "ips_junction_structure", "ips_symbols", "mass_spring_damper"]
 
 _AXES = "xyz"
 
@@ -107,6 +107,38 @@ def ips_bond_graph(graph: Graph, *, with_input: bool = False, d: int = 2, masses
     >>> len(bg.bonds)
     18
     """
+    return _ips(graph, with_input=with_input, d=d, masses=masses, damping=damping, name=name, junctions=False)
+
+
+def ips_junction_structure(graph: Graph, *, with_input: bool = False, d: int = 2, masses=None, damping=None,
+                           name: str = "ips") -> BondGraph:
+    """The IPS bond graph with its MTF written out as the junction structure it stands for.
+
+    ``F(r)^T`` has one column per edge: ``-u_k`` in the rows of the positive end i and
+    ``+u_k`` in those of j. So per edge k = (i, j) this bond graph has two MTFs of modulus
+    ``-u_k`` (``MTF{k}_{i}``, on agent i's junction) and ``+u_k`` (``MTF{k}_{j}``), each
+    projecting its agent's velocity onto the edge (``d`` -> 1), and a 0-junction ``0_e{k}``
+    (common effort: the ECB force ``f_k``) that adds the two projections,
+    ``zeta_k = u_k^T (rdot_j - rdot_i)``, and passes it on to the ECB's 1-junction ``1_z{k}``.
+    Each agent's 1-junction ``1_v{i}`` (common velocity ``rdot_i``) adds the forces
+    ``-/+ u_k f_k`` of its edges. Agents, sources and ECBs are those of :func:`ips_bond_graph`
+    and the state equations are the same (tested). The formation picture draws this graph.
+
+    Counts: n I, m C, m R, 2 m MTF, m 0-junctions, n + m 1-junctions (n Se with input);
+    bonds ``3 n + 6 m`` with input, ``2 n + 6 m`` without.
+
+    >>> from formatrix.graph import Graph
+    >>> bg = ips_junction_structure(Graph(3, [(0, 1), (1, 2), (0, 2)]))
+    >>> sorted(bg.counts().items())
+    [('0', 3), ('1', 6), ('C', 3), ('I', 3), ('MTF', 6), ('R', 3)]
+    >>> len(bg.bonds)
+    24
+    """
+    return _ips(graph, with_input=with_input, d=d, masses=masses, damping=damping, name=name, junctions=True)
+
+
+def _ips(graph, *, with_input, d, masses, damping, name, junctions: bool) -> BondGraph:
+    """The IPS bond graph: one MTF (``junctions=False``) or its junction structure."""
     if not isinstance(graph, Graph):
         raise FormatrixTypeError(f"`graph` must be a formatrix Graph, got {type(graph).__name__}")
     if not isinstance(with_input, bool):
@@ -134,27 +166,44 @@ def ips_bond_graph(graph: Graph, *, with_input: bool = False, d: int = 2, masses
         b.definitions.append((f"z{tk}", "sqrt(" + " + ".join(f"{x}**2" for x in diffs) + ")"))
         for u, x in zip(_unit_names(tk, d), diffs):
             b.definitions.append((u, f"{x}/z{tk}"))
-    # modulus N = F(r)^T, shape (d n, m): -u_k at the positive end i, +u_k at j
-    N = [["0"] * m for _ in range(d * n)]
-    for k, (i, j) in enumerate(graph.edges.tolist()):
-        for a, u in enumerate(_unit_names(str(k + 1), d)):
-            N[d * i + a][k] = f"-{u}"
-            N[d * j + a][k] = u
-    b.add("MTF", mtf, parameter="F^T", modulus=tuple(tuple(r) for r in N), invertible=False,
-          role="interconnection", label="MTF:F^T")
+    edges = graph.edges.tolist()
+    if not junctions:
+        # modulus N = F(r)^T, shape (d n, m): -u_k at the positive end i, +u_k at j
+        N = [["0"] * m for _ in range(d * n)]
+        for k, (i, j) in enumerate(edges):
+            for a, u in enumerate(_unit_names(str(k + 1), d)):
+                N[d * i + a][k] = f"-{u}"
+                N[d * j + a][k] = u
+        b.add("MTF", mtf, parameter="F^T", modulus=tuple(tuple(r) for r in N), invertible=False,
+              role="interconnection", label="MTF:F^T")
     for i in range(n):
         t = str(i + 1)
         if with_input:
             b.bond(f"Se{t}", f"1_v{t}", dim=d)
         b.bond(f"1_v{t}", f"I{t}", dim=d)
-        agent_bonds.append(b.bond(f"1_v{t}", mtf, dim=d))
+        if not junctions:
+            agent_bonds.append(b.bond(f"1_v{t}", mtf, dim=d))
     for k in range(m):
         tk = str(k + 1)
         junction = f"1_z{tk}"
         b.add("1", junction, role="ecb", index=k)
         b.add("C", f"C{tk}", parameter=f"H{tk}", law="energy", state=(f"zt{tk}",), role="ecb", index=k)
         b.add("R", f"R{tk}", parameter=f"b{tk}", role="ecb", index=k)
-        b.bond(mtf, junction)
+        if junctions:
+            # the column k of F(r)^T: -u_k on agent i, +u_k on agent j, joined by a 0-junction (effort f_k)
+            zero = f"0_e{tk}"
+            b.add("0", zero, role="interconnection", index=k)
+            units = _unit_names(tk, d)
+            for agent, sign in ((edges[k][0], "-"), (edges[k][1], "")):
+                t = str(agent + 1)
+                name_k = f"MTF{tk}_{t}"
+                b.add("MTF", name_k, parameter=f"u{tk}", modulus=tuple((f"{sign}{u}",) for u in units),
+                      invertible=False, role="interconnection", index=k, label=f"MTF:{sign or '+'}u{tk}")
+                b.bond(f"1_v{t}", name_k, dim=d)
+                b.bond(name_k, zero)
+            b.bond(zero, junction)
+        else:
+            b.bond(mtf, junction)
         b.bond(junction, f"C{tk}")
         b.bond(junction, f"R{tk}")
     if masses is not None:

@@ -13,6 +13,7 @@ Every file is written atomically: to a temporary file in the same folder, then
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -31,8 +32,11 @@ __all__ = [
     "from_json",
     "to_dot",
     "layout",
+    "formation_layout",
     "draw_bond_graph",
+    "draw_formation_bond_graph",
     "write_picture",
+    "write_formation_picture",
     "equations_markdown",
     "write_bondgraph_outputs",
 ]
@@ -166,6 +170,213 @@ def layout(bg: BondGraph) -> dict[str, tuple[float, float]]:
     return {k: (float(v[0]) * scale, float(v[1]) * scale) for k, v in raw.items()}
 
 
+#: Shortest edge of the formation picture [in]: the shape is scaled to it.
+FORMATION_EDGE_IN = 3.4
+
+
+def _bezier(p0, c, p1, t):
+    """Points of the quadratic Bezier curve p0 -> p1 with control point c at parameters t."""
+    t = np.asarray(t, dtype=float)[..., None]
+    return (1 - t) ** 2 * p0 + 2 * (1 - t) * t * c + t ** 2 * p1
+
+
+def _seg_distance(pts, a, b):
+    """Distance of each point (k, 2) to the segment a-b."""
+    ab = b - a
+    t = np.clip(((pts - a) @ ab) / max(float(ab @ ab), 1e-300), 0.0, 1.0)
+    return np.linalg.norm(pts - (a + t[:, None] * ab), axis=1)
+
+
+def _overlap(a, b, c, e, tol=1e-6) -> bool:
+    """Whether segment c-e lies along segment a-b over a stretch longer than ``tol`` x |ab|."""
+    d = b - a
+    L2 = float(d @ d)
+
+    def cross(v):
+        return float(d[0] * v[1] - d[1] * v[0])
+
+    if abs(cross(c - a)) > tol * L2 or abs(cross(e - a)) > tol * L2:
+        return False
+    s0, s1 = sorted((float((c - a) @ d) / L2, float((e - a) @ d) / L2))
+    return min(s1, 1.0) - max(s0, 0.0) > tol
+
+
+def formation_layout(graph, shape=None, *, with_input: bool = True) -> dict[str, tuple[float, float]]:
+    """Positions [in] of the elements of :func:`~formatrix.bondgraph.build.ips_junction_structure`
+    that make the formation's graph visible.
+
+    * Agent i: ``I{i}`` at the agent's place in the target ``shape`` (n, 2) [m], scaled so
+      that the shortest edge is ``FORMATION_EDGE_IN`` long (without a shape: networkx's
+      Kamada-Kawai layout of the graph); its 1-junction ``1_v{i}`` a little inside, towards
+      its edges; the source ``Se{i}`` (``with_input``) beside it, in the widest free angle around the agent.
+    * Edge k = (i, j): a curve from agent i to agent j (straight, or bent away from the
+      centroid when it would pass through another agent or lie on another edge), with
+      ``MTF{k}_{i}`` near i, ``MTF{k}_{j}`` near j and the 0-junction ``0_e{k}`` between them,
+      where the curve is farthest from the other edges (its midpoint on a clear edge); the
+      ECB ``1_z{k}`` beside the 0-junction, ``C{k}`` and ``R{k}`` beyond it, on the side with
+      more room.
+
+    >>> import numpy as np
+    >>> from formatrix.graph import Graph
+    >>> pos = formation_layout(Graph(3, [(0, 1), (1, 2), (0, 2)]), np.array([[0, 0], [2, 0], [1, 1.7]]))
+    >>> round(pos["I2"][0] - pos["I1"][0], 3), pos["I1"][1] == pos["I2"][1]
+    (3.4, True)
+    """
+    import networkx as nx
+
+    n, edges = graph.n, np.asarray(graph.edges, dtype=int).reshape(-1, 2)
+    if shape is None:
+        g = nx.Graph()
+        g.add_nodes_from(range(n))
+        g.add_edges_from(edges.tolist())
+        raw = nx.kamada_kawai_layout(g) if n > 1 else {0: np.zeros(2)}
+        shape = np.array([raw[i] for i in range(n)], dtype=float)
+    shape = np.asarray(shape, dtype=float)
+    if shape.ndim != 2 or shape.shape[0] != n or shape.shape[1] < 2:
+        raise BondGraphError(f"`shape` must be an (n, 2) array with n = {n} agents, got shape {shape.shape}")
+    shape = shape[:, :2]
+    lengths = np.linalg.norm(shape[edges[:, 1]] - shape[edges[:, 0]], axis=1) if len(edges) else np.ones(1)
+    if not np.all(np.isfinite(shape)) or np.min(lengths) <= 0:
+        raise BondGraphError("`shape` must hold finite, distinct positions for the agents of every edge")
+    # more edges than a minimally rigid graph's 2n - 3: longer edges, room for their ECBs
+    L = FORMATION_EDGE_IN * max(1.0, (len(edges) / max(2 * n - 3, 1)) ** 0.75)
+    P = shape * (L / float(np.min(lengths)))
+    centre = P.mean(axis=0)
+    pos = {f"I{i + 1}": (float(P[i, 0]), float(P[i, 1])) for i in range(n)}
+    # edge curves: bent when straight would pass (near) another agent or lie along another edge
+    ctrl = []
+    for k, (i, j) in enumerate(edges.tolist()):
+        a, b = P[i], P[j]
+        mid, d = 0.5 * (a + b), b - a
+        nrm = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+        others = np.delete(P, [i, j], axis=0)
+        through = others.size and np.min(_seg_distance(others, a, b)) < 0.22 * L
+        along = any(_overlap(a, b, P[p], P[q]) for q_k, (p, q) in enumerate(edges.tolist()) if q_k != k)
+        side = 1.0 if float(nrm @ (mid - centre)) >= 0 else -1.0
+        bend = 0.32 * float(np.linalg.norm(d)) if (through or along) else 0.0
+        ctrl.append(mid + side * bend * nrm)
+    ts = np.linspace(0.0, 1.0, 41)
+    curves = [_bezier(P[i], ctrl[k], P[j], ts) for k, (i, j) in enumerate(edges.tolist())]
+
+    def clearance(pt, skip):
+        near = [np.min(np.linalg.norm(c - pt, axis=1)) for q, c in enumerate(curves) if q != skip]
+        placed = np.array(list(pos.values()))
+        return min(near + [float(np.min(np.linalg.norm(placed - pt, axis=1)))])
+
+    # how far from its agent each edge's MTF sits [in]: 1.1, staggered by 0.8 where two edges leave
+    # an agent within 0.75 rad of each other (their MTFs' labels would overlap)
+    depth = np.full((len(edges), 2), 1.1)
+    for i in range(n):
+        ends = [(k, e) for k in range(len(edges)) for e in (0, 1) if edges[k, e] == i]
+        angle = [float(np.arctan2(*(_bezier(P[edges[k, 0]], ctrl[k], P[edges[k, 1]], 0.15 if e == 0 else 0.85)
+                                    - P[i])[::-1])) for k, e in ends]
+        order = np.argsort(angle)
+        for a, b in zip(order[:-1], order[1:]):
+            if angle[b] - angle[a] < 0.75 and depth[ends[b]] <= depth[ends[a]]:
+                depth[ends[b]] = depth[ends[a]] + 0.8
+    t_zero = []
+    for k, (i, j) in enumerate(edges.tolist()):
+        tk = str(k + 1)
+        cands = np.linspace(0.36, 0.64, 15)
+        score = [clearance(_bezier(P[i], ctrl[k], P[j], t), k) - 0.3 * abs(t - 0.5) for t in cands]
+        t0 = float(cands[int(np.argmax(score))])
+        t_zero.append(t0)
+        chord = float(np.linalg.norm(P[j] - P[i]))
+        reach_i, reach_j = (min(0.55, depth[k, e] / chord) for e in (0, 1))   # the MTFs ~1.1 in from their agents
+        for name, t in ((f"0_e{tk}", t0), (f"MTF{tk}_{i + 1}", reach_i * t0 / 0.5),
+                        (f"MTF{tk}_{j + 1}", 1.0 - reach_j * (1.0 - t0) / 0.5)):
+            pt = _bezier(P[i], ctrl[k], P[j], t)
+            pos[name] = (float(pt[0]), float(pt[1]))
+    for k, (i, j) in enumerate(edges.tolist()):  # the ECBs, once every edge's junctions are placed
+        tk = str(k + 1)
+        t0 = t_zero[k]
+        z0 = np.array(pos[f"0_e{tk}"])
+        tan = _bezier(P[i], ctrl[k], P[j], t0 + 0.01) - _bezier(P[i], ctrl[k], P[j], t0 - 0.01)
+        tan /= np.linalg.norm(tan)
+        nrm = np.array([-tan[1], tan[0]])
+
+        def ecb(side):  # the ECB's 1-junction beside the 0-junction, C and R beyond it
+            junction = z0 + side * 0.5 * nrm
+            return {f"1_z{tk}": junction, f"C{tk}": junction + side * 0.5 * nrm + 0.45 * tan,
+                    f"R{tk}": junction + side * 0.5 * nrm - 0.45 * tan}
+
+        best = max((ecb(1.0), ecb(-1.0)), key=lambda c: min(clearance(pt, k) for pt in c.values()))
+        pos.update({name: (float(pt[0]), float(pt[1])) for name, pt in best.items()})
+    # each agent's junction towards its edges, the source in the widest free angle around it
+    for i in range(n):
+        t = str(i + 1)
+        dirs = [(_bezier(P[p], ctrl[k], P[q], 0.2) - P[i]) for k, (p, q) in enumerate(edges.tolist()) if p == i]
+        dirs += [(_bezier(P[p], ctrl[k], P[q], 0.8) - P[i]) for k, (p, q) in enumerate(edges.tolist()) if q == i]
+        if dirs:
+            ang = np.sort(np.arctan2([d[1] for d in dirs], [d[0] for d in dirs]))
+            gaps = np.diff(np.concatenate([ang, ang[:1] + 2 * np.pi]))
+            w = int(np.argmax(gaps))
+            free = ang[w] + gaps[w] / 2
+            inward = -np.array([np.cos(free), np.sin(free)])
+            width = float(gaps[w])
+        else:
+            inward, width = np.array([0.0, -1.0]), 2 * np.pi
+        junction = P[i] + 0.5 * inward
+        pos[f"1_v{t}"] = (float(junction[0]), float(junction[1]))
+        turn = min(width / 2 - 0.35, 1.9) if width > 1.2 else 0.0
+        out = -inward
+        tries = [P[i] + 0.7 * np.array([np.cos(a) * out[0] - np.sin(a) * out[1], np.sin(a) * out[0] + np.cos(a) * out[1]])
+                 for a in (turn, -turn)]
+        if with_input:
+            se = max(tries, key=lambda pt: clearance(pt, -1))
+            pos[f"Se{t}"] = (float(se[0]), float(se[1]))
+    return pos
+
+
+def draw_formation_bond_graph(graph, shape=None, *, with_input: bool = True, report: CausalityReport | None = None,
+                              ax=None, name: str = "ips"):
+    """Draw the IPS bond graph on the formation: :func:`~formatrix.bondgraph.build.ips_junction_structure`
+    at the places of :func:`formation_layout` (agents' I elements on the target shape, each
+    edge's MTF pair and 0-junction along the edge, the ECB's C and R beside it). Bonds as in
+    :func:`draw_bond_graph`: a half arrow at the end that receives power, a causal stroke
+    across the end that receives the effort (SCAP of that bond graph). Returns the Axes.
+
+    >>> import matplotlib; matplotlib.use("Agg")
+    >>> from formatrix.graph import Graph
+    >>> ax = draw_formation_bond_graph(Graph(2, [(0, 1)]), [[0, 0], [1.5, 0]])
+    >>> len(ax.texts), [t.get_text() for t in ax.texts if t.get_text().startswith("agent")]   # 12 elements, 2 agents
+    (14, ['agent 1', 'agent 2'])
+    >>> import matplotlib.pyplot as plt; plt.close(ax.figure)
+    """
+    from .build import ips_junction_structure
+
+    import matplotlib
+
+    bg = ips_junction_structure(graph, with_input=with_input, name=name)
+    report = assign_causality(bg) if report is None else report
+    pos = formation_layout(graph, shape, with_input=with_input)
+    ax = draw_bond_graph(bg, report, ax=ax, pos=pos)
+    # the formation underneath: each agent a disc of its colour (the figures' palette), each edge
+    # a wide pale band through its MTF pair and 0-junction
+    colours = matplotlib.colormaps["tab10"].colors
+    for k, (i, j) in enumerate(np.asarray(graph.edges, dtype=int).reshape(-1, 2).tolist()):
+        tk = str(k + 1)
+        pts = np.array([pos[f"I{i + 1}"], pos[f"MTF{tk}_{i + 1}"], pos[f"0_e{tk}"], pos[f"MTF{tk}_{j + 1}"],
+                        pos[f"I{j + 1}"]])
+        ax.plot(pts[:, 0], pts[:, 1], color="0.88", lw=7.0, solid_capstyle="round", solid_joinstyle="round", zorder=0)
+    for i in range(graph.n):
+        x, y = pos[f"I{i + 1}"]
+        ax.add_patch(matplotlib.patches.Circle((x, y), 0.32, facecolor=(*colours[i % 10], 0.25),
+                                               edgecolor=colours[i % 10], lw=1.2, zorder=0.5))
+        out = np.array([x, y]) - np.array(pos[f"1_v{i + 1}"])
+        out /= max(float(np.linalg.norm(out)), 1e-12)
+        se = np.array(pos.get(f"Se{i + 1}", (x + out[1], y - out[0]))) - np.array([x, y])
+        where = np.array([x, y]) + 0.75 * (2 * float(se @ out) * out - se)     # mirror of Se about the outward line
+        label = graph.names[i] if graph.names is not None else str(i + 1)     # as the elements: I1 is agent 1
+        ax.text(where[0], where[1], f"agent {label}", ha="center", va="center", fontsize=8,
+                color=colours[i % 10], fontweight="bold", zorder=3)
+    ax.set_title(ax.get_title() + "\nthe MTF F(r)$^T$ as its junction structure: per edge k, MTF:$\\mp$u$_k$ on its agents' "
+                 "1-junctions,\na 0-junction (the ECB force $f_k$) and the ECB's 1-junction with C and R\n"
+                 "half arrow: direction of positive power; red stroke: the end that receives the effort (SCAP)",
+                 fontsize=8)
+    return ax
+
+
 _COLOURS = {"I": "#1f4e9c", "C": "#2f7d32", "R": "#a0522d", "Se": "#7b1fa2", "Sf": "#7b1fa2",
             "MTF": "#b71c1c", "TF": "#b71c1c", "GY": "#b71c1c", "0": "black", "1": "black"}
 
@@ -204,10 +415,15 @@ def draw_bond_graph(bg: BondGraph, report: CausalityReport | None = None, *, ax=
     char_w, char_h = 0.6 * fs / 72 * inch, 1.2 * fs / 72 * inch
     tick, stroke = 1.1 * char_h, 0.8 * char_h
 
-    def clearance(name, u):
-        big = 1.6 if bg.element(name).kind in ("MTF", "TF", "GY") else 1.0
-        rx = big * (0.5 * char_w * len(bg.element(name).display) + 1.1 * char_h)
-        ry = big * (0.5 * char_h + 0.9 * char_h)
+    n_bonds = {e.name: 0 for e in bg.elements}
+    for b in bg.bonds:
+        n_bonds[b.tail] += 1
+        n_bonds[b.head] += 1
+
+    def clearance(name, u):  # a many-port MTF (the IPS's one) gets room for its bonds' strokes
+        big = 1.6 if bg.element(name).kind in ("MTF", "TF", "GY") and n_bonds[name] > 4 else 1.0
+        rx = big * (0.5 * char_w * len(bg.element(name).display) + 0.6 * char_h)
+        ry = big * (0.5 * char_h + 0.5 * char_h)
         return 1.0 / np.sqrt((u[0] / rx) ** 2 + (u[1] / ry) ** 2)
 
     for b in bg.bonds:
@@ -223,12 +439,14 @@ def draw_bond_graph(bg: BondGraph, report: CausalityReport | None = None, *, ax=
             ct, ch = ct * 0.8 * L / (ct + ch), ch * 0.8 * L / (ct + ch)
         a, z = p + ct * u, q - ch * u
         lw = 1.8 if b.dim > 1 else 1.0
-        ax.plot([a[0], z[0]], [a[1], z[1]], color="0.25", lw=lw, solid_capstyle="butt", zorder=1)
+        # each bond once: its line, the half arrow at the head (power direction), the causal stroke
+        # across the end whose element receives the effort; gids name them (bond:, half-arrow:, stroke:)
+        ax.plot([a[0], z[0]], [a[1], z[1]], color="0.25", lw=lw, solid_capstyle="butt", zorder=1, gid=f"bond:{b.name}")
         barb = z - tick * np.cos(0.6) * u + tick * np.sin(0.6) * nrm  # half arrow at the head
-        ax.plot([z[0], barb[0]], [z[1], barb[1]], color="0.25", lw=lw, zorder=1)
+        ax.plot([z[0], barb[0]], [z[1], barb[1]], color="0.25", lw=lw, zorder=1, gid=f"half-arrow:{b.name}")
         end = z if recv.get(b.name) == b.head else a
         s1, s2 = end + stroke * nrm, end - stroke * nrm
-        ax.plot([s1[0], s2[0]], [s1[1], s2[1]], color="#c62828", lw=lw + 0.6, zorder=2)
+        ax.plot([s1[0], s2[0]], [s1[1], s2[1]], color="#c62828", lw=lw + 0.6, zorder=2, gid=f"stroke:{b.name}")
     for e in bg.elements:
         x, y = pos[e.name]
         ax.text(x, y, e.display, ha="center", va="center", fontsize=fs, color=_COLOURS.get(e.kind, "black"),
@@ -308,6 +526,23 @@ def write_picture(bg: BondGraph, path, *, report: CausalityReport | None = None,
 
     ax = draw_bond_graph(bg, report)
     fig = ax.figure
+    try:
+        _atomic(path, lambda tmp: fig.savefig(tmp, format=fmt, dpi=150, bbox_inches="tight"))
+    finally:
+        plt.close(fig)
+    return path
+
+
+def write_formation_picture(graph, path, shape=None, *, with_input: bool = True, name: str = "ips") -> Path:
+    """Write :func:`draw_formation_bond_graph` as a picture (.png, .svg or .pdf, from the suffix)
+    and return its path (written atomically)."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    fmt = path.suffix.lower().lstrip(".")
+    if fmt not in ("png", "svg", "pdf"):
+        raise BondGraphError(f"picture format {path.suffix!r} is not supported; use .png, .svg or .pdf")
+    fig = draw_formation_bond_graph(graph, shape, with_input=with_input, name=name).figure
     try:
         _atomic(path, lambda tmp: fig.savefig(tmp, format=fmt, dpi=150, bbox_inches="tight"))
     finally:
@@ -451,11 +686,13 @@ def _velocity_compact(bg, eqs, law):
 
 
 def write_bondgraph_outputs(graph, out_dir, *, coupling=None, damping=None, masses=None, with_input: bool = True,
-                            name: str = "ips") -> dict[str, Path]:
+                            name: str = "ips", shape=None) -> dict[str, Path]:
     """Write the IPS bond graph of ``graph``: JSON, DOT, picture(s) and ``equations.md``.
 
     Files in ``out_dir`` (created if missing): ``bondgraph.json``, ``bondgraph.dot``,
-    ``bondgraph.png`` (and ``bondgraph.svg`` when Graphviz's ``dot`` exists),
+    ``bondgraph.png`` (the bond graph drawn on the formation, :func:`draw_formation_bond_graph`,
+    agents at their places in the target ``shape`` (n, 2) [m], or in a layout of the graph
+    without one), ``bondgraph.svg`` when Graphviz's ``dot`` exists (its drawing of the DOT file),
     ``equations.md`` (state equations, SCAP result, counts; with ``coupling``,
     ``damping`` [N s/m] and ``masses`` [kg] all given, also a numerical check of the
     derived equations against :class:`~formatrix.porthamiltonian.IPSModel` and of the
@@ -498,6 +735,11 @@ def write_bondgraph_outputs(graph, out_dir, *, coupling=None, damping=None, mass
              "each ECB's 1-junction (side 2); the MTF has modulus N = F(r)^T with e_agents = N f and "
              "zeta = N^T rdot = F(r) rdot, so the agents' junctions give pdot = nu - F(r)^T f (eq. sigma_I).",
              "",
+             "The picture (bondgraph.png) draws the same bond graph on the formation, with the MTF written out "
+             "as the junction structure it stands for: per edge k = (i, j), an MTF of modulus -u_k on agent i's "
+             "1-junction, one of +u_k on agent j's, and a 0-junction (common effort f_k) that passes "
+             "zeta_k = u_k^T (rdot_j - rdot_i) to the ECB's 1-junction (the same state equations).",
+             "",
              f"Counts: {graph.n} I (one per agent, {2}-dimensional multibonds), {graph.m} C, {graph.m} R, "
              f"{bg.counts().get('MTF', 0)} MTF" + (f", {graph.n} Se (the input nu)" if with_input else "") + "."]
     if coupling is not None:
@@ -505,7 +747,7 @@ def write_bondgraph_outputs(graph, out_dir, *, coupling=None, damping=None, mass
     paths = {}
     paths["json"] = _atomic_text(out_dir / "bondgraph.json", to_json(bg))
     paths["dot"] = _atomic_text(out_dir / "bondgraph.dot", to_dot(bg, report))
-    paths["png"] = write_picture(bg, out_dir / "bondgraph.png", report=report)
+    paths["png"] = write_formation_picture(graph, out_dir / "bondgraph.png", shape, with_input=with_input, name=name)
     if shutil.which("dot"):
         paths["svg"] = write_picture(bg, out_dir / "bondgraph.svg", report=report, engine="dot")
     md = equations_markdown(bg, report, eqs, law=law, checks=checks, notes=notes)
