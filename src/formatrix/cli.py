@@ -329,7 +329,7 @@ def _reproduce_one(name: str, out: str, shown_as: str, quiet: bool, animation: b
     """One paper scenario of ``reproduce``: its run, outputs and bond graph in ``out/name``
     (``shown_as/name`` in messages); returns ``(report entry, whether the run completed)``.
     Runs in a worker process with ``--jobs`` (then with its own reporter)."""
-    from .report import ReportEntry, paper_claims
+    from .report import scenario_entry
     from .scenarios import load_scenario
 
     rep = rep if rep is not None else _Reporter(quiet)
@@ -341,14 +341,15 @@ def _reproduce_one(name: str, out: str, shown_as: str, quiet: bool, animation: b
     links = [("result.nc", f"{name}/result.nc"), ("summary.json", f"{name}/summary.json")]
     if anim:
         links.append((os.path.basename(anim), f"{name}/{os.path.basename(anim)}"))
+    picture = None
     try:
         bg = _bondgraph(sc, os.path.join(folder, "bondgraph"))
-        for p in (bg.values() if isinstance(bg, dict) else bg):
-            links.append((f"bond graph: {os.path.basename(p)}", os.path.relpath(p, out)))
+        picture = bg.get("png")                                  # embedded in the report; the rest linked
+        links += [(f"bond graph: {os.path.basename(p)}", os.path.relpath(p, out)) for k, p in bg.items() if k != "png"]
     except ImportError:
         pass
-    entry = ReportEntry(name=name, title=sc.description or name, description=sc.description,
-                        figures=figures, claims=paper_claims(name, result), summary=summ, links=links)
+    entry = scenario_entry(name, result, config=sc.config, summary=summ, figures=figures, links=links,
+                           bondgraph=picture, closed_loop=sc.problem.closed_loop)
     return entry, result.success
 
 

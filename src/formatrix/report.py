@@ -13,13 +13,15 @@ import html
 import math
 import os
 from dataclasses import dataclass, field
+from fractions import Fraction
 
 import numpy as np
 
 from ._io import write_text
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
-__all__ = ["Claim", "ReportEntry", "paper_claims", "write_report", "entry_from_folder", "PAPER_SCENARIOS"]
+__all__ = ["Claim", "ReportEntry", "paper_claims", "write_report", "entry_from_folder", "scenario_entry",
+           "parameter_rows", "PAPER_SCENARIOS", "PARAMETER_LABELS", "SUMMARY_LABELS"]
 
 #: The scenarios :func:`paper_claims` knows.
 PAPER_SCENARIOS = ("paper-leader", "paper-position", "paper-position-no-omega")
@@ -70,10 +72,13 @@ class Claim:
 class ReportEntry:
     """One section of the report (one scenario or run).
 
-    name : short id (the section's anchor), title : heading, description : a paragraph,
-    figures : paths of PNG/GIF/JPEG/SVG files to embed, claims : :class:`Claim` rows,
-    summary : key -> value (shown as a table), links : ``(text, relative_href)`` pairs
-    (e.g. the animation or the result file next to the page).
+    name : short id (the section's anchor), title : heading, description : a paragraph
+    (shown once; not when it repeats the title), figures : paths of PNG/GIF/JPEG/SVG files to
+    embed, claims : :class:`Claim` rows, summary : key -> value (shown as a table of labelled
+    quantities with units, :data:`SUMMARY_LABELS`), links : ``(text, relative_href)`` pairs
+    (e.g. the animation or the result file next to the page), parameters : ``(group,
+    quantity, value with unit)`` rows (:func:`parameter_rows`), bondgraph : the path of the
+    bond-graph picture (embedded, like the figures).
 
     >>> ReportEntry("paper-leader", "Leader agent control").figures
     ()
@@ -86,6 +91,8 @@ class ReportEntry:
     claims: tuple = ()
     summary: dict = field(default_factory=dict)
     links: tuple = ()
+    parameters: tuple = ()
+    bondgraph: str | None = None
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -103,6 +110,14 @@ class ReportEntry:
                 raise FormatrixValueError(f"`links` must hold (text, relative_href) pairs, got {link!r}")
             links.append((str(link[0]), str(link[1])))
         object.__setattr__(self, "links", tuple(links))
+        rows = []
+        for row in self.parameters:
+            if not (isinstance(row, (tuple, list)) and len(row) == 3):
+                raise FormatrixValueError(f"`parameters` must hold (group, quantity, value) rows, got {row!r}")
+            rows.append(tuple(str(x) for x in row))
+        object.__setattr__(self, "parameters", tuple(rows))
+        if self.bondgraph is not None:
+            object.__setattr__(self, "bondgraph", os.fspath(self.bondgraph))
 
 
 # ---------------------------------------------------------------------- the paper's claims
@@ -223,6 +238,259 @@ def paper_claims(name: str, result) -> list[Claim]:
     return rows
 
 
+# ---------------------------------------------------------------------- labels and units
+#: Scenario keys (paths in the scenario file) -> (group, quantity, unit) for the parameter
+#: table; unit None: not a number (a name or a choice), "1": dimensionless. The reference's
+#: keys are under ``reference.*`` (for the leader's and the position control's reference alike).
+PARAMETER_LABELS = {
+    "agents.model": ("robots", "robot model", None),
+    "agents.count": ("robots", "number of robots", "1"),
+    "agents.names": ("robots", "robot names", None),
+    "agents.dimension": ("robots", "dimension of space", "1"),
+    "agents.mass": ("robots", "mass m", "kg"),
+    "agents.base_mass": ("robots", "base mass", "kg"),
+    "agents.arm": ("robots", "arm L (centre to wheel)", "m"),
+    "agents.wheel_radius": ("robots", "wheel radius", "m"),
+    "agents.base_inertia": ("robots", "base inertia", "kg m²"),
+    "agents.wheel_inertia": ("robots", "wheel inertia", "kg m²"),
+    "shape.positions": ("formation", "target shape r*", "m"),
+    "shape.generator": ("formation", "target shape generator", None),
+    "shape.rows": ("formation", "lattice rows", "1"),
+    "shape.cols": ("formation", "lattice columns", "1"),
+    "shape.spacing": ("formation", "lattice spacing", "m"),
+    "graph.edges": ("formation", "edges (i, j)", None),
+    "graph.generator": ("formation", "graph generator", None),
+    "graph.seed": ("formation", "graph generator seed", None),
+    "ecb.hamiltonian": ("ECBs", "Hamiltonian H_k", None),
+    "ecb.mu": ("ECBs", "barrier gain μ", "N"),
+    "ecb.stiffness": ("ECBs", "stiffness k", "N/m"),
+    "ecb.damping": ("ECBs", "damping b", "N s/m"),
+    "ecb.z_star": ("ECBs", "rest lengths z*", "m"),
+    "ecb.law": ("ECBs", "formation law", None),
+    "ecb.override": ("ECBs", "per-edge overrides", None),
+    "controller.type": ("controller", "controller", None),
+    "controller.leader.agent": ("controller", "leader agent", None),
+    "controller.leader.neighbour": ("controller", "leader's neighbour", None),
+    "controller.leader.KPa": ("controller", "leader gain K_Pa (on x̃', ỹ')", "N s/m"),
+    "controller.leader.KIa": ("controller", "leader gain K_Ia (on x̃, ỹ)", "N/m"),
+    "controller.leader.angle_deg": ("controller", "leader edge angle α*", "deg"),
+    "controller.leader.check_target": ("controller", "check T(r*) nonsingular", None),
+    "controller.position.KPs": ("controller", "position gain K_Ps", "N/m"),
+    "controller.position.KDs": ("controller", "position gain K_Ds", "N s/m"),
+    "controller.position.rho": ("controller", "sliding gain ρ", "N"),
+    "controller.position.eps": ("controller", "boundary layer ε of the sliding term", "(in the unit of λ = 2 Dᵀ Q ξ)"),
+    "controller.position.P": ("controller", "Lyapunov weight P", "1"),
+    "controller.position.frame_angle_deg": ("controller", "structure frame angle φ_S", "deg"),
+    "reference.type": ("reference", "reference", None),
+    "reference.start": ("reference", "path start", "m"),
+    "reference.displacement": ("reference", "path displacement", "m"),
+    "reference.amplitude": ("reference", "path amplitude", "m"),
+    "reference.duration": ("reference", "path duration T (a* constant after it)", "s"),
+    "reference.value": ("reference", "constant value", "m"),
+    "reference.times": ("reference", "waypoint times", "s"),
+    "reference.points": ("reference", "waypoints", "m"),
+    "orientation.KP": ("orientation", "orientation gain K_P", "1/s²"),
+    "orientation.KD": ("orientation", "orientation gain K_D", "1/s"),
+    "orientation.target_deg": ("orientation", "target heading φ*", "deg"),
+    "orientation.wrap": ("orientation", "wrap angle errors to (-π, π]", None),
+    "initial.positions": ("initial state", "positions r(0)", "m"),
+    "initial.positions.from_shape": ("initial state", "positions from the shape", None),
+    "initial.positions.scale": ("initial state", "shape scale", "1"),
+    "initial.positions.rotation_deg": ("initial state", "shape rotation", "deg"),
+    "initial.positions.offset": ("initial state", "shape offset", "m"),
+    "initial.positions.noise": ("initial state", "position noise (std)", "m"),
+    "initial.positions.seed": ("initial state", "noise seed", None),
+    "initial.velocities": ("initial state", "velocities ṙ(0)", "m/s"),
+    "initial.angles_deg": ("initial state", "headings φ(0)", "deg"),
+    "initial.angular_velocities": ("initial state", "angular velocities φ̇(0)", "rad/s"),
+    "initial.zt": ("initial state", "ECB states z̃(0)", "m"),
+    "simulation.t_end": ("solver", "horizon t_end", "s"),
+    "simulation.method": ("solver", "integrator", None),
+    "simulation.rtol": ("solver", "relative tolerance rtol", "1"),
+    "simulation.atol": ("solver", "absolute tolerance atol", "(each state coordinate in its unit: m, m/s, rad, ...)"),
+    "simulation.max_step": ("solver", "largest step", "s"),
+    "simulation.output_dt": ("solver", "output interval", "s"),
+    "simulation.collision_distance": ("solver", "contact distance", "m"),
+    "simulation.near_distance": ("solver", "near-miss distance", "m"),
+    "deployment.rate": ("deployment", "sample rate", "Hz"),
+    "deployment.delay": ("deployment", "delay", "s"),
+    "deployment.noise_position": ("deployment", "position noise (std)", "m"),
+    "deployment.noise_velocity": ("deployment", "velocity noise (std)", "m/s"),
+    "deployment.noise_angle_deg": ("deployment", "heading noise (std)", "deg"),
+    "deployment.loss": ("deployment", "message loss probability", "1"),
+    "deployment.saturation": ("deployment", "actuator saturation", "N or N m"),
+    "deployment.seed": ("deployment", "noise seed", None),
+}
+#: Not parameters of the model (names, the figures' options, file structure): left out of the table.
+_NOT_PARAMETERS = ("name", "description", "extends", "unset", "outputs", "events")
+
+#: Summary keys -> (quantity, unit); unit None: not a number, "1": dimensionless.
+SUMMARY_LABELS = {
+    "scenario": ("scenario", None), "status": ("status", None), "message": ("message", None),
+    "controller": ("controller", None), "t_end": ("time reached", "s"),
+    "final_max_abs_distance_error": ("final largest distance error |z̃|", "m"),
+    "min_pair_distance": ("smallest distance between two robots", "m"),
+    "min_pair_distance_time": ("time of the smallest distance", "s"),
+    "min_pair_agents": ("robots of the smallest distance", None),
+    "final_max_speed": ("final largest robot speed", "m/s"),
+    "final_leader_position_error": ("final leader position error |ã_xy|", "m"),
+    "final_leader_angle_error": ("final leader angle error |α̃|", "rad"),
+    "position_error_norm_at_10s": ("position error |r̃| at t = 10 s", "m"),
+    "final_position_error_norm": ("final position error |r̃|", "m"),
+    "max_omega_norm_after_20s": ("largest sliding term |ω| after t = 20 s", "N"),
+    "max_power_balance_residual": ("largest power-balance residual", "W"),
+    "lyapunov_max_increase": ("largest rise of the Lyapunov function between samples", "J"),
+    "events": ("events", None), "topology_changes": ("topology changes", None),
+    "solver": ("solver", None), "wall_time_s": ("simulation wall time", "s"),
+    "final_max_abs_angle_error": ("final largest heading error |φ̃|", "rad"),
+    "final_formation_error": ("final distance to the shape placed at a*", "m"),
+    "min_rho_margin": ("smallest margin ρ − ‖Fᵀf‖", "N"),
+    "rho_condition_violated_until_s": ("ρ > ‖Fᵀf‖ violated until", "s"),
+    "convergence": ("convergence (linearisation at the target)", None),
+    "predicted_decay_rate": ("predicted decay rate", "1/s"),
+    "predicted_settling_time_s": ("predicted settling time (2 %)", "s"),
+    "slowest_eigenvalue": ("slowest eigenvalue (re, im)", "1/s"),
+    "slowest_damping_ratio": ("damping ratio of the slowest mode", "1"),
+    "neutral_modes": ("neutral modes", "1"),
+    "linearized_at_t": ("linearised at", "s"),
+    "jacobian": ("Jacobian from", None),
+    "measured_decay_rate": ("measured decay rate", "1/s"),
+    "measured_settling_time_s": ("measured settling time (2 %)", "s"),
+    "method": ("method", None), "rtol": ("rtol", "1"), "atol": ("atol", "(each state in its unit)"),
+    "nfev": ("right-hand-side evaluations", "1"), "nsteps": ("steps", "1"),
+    "time": ("time", "s"), "distance": ("distance", "m"), "at": ("at", "s"),
+}
+
+
+def _label(key: str) -> tuple[str, str | None]:
+    """``(quantity, unit)`` of a summary key: from :data:`SUMMARY_LABELS`, else the key in words
+    (a trailing ``_s`` / ``_m`` / ``_deg`` read as the unit)."""
+    if key in SUMMARY_LABELS:
+        return SUMMARY_LABELS[key]
+    words, unit = str(key), None
+    for suffix, u in (("_s", "s"), ("_m", "m"), ("_deg", "deg"), ("_hz", "Hz"), ("_j", "J"), ("_n", "N")):
+        if words.lower().endswith(suffix):
+            words, unit = words[: -len(suffix)], u
+            break
+    return words.replace("_", " "), unit
+
+
+def _with_unit(v, unit) -> str:
+    """A value as text with its unit: numbers to 6 digits, lists of numbers joined (all equal:
+    once, with the count), matrices as rows of tuples."""
+    tail = f" {unit}" if unit and unit != "1" else ""
+    if isinstance(v, bool) or v is None or isinstance(v, str):
+        return "yes" if v is True else "no" if v is False else "none" if v is None else f"{v}{tail if _numeric(v) else ''}"
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return f"{_g(float(v), digits=6) if isinstance(v, (float, np.floating)) else int(v)}{tail}"
+    if isinstance(v, (list, tuple, np.ndarray)):
+        v = list(v)
+        if v and all(isinstance(x, (list, tuple, np.ndarray)) for x in v):
+            return ", ".join("(" + ", ".join(_plain(x) for x in row) + ")" for row in v) + tail
+        if len(v) > 1 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v) and len(set(v)) == 1:
+            return f"{_plain(v[0])}{tail} (all {len(v)})"
+        return ", ".join(_plain(x) for x in v) + (tail if all(_numeric(x) for x in v) else "")
+    return str(v)
+
+
+def _numeric(x) -> bool:
+    """Whether ``x`` is a number (or a number written as text, e.g. the fraction "1/4")."""
+    if isinstance(x, bool):
+        return False
+    if isinstance(x, (int, float, np.integer, np.floating)):
+        return True
+    if isinstance(x, str):
+        try:
+            Fraction(x.strip())
+        except (ValueError, ZeroDivisionError):
+            return False
+        return True
+    return False
+
+
+def _plain(x) -> str:
+    return _g(float(x), digits=6) if isinstance(x, (float, np.floating)) and not isinstance(x, bool) else str(x)
+
+
+def _walk(doc: dict, prefix: str = ""):
+    for key, value in doc.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict) and not path.endswith("override"):
+            if key == "reference":
+                yield from _walk(value, "reference.")
+            elif path == "initial.positions":
+                yield from _walk(value, "initial.positions.")
+            else:
+                yield from _walk(value, path + ".")
+        else:
+            yield path, value
+
+
+_GROUPS = ("robots", "formation", "ECBs", "controller", "reference", "orientation", "initial state", "solver",
+           "deployment")
+_REFERENCE_NAMES = {"paper_path": "the paper's path p(t)", "constant": "constant", "waypoints": "waypoint spline"}
+
+
+def _with_reference_defaults(doc: dict) -> dict:
+    """``doc`` with the paper path's default start, displacement, amplitude and duration written
+    into each ``paper_path`` reference that leaves them out (the table shows what the run used)."""
+    import copy
+    import dataclasses
+
+    from .references import PaperPath
+
+    defaults = {f.name: f.default for f in dataclasses.fields(PaperPath) if f.default is not dataclasses.MISSING}
+    doc = copy.deepcopy(doc)
+    for kind in ("leader", "position"):
+        ref = doc.get("controller", {}).get(kind, {}).get("reference")
+        if isinstance(ref, dict) and ref.get("type") == "paper_path":
+            for key in ("start", "displacement", "amplitude", "duration"):
+                if key in defaults and key not in ref:
+                    v = defaults[key]
+                    ref[key] = list(v) if isinstance(v, tuple) else v
+    return doc
+
+
+def parameter_rows(config: dict, closed_loop=None) -> list[tuple[str, str, str]]:
+    """The parameter and gains table of a scenario: ``(group, quantity, value with unit)`` per
+    key of the (resolved) scenario ``config`` (:data:`PARAMETER_LABELS`; names, descriptions and
+    output options left out), then, with the ``closed_loop``, the masses and inertias the
+    model derived from them.
+
+    >>> rows = parameter_rows({"ecb": {"mu": 10.0, "damping": 20.0}, "controller": {"type": "position",
+    ...                        "position": {"KPs": 5.0, "rho": 50.0}}})
+    >>> for row in rows:
+    ...     print(" | ".join(row))
+    ECBs | barrier gain μ | 10 N
+    ECBs | damping b | 20 N s/m
+    controller | controller | position
+    controller | position gain K_Ps | 5 N/m
+    controller | sliding gain ρ | 50 N
+    """
+    if not isinstance(config, dict):
+        raise FormatrixTypeError(f"`config` must be a dict (a scenario's configuration), got {type(config).__name__}")
+    rows = []
+    for path, value in _walk(_with_reference_defaults({k: v for k, v in config.items() if k not in _NOT_PARAMETERS})):
+        group, quantity, unit = PARAMETER_LABELS.get(path, (path.split(".")[0], _label(path.split(".")[-1])[0], None))
+        if path == "reference.type":
+            value = _REFERENCE_NAMES.get(value, value)
+        if path == "ecb.z_star" and value == "shape":
+            value, unit = "from the target shape", None
+        if path == "graph.edges" and isinstance(value, list):
+            value = f"{len(value)} edges: " + ", ".join("(" + ", ".join(str(x) for x in e) + ")" for e in value)
+            unit = None
+        rows.append((group, quantity, _with_unit(value, unit)))
+    order = {g: k for k, g in enumerate(_GROUPS)}
+    rows.sort(key=lambda r: order.get(r[0], len(order)))         # stable: the file's order within a group
+    if closed_loop is not None:
+        masses = np.asarray(closed_loop.masses, dtype=float)
+        rows.append(("robots (derived)", "translational mass M_i (base and wheels)", _with_unit(masses.tolist(), "kg")))
+        ori = getattr(closed_loop, "orientation", None)
+        if ori is not None:
+            rows.append(("robots (derived)", "rotational inertia I_i", _with_unit(np.asarray(ori.inertia).tolist(), "kg m²")))
+    return rows
+
+
 # ---------------------------------------------------------------------- HTML
 _MIME = {".png": "image/png", ".gif": "image/gif", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".svg": "image/svg+xml"}
 
@@ -244,6 +512,7 @@ td.holds { background: #d8f3dc; color: #1b5e20; font-weight: 600; text-align: ce
 td.fails { background: #ffdede; color: #8b0000; font-weight: 600; text-align: center; }
 .figures { display: flex; flex-wrap: wrap; gap: 1em; }
 figure { margin: 0; flex: 1 1 460px; max-width: 100%; }
+figure.bondgraph { max-width: 900px; }
 figure img { width: 100%; height: auto; border: 1px solid #eee; }
 figcaption { font-size: 0.88em; color: #555; text-align: center; }
 .muted { color: #666; font-size: 0.9em; }
@@ -284,40 +553,50 @@ def _claims_table(claims, *, with_scenario=False) -> list[str]:
     return out
 
 
-def _summary_value(v) -> str:
-    """HTML for one summary value: numbers to 6 digits, dicts as ``key value`` pairs,
-    lists inline, or folded in a <details> when long (e.g. near-miss events)."""
-    if isinstance(v, bool) or v is None:
-        return _esc(v)
-    if isinstance(v, (float, np.floating)):
-        return _esc(_g(float(v), digits=6))
+def _summary_value(v, unit=None) -> str:
+    """HTML for one summary value with its unit: dicts as ``quantity value unit`` pairs (their
+    keys labelled), short lists inline, long ones (e.g. near-miss events) folded in a <details>."""
     if isinstance(v, dict):
-        return _esc(", ".join(f"{k} {_summary_value_text(x)}" for k, x in v.items()))
-    if isinstance(v, (list, tuple)):
-        if not v:
-            return "none"
-        if len(v) <= 4 and not any(isinstance(x, (dict, list)) for x in v):
-            return _esc(", ".join(_summary_value_text(x) for x in v))
-        items = "".join(f"<li>{_summary_value(x)}</li>" for x in v)
+        return _esc("; ".join(_summary_value_text(x, *_label(k)) for k, x in v.items() if x is not None))
+    if isinstance(v, (list, tuple)) and any(isinstance(x, (dict, list, tuple)) for x in v):
+        items = "".join(f"<li>{_summary_value(x, unit)}</li>" for x in v)
         return f"<details><summary>{len(v)} items</summary><ul>{items}</ul></details>"
-    return _esc(v)
+    if isinstance(v, (list, tuple)) and not v:
+        return "none"
+    return _esc(_with_unit(v, unit))
 
 
-def _summary_value_text(v) -> str:
-    if isinstance(v, (float, np.floating)) and not isinstance(v, bool):
-        return _g(float(v), digits=6)
+def _summary_value_text(v, quantity, unit) -> str:
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{k}: {_summary_value_text(x)}" for k, x in v.items()) + "}"
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_summary_value_text(x) for x in v) + "]"
-    return str(v)
+        return f"{quantity}: " + ", ".join(_summary_value_text(x, *_label(k)) for k, x in v.items() if x is not None)
+    return f"{quantity} {_with_unit(v, unit)}"
+
+
+def scenario_entry(name: str, result, *, config: dict | None = None, summary: dict | None = None, figures=(),
+                   links=(), bondgraph=None, closed_loop=None, anchor: str | None = None) -> ReportEntry:
+    """The report section of a run of scenario ``name``: titled by the name, described once by
+    the scenario's description, with the parameter and gains table (:func:`parameter_rows` of
+    ``config``, default the configuration the result keeps; ``closed_loop`` adds the derived
+    masses and inertias), the paper's claims (paper scenarios), the ``summary``, the
+    ``figures`` and the ``bondgraph`` picture embedded, and ``links``."""
+    import json
+
+    if config is None:
+        raw = result.dataset.attrs.get("config")
+        config = json.loads(raw) if isinstance(raw, str) and raw else {}
+    return ReportEntry(name=anchor or name, title=name, description=str(config.get("description", "") or ""),
+                       figures=tuple(figures), claims=tuple(paper_claims(name, result)), summary=summary or {},
+                       links=tuple(links), parameters=tuple(parameter_rows(config, closed_loop)),
+                       bondgraph=bondgraph)
 
 
 def entry_from_folder(folder, *, report_dir=None) -> ReportEntry:
     """A report section from a run's output folder alone (``formatrix run`` / ``plot`` wrote it):
     its ``result.nc``, ``summary.json`` (recomputed from the result when absent), the PNG
-    figures in ``figures/`` and the paper's claims when the run is one of the paper's scenarios.
-    ``report_dir``: where the report will be written (links are relative to it)."""
+    figures in ``figures/``, the bond graph ``bondgraph/bondgraph.png`` when there is one, the
+    parameter table from the configuration the result keeps, and the paper's claims when the
+    run is one of the paper's scenarios. ``report_dir``: where the report will be written
+    (links are relative to it)."""
     import glob
     import json
 
@@ -338,13 +617,13 @@ def entry_from_folder(folder, *, report_dir=None) -> ReportEntry:
     else:
         summ = summary(result)
     figures = sorted(glob.glob(os.path.join(folder, "figures", "*.png")))
+    bg = os.path.join(folder, "bondgraph", "bondgraph.png")
     base = os.path.abspath(report_dir or folder)
     links = [(f, os.path.relpath(os.path.join(folder, f), base)) for f in ("result.nc", "summary.json")
              if os.path.isfile(os.path.join(folder, f))]
     anchor = os.path.basename(os.path.abspath(folder)) or name
-    return ReportEntry(name=anchor, title=name, description=f"{result.status}: {result.message}",
-                       figures=tuple(figures), claims=tuple(paper_claims(name, result)), summary=summ,
-                       links=tuple(links))
+    return scenario_entry(name, result, summary=summ, figures=figures, links=links,
+                          bondgraph=bg if os.path.isfile(bg) else None, anchor=anchor)
 
 
 def write_report(entries, path, *, title: str = "formatrix: the paper's simulations reproduced") -> str:
@@ -390,18 +669,32 @@ def write_report(entries, path, *, title: str = "formatrix: the paper's simulati
         lines += ["</tbody>", "</table>"]
     for e in entries:
         lines += [f'<section id="{_esc(e.name)}">', f"<h2>{_esc(e.title or e.name)}</h2>"]
-        if e.description:
-            lines.append(f"<p>{_esc(e.description)}</p>")
+        if e.description and e.description.strip() != (e.title or "").strip():   # said once
+            lines.append(f'<p class="description">{_esc(e.description)}</p>')
+        if e.parameters:
+            lines += ["<h3>Parameters and gains</h3>", '<table class="parameters">',
+                      "<thead><tr><th>group</th><th>quantity</th><th>value</th></tr></thead>", "<tbody>"]
+            lines += [f"<tr><td>{_esc(g)}</td><td>{_esc(q)}</td><td>{_esc(v)}</td></tr>" for g, q, v in e.parameters]
+            lines += ["</tbody>", "</table>"]
         if e.claims:
             lines.append("<h3>The paper's claims</h3>")
             lines += _claims_table(e.claims)
         if e.summary:
-            lines += ["<h3>Summary</h3>", '<table class="summary">', "<tbody>"]
-            lines += [f"<tr><th>{_esc(str(k).replace('_', ' '))}</th><td>{_summary_value(v)}</td></tr>"
-                      for k, v in e.summary.items() if v is not None]
+            lines += ["<h3>Summary</h3>", '<table class="summary">',
+                      "<thead><tr><th>quantity</th><th>value</th></tr></thead>", "<tbody>"]
+            for k, v in e.summary.items():
+                if v is None or k in ("scenario", "description"):
+                    continue
+                quantity, unit = _label(k)
+                lines.append(f"<tr><th>{_esc(quantity)}</th><td>{_summary_value(v, unit)}</td></tr>")
             lines += ["</tbody>", "</table>"]
         if e.links:
             lines += ["<ul>"] + [f'<li><a href="{_esc(href)}">{_esc(text)}</a></li>' for text, href in e.links] + ["</ul>"]
+        if e.bondgraph:
+            lines += ["<h3>Bond graph</h3>",
+                      f'<figure class="bondgraph"><img src="{_data_uri(e.bondgraph)}" alt="{_esc(e.name)}: bond graph">'
+                      "<figcaption>the interconnected physical structure as a bond graph, drawn on the formation "
+                      "(agents' I elements at the target shape, each ECB's C and R on its edge)</figcaption></figure>"]
         if e.figures:
             lines += ["<h3>Figures</h3>", '<div class="figures">']
             for f in e.figures:
