@@ -14,6 +14,7 @@ import numpy as np
 
 import formatrix as fx
 from formatrix import exceptions as E
+from formatrix.bondgraph import BondGraphError, formation_layout
 from formatrix.scenarios import scenario_from_dict
 from formatrix.studies import study_from_dict
 from paper_data import G1_EDGES_1BASED
@@ -114,6 +115,8 @@ CASES = [
     ("study: negative perturbation", "`positions = -0.3` in [perturb]", study(perturb={"positions": -0.3}), E.StudyError),
     ("study: engine and method", "engine = \"jax\" with `method = \"RK45\"`", study(execution={"engine": "jax"}, scenario={"extends": "paper-leader", "simulation": {"method": "RK45"}}), E.StudyError),
     ("unknown study", "load_study(\"paper-leader-robustnes\")", lambda: fx.studies.load_study("paper-leader-robustnes"), E.StudyError),
+    ("bond-graph picture: wrong shape", "formation_layout(Graph(3, ...), a shape of 2 agents)",
+     lambda: formation_layout(fx.Graph(3, [(0, 1), (1, 2)]), np.zeros((2, 2))), BondGraphError),
 ]
 
 
