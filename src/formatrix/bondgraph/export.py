@@ -350,6 +350,13 @@ def draw_formation_bond_graph(graph, shape=None, *, with_input: bool = True, rep
     bg = ips_junction_structure(graph, with_input=with_input, name=name)
     report = assign_causality(bg) if report is None else report
     pos = formation_layout(graph, shape, with_input=with_input)
+    if ax is None:  # about an inch per data unit (the layout's unit): labels keep their room on large teams
+        import matplotlib.pyplot as plt
+
+        xy = np.array(list(pos.values()))
+        w, h = np.ptp(xy, axis=0) + 1.6
+        k = min(1.2, 30.0 / max(w, h))
+        _, ax = plt.subplots(figsize=(max(4.0, w * k), max(3.0, h * k + 0.8)))
     ax = draw_bond_graph(bg, report, ax=ax, pos=pos)
     # the formation underneath: each agent a disc of its colour (the figures' palette), each edge
     # a wide pale band through its MTF pair and 0-junction
@@ -367,7 +374,8 @@ def draw_formation_bond_graph(graph, shape=None, *, with_input: bool = True, rep
         out /= max(float(np.linalg.norm(out)), 1e-12)
         se = np.array(pos.get(f"Se{i + 1}", (x + out[1], y - out[0]))) - np.array([x, y])
         where = np.array([x, y]) + 0.75 * (2 * float(se @ out) * out - se)     # mirror of Se about the outward line
-        label = graph.names[i] if graph.names is not None else str(i + 1)     # as the elements: I1 is agent 1
+        label = str(i + 1) if graph.names is None or list(graph.names) == [str(q) for q in range(graph.n)] \
+            else graph.names[i]                     # the elements' numbering (I1 is agent 1) unless the team names them
         ax.text(where[0], where[1], f"agent {label}", ha="center", va="center", fontsize=8,
                 color=colours[i % 10], fontweight="bold", zorder=3)
     ax.set_title(ax.get_title() + "\nthe MTF F(r)$^T$ as its junction structure: per edge k, MTF:$\\mp$u$_k$ on its agents' "
