@@ -15,6 +15,7 @@ import numpy as np
 
 import formatrix as fx
 from formatrix import exceptions as E
+from formatrix.bondgraph import BondGraphError, formation_layout
 from formatrix.scenarios import scenario_from_dict
 from formatrix.studies import study_from_dict
 from paper_data import G1_EDGES_1BASED
@@ -209,6 +210,8 @@ CASES = [
      E.FormatrixValueError),
     ("initial yaw rate of a differential drive", "`angular_velocities = 1` in [initial] of turtlebot-square",
      lambda: fx.load_scenario("turtlebot-square", overrides={"initial": {"angular_velocities": 1.0}}), E.ScenarioError),
+    ("bond-graph picture: wrong shape", "formation_layout(Graph(3, ...), a shape of 2 agents)",
+     lambda: formation_layout(fx.Graph(3, [(0, 1), (1, 2)]), np.zeros((2, 2))), BondGraphError),
 ]
 
 
