@@ -69,11 +69,12 @@ def _scipy(f, y0, t_end, rtol, atol, grid):
     return solver, accepted, np.array(dense)
 
 
+@pytest.mark.parametrize("rolled", [True, False], ids=["rolled", "unrolled"])
 @pytest.mark.parametrize("name", sorted(PROBLEMS))
-def test_dop853_takes_scipys_steps(name):
+def test_dop853_takes_scipys_steps(name, rolled):
     f, starts, t_end, rtol, atol = PROBLEMS[name]
     grid = np.linspace(0.0, t_end, 41)
-    run = jax.jit(dop853.program(_field(f), None, "full"))
+    run = jax.jit(dop853.program(_field(f), None, "full", rolled))
     c = run(None, jnp.asarray(np.array(starts, dtype=float)), jnp.asarray(grid), t_end, rtol, atol)
     c = jax.tree_util.tree_map(np.asarray, c)
     for k, y0 in enumerate(starts):

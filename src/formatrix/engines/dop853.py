@@ -42,7 +42,8 @@ RUNNING, DONE, EVENT, STEP_TOO_SMALL, NON_FINITE = 0, 1, 2, 3, 4
 
 _NS = DOP853.n_stages                                   # 12
 _A = np.vstack([np.pad(DOP853.A, ((0, 0), (0, DOP853.A_EXTRA.shape[1] - _NS))),
-                np.zeros((1, DOP853.A_EXTRA.shape[1])), DOP853.A_EXTRA])   # (16, 16): stages 0..15
+                np.pad(DOP853.B, (0, DOP853.A_EXTRA.shape[1] - _NS))[None],
+                DOP853.A_EXTRA])   # (16, 16): stages 0..15; row 12 is B (stage 12 is f(t + h, y_new))
 _C = np.concatenate([DOP853.C, [1.0], DOP853.C_EXTRA])  # node of every stage
 _B, _E3, _E5, _D = DOP853.B, DOP853.E3, DOP853.E5, DOP853.D
 _N_EXTENDED = _A.shape[0]                               # 16: 12 stages, f(t+h), 3 extra for dense output
@@ -67,6 +68,11 @@ def _combine(K, coef):
         term = kj * float(cj)
         out = term if out is None else out + term
     return out if out is not None else jnp.zeros_like(K[0])
+
+
+def _sum_rows(a, KA):
+    """``sum_j a_j K_j`` for one row ``a`` (16,) of the tableau and the stages ``KA`` (16, S, N)."""
+    return jnp.tensordot(a, KA, axes=1)
 
 
 def _interpolate(F, y_old, x):
@@ -95,7 +101,7 @@ def _runs_event(event):
 
 
 @functools.lru_cache(maxsize=64)
-def program(fun, event, mode: str):
+def program(fun, event, mode: str, rolled: bool = True):
     """The batched DOP853 loop ``run(args, Y0 (N, S), grid (G,), t_end, rtol, atol) -> carry``.
 
     Every run keeps its own time, step size and status (:data:`RUNNING`, :data:`DONE`,
@@ -105,6 +111,11 @@ def program(fun, event, mode: str):
     samples (``carry["gmin"]``, ``carry["gmin_index"]``). With an ``event``, it is tested at the
     samples and the step ends, and the step holding its first zero is kept (``hit_*``: times,
     state and dense-output coefficients) for an exact root search on the host.
+
+    ``rolled`` (default) computes the 15 stages of a step in one ``fori_loop``, so the vector
+    field appears once in the program: compilation is 3-4x shorter (paper-leader: 15 s against
+    50-60 s on a loaded 2-core machine). ``rolled=False`` writes every stage out (XLA fuses
+    across stages; the stage sums skip the tableau's zeros).
     """
     check = event is not None
     fun = batch_last(fun)
@@ -155,12 +166,28 @@ def program(fun, event, mode: str):
             h = t_new - t
             h_abs = jnp.abs(h)
             hc = _c(h)
-            K = [f]
-            for st in range(1, _NS):
-                K.append(fun(args, t + _C[st] * h, y + _combine(K, _A[st, :st]) * hc))
-            y_new = y + hc * _combine(K, _B)
-            f_new = fun(args, t + h, y_new)
-            K.append(f_new)
+            if rolled:
+                # every stage, f(t + h, y_new) and the three extra stages of the dense output in
+                # one loop: the vector field appears once in the program instead of 15 times; the
+                # stage sums are products with the tableau's rows (zero past the stage)
+                A, C = jnp.asarray(_A), jnp.asarray(_C)
+
+                def stage(st, KA):
+                    return KA.at[st].set(fun(args, t + C[st] * h, y + _sum_rows(A[st], KA) * hc))
+
+                KA = jax.lax.fori_loop(1, _N_EXTENDED, stage, jnp.zeros((_N_EXTENDED,) + y.shape).at[0].set(f))
+                K = [KA[j] for j in range(_N_EXTENDED)]
+                y_new = y + _sum_rows(A[_NS], KA) * hc
+            else:
+                # every stage written out (XLA fuses across stages; the sums skip the tableau's zeros)
+                K = [f]
+                for st in range(1, _NS):
+                    K.append(fun(args, t + _C[st] * h, y + _combine(K, _A[st, :st]) * hc))
+                y_new = y + hc * _combine(K, _B)
+                K.append(fun(args, t + h, y_new))
+                for st in range(_NS + 1, _N_EXTENDED):
+                    K.append(fun(args, t + _C[st] * h, y + _combine(K, _A[st, :st]) * hc))
+            f_new = K[_NS]
             sc_ = atol + jnp.maximum(jnp.abs(y), jnp.abs(y_new)) * rtol
             e5 = jnp.sum((_combine(K, _E5) / sc_) ** 2, axis=0)
             e3 = jnp.sum((_combine(K, _E3) / sc_) ** 2, axis=0)
@@ -175,8 +202,6 @@ def program(fun, event, mode: str):
             h_next = h_abs * jnp.where(ok, fac_ok, fac_bad)
             acc = running & ~too_small & ok
             # the dense output of the step (scipy's Dop853DenseOutput)
-            for st in range(_NS + 1, _N_EXTENDED):
-                K.append(fun(args, t + _C[st] * h, y + _combine(K, _A[st, :st]) * hc))
             dy = y_new - y
             F = [dy, hc * f - dy, 2 * dy - hc * (f_new + f)] + [hc * _combine(K, _D[i]) for i in range(_D.shape[0])]
             finite = jnp.all(jnp.isfinite(y_new), axis=0)
