@@ -76,7 +76,7 @@ def check_law(cl, lib, code, rng, t_max, per_robot=True):
                 np.testing.assert_allclose(out, got[i], rtol=1e-15, atol=1e-15)   # the team function's row
 
 
-@pytest.mark.parametrize("name", ["paper-leader", "paper-position"])
+@pytest.mark.parametrize("name", ["paper-leader", "paper-position", "paper-leader-diffdrive"])
 def test_paper_laws_in_c_equal_the_python_law(name, tmp_path):
     sc = fx.load_scenario(name)
     code = fx.generate_c(sc)

@@ -189,3 +189,13 @@ def test_override_z_star_checked_against_shape():
 def test_override_listing_an_edge_twice_is_an_error():
     with pytest.raises(ScenarioError, match=r"\[ecb\]: part 0 lists edge \d+ twice"):
         fx.load_scenario("paper-position", overrides={"ecb": {"override": [{"edges": [[1, 4], [4, 1]], "mu": 20.0}]}})
+
+
+def test_omni_wheel_torque_limit_key_reaches_the_plant_and_round_trips():
+    """``[agents].max_wheel_torque`` for omni bases: the plant's limit, kept by ``show --toml``."""
+    import tomllib
+
+    sc = fx.load_scenario("paper-leader", overrides={"agents": {"max_wheel_torque": 3.0}})
+    assert np.all(sc.problem.closed_loop.plant.max_wheel_torque == 3.0)
+    again = scenario_from_dict(tomllib.loads(sc.to_toml()))
+    assert np.all(again.problem.closed_loop.plant.max_wheel_torque == 3.0)

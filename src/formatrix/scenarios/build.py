@@ -166,7 +166,7 @@ def _build_agents(cfg: AgentsConfig, n: int, shape):
             cls = DiffDriveRobot if cfg.model == "diffdrive" else KinematicDiffDrive
             plant = cls(**values, n=n)
         elif cfg.model == "omni":
-            plant = OmniRobot(**{k: getattr(cfg, k) for k in OMNI_KEYS}, n=n)
+            plant = OmniRobot(**{k: getattr(cfg, k) for k in OMNI_KEYS}, max_wheel_torque=cfg.max_wheel_torque, n=n)
         else:
             d = cfg.dimension if cfg.dimension is not None else (shape.shape[1] if shape is not None else 2)
             plant = PointMass(masses=cfg.mass, n=n, d=d)

@@ -519,7 +519,7 @@ def _parse_agents(t: dict) -> AgentsConfig:
     model = t.get("model", "point_mass")
     dd = DIFFDRIVE_KEYS.get(model, ())
     for k in set(SCHEMA["agents"]) - {"names", "count", "model", "dimension"} - set(OMNI_KEYS) - {"mass", "radius"}:
-        if k in t and not dd:
+        if k in t and not dd and not (k == "max_wheel_torque" and model == "omni"):
             raise ScenarioError(f"[agents].{k} applies to the differential drives only (model = 'diffdrive' or "
                                 f"'diffdrive_kinematic'), not to model {model!r}")
     if dd:
@@ -550,7 +550,7 @@ def _parse_agents(t: dict) -> AgentsConfig:
         if "mass" not in t:
             raise ScenarioError("[agents].mass is required")
     return AgentsConfig(names=names, count=t.get("count"), model=model, dimension=t.get("dimension"),
-                        **{k: _opt(t, k, "[agents]") for k in ("mass", "radius") + OMNI_KEYS})
+                        **{k: _opt(t, k, "[agents]") for k in ("mass", "radius", "max_wheel_torque") + OMNI_KEYS})
 
 
 def _parse_shape(t: dict) -> ShapeConfig:
