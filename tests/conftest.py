@@ -79,6 +79,7 @@ def no_omega_result(short_paper_results):
     return short_paper_results["paper-position-no-omega"]
 
 
+@pytest.hookimpl(tryfirst=True)       # before pytest-xdist reads the groups off the markers
 def pytest_collection_modifyitems(config, items):
     """Keep each module whose module-scoped fixtures run simulations on one pytest-xdist worker.
 
