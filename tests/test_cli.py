@@ -46,6 +46,9 @@ def test_run_reports_progress_on_stderr(tmp_path, capsys):
     assert main(["run", "paper-leader", "--out", str(tmp_path / "o"), "--t-end", "2", "--no-animation"]) == 0
     err = capsys.readouterr().err
     assert "paper-leader: t =" in err and "100 %" in err
+    assert "paper-leader: auto: stiffness ratio" in err and "-> DOP853" in err      # method = "auto" says what ran
+    summ = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summ["method_choice"].startswith("auto: stiffness ratio") and summ["solver"]["method"] == "DOP853"
 
 
 def test_collision_run_exits_1_and_keeps_partial_result(tmp_path, capsys):

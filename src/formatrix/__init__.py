@@ -30,6 +30,7 @@ from .exceptions import (
     RigidityError,
     ScenarioError,
     SimulationError,
+    StiffnessWarning,
     StudyError,
 )
 from .geometry import (

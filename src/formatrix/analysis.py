@@ -99,6 +99,7 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
         "events": result.events,
         "topology_changes": result.topology_changes,
         "solver": {k: stats.get(k) for k in ("method", "rtol", "atol", "nfev", "nsteps")},
+        "method_choice": result.method_choice,
         "wall_time_s": float(stats.get("wall_time_s", math.nan)) if wall_time_s is None else float(wall_time_s),
     }
     if "angle_error" in ds:

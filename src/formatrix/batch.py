@@ -19,6 +19,7 @@ import xarray as xr
 
 from .exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError
 from .simulation import ENGINES, InitialState, Problem, Result, resolve_problem, simulate
+from .simulation.stiffness import resolve_method
 
 __all__ = ["simulate_batch", "BatchResult"]
 
@@ -43,6 +44,8 @@ class BatchResult:
         and ``angles``, ``angular_velocities`` (N, n) for omni robots.
     results : list of Result, or None (``full_results=False``).
     engine, wall_time_s, compile_time_s : how it ran.
+    method_choice : str
+        The method the runs took and why (``method = "auto"``: the stiffness estimate's verdict).
     """
 
     summaries: list
@@ -52,6 +55,7 @@ class BatchResult:
     wall_time_s: float
     compile_time_s: float = 0.0
     problem: Problem | None = field(default=None, repr=False)
+    method_choice: str = ""
 
     def __len__(self) -> int:
         return len(self.summaries)
@@ -193,6 +197,8 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
     (2, {'success': 2})
     """
     problem = resolve_problem(scenario, overrides, engine, "simulate_batch")
+    # "auto" is resolved once, at the scenario's own initial state: every run takes the same method
+    problem, choice = resolve_method(problem, "jax" if engine == "jax" else "numpy")
     if engine == "numpy" and chunk is not None:
         raise FormatrixValueError("`chunk` (runs per compiled call) applies to engine='jax'; the numpy engine "
                                   "runs one start at a time")
@@ -267,4 +273,5 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
     if lay.rigid:
         final["angles"], final["angular_velocities"] = np.array(phi), np.array(w)
     return BatchResult(summaries=summaries, final=final, results=results, engine=engine, wall_time_s=wall,
-                       compile_time_s=compile_s, problem=problem)
+                       compile_time_s=compile_s, problem=problem,
+                       method_choice=choice.get("method_choice") or f"{problem.solver.method} (named)")

@@ -166,6 +166,8 @@ def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True, 
     t0 = time.perf_counter()
     result = simulate(scenario, progress=rep.progress(scenario.name))
     wall = time.perf_counter() - t0
+    if "method_choice" in result.solver_stats:          # method = "auto": say what ran, and why
+        rep.info(f"formatrix: {scenario.name}: {result.method_choice}")
     timings["simulation"] = wall
     result.save(os.path.join(out, "result.nc"))
     summ = summary(result, wall_time_s=wall)

@@ -18,6 +18,7 @@ __all__ = [
     "ScenarioError",
     "StudyError",
     "SimulationError",
+    "StiffnessWarning",
     "suggest",
 ]
 
@@ -56,6 +57,10 @@ class StudyError(FormatrixValueError):
 
 class SimulationError(FormatrixError, RuntimeError):
     """A run could not be carried out (raised only where no partial result can be kept)."""
+
+
+class StiffnessWarning(UserWarning):
+    """An explicit integrator crawls on a stiff team; the message suggests an implicit method."""
 
 
 def suggest(word: str, options) -> str:

@@ -97,6 +97,7 @@ from .. import _backend  # noqa: E402
 from ..exceptions import FormatrixValueError  # noqa: E402
 from ..simulation import (Problem, Result, _Progress, collision_message, failure_message, locate_contact,  # noqa: E402
                           min_pair_distance, non_finite_message, output_grid)
+from ..simulation.stiffness import resolve_method  # noqa: E402
 from . import dop853  # noqa: E402
 
 _backend.register_all()
@@ -105,9 +106,10 @@ __all__ = ["simulate", "simulate_many", "compile_time", "vector_field", "EVENT_A
 
 #: Up to this many agents a run stops exactly where two agents meet (all pairs in the compiled loop).
 EVENT_AGENTS = 256
-#: diffrax solvers by name; "DOP853" is the DOP853 loop of :mod:`formatrix.engines.dop853`.
+#: diffrax solvers by name; "DOP853" is the DOP853 loop of :mod:`formatrix.engines.dop853`; "Kvaerno5" is
+#: implicit (ESDIRK, order 5: stiff teams; what method "auto" takes for them on this engine).
 SOLVERS = {"Dopri8": diffrax.Dopri8, "DOP853": diffrax.Dopri8, "Tsit5": diffrax.Tsit5, "RK45": diffrax.Dopri5,
-           "Dopri5": diffrax.Dopri5}
+           "Dopri5": diffrax.Dopri5, "Kvaerno5": diffrax.Kvaerno5}
 MAX_STEPS = 5_000_000
 
 
@@ -233,7 +235,8 @@ def _check_options(problem):
     opts = problem.solver
     if opts.method not in SOLVERS:
         raise FormatrixValueError(f"the jax engine offers the methods {sorted(SOLVERS)}, got {opts.method!r}; "
-                                  "use engine='numpy' for the implicit solvers")
+                                  "use engine='numpy' for scipy's implicit solvers (Radau, BDF, LSODA); Kvaerno5 is this "
+                                  "engine's implicit one")
     if not math.isinf(opts.max_step):
         raise FormatrixValueError("the jax engine does not support `max_step`; use engine='numpy'")
 
@@ -289,9 +292,13 @@ def simulate(problem: Problem, progress=None, *, method: str | None = None) -> R
 
     ``problem.solver.method`` (or ``method``): "DOP853" (default): scipy's DOP853 algorithm (same
     tableau, error estimate, step control and dense output) compiled with JAX; "Dopri8", "Tsit5",
-    "Dopri5"/"RK45": diffrax's solvers with a ``PIDController(rtol, atol)``. ``rtol``, ``atol``
-    and the output grid are the problem's.
+    "Dopri5"/"RK45": diffrax's solvers with a ``PIDController(rtol, atol)``; "Kvaerno5": diffrax's
+    implicit ESDIRK solver (stiff teams), with the same controller; "auto" (the default): DOP853,
+    or Kvaerno5 when the stiffness estimate says the team is stiff
+    (:func:`formatrix.simulation.stiffness.choose_method`, the choice in
+    ``solver_stats["method_choice"]``). ``rtol``, ``atol`` and the output grid are the problem's.
     """
+    problem, choice = resolve_method(problem, "jax")
     if method is not None:
         if method not in SOLVERS:
             raise FormatrixValueError(f"the jax engine offers the methods {sorted(SOLVERS)}, got {method!r}")
@@ -342,11 +349,12 @@ def simulate(problem: Problem, progress=None, *, method: str | None = None) -> R
     prog(float(t[-1]) if t.size else 0.0, final=True)
     stats = {"method": opts.method, "engine": "jax", "solver": solver, "rtol": opts.rtol, "atol": opts.atol,
              "nfev": int(nfev), "njev": 0, "nlu": 0, "nsteps": int(nsteps), "wall_time_s": float(wall),
-             "compile_time_s": float(comp)}
+             "compile_time_s": float(comp), **choice}
     return Result.from_run(problem, t, Y, status, message, stats)
 
 
-_STAGES = {"Dopri8": 13, "Tsit5": 6, "Dopri5": 6, "RK45": 6}
+#: Right-hand-side evaluations per step (for Kvaerno5 its 7 stages; the Newton iterations are not counted).
+_STAGES = {"Dopri8": 13, "Tsit5": 6, "Dopri5": 6, "RK45": 6, "Kvaerno5": 7}
 
 
 def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None = None, progress=None):
@@ -373,9 +381,12 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     ``ys`` (N, n_t, size) (rows past ``n_samples`` are unused; a collision's last sample is at
     ``t_final``); ``compile_time_s``, ``wall_time_s``.
     """
+    problem, choice = resolve_method(problem, "jax")
     _check_options(problem)
     if problem.solver.method != "DOP853":
-        raise FormatrixValueError(f"batched runs use DOP853; got method {problem.solver.method!r}")
+        why = f" ({choice['method_choice']})" if choice else ""
+        raise FormatrixValueError(f"batched runs use DOP853; got method {problem.solver.method!r}{why}; "
+                                  "run a stiff team with engine='numpy' (Radau) or one run at a time")
     cl = problem.closed_loop
     n, d = cl.graph.n, cl.plant.d
     check = n <= EVENT_AGENTS

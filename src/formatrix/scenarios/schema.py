@@ -72,7 +72,7 @@ SCHEMA = {
                   "points": "matrix", "center": "numbers", "radius": "number", "turns": "number", "climb": "number",
                   "phase_deg": "number"},
     "orientation": {"KP": "numbers", "KD": "numbers", "target_deg": "numbers", "wrap": "bool"},
-    "simulation": {"t_end": "number", "method": ("DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA", "discrete-gradient"),
+    "simulation": {"t_end": "number", "method": ("auto", "DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA", "discrete-gradient"),
                    "rtol": "number", "atol": "number", "max_step": "number", "output_dt": "number",
                    "collision_distance": "number", "near_distance": "number"},
     "outputs": {"snapshots": "numbers", "figures": "bool", "animation": "bool", "animation_fps": "int",

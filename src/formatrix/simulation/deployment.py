@@ -100,7 +100,7 @@ def _measure(lay, y, dep, rng):
     return out
 
 
-def simulate_sampled(problem, progress=None) -> Result:
+def simulate_sampled(problem, progress=None, choice=None) -> Result:
     """The numpy engine over a run with a :class:`Deployment` (see the module docstring)."""
     import dataclasses
 
@@ -112,6 +112,7 @@ def simulate_sampled(problem, progress=None) -> Result:
     from ..control.controller import Controller
 
     y, t_end, grid, prog, counters, wall0 = _begin(problem, progress)
+    counters.update(choice or {})
     # the dynamic law's zt is the controller's state: the controller alone keeps it (one definition)
     stateful = Controller(cl, engine="numpy") if cl.formation.dynamic else None
     rng = np.random.default_rng(dep.seed)

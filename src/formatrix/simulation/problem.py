@@ -36,24 +36,27 @@ PAIRWISE_LIMIT = 1500
 class SolverOptions:
     """Integrator settings.
 
-    method : one of DOP853 (default: explicit 8th order, the loops are non-stiff), RK45,
-        RK23, Radau, BDF, LSODA (scipy's), or "discrete-gradient" (the energy-preserving
-        scheme of :mod:`formatrix.simulation.discrete_gradient`, numpy engine).
+    method : "auto" (default: DOP853, explicit 8th order, unless a stiffness estimate at the
+        start says the team is stiff; then Radau, or Kvaerno5 on the JAX engine:
+        :mod:`formatrix.simulation.stiffness`), one of DOP853, RK45, RK23, Radau, BDF, LSODA
+        (scipy's), or "discrete-gradient" (the energy-preserving scheme of
+        :mod:`formatrix.simulation.discrete_gradient`, numpy engine).
     rtol, atol : tolerances (defaults 1e-8, 1e-10: final errors of 1e-6 m need atol << 1e-6).
     max_step : float [s], largest step (default inf).
     output_dt : float [s], spacing of the sampled output (default 0.02 s).
     """
 
-    method: str = "DOP853"
+    method: str = "auto"
     rtol: float = 1e-8
     atol: float = 1e-10
     max_step: float = math.inf
     output_dt: float = 0.02
 
     def __post_init__(self):
-        if self.method not in METHODS:
+        if self.method not in METHODS and self.method != "auto":
             from ..exceptions import suggest
-            raise FormatrixValueError(f"`method` must be one of {sorted(METHODS)}, got {self.method!r}{suggest(self.method, METHODS)}")
+            raise FormatrixValueError(f"`method` must be \"auto\" or one of {sorted(METHODS)}, got {self.method!r}"
+                                      f"{suggest(self.method, list(METHODS) + ['auto'])}")
         _validate.scalar(self.rtol, "rtol", positive=True)
         _validate.scalar(self.atol, "atol", positive=True)
         if not (isinstance(self.max_step, (int, float)) and self.max_step > 0):

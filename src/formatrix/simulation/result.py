@@ -326,6 +326,13 @@ class Result:
         return json.loads(self.dataset.attrs["solver_stats"])
 
     @property
+    def method_choice(self) -> str:
+        """Which integrator ran and why: for ``method = "auto"`` the stiffness estimate's verdict,
+        e.g. ``"auto: stiffness ratio 1.3e+03 > 200 -> Radau"``; else ``"<method> (named)"``."""
+        stats = self.solver_stats
+        return stats.get("method_choice") or f"{stats.get('method', '?')} (named)"
+
+    @property
     def config(self) -> dict:
         """The configuration that produced the run (dict; empty for a problem built in Python)."""
         return json.loads(self.dataset.attrs["config"])

@@ -16,6 +16,7 @@ from .events import (_ContactGuard, _Progress, collision_message, failure_messag
 from .discrete_gradient import DiscreteGradient
 from .problem import METHODS, Problem
 from .result import Result
+from .stiffness import _Crawl, crawl_check, resolve_method
 
 __all__ = ["simulate"]
 
@@ -41,6 +42,7 @@ def _integrate(problem: Problem, y0, t0: float, t1: float, grid, prog, counters,
     ts, ys = [], []
     solver = None
     gap = _ContactGuard(cl.graph.n, cl.plant.d, problem.collision_distance, problem.body_radius)
+    crawl = _Crawl(problem)
     try:
         with np.errstate(divide="raise", invalid="raise", over="raise"):
             cls = METHODS[opts.method]
@@ -50,6 +52,10 @@ def _integrate(problem: Problem, y0, t0: float, t1: float, grid, prog, counters,
             while solver.status == "running":
                 msg = solver.step()
                 counters["nsteps"] += 1
+                if counters["nsteps"] >= crawl.next:
+                    warned = crawl_check(crawl, counters["nsteps"], float(t0), solver.t, solver.y, float(t1))
+                    if warned:
+                        counters["stiffness_warning"] = warned
                 if solver.status == "failed":
                     status, message = "solver_failure", failure_message(opts.method, solver.t, msg)
                     break
@@ -101,6 +107,9 @@ def _stats(problem, counters, solver, wall):
     if isinstance(solver, DiscreteGradient):
         # the energy balance of every step, W+ - W - h (supplied - dissipated) [J]
         stats["energy_residual_max"] = float(max(counters.get("energy_residual_max", 0.0), solver.energy_residual_max))
+    for key in ("method_choice", "stiffness_ratio", "stiffness_warning"):
+        if key in counters:
+            stats[key] = counters[key]
     return stats
 
 
@@ -118,17 +127,21 @@ def _begin(problem: Problem, progress, *, static_law_for: str | None = None):
 
 
 def simulate(problem: Problem, progress=None) -> Result:
-    """Integrate ``problem`` with scipy's ``OdeSolver`` (``problem.solver.method``); a problem with
-    topology changes runs segment by segment (:mod:`formatrix.simulation.topology`)."""
+    """Integrate ``problem`` with scipy's ``OdeSolver`` (``problem.solver.method``; "auto": DOP853
+    or Radau by :func:`~formatrix.simulation.stiffness.choose_method`, the choice in
+    ``solver_stats["method_choice"]``); a problem with topology changes runs segment by segment
+    (:mod:`formatrix.simulation.topology`)."""
+    problem, choice = resolve_method(problem, "numpy")
     if problem.topology_changes:
         from .topology import simulate_with_changes
 
-        return simulate_with_changes(problem, progress)
+        return simulate_with_changes(problem, progress, choice)
     if problem.deployment is not None:
         from .deployment import simulate_sampled
 
-        return simulate_sampled(problem, progress)
+        return simulate_sampled(problem, progress, choice)
     y0, t_end, grid, prog, counters, wall0 = _begin(problem, progress)
+    counters.update(choice)
     ts, ys, status, message, solver = _integrate(problem, y0, 0.0, t_end, grid[1:], prog, counters)
     prog(ts[-1] if ts else 0.0, final=True)
     stats = _stats(problem, counters, solver, _time.perf_counter() - wall0)

@@ -80,7 +80,7 @@ def apply_change(closed_loop, change, positions, union):
     return new, record, edge_index, broken
 
 
-def simulate_with_changes(problem: Problem, progress=None) -> Result:
+def simulate_with_changes(problem: Problem, progress=None, choice=None) -> Result:
     """The numpy engine over a run with topology changes (see the module docstring)."""
     import dataclasses
 
@@ -89,6 +89,7 @@ def simulate_with_changes(problem: Problem, progress=None) -> Result:
     cl = problem.closed_loop
     lay = cl.layout
     y, t_end, grid, prog, counters, wall0 = _begin(problem, progress, static_law_for="topology changes")
+    counters.update(choice or {})
     union = [tuple(e) for e in cl.graph.edges.tolist()]
     edge_index = np.arange(cl.graph.m)
     ts, ys, segments, records = [0.0], [y.copy()], [], []

@@ -496,14 +496,21 @@ def study_from_dict(doc: dict, *, label: str = "<dict>", base_dir=None, engine: 
     if eng not in ("auto", "numpy", "jax"):
         raise StudyError(f"{label}: the engine must be 'auto', 'numpy' or 'jax', got {eng!r}")
     has_jax = importlib.util.find_spec("jax") is not None
+    method = sc.problem.solver.method
+    if method == "auto":          # what the batch will run: DOP853, or Radau for a stiff team
+        from ..simulation.stiffness import choose_method
+
+        method = choose_method(sc.problem, "numpy")[0]
     if eng == "auto":
-        eng = "jax" if has_jax and sc.problem.solver.method == "DOP853" else "numpy"
+        eng = "jax" if has_jax and method == "DOP853" else "numpy"
     elif eng == "jax" and not has_jax:
         raise StudyError(f"{label}: engine 'jax' is not installed; install it with `pip install formatrix[jax]`, "
                          "or use engine 'numpy'")
-    elif eng == "jax" and sc.problem.solver.method != "DOP853":
+    elif eng == "jax" and method != "DOP853":
+        asked = sc.problem.solver.method
         raise StudyError(f"{label}: engine 'jax' integrates with DOP853, the scenario asks for "
-                         f"[simulation].method = {sc.problem.solver.method!r}; use engine 'numpy' or method 'DOP853'")
+                         f"[simulation].method = {asked!r}" + (f" (a stiff team: {method})" if asked == "auto" else "")
+                         + "; use engine 'numpy' or method 'DOP853'")
     if perturb["angles_deg"] and sc.problem.initial.angles is None:
         raise StudyError(f"{label}: [perturb].angles_deg perturbs headings; the scenario's robots "
                          f"({sc.config.get('agents', {}).get('model', 'point_mass')}) have none")

@@ -1,0 +1,85 @@
+"""``method = "auto"``: the stiffness estimate, the method it picks, the crawl warning."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+import formatrix as fx
+from formatrix.analysis import summary
+from formatrix.simulation import stiffness
+
+#: The stiff team of issue 17: paper-leader with strong springs and dampers.
+STIFF = {"ecb": {"mu": 1e5, "damping": 1e4}}
+
+
+def _stiff(**sim):
+    return fx.load_scenario("paper-leader", overrides={**STIFF, "simulation": {"t_end": 0.01, **sim}})
+
+
+def test_jacobian_is_the_derivative_of_the_vector_field():
+    """The one-sided differences (all columns in one batched call) against the linearisation
+    module's Richardson-extrapolated central differences, at a state off the target."""
+    p = _stiff().problem
+    cl, y0 = p.closed_loop, p.y0()
+    ref = fx.linearization(p, state=y0, exact=False)
+    fd = stiffness.jacobian(cl, 0.0, y0)
+    np.testing.assert_allclose(fd, ref.A, rtol=0, atol=1e-5 * np.abs(ref.A).max())
+
+
+def test_ratio_of_a_known_spectrum():
+    """rho / median|lambda| of a linear field y' = A y with a chosen spectrum."""
+    lam = np.array([-1.0, -2.0, -3.0, -5000.0, 0.0])
+
+    class Linear:
+        def rhs(self, t, y):
+            return y * lam
+
+    ratio, rho = stiffness.stiffness_ratio(Linear(), 0.0, np.ones(5))
+    assert rho == pytest.approx(5000.0, rel=1e-6)
+    assert ratio == pytest.approx(5000.0 / 2.5, rel=1e-6)       # the zero eigenvalue is left out
+
+
+@pytest.mark.parametrize("name", ["paper-leader", "paper-position", "paper-position-no-omega", "lattice-position"])
+def test_built_in_scenarios_keep_dop853(name):
+    sc = fx.load_scenario(name)
+    assert sc.problem.solver.method == "auto"
+    method, reason, ratio = stiffness.choose_method(sc.problem)
+    assert method == "DOP853" and ratio < stiffness.STIFF_RATIO / 5 and reason.endswith("-> DOP853")
+
+
+def test_auto_runs_dop853_bit_for_bit_on_the_paper():
+    sc = fx.load_scenario("paper-leader")
+    auto = fx.simulate(sc, t_end=1.0)
+    named = fx.simulate(sc, t_end=1.0, method="DOP853")
+    assert auto.solver_stats["method"] == "DOP853" and auto.method_choice.startswith("auto: stiffness ratio 14")
+    assert named.method_choice == "DOP853 (named)"
+    np.testing.assert_array_equal(auto.dataset["positions"].values, named.dataset["positions"].values)
+    assert auto.solver_stats["nsteps"] == named.solver_stats["nsteps"]
+
+
+def test_stiff_team_gets_radau_with_the_dop853_result():
+    sc = _stiff()
+    auto = fx.simulate(sc)
+    assert auto.solver_stats["method"] == "Radau"
+    assert auto.method_choice.startswith("auto: stiffness ratio 1.3e+03 > 200 -> Radau")
+    assert summary(auto)["method_choice"] == auto.method_choice
+    explicit = fx.simulate(sc, method="DOP853")         # a named method is always used
+    assert explicit.solver_stats["method"] == "DOP853"
+    np.testing.assert_allclose(auto.positions, explicit.positions, rtol=0, atol=1e-9)
+
+
+def test_a_crawling_explicit_run_warns(monkeypatch):
+    monkeypatch.setattr(stiffness, "CRAWL_STEPS", 50)     # checked every 50 steps instead of every 5,000
+    with pytest.warns(fx.StiffnessWarning, match='DOP853 crawls: .* use method = "Radau"'):
+        res = fx.simulate(_stiff(), method="DOP853")
+    assert "crawls" in res.solver_stats["stiffness_warning"]
+    with warnings.catch_warnings():                    # the paper's loop does not crawl
+        warnings.simplefilter("error", fx.StiffnessWarning)
+        fx.simulate(fx.load_scenario("paper-leader"), t_end=3.0, method="DOP853")
+
+
+def test_batch_resolves_auto_once():
+    sc = _stiff()
+    out = fx.simulate_batch(sc, [sc.problem.initial])
+    assert out.method_choice.endswith("-> Radau") and out.status_counts() == {"success": 1}
