@@ -83,3 +83,20 @@ def test_batch_resolves_auto_once():
     sc = _stiff()
     out = fx.simulate_batch(sc, [sc.problem.initial])
     assert out.method_choice.endswith("-> Radau") and out.status_counts() == {"success": 1}
+
+
+def test_jax_engine_implicit_solver_matches_radau():
+    """A stiff triangle of point masses (small, to keep the implicit solver's compile short; the
+    paper-leader stiff team agrees the same way: 1e-8 m over 0.01 s, docs/performance.md)."""
+    pytest.importorskip("jax")
+    from formatrix.scenarios import scenario_from_dict
+
+    sc = scenario_from_dict({"name": "stiff-triangle", "agents": {"count": 3, "model": "point_mass", "mass": 1.0},
+                             "initial": {"positions": [[0, 0], [2, 0], [1, 2]]},
+                             "graph": {"edges": [[0, 1], [1, 2], [0, 2]]},
+                             "ecb": {"mu": 1e5, "damping": 1e4, "z_star": 1.0}, "simulation": {"t_end": 0.01}})
+    radau = fx.simulate(sc)
+    kv = fx.simulate(sc, engine="jax")
+    assert radau.solver_stats["method"] == "Radau"
+    assert kv.solver_stats["method"] == "Kvaerno5" and kv.method_choice.endswith("-> Kvaerno5")
+    np.testing.assert_allclose(kv.positions, radau.positions, rtol=0, atol=1e-8)

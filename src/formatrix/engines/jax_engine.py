@@ -201,7 +201,15 @@ def _diffrax_jitted(solver_name, check):
     key = ("diffrax", solver_name, check)
     if key in _jitted:
         return _jitted[key]
-    solver = SOLVERS[solver_name]()
+    if solver_name == "Kvaerno5":
+        # Newton with a fresh Jacobian each iteration: diffrax's default (a chord method whose
+        # Jacobian is kept over the step) rejects every other step on the stiff teams and takes
+        # 11x the steps (measured: paper-leader, mu = 1e5 N, damping = 1e4 N s/m, 0.3 s:
+        # 6,727 steps and 4.8 s, with Newton 621 steps and 2.9 s, same result to 1e-9)
+        # (the Newton tolerances are the step-size controller's, as for diffrax's default)
+        solver = diffrax.Kvaerno5(root_finder=diffrax.with_stepsize_controller_tols(optx.Newton)())
+    else:
+        solver = SOLVERS[solver_name]()
     term = diffrax.ODETerm(lambda t, y, args: vector_field(args[0], t, y))
 
     def run(args, y0, ts, t_end, rtol, atol):
