@@ -249,3 +249,25 @@ def test_the_documented_study_files_are_valid(doc):
     for block in blocks:
         st = study_from_dict(tomllib.loads(block))
         assert st.n_runs >= 1
+
+
+def test_jax_chunk_metrics_from_the_compiled_loop_match_the_numpy_results():
+    """The JAX engine's study path (per-sample series inside the compiled loop, metrics over
+    all runs at once, no trajectories) against the numpy engine's (full results, run_metrics),
+    with a run that stops on a contact."""
+    pytest.importorskip("jax")
+    doc = _doc(runs=4, t_end=1.0, chunk=4, vary=[], perturb={"positions": 0.02, "velocities": 1.0})
+    # agent 6 starts 0.54 m from agent 4, moving towards it: contacts at 0.5 m in some runs
+    doc["scenario"]["initial"] = {"positions": [[-6, 5], [-7, 3], [-5, 3], [-7, 2], [-6, 1], [-6.8, 1.5]],
+                                  "velocities": [[0, 0]] * 5 + [[-1, 2]]}
+    doc["scenario"]["simulation"]["collision_distance"] = 0.5
+    jx = study_from_dict({**doc, "execution": {"engine": "jax", "chunk_size": 4}})
+    npy = study_from_dict(doc)
+    a, b = run_chunk(npy, 0).to_pandas(), run_chunk(jx, 0).to_pandas()
+    assert list(a["status"]) == list(b["status"]) and list(a["outcome"]) == list(b["outcome"])
+    assert "collision" in set(a["status"])
+    assert list(a["min_pair_agents"]) == list(b["min_pair_agents"])
+    for col in ("final_max_abs_distance_error", "shape_error", "convergence_time", "min_pair_distance",
+                "min_pair_time", "peak_command", "final_energy"):
+        np.testing.assert_allclose(b[col], a[col], rtol=1e-6, atol=1e-8, err_msg=col)
+    np.testing.assert_array_equal(b["nsteps"], a["nsteps"])

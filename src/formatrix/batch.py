@@ -46,6 +46,11 @@ class BatchResult:
     engine, wall_time_s, compile_time_s : how it ran.
     method_choice : str
         The method the runs took and why (``method = "auto"``: the stiffness estimate's verdict).
+    observed : dict or None
+        With ``observe=`` (JAX engine): ``t`` (n_t,) the output grid, ``observed`` (N, n_t, k) the
+        observation at every sample (NaN past ``n_samples`` (N,) and for invalid runs; a
+        collision's last row is at the contact, time ``final["t"]``), ``y_last`` (N, size) the
+        state at the last sample and ``y_min_pair`` (N, size) the state at ``min_pair_time``.
     """
 
     summaries: list
@@ -56,6 +61,7 @@ class BatchResult:
     compile_time_s: float = 0.0
     problem: Problem | None = field(default=None, repr=False)
     method_choice: str = ""
+    observed: dict | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return len(self.summaries)
@@ -160,7 +166,7 @@ def _summaries(problem: Problem, t_final, Y_final, status, message, mp, mpt, nst
 
 
 def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_results: bool = False,
-                   progress=None, chunk: int | None = None, **overrides) -> BatchResult:
+                   progress=None, chunk: int | None = None, observe=None, **overrides) -> BatchResult:
     """Run one scenario from many initial states.
 
     Parameters
@@ -177,6 +183,11 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
         chunk of runs (jax).
     chunk : int, optional
         jax engine: at most this many runs per compiled call (default 4096; the runs go in equal chunks).
+    observe : callable ``observe(closed_loop, t, y) -> (..., k)``, optional
+        jax engine: a few numbers of the state (array API, batch-first, a module-level function)
+        evaluated inside the compiled loop at every output sample, returned in
+        ``BatchResult.observed`` instead of the trajectories (what a study needs per run;
+        :func:`formatrix.studies.outcome.sample_observables`).
     **overrides
         Fields of the Problem to replace (e.g. ``t_end=10``).
 
@@ -199,6 +210,9 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
     problem = resolve_problem(scenario, overrides, engine, "simulate_batch")
     # "auto" is resolved once, at the scenario's own initial state: every run takes the same method
     problem, choice = resolve_method(problem, "jax" if engine == "jax" else "numpy")
+    if observe is not None and (engine != "jax" or full_results):
+        raise FormatrixValueError("`observe` runs inside the JAX engine's compiled loop: it needs engine='jax' and "
+                                  "full_results=False (on the numpy engine, compute it from full_results=True)")
     if engine == "numpy" and chunk is not None:
         raise FormatrixValueError("`chunk` (runs per compiled call) applies to engine='jax'; the numpy engine "
                                   "runs one start at a time")
@@ -224,6 +238,7 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
     mpt = np.full(N, np.nan)
     nsteps = np.zeros(N, np.int64)
     results = [None] * N if full_results else None
+    observed = None
     compile_s = 0.0
     wall0 = time.perf_counter()
     idx = np.flatnonzero(valid)
@@ -251,7 +266,14 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
             raise FormatrixValueError(f"engine {engine!r} is not installed ({exc}); install it with "
                                       f"`pip install formatrix[{engine}]`") from None
         if idx.size:
-            out = mod.simulate_many(problem, Y0[idx], full=full_results, chunk=chunk, progress=progress)
+            kw = {} if observe is None else {"observe": observe}
+            out = mod.simulate_many(problem, Y0[idx], full=full_results, chunk=chunk, progress=progress, **kw)
+            if observe is not None:
+                obs = out["observed"]
+                observed = {"t": out["t"], "observed": np.full((N,) + obs.shape[1:], np.nan),
+                            "n_samples": np.zeros(N, np.int64), "y_last": Y0.copy(), "y_min_pair": Y0.copy()}
+                observed["observed"][idx], observed["n_samples"][idx] = obs, out["n_samples"]
+                observed["y_last"][idx], observed["y_min_pair"][idx] = out["y_last"], out["y_min_pair"]
             compile_s = float(out["compile_time_s"])
             status[idx], message[idx] = out["status"], out["message"]
             t_final[idx], Y_final[idx] = out["t_final"], out["y_final"]
@@ -274,4 +296,5 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
         final["angles"], final["angular_velocities"] = np.array(phi), np.array(w)
     return BatchResult(summaries=summaries, final=final, results=results, engine=engine, wall_time_s=wall,
                        compile_time_s=compile_s, problem=problem,
-                       method_choice=choice.get("method_choice") or f"{problem.solver.method} (named)")
+                       method_choice=choice.get("method_choice") or f"{problem.solver.method} (named)",
+                       observed=observed)

@@ -241,7 +241,7 @@ class ClosedLoop:
         ori = self.orientation.evaluate(t, phi, w) if self.orientation is not None else None
         commands = self.plant.inverse_dynamics(phi, v, w, u_r, None if ori is None else ori["u_phi"])
         if commands_only:
-            return {"commands": commands}
+            return {"commands": commands, "formation": fo}
         acc, alpha = self.plant.dynamics(phi, v, w, commands, external_forces)
         if ori is not None:
             out.update(orientation=ori, torques=commands)

@@ -101,16 +101,20 @@ def _runs_event(event):
 
 
 @functools.lru_cache(maxsize=64)
-def program(fun, event, mode: str, rolled: bool = True):
+def program(fun, event, mode: str, rolled: bool = True, observe=None):
     """The batched DOP853 loop ``run(args, Y0 (N, S), grid (G,), t_end, rtol, atol) -> carry``.
 
     Every run keeps its own time, step size and status (:data:`RUNNING`, :data:`DONE`,
     :data:`EVENT`, :data:`STEP_TOO_SMALL`, :data:`NON_FINITE`); the loop ends when none is
     running. Output samples come from DOP853's own dense output. ``mode`` "full" stores every
     sample in ``carry["out"]`` (G, N, S); "summary" keeps the smallest event value over the
-    samples (``carry["gmin"]``, ``carry["gmin_index"]``). With an ``event``, it is tested at the
-    samples and the step ends, and the step holding its first zero is kept (``hit_*``: times,
-    state and dense-output coefficients) for an exact root search on the host.
+    samples (``carry["gmin"]``, ``carry["gmin_index"]``); "observe" does the same, keeps the
+    state there (``carry["gmin_y"]``) and stores ``observe(args, t, y) -> (k,)`` (a few numbers of one
+    run at one sample) at every sample, ``carry["obs"]`` (G, N, k), and keeps the last sample,
+    ``carry["ylast"]`` (N, S): what a study needs of each run without its trajectory. With an
+    ``event``, it is tested at the samples and the step ends, and the step holding its first zero
+    is kept (``hit_*``: times, state and dense-output coefficients) for an exact root search on
+    the host.
 
     ``rolled`` (default) computes the 15 stages of a step in one ``fori_loop``, so the vector
     field appears once in the program: compilation is 3-4x shorter (paper-leader: 15 s against
@@ -121,12 +125,15 @@ def program(fun, event, mode: str, rolled: bool = True):
     fun = batch_last(fun)
     if check:
         event = _runs_event(event)
+    if mode == "observe":
+        observe = batch_last(observe)
 
     def run(args, Y0, grid, t_end, rtol, atol):
         N, S = Y0.shape
         out = _loop(args, Y0.T, grid, t_end, rtol, atol)
-        for key in ("y", "f", "hit_y"):
-            out[key] = out[key].T
+        for key in ("y", "f", "hit_y", "gmin_y", "ylast"):
+            if key in out:
+                out[key] = out[key].T
         out["hit_F"] = jnp.swapaxes(out["hit_F"], 1, 2)                   # (7, N, S)
         return out
 
@@ -155,6 +162,11 @@ def program(fun, event, mode: str, rolled: bool = True):
         else:
             c["gmin"] = event(args, t0, Y0) if check else jnp.full(N, jnp.inf)
             c["gmin_index"] = jnp.zeros(N, jnp.int32)
+        if mode == "observe":
+            c["gmin_y"] = Y0
+            o0 = observe(args, t0, Y0)                                    # (k, N)
+            c["obs"] = jnp.full((G, N, o0.shape[0]), jnp.nan).at[0].set(o0.T)
+            c["ylast"] = Y0
 
         def body(c):
             running = c["status"] == RUNNING
@@ -240,6 +252,12 @@ def program(fun, event, mode: str, rolled: bool = True):
                     better = keep & (g < s["gmin"])
                     s["gmin"] = jnp.where(better, g, s["gmin"])
                     s["gmin_index"] = jnp.where(better, gi, s["gmin_index"])
+                    if mode == "observe":
+                        s["gmin_y"] = jnp.where(_c(better), yk, s["gmin_y"])
+                if mode == "observe":
+                    row = jnp.where(keep, gi, G)                 # out of range (dropped) unless kept
+                    s["obs"] = s["obs"].at[row, jnp.arange(N)].set(observe(args, tk, yk).T, mode="drop")
+                    s["ylast"] = jnp.where(_c(keep), yk, s["ylast"])
                 s["gi"] = gi + keep.astype(jnp.int32)
                 s["tprev"] = jnp.where(keep, tk, s["tprev"])
                 return s
@@ -248,7 +266,9 @@ def program(fun, event, mode: str, rolled: bool = True):
             if mode == "full":
                 s0["out"] = c["out"]
             else:
-                s0["gmin"], s0["gmin_index"] = c["gmin"], c["gmin_index"]
+                for key in ("gmin", "gmin_index", "gmin_y", "obs", "ylast"):
+                    if key in c:
+                        s0[key] = c[key]
             s1 = jax.lax.while_loop(lambda s: jnp.any(pending(s)), inner_body, s0)
             hit = s1["hit"]
             if check:      # the step end (scipy's solver.y) is checked too
@@ -260,7 +280,9 @@ def program(fun, event, mode: str, rolled: bool = True):
             if mode == "full":
                 new["out"] = s1["out"]
             else:
-                new["gmin"], new["gmin_index"] = s1["gmin"], s1["gmin_index"]
+                for key in ("gmin", "gmin_index", "gmin_y", "obs", "ylast"):
+                    if key in s1:
+                        new[key] = s1[key]
             new["hit_a"] = jnp.where(hit, s1["a"], c["hit_a"])
             new["hit_b"] = jnp.where(hit, s1["b"], c["hit_b"])
             new["hit_t"] = jnp.where(hit, t, c["hit_t"])

@@ -190,10 +190,11 @@ def _call(name, fn, args):
 _jitted: dict = {}
 
 
-def _dop853_jitted(mode, check):
-    key = ("dop853", mode, check)
+def _dop853_jitted(mode, check, observe=None):
+    key = ("dop853", mode, check, observe)
     if key not in _jitted:
-        _jitted[key] = jax.jit(dop853.program(_runs, _contact if check else None, mode))
+        obs = None if observe is None else (lambda args, t, y: observe(args[0], t, y))
+        _jitted[key] = jax.jit(dop853.program(_runs, _contact if check else None, mode, observe=obs))
     return _jitted[key]
 
 
@@ -365,7 +366,8 @@ def simulate(problem: Problem, progress=None, *, method: str | None = None) -> R
 _STAGES = {"Dopri8": 13, "Tsit5": 6, "Dopri5": 6, "RK45": 6, "Kvaerno5": 7}
 
 
-def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None = None, progress=None):
+def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None = None, progress=None,
+                  observe=None):
     """Integrate many initial states of one problem at once (DOP853, runs along a batch axis).
 
     Parameters
@@ -380,6 +382,11 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
         (10,000 runs: three of 3,334), each split evenly over the JAX devices.
     progress : callable ``(done, total)``, optional
         Called after each chunk.
+    observe : callable ``observe(closed_loop, t, y) -> (..., k)``, optional
+        A few numbers of a state, array-API and batch-first like the laws (a module-level
+        function: the compiled program is kept per function). Evaluated inside the compiled loop
+        at every output sample of every run, instead of returning the trajectories (not with
+        ``full``).
 
     Returns
     -------
@@ -387,7 +394,10 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     ``t_final`` (N,) [s], ``y_final`` (N, size), ``min_pair_distance`` (N,) [m] over the output
     samples and ``min_pair_time`` (N,) [s], ``nsteps`` (N,), ``n_samples`` (N,) and with ``full``
     ``ys`` (N, n_t, size) (rows past ``n_samples`` are unused; a collision's last sample is at
-    ``t_final``); ``compile_time_s``, ``wall_time_s``.
+    ``t_final``); with ``observe`` also ``observed`` (N, n_t, k) (NaN past ``n_samples``; a
+    collision's last row is at the contact), ``y_last`` (N, size) the state at the last sample
+    (the contact for a collision) and ``y_min_pair`` (N, size) the state at ``min_pair_time``;
+    ``compile_time_s``, ``wall_time_s``.
     """
     problem, choice = resolve_method(problem, "jax")
     _check_options(problem)
@@ -410,8 +420,10 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     # equal chunks (one compiled shape, and no last chunk padded with copies of a run)
     per = -(-N // -(-N // chunk))
     per = -(-per // ndev) * ndev
-    mode = "full" if full else "summary"
-    fn = _dop853_jitted(mode, check)
+    if observe is not None and (full or not check):
+        raise FormatrixValueError(f"`observe` needs full=False and n <= {EVENT_AGENTS} agents")
+    mode = "full" if full else ("observe" if observe is not None else "summary")
+    fn = _dop853_jitted(mode, check, observe)
     gp = _padded(grid)
     contact = _centre_contact(problem)
     args = (cl, jnp.asarray(contact))
@@ -420,6 +432,8 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
            "min_pair_time": np.empty(N), "nsteps": np.empty(N, np.int64), "n_samples": np.empty(N, np.int64)}
     if full:
         res["ys"] = np.full((N, grid.size, S), np.nan)
+    if observe is not None:
+        res["y_last"], res["y_min_pair"] = np.empty((N, S)), np.empty((N, S))
     comp = wall = 0.0
     for i0 in range(0, N, per):
         Yc = Y0[i0:i0 + per]
@@ -454,11 +468,24 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
             else:
                 res["n_samples"][q] = t.size + (1 if end is not None else 0)
                 mp, tk = float(c["gmin"][k]) + contact, float(grid[int(c["gmin_index"][k])])
+                closer = False
                 if end is not None:
                     dend = min_pair_distance(end[1][:n * d].reshape(n, d))[0]
                     if dend < mp:
-                        mp, tk = dend, end[0]
+                        mp, tk, closer = dend, end[0], True
                 res["min_pair_distance"][q], res["min_pair_time"][q] = mp, tk
+                if observe is not None:
+                    obs = c["obs"][:, k]
+                    if "observed" not in res:
+                        res["observed"] = np.full((N, grid.size) + obs.shape[1:], np.nan)
+                    if end is not None:          # the samples before the contact, then the contact
+                        res["observed"][q, :t.size] = obs[:t.size]
+                        res["observed"][q, t.size] = np.asarray(observe(cl, end[0], end[1]))
+                        res["y_last"][q] = end[1]
+                    else:
+                        res["observed"][q, :t.size] = obs[:t.size]
+                        res["y_last"][q] = c["ylast"][k]
+                    res["y_min_pair"][q] = end[1] if closer else c["gmin_y"][k]
         if progress is not None:
             progress(min(i0 + per, N), N)
     res["compile_time_s"], res["wall_time_s"] = comp, wall

@@ -23,7 +23,7 @@ import numpy as np
 from .._io import atomic_path, write_text
 from ..batch import simulate_batch
 from ..exceptions import FormatrixError, StudyError
-from .outcome import OUTCOMES, run_metrics
+from .outcome import OUTCOMES, batch_metrics, run_metrics, sample_observables
 from .spec import Study, load_study
 
 __all__ = ["COLUMNS", "UNITS", "run_chunk", "run_study", "read_table", "StudyRun", "chunk_path"]
@@ -109,15 +109,25 @@ def run_chunk(study: Study, index: int):
             continue
         initials = [study.initial_state(sc, rng, vals) for _, vals, rng in members]
         t0 = time.perf_counter()
-        batch = simulate_batch(sc, initials, engine=study.engine, full_results=True)
+        if study.engine == "jax":
+            # the per-sample series inside the compiled loop, the metrics over all runs at once
+            batch = simulate_batch(sc, initials, engine="jax", observe=sample_observables)
+            metrics = (batch_metrics(batch.problem, batch, study.tolerances) if batch.observed is not None
+                       else [None] * len(members))
+        else:
+            # the numpy engine builds each run's Result anyway: its series give the metrics
+            batch = simulate_batch(sc, initials, engine=study.engine, full_results=True)
+            metrics = [None if res is None else run_metrics(res, study.tolerances) for res in batch.results]
         wall = (time.perf_counter() - t0) / len(members)
-        for (q, vals, _), summ, res, ini in zip(members, batch.summaries, batch.results, initials):
-            if res is None:
+        lay = batch.problem.closed_loop.layout
+        for p, ((q, vals, _), summ, row, ini) in enumerate(zip(members, batch.summaries, metrics, initials)):
+            if row is None:
                 row = _invalid_row(summ["message"], ini.positions)
             else:
-                row = run_metrics(res, study.tolerances)
-                row["message"] = res.message
-                row["final_positions"] = res.positions[-1].ravel().tolist()
+                row["message"] = summ["message"]
+                last = (batch.results[p].positions[-1] if batch.results is not None
+                        else np.asarray(lay.unpack(batch.observed["y_last"][p])[0]))
+                row["final_positions"] = last.ravel().tolist()
             row["wall_time_s"] = wall
             rows[q] = {**row, "run": q, **vals}
     sch = schema(study)

@@ -37,7 +37,7 @@ import numpy as np
 from ..exceptions import FormatrixValueError
 
 __all__ = ["OUTCOMES", "Tolerances", "aligned_error", "shape_errors", "convergence_time", "classify",
-           "run_metrics"]
+           "run_metrics", "sample_observables", "batch_metrics"]
 
 #: Every outcome, in the order of tables and figures.
 OUTCOMES = ("converged", "mirror", "folded", "collision", "stalled", "failed", "invalid")
@@ -179,6 +179,66 @@ def _peak_command(result) -> float:
     return float(np.nanmax(np.sqrt(np.sum(u**2, axis=-1))))
 
 
+def sample_observables(closed_loop, t, y):
+    """What a study needs of every output sample, ``(..., 2)``: the largest ``|zt|`` [m] and the
+    largest actuator command (wheel torque [N m] for omni robots, ``|u_i|`` [N] for point masses).
+
+    Array API and batch-first like the laws (``y`` (..., size), ``t`` (...)): the JAX engine
+    evaluates it inside its compiled loop at every sample of every run
+    (``simulate_batch(..., observe=sample_observables)``), so a study gets these series without
+    the trajectories. The same quantities as :func:`run_metrics` reads from a full result.
+
+    >>> import formatrix as fx
+    >>> p = fx.load_scenario("paper-leader").problem
+    >>> obs = sample_observables(p.closed_loop, 0.0, p.y0())
+    >>> obs.shape, bool(obs[0] > 0)
+    ((2,), True)
+    """
+    from .._backend import namespace, stack, sum_last
+
+    s = closed_loop._step(t, y, commands_only=True)
+    zt, u = s["formation"]["zt"], s["commands"]
+    xp = namespace(u)
+    worst = xp.max(xp.abs(zt), axis=-1)
+    if closed_loop.plant.rigid_body:
+        peak = xp.max(xp.abs(u), axis=(-2, -1))
+    else:
+        peak = xp.max(xp.sqrt(sum_last(u * u)), axis=-1)
+    return stack([worst, peak])
+
+
+def _row(*, status, t, max_zt, final_positions, shape, names, edges, min_pair, min_pair_time, peak_command,
+         final_energy, nsteps, tolerances) -> dict:
+    """The outcome columns from what every run gives: the status, the sample times ``t`` (n_t,)
+    with ``max_zt`` (n_t,) the largest |zt| at each, the final positions (n, d), the target
+    ``shape``, the agent names, the edges (m, 2), ``min_pair`` (d [m], i, j) at ``min_pair_time``."""
+    e = float(max_zt[-1])
+    se, me = shape_errors(final_positions, shape)
+    dist, i, j = min_pair
+    adjacent = None
+    if status == "collision":
+        edge_set = {frozenset(map(int, ed)) for ed in edges}
+        final_d = np.linalg.norm(final_positions[:, None] - final_positions[None], axis=-1)
+        final_d[np.diag_indices_from(final_d)] = np.inf
+        i, j = (int(k) for k in np.unravel_index(np.argmin(final_d), final_d.shape))
+        adjacent = frozenset((i, j)) in edge_set
+    i, j = sorted((int(i), int(j)))
+    return {
+        "status": status,
+        "outcome": classify(status, e, se, me, adjacent, tolerances),
+        "final_max_abs_distance_error": e,
+        "shape_error": se,
+        "mirror_shape_error": me,
+        "convergence_time": convergence_time(t, max_zt, tolerances.distance),
+        "min_pair_distance": float(dist),
+        "min_pair_time": float(min_pair_time),
+        "min_pair_agents": f"{names[i]}-{names[j]}",
+        "peak_command": float(peak_command),
+        "final_energy": float(final_energy),
+        "nsteps": int(nsteps),
+    }
+
+
 def run_metrics(result, tolerances: Tolerances = Tolerances()) -> dict:
     """The outcome columns of one run from its :class:`~formatrix.simulation.Result`:
     ``status``, ``outcome``, ``final_max_abs_distance_error`` [m], ``shape_error`` and
@@ -187,32 +247,63 @@ def run_metrics(result, tolerances: Tolerances = Tolerances()) -> dict:
     ``final_energy`` [J], ``nsteps``."""
     zt = np.abs(result.distance_errors)
     max_zt = np.max(zt, axis=1) if zt.shape[1] else np.zeros(zt.shape[0])
-    e = float(max_zt[-1])
     ds = result.dataset
-    shape = ds["shape"].values if "shape" in ds else None
-    se, me = shape_errors(result.positions[-1], shape)
-    names = result.agent_names
-    i, j = result.min_pair_agents
-    adjacent = None
-    if result.status == "collision":
-        edges = {frozenset(map(int, ed)) for ed in result.edges}
-        final_d = np.linalg.norm(result.positions[-1][:, None] - result.positions[-1][None], axis=-1)
-        final_d[np.diag_indices_from(final_d)] = np.inf
-        i, j = (int(k) for k in np.unravel_index(np.argmin(final_d), final_d.shape))
-        adjacent = frozenset((i, j)) in edges
-    i, j = sorted((i, j))
-    status = result.status
-    return {
-        "status": status,
-        "outcome": classify(status, e, se, me, adjacent, tolerances),
-        "final_max_abs_distance_error": e,
-        "shape_error": se,
-        "mirror_shape_error": me,
-        "convergence_time": convergence_time(result.t, max_zt, tolerances.distance),
-        "min_pair_distance": result.min_pair_distance,
-        "min_pair_time": result.min_pair_distance_time,
-        "min_pair_agents": f"{names[i]}-{names[j]}",
-        "peak_command": _peak_command(result),
-        "final_energy": float(result.total_energy[-1]),
-        "nsteps": int(result.solver_stats.get("nsteps", 0)),
-    }
+    return _row(status=result.status, t=result.t, max_zt=max_zt, final_positions=result.positions[-1],
+                shape=ds["shape"].values if "shape" in ds else None, names=result.agent_names, edges=result.edges,
+                min_pair=(result.min_pair_distance, *result.min_pair_agents),
+                min_pair_time=result.min_pair_distance_time, peak_command=_peak_command(result),
+                final_energy=float(result.total_energy[-1]), nsteps=result.solver_stats.get("nsteps", 0),
+                tolerances=tolerances)
+
+
+def batch_metrics(problem, batch, tolerances: Tolerances = Tolerances()) -> list:
+    """:func:`run_metrics` of every run of a :class:`~formatrix.BatchResult` computed with
+    ``observe=sample_observables`` (no trajectories): the series of :func:`sample_observables`,
+    the states at the last sample and at the closest approach, and one vectorised
+    ``diagnostics_batch`` call over the last samples of all runs for the final energy. Invalid
+    runs give None."""
+    from ..exceptions import FormatrixError
+    from ..simulation.problem import min_pair_distance
+    from ..simulation.result import _typed_metadata
+
+    cl = problem.closed_loop
+    meta = {}
+    _typed_metadata(cl, np.zeros(1), float(problem.t_end), {}, meta)       # the target shape, as a Result has it
+    shape = meta["shape"][1] if "shape" in meta else None
+    lay = cl.layout
+    ob = batch.observed
+    grid, n_samples = ob["t"], ob["n_samples"]
+    summ = batch.summaries
+    valid = np.array([s["status"] != "invalid" for s in summ], bool)
+    t_last = np.array([batch.final["t"][q] if summ[q]["status"] == "collision" else grid[max(int(n_samples[q]), 1) - 1]
+                       for q in range(len(summ))])
+    energy = np.full(len(summ), np.nan)
+    idx = np.flatnonzero(valid)
+    if idx.size:
+        with np.errstate(all="ignore"):
+            try:
+                energy[idx] = cl.diagnostics_batch(t_last[idx], ob["y_last"][idx])["total_energy"]
+            except (FormatrixError, FloatingPointError):       # a degenerate last state: one run at a time
+                for q in idx:
+                    try:
+                        energy[q] = cl.diagnostics(float(t_last[q]), ob["y_last"][q])["total_energy"]
+                    except (FormatrixError, FloatingPointError):
+                        pass
+    names = [cl.graph.label(i) for i in range(cl.graph.n)]
+    rows = []
+    for q, s in enumerate(summ):
+        if not valid[q]:
+            rows.append(None)
+            continue
+        k = int(n_samples[q])
+        t = grid[:k].copy()
+        if s["status"] == "collision":
+            t[-1] = batch.final["t"][q]
+        obs = ob["observed"][q, :k]
+        r_last = np.asarray(lay.unpack(ob["y_last"][q])[0])
+        r_min = np.asarray(lay.unpack(ob["y_min_pair"][q])[0])
+        rows.append(_row(status=s["status"], t=t, max_zt=obs[:, 0], final_positions=r_last, shape=shape,
+                         names=names, edges=np.asarray(cl.graph.edges), min_pair=min_pair_distance(r_min),
+                         min_pair_time=s["min_pair_time"], peak_command=np.nanmax(obs[:, 1]),
+                         final_energy=energy[q], nsteps=s["nsteps"], tolerances=tolerances))
+    return rows
