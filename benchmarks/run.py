@@ -27,6 +27,8 @@ solvers    the DOP853 loop against diffrax's Dopri8 + PIDController over 256 run
 sweep      how cost grows with n (rhs, numpy and JAX) and with the number of runs (JAX batch).
 c_latency  the exported C controller (formatrix export-c, cc -O2) per call for the 6-robot paper teams,
            beside the JAX and numpy controllers in the same run (benchmarks/c_latency.py).
+stiff      the stiff team of issue 17 (paper-leader, mu = 1e5 N, damping = 1e4 N s/m, 5 s): the
+           default method = "auto" (the stiffness estimate picks Radau) against DOP853, one run each.
 study      a study of paper-leader (perturbed starts) on a LocalCluster of 1 and 2 worker processes
            against simulate_batch on the same runs: the 1 -> 2 scaling and the machinery's
            overhead (benchmarks/study.py).
@@ -386,6 +388,25 @@ def bench_solvers(out, N=256):
     return row
 
 
+def bench_stiff(out, t_end=5.0):
+    """The stiff team with the default ``method = "auto"`` and with DOP853 named: wall time, steps,
+    the method auto chose and why, and the largest position difference of the two runs."""
+    sc = fx.load_scenario("paper-leader", overrides={"ecb": {"mu": 1e5, "damping": 1e4},
+                                                     "simulation": {"t_end": t_end}})
+    t0 = time.perf_counter()
+    auto = fx.simulate(sc)
+    t1 = time.perf_counter()
+    dop = fx.simulate(sc, method="DOP853")
+    t2 = time.perf_counter()
+    row = {"t_end_s": t_end, "auto_s": t1 - t0, "auto_method": auto.solver_stats["method"],
+           "auto_choice": auto.method_choice, "auto_nsteps": auto.solver_stats["nsteps"],
+           "dop853_s": t2 - t1, "dop853_nsteps": dop.solver_stats["nsteps"],
+           "speedup_auto_vs_dop853": (t2 - t1) / (t1 - t0),
+           "max_position_difference_m": float(np.max(np.abs(auto.positions - dop.positions)))}
+    out["stiff"] = row
+    return row
+
+
 def fit_exponent(xs, ys):
     xs, ys = np.log(np.asarray(xs, float)), np.log(np.asarray(ys, float))
     return float(np.polyfit(xs, ys, 1)[0])
@@ -473,6 +494,13 @@ def table(out):
         from c_latency import table_row as c_row
 
         lines.append(c_row(out["c_latency"]))
+    st = out.get("stiff")
+    if st:
+        lines.append(f"| stiff team (paper-leader, mu 1e5, damping 1e4), {st['t_end_s']:g} s | DOP853 "
+                     f"{fmt(st['dop853_s'])} ({st['dop853_nsteps']:,} steps) | auto ({st['auto_method']}) "
+                     f"{fmt(st['auto_s'])} ({st['auto_nsteps']:,} steps; diff {st['max_position_difference_m']:.1e} m) | "
+                     f"{st['speedup_auto_vs_dop853']:.1f}x | default >= best named | "
+                     f"{'yes' if st['speedup_auto_vs_dop853'] >= 1 else 'no'} |")
     if out.get("study"):
         from study import table_row
 
@@ -483,7 +511,7 @@ def table(out):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats and a 2,000-run batch")
-    ap.add_argument("--only", default="single,batch,rhs60k,run100k,latency,c_latency,solvers,sweep,study")
+    ap.add_argument("--only", default="single,batch,rhs60k,run100k,latency,c_latency,solvers,sweep,stiff,study")
     ap.add_argument("--runs", type=int, default=None, help="batch size (default 10,000; 2,000 with --quick)")
     ap.add_argument("--out", default=os.path.join(HERE, "results.json"))
     ap.add_argument("--child-run100k", default=None, help=argparse.SUPPRESS)
@@ -507,6 +535,7 @@ def main(argv=None):
              ("c_latency", lambda: bench_c_latency(out)),
              ("solvers", lambda: bench_solvers(out) if have_jax() else None),
              ("sweep", lambda: bench_sweep(args.quick, out)),
+             ("stiff", lambda: bench_stiff(out, t_end=2.0 if args.quick else 5.0)),
              ("study", lambda: bench_study(out, runs=16 if args.quick else 32))]
     for name, fn in steps:
         if name not in only:

@@ -41,44 +41,67 @@ def _rss_bytes():
     return psutil.Process().memory_info().rss
 
 
-def _warm(client, study):
-    client.run(_warm_worker, _study(1, 0.2, study.engine, 1))
+def _warm(client, study, t_end):
+    # the study's horizon: the JAX program is compiled per output-grid length
+    client.run(_warm_worker, _study(1, t_end, study.engine, 1))
 
 
-def bench_study(out, runs=32, t_end=5.0, engine="numpy", chunk=2):
+def _direct_inputs(study):
+    sc = study.base_scenario()
+    initials = []
+    for q in range(study.n_runs):
+        values, rng = study.run_plan(q)
+        initials.append(study.initial_state(sc, rng, values))
+    return sc, initials
+
+
+def bench_study(out, runs=32, t_end=5.0, engine="numpy", chunk=2, repeats=1):
+    """The study row; with ``repeats`` > 1 every figure is the minimum over that many rounds,
+    the study on the cluster and ``simulate_batch`` directly alternating (machine noise)."""
     from distributed import Client, LocalCluster
 
     import formatrix as fx
 
     study = _study(runs, t_end, engine, chunk)
-    row = {"runs": runs, "t_end_s": t_end, "engine": engine, "chunk_size": chunk}
+    row = {"runs": runs, "t_end_s": t_end, "engine": engine, "chunk_size": chunk, "repeats": repeats}
+    # the same runs, directly: one simulate_batch over the same perturbed initial states
+    sc, initials = _direct_inputs(study)
+    fx.simulate_batch(sc, initials[:1], engine=engine, t_end=0.2)            # warm (jit for jax)
+    fx.simulate_batch(sc, initials[:1], engine=engine)
+    direct = []
+
+    def run_direct():
+        t0 = time.perf_counter()
+        fx.simulate_batch(sc, initials, engine=engine)
+        direct.append(time.perf_counter() - t0)
+
     for workers in (1, 2):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                                silence_logs=logging.ERROR)
         client = Client(cluster)
-        folder = tempfile.mkdtemp(prefix="formatrix-bench-study-")
         try:
-            _warm(client, study)
-            t0 = time.perf_counter()
-            res = fx.run_study(study, client, out=folder)
-            row[f"workers{workers}_s"] = time.perf_counter() - t0
+            _warm(client, study, t_end)
+            times = []
+            for _ in range(repeats):
+                folder = tempfile.mkdtemp(prefix="formatrix-bench-study-")
+                try:
+                    t0 = time.perf_counter()
+                    res = fx.run_study(study, client, out=folder)
+                    times.append(time.perf_counter() - t0)
+                finally:
+                    shutil.rmtree(folder, ignore_errors=True)
+                if workers == 1:
+                    run_direct()
+            row[f"workers{workers}_s"] = min(times)
+            row[f"workers{workers}_all_s"] = times
             row[f"workers{workers}_runs_per_s"] = runs / row[f"workers{workers}_s"]
             row[f"workers{workers}_counts"] = res.counts
             row[f"workers{workers}_rss_bytes"] = max(client.run(_rss_bytes).values())
         finally:
             client.close()
             cluster.close()
-            shutil.rmtree(folder, ignore_errors=True)
-    # the same runs, directly: one simulate_batch over the same perturbed initial states
-    sc = study.base_scenario()
-    initials = []
-    for q in range(runs):
-        values, rng = study.run_plan(q)
-        initials.append(study.initial_state(sc, rng, values))
-    fx.simulate_batch(sc, initials[:1], engine=engine, t_end=0.2)            # warm (jit for jax)
-    t0 = time.perf_counter()
-    fx.simulate_batch(sc, initials, engine=engine)
-    row["direct_s"] = time.perf_counter() - t0
+    row["direct_s"] = min(direct)
+    row["direct_all_s"] = direct
     row["scaling_1_to_2"] = row["workers1_s"] / row["workers2_s"]
     row["overhead_vs_direct"] = row["workers1_s"] / row["direct_s"] - 1.0
     out["study"] = row
@@ -99,9 +122,10 @@ def main(argv=None):
     ap.add_argument("--t-end", type=float, default=5.0)
     ap.add_argument("--engine", default="numpy", choices=("numpy", "jax"))
     ap.add_argument("--chunk-size", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=1, help="rounds, alternating study and direct; the minimum counts")
     args = ap.parse_args(argv)
     out = {}
-    bench_study(out, args.runs, args.t_end, args.engine, args.chunk_size)
+    bench_study(out, args.runs, args.t_end, args.engine, args.chunk_size, args.repeats)
     print(json.dumps(out["study"], indent=2))
     print(table_row(out["study"]))
     return 0
