@@ -35,6 +35,10 @@ def _warm_worker(study):
     run_chunk(study, 0)
 
 
+def _cpu_s():
+    return time.process_time()
+
+
 def _rss_bytes():
     import psutil
 
@@ -70,10 +74,18 @@ def bench_study(out, runs=32, t_end=5.0, engine="numpy", chunk=2, repeats=1):
     fx.simulate_batch(sc, initials[:1], engine=engine)
     direct = []
 
+    direct_cpu = []
+    # the JAX engine's cost per run depends on the batch size (the loop runs until the batch's
+    # slowest run ends): the direct call takes the study's batches, chunks of `chunk` runs
+    kw = {"chunk": chunk} if engine == "jax" else {}
+    if kw:
+        fx.simulate_batch(sc, initials[:chunk], engine=engine, **kw)         # warm that shape
+
     def run_direct():
-        t0 = time.perf_counter()
-        fx.simulate_batch(sc, initials, engine=engine)
+        t0, c0 = time.perf_counter(), time.process_time()
+        fx.simulate_batch(sc, initials, engine=engine, **kw)
         direct.append(time.perf_counter() - t0)
+        direct_cpu.append(time.process_time() - c0)
 
     for workers in (1, 2):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
@@ -81,19 +93,23 @@ def bench_study(out, runs=32, t_end=5.0, engine="numpy", chunk=2, repeats=1):
         client = Client(cluster)
         try:
             _warm(client, study, t_end)
-            times = []
+            times, cpu = [], []
             for _ in range(repeats):
                 folder = tempfile.mkdtemp(prefix="formatrix-bench-study-")
                 try:
+                    c0 = sum(client.run(_cpu_s).values()) + time.process_time()
                     t0 = time.perf_counter()
                     res = fx.run_study(study, client, out=folder)
                     times.append(time.perf_counter() - t0)
+                    # CPU time of the workers and of this process (the client writes the chunks)
+                    cpu.append(sum(client.run(_cpu_s).values()) + time.process_time() - c0)
                 finally:
                     shutil.rmtree(folder, ignore_errors=True)
                 if workers == 1:
                     run_direct()
             row[f"workers{workers}_s"] = min(times)
             row[f"workers{workers}_all_s"] = times
+            row[f"workers{workers}_cpu_s"] = min(cpu)
             row[f"workers{workers}_runs_per_s"] = runs / row[f"workers{workers}_s"]
             row[f"workers{workers}_counts"] = res.counts
             row[f"workers{workers}_rss_bytes"] = max(client.run(_rss_bytes).values())
@@ -102,6 +118,8 @@ def bench_study(out, runs=32, t_end=5.0, engine="numpy", chunk=2, repeats=1):
             cluster.close()
     row["direct_s"] = min(direct)
     row["direct_all_s"] = direct
+    row["direct_cpu_s"] = min(direct_cpu)
+    row["overhead_cpu_vs_direct"] = row["workers1_cpu_s"] / row["direct_cpu_s"] - 1.0
     row["scaling_1_to_2"] = row["workers1_s"] / row["workers2_s"]
     row["overhead_vs_direct"] = row["workers1_s"] / row["direct_s"] - 1.0
     out["study"] = row
