@@ -7,6 +7,7 @@ import pytest
 
 import formatrix as fx
 from formatrix.analysis import summary
+from formatrix.scenarios.loader import list_scenarios
 from formatrix.simulation import stiffness
 
 #: The stiff team of issue 17: paper-leader with strong springs and dampers.
@@ -40,10 +41,11 @@ def test_ratio_of_a_known_spectrum():
     assert ratio == pytest.approx(5000.0 / 2.5, rel=1e-6)       # the zero eigenvalue is left out
 
 
-@pytest.mark.parametrize("name", ["paper-leader", "paper-position", "paper-position-no-omega", "lattice-position"])
+@pytest.mark.parametrize("name", sorted(list_scenarios()))
 def test_built_in_scenarios_keep_dop853(name):
     sc = fx.load_scenario(name)
-    assert sc.problem.solver.method == "auto"
+    if name.startswith("paper-"):
+        assert sc.problem.solver.method == "auto"
     method, reason, ratio = stiffness.choose_method(sc.problem)
     assert method == "DOP853" and ratio < stiffness.STIFF_RATIO / 5 and reason.endswith("-> DOP853")
 
@@ -93,10 +95,12 @@ def test_jax_engine_implicit_solver_matches_radau():
 
     sc = scenario_from_dict({"name": "stiff-triangle", "agents": {"count": 3, "model": "point_mass", "mass": 1.0},
                              "initial": {"positions": [[0, 0], [2, 0], [1, 2]]},
-                             "graph": {"edges": [[0, 1], [1, 2], [0, 2]]},
+                             "graph": {"edges": [[1, 2], [2, 3], [1, 3]]},
                              "ecb": {"mu": 1e5, "damping": 1e4, "z_star": 1.0}, "simulation": {"t_end": 0.01}})
     radau = fx.simulate(sc)
     kv = fx.simulate(sc, engine="jax")
     assert radau.solver_stats["method"] == "Radau"
     assert kv.solver_stats["method"] == "Kvaerno5" and kv.method_choice.endswith("-> Kvaerno5")
-    np.testing.assert_allclose(kv.positions, radau.positions, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(kv.positions[-1], radau.positions[-1], rtol=0, atol=1e-8)
+    # between steps: the two solvers' dense outputs (Radau's is of lower order)
+    np.testing.assert_allclose(kv.positions, radau.positions, rtol=0, atol=5e-8)

@@ -257,10 +257,10 @@ def test_jax_chunk_metrics_from_the_compiled_loop_match_the_numpy_results():
     with a run that stops on a contact."""
     pytest.importorskip("jax")
     doc = _doc(runs=4, t_end=1.0, chunk=4, vary=[], perturb={"positions": 0.02, "velocities": 1.0})
-    # agent 6 starts 0.54 m from agent 4, moving towards it: contacts at 0.5 m in some runs
+    # agent 6 starts 0.54 m from agent 4 (bodies 0.09 m apart), moving towards it: contacts in some runs
     doc["scenario"]["initial"] = {"positions": [[-6, 5], [-7, 3], [-5, 3], [-7, 2], [-6, 1], [-6.8, 1.5]],
                                   "velocities": [[0, 0]] * 5 + [[-1, 2]]}
-    doc["scenario"]["simulation"]["collision_distance"] = 0.5
+    doc["scenario"]["simulation"]["collision_distance"] = 0.08      # between the bodies (0.09 m at the start)
     jx = study_from_dict({**doc, "execution": {"engine": "jax", "chunk_size": 4}})
     npy = study_from_dict(doc)
     a, b = run_chunk(npy, 0).to_pandas(), run_chunk(jx, 0).to_pandas()

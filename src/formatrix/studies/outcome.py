@@ -263,6 +263,7 @@ def batch_metrics(problem, batch, tolerances: Tolerances = Tolerances()) -> list
     ``diagnostics_batch`` call over the last samples of all runs for the final energy. Invalid
     runs give None."""
     from ..exceptions import FormatrixError
+    from ..simulation.events import agent_labels
     from ..simulation.problem import min_pair_distance
     from ..simulation.result import _typed_metadata
 
@@ -289,7 +290,7 @@ def batch_metrics(problem, batch, tolerances: Tolerances = Tolerances()) -> list
                         energy[q] = cl.diagnostics(float(t_last[q]), ob["y_last"][q])["total_energy"]
                     except (FormatrixError, FloatingPointError):
                         pass
-    names = [cl.graph.label(i) for i in range(cl.graph.n)]
+    names = agent_labels(cl.graph)
     rows = []
     for q, s in enumerate(summ):
         if not valid[q]:
@@ -304,6 +305,6 @@ def batch_metrics(problem, batch, tolerances: Tolerances = Tolerances()) -> list
         r_min = np.asarray(lay.unpack(ob["y_min_pair"][q])[0])
         rows.append(_row(status=s["status"], t=t, max_zt=obs[:, 0], final_positions=r_last, shape=shape,
                          names=names, edges=np.asarray(cl.graph.edges), min_pair=min_pair_distance(r_min),
-                         min_pair_time=s["min_pair_time"], peak_command=np.nanmax(obs[:, 1]),
-                         final_energy=energy[q], nsteps=s["nsteps"], tolerances=tolerances))
+                         min_pair_time=s["min_pair_distance_time"], peak_command=np.nanmax(obs[:, 1]),
+                         final_energy=energy[q], nsteps=s["solver"]["nsteps"], tolerances=tolerances))
     return rows
