@@ -97,6 +97,7 @@ from .. import _backend  # noqa: E402
 from ..exceptions import FormatrixValueError  # noqa: E402
 from ..simulation import (Problem, Result, _Progress, collision_message, failure_message, locate_contact,  # noqa: E402
                           min_pair_distance, non_finite_message, output_grid)
+from ..simulation.stiffness import resolve_method  # noqa: E402
 from . import dop853  # noqa: E402
 
 _backend.register_all()
@@ -105,9 +106,10 @@ __all__ = ["simulate", "simulate_many", "compile_time", "vector_field", "EVENT_A
 
 #: Up to this many agents a run stops exactly where two agents meet (all pairs in the compiled loop).
 EVENT_AGENTS = 256
-#: diffrax solvers by name; "DOP853" is the DOP853 loop of :mod:`formatrix.engines.dop853`.
+#: diffrax solvers by name; "DOP853" is the DOP853 loop of :mod:`formatrix.engines.dop853`; "Kvaerno5" is
+#: implicit (ESDIRK, order 5: stiff teams; what method "auto" takes for them on this engine).
 SOLVERS = {"Dopri8": diffrax.Dopri8, "DOP853": diffrax.Dopri8, "Tsit5": diffrax.Tsit5, "RK45": diffrax.Dopri5,
-           "Dopri5": diffrax.Dopri5}
+           "Dopri5": diffrax.Dopri5, "Kvaerno5": diffrax.Kvaerno5}
 MAX_STEPS = 5_000_000
 
 
@@ -188,10 +190,11 @@ def _call(name, fn, args):
 _jitted: dict = {}
 
 
-def _dop853_jitted(mode, check):
-    key = ("dop853", mode, check)
+def _dop853_jitted(mode, check, observe=None):
+    key = ("dop853", mode, check, observe)
     if key not in _jitted:
-        _jitted[key] = jax.jit(dop853.program(_runs, _contact if check else None, mode))
+        obs = None if observe is None else (lambda args, t, y: observe(args[0], t, y))
+        _jitted[key] = jax.jit(dop853.program(_runs, _contact if check else None, mode, observe=obs))
     return _jitted[key]
 
 
@@ -199,7 +202,15 @@ def _diffrax_jitted(solver_name, check):
     key = ("diffrax", solver_name, check)
     if key in _jitted:
         return _jitted[key]
-    solver = SOLVERS[solver_name]()
+    if solver_name == "Kvaerno5":
+        # Newton with a fresh Jacobian each iteration: diffrax's default (a chord method whose
+        # Jacobian is kept over the step) rejects every other step on the stiff teams and takes
+        # 11x the steps (measured: paper-leader, mu = 1e5 N, damping = 1e4 N s/m, 0.3 s:
+        # 6,727 steps and 4.8 s, with Newton 621 steps and 2.9 s, same result to 1e-9)
+        # (the Newton tolerances are the step-size controller's, as for diffrax's default)
+        solver = diffrax.Kvaerno5(root_finder=diffrax.with_stepsize_controller_tols(optx.Newton)())
+    else:
+        solver = SOLVERS[solver_name]()
     term = diffrax.ODETerm(lambda t, y, args: vector_field(args[0], t, y))
 
     def run(args, y0, ts, t_end, rtol, atol):
@@ -233,7 +244,8 @@ def _check_options(problem):
     opts = problem.solver
     if opts.method not in SOLVERS:
         raise FormatrixValueError(f"the jax engine offers the methods {sorted(SOLVERS)}, got {opts.method!r}; "
-                                  "use engine='numpy' for the implicit solvers")
+                                  "use engine='numpy' for scipy's implicit solvers (Radau, BDF, LSODA); Kvaerno5 is this "
+                                  "engine's implicit one")
     if not math.isinf(opts.max_step):
         raise FormatrixValueError("the jax engine does not support `max_step`; use engine='numpy'")
 
@@ -289,9 +301,13 @@ def simulate(problem: Problem, progress=None, *, method: str | None = None) -> R
 
     ``problem.solver.method`` (or ``method``): "DOP853" (default): scipy's DOP853 algorithm (same
     tableau, error estimate, step control and dense output) compiled with JAX; "Dopri8", "Tsit5",
-    "Dopri5"/"RK45": diffrax's solvers with a ``PIDController(rtol, atol)``. ``rtol``, ``atol``
-    and the output grid are the problem's.
+    "Dopri5"/"RK45": diffrax's solvers with a ``PIDController(rtol, atol)``; "Kvaerno5": diffrax's
+    implicit ESDIRK solver (stiff teams), with the same controller; "auto" (the default): DOP853,
+    or Kvaerno5 when the stiffness estimate says the team is stiff
+    (:func:`formatrix.simulation.stiffness.choose_method`, the choice in
+    ``solver_stats["method_choice"]``). ``rtol``, ``atol`` and the output grid are the problem's.
     """
+    problem, choice = resolve_method(problem, "jax")
     if method is not None:
         if method not in SOLVERS:
             raise FormatrixValueError(f"the jax engine offers the methods {sorted(SOLVERS)}, got {method!r}")
@@ -342,14 +358,16 @@ def simulate(problem: Problem, progress=None, *, method: str | None = None) -> R
     prog(float(t[-1]) if t.size else 0.0, final=True)
     stats = {"method": opts.method, "engine": "jax", "solver": solver, "rtol": opts.rtol, "atol": opts.atol,
              "nfev": int(nfev), "njev": 0, "nlu": 0, "nsteps": int(nsteps), "wall_time_s": float(wall),
-             "compile_time_s": float(comp)}
+             "compile_time_s": float(comp), **choice}
     return Result.from_run(problem, t, Y, status, message, stats)
 
 
-_STAGES = {"Dopri8": 13, "Tsit5": 6, "Dopri5": 6, "RK45": 6}
+#: Right-hand-side evaluations per step (for Kvaerno5 its 7 stages; the Newton iterations are not counted).
+_STAGES = {"Dopri8": 13, "Tsit5": 6, "Dopri5": 6, "RK45": 6, "Kvaerno5": 7}
 
 
-def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None = None, progress=None):
+def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None = None, progress=None,
+                  observe=None):
     """Integrate many initial states of one problem at once (DOP853, runs along a batch axis).
 
     Parameters
@@ -364,6 +382,11 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
         (10,000 runs: three of 3,334), each split evenly over the JAX devices.
     progress : callable ``(done, total)``, optional
         Called after each chunk.
+    observe : callable ``observe(closed_loop, t, y) -> (..., k)``, optional
+        A few numbers of a state, array-API and batch-first like the laws (a module-level
+        function: the compiled program is kept per function). Evaluated inside the compiled loop
+        at every output sample of every run, instead of returning the trajectories (not with
+        ``full``).
 
     Returns
     -------
@@ -371,11 +394,17 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     ``t_final`` (N,) [s], ``y_final`` (N, size), ``min_pair_distance`` (N,) [m] over the output
     samples and ``min_pair_time`` (N,) [s], ``nsteps`` (N,), ``n_samples`` (N,) and with ``full``
     ``ys`` (N, n_t, size) (rows past ``n_samples`` are unused; a collision's last sample is at
-    ``t_final``); ``compile_time_s``, ``wall_time_s``.
+    ``t_final``); with ``observe`` also ``observed`` (N, n_t, k) (NaN past ``n_samples``; a
+    collision's last row is at the contact), ``y_last`` (N, size) the state at the last sample
+    (the contact for a collision) and ``y_min_pair`` (N, size) the state at ``min_pair_time``;
+    ``compile_time_s``, ``wall_time_s``.
     """
+    problem, choice = resolve_method(problem, "jax")
     _check_options(problem)
     if problem.solver.method != "DOP853":
-        raise FormatrixValueError(f"batched runs use DOP853; got method {problem.solver.method!r}")
+        why = f" ({choice['method_choice']})" if choice else ""
+        raise FormatrixValueError(f"batched runs use DOP853; got method {problem.solver.method!r}{why}; "
+                                  "run a stiff team with engine='numpy' (Radau) or one run at a time")
     cl = problem.closed_loop
     n, d = cl.graph.n, cl.plant.d
     check = n <= EVENT_AGENTS
@@ -391,8 +420,10 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     # equal chunks (one compiled shape, and no last chunk padded with copies of a run)
     per = -(-N // -(-N // chunk))
     per = -(-per // ndev) * ndev
-    mode = "full" if full else "summary"
-    fn = _dop853_jitted(mode, check)
+    if observe is not None and (full or not check):
+        raise FormatrixValueError(f"`observe` needs full=False and n <= {EVENT_AGENTS} agents")
+    mode = "full" if full else ("observe" if observe is not None else "summary")
+    fn = _dop853_jitted(mode, check, observe)
     gp = _padded(grid)
     contact = _centre_contact(problem)
     args = (cl, jnp.asarray(contact))
@@ -401,6 +432,8 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
            "min_pair_time": np.empty(N), "nsteps": np.empty(N, np.int64), "n_samples": np.empty(N, np.int64)}
     if full:
         res["ys"] = np.full((N, grid.size, S), np.nan)
+    if observe is not None:
+        res["y_last"], res["y_min_pair"] = np.empty((N, S)), np.empty((N, S))
     comp = wall = 0.0
     for i0 in range(0, N, per):
         Yc = Y0[i0:i0 + per]
@@ -435,11 +468,24 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
             else:
                 res["n_samples"][q] = t.size + (1 if end is not None else 0)
                 mp, tk = float(c["gmin"][k]) + contact, float(grid[int(c["gmin_index"][k])])
+                closer = False
                 if end is not None:
                     dend = min_pair_distance(end[1][:n * d].reshape(n, d))[0]
                     if dend < mp:
-                        mp, tk = dend, end[0]
+                        mp, tk, closer = dend, end[0], True
                 res["min_pair_distance"][q], res["min_pair_time"][q] = mp, tk
+                if observe is not None:
+                    obs = c["obs"][:, k]
+                    if "observed" not in res:
+                        res["observed"] = np.full((N, grid.size) + obs.shape[1:], np.nan)
+                    if end is not None:          # the samples before the contact, then the contact
+                        res["observed"][q, :t.size] = obs[:t.size]
+                        res["observed"][q, t.size] = np.asarray(observe(cl, end[0], end[1]))
+                        res["y_last"][q] = end[1]
+                    else:
+                        res["observed"][q, :t.size] = obs[:t.size]
+                        res["y_last"][q] = c["ylast"][k]
+                    res["y_min_pair"][q] = end[1] if closer else c["gmin_y"][k]
         if progress is not None:
             progress(min(i0 + per, N), N)
     res["compile_time_s"], res["wall_time_s"] = comp, wall
