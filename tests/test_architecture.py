@@ -18,7 +18,7 @@ LAYERS = [
     {"exceptions", "_validate", "_backend", "_io"},
     {"graph"},
     {"geometry", "rigidity"},
-    {"couplings", "agents", "diffdrive", "references", "porthamiltonian"},
+    {"couplings", "agents", "diffdrive", "quadrotor", "references", "porthamiltonian"},
     {"controllers"},
     {"closedloop", "_literal"},
     {"simulation", "engines", "batch", "control"},

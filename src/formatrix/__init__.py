@@ -5,7 +5,7 @@ Multi-Agent Systems". Layers (a lower one never imports a higher one; a test che
 
     exceptions / _validate / _backend
       -> graph -> geometry / rigidity
-        -> couplings / agents / references / porthamiltonian
+        -> couplings / agents / quadrotor / references / porthamiltonian
           -> controllers -> closedloop
             -> simulation / engines / batch / control -> scenarios
               -> analysis / linearization / margins / plots / animation / report / bondgraph / studies -> cli
@@ -60,6 +60,7 @@ from .graph import (
     triangular_lattice,
 )
 from .porthamiltonian import IPSModel, casimir
+from .quadrotor import AttitudeControl, Quadrotor
 from .references import ConstantReference, HelixPath, PaperPath, Reference, StackedReference, WaypointSpline
 from .rigidity import (RigidityReport, generic_rank, is_minimally_rigid, is_rigid, rigidity_repair, rigidity_report,
                        trivial_motions)

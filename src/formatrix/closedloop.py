@@ -21,6 +21,7 @@ import numpy as np
 from ._backend import is_numpy, namespace, pytree
 from .agents import OmniRobot, PointMass, check_plant
 from .diffdrive import DiffDrive
+from .quadrotor import Quadrotor
 from .controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
@@ -34,7 +35,9 @@ class StateLayout:
     ``r`` (n, d) [m], ``v = rdot`` (n, d) [m/s], optionally ``phi`` (n,) [rad],
     ``w = phidot`` (n,) [rad/s] (rigid bodies) and ``zt`` (m,) [m] (dynamic formation law).
     Nonholonomic robots (differential drives) keep a forward speed ``v`` (n,) [m/s] instead of
-    the velocity (n, d): their axle centres cannot move sideways.
+    the velocity (n, d): their axle centres cannot move sideways. Rigid bodies with a larger
+    attitude (quadrotors) have ``phi`` (n, *attitude), a quaternion (n, 4), and ``w`` (n, *rate),
+    the body rates (n, 3).
 
     Parameters
     ----------
@@ -48,6 +51,9 @@ class StateLayout:
         Number of zt states (m for the dynamic law, else 0).
     nonholonomic : bool
         Whether the velocity block is a forward speed per agent (n,) (differential drives).
+    attitude, rate : tuple of int
+        Per-robot shapes of the attitude and rate blocks of rigid bodies (default ``()``: one
+        heading and one turn rate; quadrotors ``(4,)`` and ``(3,)``).
     """
 
     n: int
@@ -55,6 +61,8 @@ class StateLayout:
     rigid: bool
     m_dynamic: int = 0
     nonholonomic: bool = False
+    attitude: tuple = ()
+    rate: tuple = ()
 
     @property
     def _kv(self) -> int:
@@ -62,9 +70,20 @@ class StateLayout:
         return self.n if self.nonholonomic else self.n * self.d
 
     @property
+    def attitude_size(self) -> int:
+        """Attitude entries per robot (1 for a heading, 4 for a quaternion)."""
+        return int(np.prod(self.attitude, dtype=int))
+
+    @property
+    def rate_size(self) -> int:
+        """Rate entries per robot (1 for a turn rate, 3 for body rates)."""
+        return int(np.prod(self.rate, dtype=int))
+
+    @property
     def size(self) -> int:
         """Length of the flat state vector."""
-        return self.n * self.d + self._kv + (2 * self.n if self.rigid else 0) + self.m_dynamic
+        rigid = self.n * (self.attitude_size + self.rate_size) if self.rigid else 0
+        return self.n * self.d + self._kv + rigid + self.m_dynamic
 
     def pack(self, r, v, phi=None, w=None, zt=None) -> np.ndarray:
         """The flat state (size,); blocks with leading batch axes give (..., size).
@@ -104,8 +123,13 @@ class StateLayout:
         v = y[..., k:o] if self.nonholonomic else xp.reshape(y[..., k:o], lead + (n, d))
         phi = w = zt = None
         if self.rigid:
-            phi, w = y[..., o:o + n], y[..., o + n:o + 2 * n]
-            o += 2 * n
+            a, b = n * self.attitude_size, n * self.rate_size
+            phi, w = y[..., o:o + a], y[..., o + a:o + a + b]
+            if self.attitude:
+                phi = xp.reshape(phi, lead + (n,) + tuple(self.attitude))
+            if self.rate:
+                w = xp.reshape(w, lead + (n,) + tuple(self.rate))
+            o += a + b
         if self.m_dynamic:
             zt = y[..., o:o + self.m_dynamic]
         return r, v, phi, w, zt
@@ -118,28 +142,30 @@ class ClosedLoop:
 
     Parameters
     ----------
-    plant : PointMass, OmniRobot, DiffDriveRobot or KinematicDiffDrive
+    plant : PointMass, OmniRobot, DiffDriveRobot, KinematicDiffDrive or Quadrotor
         Differential drives are controlled through their hand points (docs/diffdrive.md): the
         laws see the hand points, the state holds the axle centres, headings and speeds.
+        Quadrotors carry their own attitude loop (docs/quadrotor.md).
     formation : FormationLaw
         The CbI law (static, or dynamic with zt as state).
     external : LeaderControl or PositionControl or None
         The signal nu (None: the formation law alone).
     orientation : OrientationControl, optional
         Required for an OmniRobot plant; its torques go through ``tau = G^-1 (u_r + u_phi + C qdot)``.
+        A Quadrotor carries its own attitude loop and takes none.
     stopped : tuple of int
         Agents that failed and stand still (a topology change): their state does not move.
     """
 
-    plant: PointMass | OmniRobot | DiffDrive
+    plant: PointMass | OmniRobot | DiffDrive | Quadrotor
     formation: FormationLaw
     external: LeaderControl | PositionControl | None = None
     orientation: OrientationControl | None = None
     stopped: tuple = ()
 
     def __post_init__(self):
-        if not isinstance(self.plant, (PointMass, OmniRobot, DiffDrive)):
-            raise FormatrixTypeError("`plant` must be a PointMass, an OmniRobot or a differential drive, "
+        if not isinstance(self.plant, (PointMass, OmniRobot, DiffDrive, Quadrotor)):
+            raise FormatrixTypeError("`plant` must be a PointMass, an OmniRobot, a differential drive or a Quadrotor, "
                                      f"got {type(self.plant).__name__}")
         if not isinstance(self.formation, FormationLaw):
             raise FormatrixTypeError(f"`formation` must be a FormationLaw, got {type(self.formation).__name__}")
@@ -160,10 +186,12 @@ class ClosedLoop:
         if not self.plant.holonomic and self.orientation is not None:
             raise FormatrixValueError("a differential drive takes no `orientation` control: under hand-point control "
                                       "its heading is internal dynamics (docs/diffdrive.md)")
-        if self.plant.rigid_body and self.plant.holonomic and self.orientation is None:
+        quadrotor = bool(getattr(self.plant, "attitude_shape", ()))     # carries its own attitude loop
+        if self.plant.rigid_body and self.plant.holonomic and not quadrotor and self.orientation is None:
             raise FormatrixValueError("an OmniRobot plant needs an `orientation` controller (OrientationControl)")
-        if self.orientation is not None and not self.plant.rigid_body:
-            raise FormatrixValueError("`orientation` control needs rigid-body robots (OmniRobot); point masses have no angle")
+        if self.orientation is not None and (not self.plant.rigid_body or quadrotor):
+            raise FormatrixValueError("`orientation` control needs rigid-body robots with a heading (OmniRobot); point "
+                                      "masses have no angle and quadrotors carry their own attitude loop")
         if self.orientation is not None and self.orientation.inertia.shape[0] != g.n:
             raise FormatrixValueError(f"the orientation controller is set for {self.orientation.inertia.shape[0]} robots, the graph has {g.n}")
 
@@ -205,7 +233,10 @@ class ClosedLoop:
     def layout(self) -> StateLayout:
         return StateLayout(n=self.graph.n, d=self.plant.d, rigid=self.plant.rigid_body,
                            m_dynamic=self.graph.m if self.formation.dynamic else 0,
-                           nonholonomic=not self.plant.holonomic)
+                           nonholonomic=not self.plant.holonomic,
+                           # plants with a scalar heading need not name their block shapes
+                           attitude=tuple(getattr(self.plant, "attitude_shape", ())),
+                           rate=tuple(getattr(self.plant, "rate_shape", ())))
 
     @property
     def masses(self) -> np.ndarray:
@@ -247,15 +278,17 @@ class ClosedLoop:
             out.update(orientation=ori, torques=commands)
         out["commands"] = commands
         rdot = self.plant.position_rates(phi, v)
+        dphi = None if w is None else (self.plant.attitude_rate(phi, w) if lay.attitude else w)
         if self.stopped:
             # failed agents stand still: no motion of their positions or headings
             still = np.ones(lay.n)
             still[list(self.stopped)] = 0.0
             rdot, acc = rdot * still[:, None], acc * (still if lay.nonholonomic else still[:, None])
             if w is not None:
-                w, alpha = w * still, alpha * still
+                sa, sr = (np.reshape(still, (lay.n,) + (1,) * len(k)) for k in (lay.attitude, lay.rate))
+                dphi, alpha = dphi * sa, alpha * sr
         out["alpha"] = alpha
-        out["ydot"] = lay.pack(rdot, acc, w, alpha, fo["zdot"] if self.formation.dynamic else None)
+        out["ydot"] = lay.pack(rdot, acc, dphi, alpha, fo["zdot"] if self.formation.dynamic else None)
         out["acc"] = acc
         return out
 
@@ -291,7 +324,8 @@ class ClosedLoop:
         lay = self.layout
         r, v, phi, w, zt = lay.unpack(y)
         acc, alpha = self.plant.dynamics(phi, v, w, commands)
-        return lay.pack(self.plant.position_rates(phi, v), acc, w, alpha, None if zt is None else np.zeros_like(zt))
+        dphi = None if w is None else (self.plant.attitude_rate(phi, w) if lay.attitude else w)
+        return lay.pack(self.plant.position_rates(phi, v), acc, dphi, alpha, None if zt is None else np.zeros_like(zt))
 
     def rhs(self, t, y, external_forces=None) -> np.ndarray:
         """``dy/dt`` at time t [s] and flat state y (or a batch: t (B,), y (B, size)); optional
@@ -384,6 +418,9 @@ class ClosedLoop:
             d["hand_velocities"] = v
             d["wheel_speeds"] = self.plant.wheel_speeds(self.layout.unpack(Y)[1], w)
             d["wheel_commands"] = s["commands"]
+        elif self.layout.attitude:
+            # the quadrotor's own quantities: thrusts and moments, rotor thrusts, attitude error
+            d.update(self.plant.diagnostics(phi, v, w, s["commands"], s["u_r"]))
         elif self.plant.rigid_body:
             d["rotational_energy"] = 0.5 * np.sum(self.plant.rotational_inertia * w**2, axis=-1)
             d["wheel_torques"] = s["torques"]

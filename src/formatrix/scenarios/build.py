@@ -20,6 +20,7 @@ import numpy as np
 
 from ..agents import OmniRobot, PointMass
 from ..diffdrive import ROBOT_PRESETS, DiffDriveRobot, KinematicDiffDrive
+from ..quadrotor import Quadrotor, quaternion_from_euler
 from ..closedloop import ClosedLoop
 from ..controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl
 from ..couplings import BarrierSpring, CompositeCoupling, QuadraticSpring
@@ -30,7 +31,7 @@ from ..geometry import leader_attitude
 from ..references import ConstantReference, HelixPath, PaperPath, StackedReference, WaypointSpline
 from ..simulation import Deployment, InitialState, Problem, SolverOptions, TopologyChange
 from ..simulation.problem import check_topology_changes
-from .schema import (DIFFDRIVE_KEYS, MAX_AGENTS, OMNI_KEYS, STRENGTH, AgentsConfig, ControllerConfig, DeploymentConfig, EcbConfig, EventConfig,
+from .schema import (DIFFDRIVE_KEYS, MAX_AGENTS, OMNI_KEYS, QUADROTOR_KEYS, STRENGTH, AgentsConfig, ControllerConfig, DeploymentConfig, EcbConfig, EventConfig,
                      FromShapeConfig, GraphConfig, InitialConfig, OrientationConfig, ReferenceConfig, ScenarioConfig, ShapeConfig,
                      SimulationConfig)
 
@@ -153,9 +154,31 @@ def _build_team(agents: AgentsConfig, initial: InitialConfig, shape) -> list[str
     return list(agents.names) if agents.names is not None else [str(i + 1) for i in range(n)]
 
 
-def _build_agents(cfg: AgentsConfig, n: int, shape):
+def _build_quadrotor(cfg: AgentsConfig, orientation: OrientationConfig | None, n: int) -> Quadrotor:
+    """n quadrotors: the ``robot`` preset, the file's overrides, the attitude gains of ``[orientation]``."""
+    over = {k: _gain(getattr(cfg, k)) for k in QUADROTOR_KEYS if getattr(cfg, k) is not None}
+    gains = {}
+    if orientation is not None:
+        gains = {k: _gain(getattr(orientation, k)) for k in ("KP", "KD") if getattr(orientation, k) is not None}
+        gains["yaw"] = np.radians(_per(orientation.target_deg, "[orientation].target_deg", n))
+    try:
+        return Quadrotor.crazyflie2(n=n, **over, **gains)
+    except FormatrixError as exc:
+        # the constructor names its parameter: the gains and the yaw are [orientation]'s, the rest [agents]'
+        gain = any(f"`{k}`" in str(exc) for k in ("KP", "KD", "yaw"))
+        with _ctx("[orientation]" if gain else "[agents]", {"yaw": "target_deg"}):
+            raise exc from None
+
+
+def _build_agents(cfg: AgentsConfig, n: int, shape, orientation: OrientationConfig | None = None):
     """The plant: n omni robots, n differential drives (a ``robot`` preset, the file's keys over it;
-    no wheel limits with ``saturation = false``) or n point masses in d dimensions."""
+    no wheel limits with ``saturation = false``), n quadrotors (the ``robot`` preset, the attitude
+    gains of ``[orientation]``) or n point masses in d dimensions."""
+    if cfg.model == "quadrotor":
+        plant = _build_quadrotor(cfg, orientation, n)
+        if shape is not None and shape.shape[1] != 3:
+            raise ScenarioError(f"[shape] points have {shape.shape[1]} coordinates, quadrotors fly in d = 3")
+        return plant
     with _ctx("[agents]", {"masses": "mass", "d": "dimension"}):
         if cfg.model in DIFFDRIVE_KEYS:
             keys = DIFFDRIVE_KEYS[cfg.model]
@@ -290,16 +313,33 @@ def _build_initial(cfg: InitialConfig, plant, graph: Graph, shape) -> InitialSta
     positions = _rows(positions, "[initial].positions", n, d)
     velocities = _rows(cfg.velocities, "[initial].velocities", n, d) if cfg.velocities is not None else np.zeros((n, d))
     angles = w0 = None
-    if plant.rigid_body:
+    if getattr(plant, "attitude_shape", ()):
+        angles = _triples(cfg.attitude_deg, "[initial].attitude_deg", n, 0.0)
+        angles = quaternion_from_euler(*np.radians(angles).T)
+        w0 = _triples(cfg.body_rates, "[initial].body_rates", n, 0.0)
+    elif plant.rigid_body:
         angles = np.radians(_per(0.0 if cfg.angles_deg is None else cfg.angles_deg, "[initial].angles_deg", n))
         w0 = _per(0.0 if cfg.angular_velocities is None else cfg.angular_velocities, "[initial].angular_velocities", n)
     zt0 = None if cfg.zt is None else _per(cfg.zt, "[initial].zt", m)
     return InitialState(positions=positions, velocities=velocities, angles=angles, angular_velocities=w0, zt=zt0)
 
 
+def _triples(value, where, n, default):
+    """One triple for every robot or n of them, as (n, 3)."""
+    a = np.array(default if value is None else value, dtype=float)
+    if a.ndim == 0:
+        return np.full((n, 3), float(a))
+    if a.shape == (3,):
+        return np.tile(a, (n, 1))
+    if a.shape != (n, 3):
+        raise ScenarioError(f"{where} must be 3 numbers (every robot) or {n} rows of 3, got shape {a.shape}")
+    return a
+
+
 def _build_orientation(cfg: OrientationConfig | None, plant) -> OrientationControl | None:
-    """The orientation PD of rigid-body robots (None for point masses and differential drives)."""
-    if not plant.rigid_body or not plant.holonomic:
+    """The orientation PD of rigid-body robots (None for point masses, differential drives and
+    quadrotors, whose attitude loop is part of the plant)."""
+    if not plant.rigid_body or not plant.holonomic or getattr(plant, "attitude_shape", ()):
         return None
     target = np.radians(_per(cfg.target_deg, "[orientation].target_deg", plant.n))
     with _ctx("[orientation]", {"K_Pphi": "KP", "K_Dphi": "KD"}):
@@ -495,7 +535,7 @@ def build(cfg: ScenarioConfig, doc: dict):
     ``problem.config``."""
     shape = _build_shape(cfg.shape)
     names = _build_team(cfg.agents, cfg.initial, shape)
-    plant = _build_agents(cfg.agents, len(names), shape)
+    plant = _build_agents(cfg.agents, len(names), shape, cfg.orientation)
     graph = _build_graph(cfg.graph, cfg.shape, names)
     formation = _build_ecb(cfg.ecb, graph, shape, names)
     initial = _build_initial(cfg.initial, plant, graph, shape)

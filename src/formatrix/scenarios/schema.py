@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 from ..exceptions import ScenarioError, suggest
 
-__all__ = ["SCHEMA", "MAX_AGENTS", "parse", "ScenarioConfig", "AgentsConfig", "ShapeConfig", "InitialConfig",
+__all__ = ["SCHEMA", "MAX_AGENTS", "QUADROTOR_KEYS", "parse", "ScenarioConfig", "AgentsConfig", "ShapeConfig", "InitialConfig",
            "FromShapeConfig", "GraphConfig", "EcbConfig", "OverrideConfig", "ReferenceConfig", "LeaderConfig",
            "PositionConfig", "ControllerConfig", "OrientationConfig", "SimulationConfig", "OutputsConfig",
            "EventConfig", "DeploymentConfig"]
@@ -44,14 +44,16 @@ SCHEMA = {
     "": {"name": "str", "description": "str", "extends": "str", "agents": "table", "initial": "table",
          "graph": "table", "shape": "table", "ecb": "table", "controller": "table", "orientation": "table",
          "simulation": "table", "outputs": "table", "events": "list", "deployment": "table", "unset": "list"},
-    "agents": {"names": "list", "count": "int", "model": ("omni", "point_mass", "diffdrive", "diffdrive_kinematic"),
+    "agents": {"names": "list", "count": "int",
+               "model": ("omni", "point_mass", "diffdrive", "diffdrive_kinematic", "quadrotor"),
                "dimension": "int", "mass": "numbers", "base_mass": "numbers", "arm": "numbers",
                "wheel_radius": "numbers", "base_inertia": "numbers", "wheel_inertia": "numbers",
-               "robot": ("turtlebot3-burger", "gritsbot"), "yaw_inertia": "numbers", "track_width": "numbers",
+               "robot": ("turtlebot3-burger", "gritsbot", "crazyflie2"), "yaw_inertia": "numbers", "track_width": "numbers",
                "hand_offset": "numbers", "max_wheel_speed": "numbers", "max_wheel_torque": "numbers",
-               "saturation": "bool", "radius": "numbers"},
+               "saturation": "bool", "radius": "numbers", "inertia": _ANY, "thrust_coefficient": "numbers",
+               "torque_coefficient": "numbers", "max_thrust": "numbers", "min_thrust": "numbers"},
     "initial": {"positions": _ANY, "velocities": "matrix", "angles_deg": "numbers",
-                "angular_velocities": "numbers", "zt": "numbers"},
+                "angular_velocities": "numbers", "zt": "numbers", "attitude_deg": _ANY, "body_rates": _ANY},
     "initial.positions": {"from_shape": "bool", "scale": "number", "rotation_deg": "number", "offset": "numbers",
                           "noise": "number", "seed": "int"},
     "graph": {"edges": "list", "generator": ("complete", "lattice", "henneberg"), "seed": "int"},
@@ -97,6 +99,8 @@ DIFFDRIVE_KEYS = {"diffdrive": ("mass", "yaw_inertia", "wheel_radius", "track_wi
 #: The keys a differential drive needs when no ``robot`` preset is named.
 DIFFDRIVE_REQUIRED = {"diffdrive": ("mass", "yaw_inertia", "wheel_radius", "track_width", "wheel_inertia"),
                       "diffdrive_kinematic": ("mass", "wheel_radius", "track_width")}
+#: The quadrotor's parameters a file may override (the rest come from the ``robot`` preset).
+QUADROTOR_KEYS = ("mass", "arm", "inertia", "thrust_coefficient", "torque_coefficient", "max_thrust", "min_thrust")
 #: The strength parameter of each Hamiltonian.
 STRENGTH = {"barrier": "mu", "quadratic": "stiffness"}
 
@@ -120,7 +124,10 @@ class AgentsConfig:
     ``wheel_radius`` [m], ``track_width`` [m], ``wheel_inertia`` [kg m^2], ``hand_offset`` l [m],
     ``max_wheel_speed`` [rad/s], ``max_wheel_torque`` [N m] and ``saturation`` (the limits on,
     default True); ``radius`` [m] the body radius (None: the robot model's, L + R for
-    omni robots, 0 for point masses).
+    omni robots, 0 for point masses).    Quadrotors: the ``robot`` preset ("crazyflie2") and any of ``mass``
+    [kg], ``arm`` [m], ``inertia`` (J1, J2, J3) [kg m^2] (or one row per robot),
+    ``thrust_coefficient`` [N s^2/rad^2], ``torque_coefficient`` [N m s^2/rad^2], ``max_thrust``
+    and ``min_thrust`` [N] per rotor overriding it (None: the preset's).
     """
 
     names: tuple[str, ...] | None = None
@@ -141,6 +148,11 @@ class AgentsConfig:
     max_wheel_torque: Numbers | None = None
     saturation: bool = True
     radius: Numbers | None = None
+    inertia: Numbers | None = None
+    thrust_coefficient: Numbers | None = None
+    torque_coefficient: Numbers | None = None
+    max_thrust: Numbers | None = None
+    min_thrust: Numbers | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -173,13 +185,17 @@ class FromShapeConfig:
 @dataclass(frozen=True, kw_only=True)
 class InitialConfig:
     """``[initial]``: positions (rows [m] or :class:`FromShapeConfig`), velocities (rows [m/s]),
-    ``angles_deg`` [deg], ``angular_velocities`` [rad/s], ``zt`` [m]; None where not given."""
+    ``angles_deg`` [deg], ``angular_velocities`` [rad/s], ``zt`` [m]; for quadrotors
+    ``attitude_deg`` (roll, pitch, yaw) [deg] (Z-Y-X: ``R = Rz(yaw) Ry(pitch) Rx(roll)``) and
+    ``body_rates`` [rad/s], each one triple for every robot or one per robot; None where not given."""
 
     positions: tuple | FromShapeConfig
     velocities: tuple | None = None
     angles_deg: Numbers | None = None
     angular_velocities: Numbers | None = None
     zt: Numbers | None = None
+    attitude_deg: Numbers | None = None
+    body_rates: Numbers | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -288,7 +304,11 @@ class ControllerConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class OrientationConfig:
-    """``[orientation]``: PD gains ``KP`` [1/s^2], ``KD`` [1/s], ``target_deg`` [deg], ``wrap``."""
+    """``[orientation]``: PD gains ``KP`` [1/s^2], ``KD`` [1/s], ``target_deg`` [deg], ``wrap``.
+
+    For quadrotors the gains of the geometric attitude loop per unit inertia (``k_R = J KP``,
+    ``k_Omega = J KD``; a number or a (b1, b2, b3) triple, None: the preset's) and ``target_deg``
+    the desired yaw; ``wrap`` does not apply."""
 
     KP: Numbers | None = None
     KD: Numbers | None = None
@@ -517,12 +537,33 @@ def _parse_agents(t: dict) -> AgentsConfig:
     if "count" in t and names is not None and t["count"] != len(names):
         raise ScenarioError(f"[agents].count = {t['count']} but [agents].names lists {len(names)} agents")
     model = t.get("model", "point_mass")
+    if model == "quadrotor":
+        for k in sorted(set(t) - set(QUADROTOR_KEYS) - {"names", "count", "model", "robot", "dimension", "radius"}) + \
+                (["dimension"] if t.get("dimension", 3) != 3 else []):
+            raise ScenarioError(f"[agents].{k} does not apply to model 'quadrotor' (it takes robot, "
+                                f"{', '.join(QUADROTOR_KEYS)}, radius; quadrotors fly in d = 3)")
+        if "inertia" in t:
+            _check_kind(t["inertia"], "numbers" if not (isinstance(t["inertia"], list) and t["inertia"]
+                                                        and isinstance(t["inertia"][0], list)) else "matrix",
+                        "[agents].inertia")
+        if t.get("robot", "crazyflie2") != "crazyflie2":
+            raise ScenarioError(f"[agents].robot = {t['robot']!r} is a differential drive; quadrotors have the preset 'crazyflie2'")
+        return AgentsConfig(names=names, count=t.get("count"), model=model, dimension=3,
+                            robot=t.get("robot", "crazyflie2"),
+                            **{k: _opt(t, k, "[agents]") for k in QUADROTOR_KEYS + ("radius",)})
+    for k in set(QUADROTOR_KEYS) - set(OMNI_KEYS) - {"mass"}:
+        if k in t:
+            raise ScenarioError(f"[agents].{k} applies to model 'quadrotor' only")
     dd = DIFFDRIVE_KEYS.get(model, ())
-    for k in set(SCHEMA["agents"]) - {"names", "count", "model", "dimension"} - set(OMNI_KEYS) - {"mass", "radius"}:
+    for k in set(SCHEMA["agents"]) - {"names", "count", "model", "dimension"} - set(OMNI_KEYS) - {"mass", "radius"} \
+            - set(QUADROTOR_KEYS):
         if k in t and not dd and not (k == "max_wheel_torque" and model == "omni"):
             raise ScenarioError(f"[agents].{k} applies to the differential drives only (model = 'diffdrive' or "
                                 f"'diffdrive_kinematic'), not to model {model!r}")
     if dd:
+        if t.get("robot") == "crazyflie2":
+            raise ScenarioError(f"[agents].robot = 'crazyflie2' is a quadrotor; model {model!r} takes "
+                                "'turtlebot3-burger' or 'gritsbot'")
         for k in sorted(set(t) - set(dd) - {"names", "count", "model", "robot", "saturation", "radius"}):
             raise ScenarioError(f"[agents].{k} does not apply to model {model!r} (its keys: robot, "
                                 f"{', '.join(dd)}, saturation)")
@@ -585,8 +626,14 @@ def _parse_initial(t: dict) -> InitialConfig:
     else:
         _check_kind(pos, "matrix", "[initial].positions")
         pos = _numbers(pos, "[initial].positions")
+    for k in ("attitude_deg", "body_rates"):
+        if k in t:
+            v = t[k]
+            _check_kind(v, "matrix" if isinstance(v, list) and v and isinstance(v[0], list) else "numbers",
+                        f"[initial].{k}")
     return InitialConfig(positions=pos, **{k: _opt(t, k, "[initial]") for k in
-                                           ("velocities", "angles_deg", "angular_velocities", "zt")})
+                                           ("velocities", "angles_deg", "angular_velocities", "zt", "attitude_deg",
+                                            "body_rates")})
 
 
 def _parse_graph(t: dict) -> GraphConfig:
@@ -776,16 +823,20 @@ def _check_together(cfg: ScenarioConfig) -> None:
                             "follows from the hand point's velocity, give [initial].velocities of the hand points")
     if diffdrive:
         omni = True    # headings are states; the orientation PD is what they lack
+    quad = cfg.agents.model == "quadrotor"
     if not omni and (cfg.initial.angles_deg is not None or cfg.initial.angular_velocities is not None):
-        raise ScenarioError("[initial].angles_deg / angular_velocities need rigid-body robots ([agents].model = 'omni')")
+        raise ScenarioError("[initial].angles_deg / angular_velocities need rigid-body robots ([agents].model = 'omni')"
+                            + ("; a quadrotor's attitude is [initial].attitude_deg and body_rates" if quad else ""))
+    if not quad and (cfg.initial.attitude_deg is not None or cfg.initial.body_rates is not None):
+        raise ScenarioError("[initial].attitude_deg / body_rates need quadrotors ([agents].model = 'quadrotor')")
     if cfg.initial.zt is not None and cfg.ecb.law != "dynamic":
         raise ScenarioError("[initial].zt is the controller state of the dynamic law; set [ecb].law = 'dynamic'")
     if omni and not diffdrive:
         for k in ("KP", "KD"):
             if cfg.orientation is None or getattr(cfg.orientation, k) is None:
                 raise ScenarioError(f"[orientation].{k} is required")
-    elif cfg.orientation is not None and not diffdrive:
-        raise ScenarioError("[orientation] needs rigid-body robots ([agents].model = 'omni')")
+    elif cfg.orientation is not None and not diffdrive and not quad:
+        raise ScenarioError("[orientation] needs rigid-body robots ([agents].model = 'omni' or 'quadrotor')")
     if cfg.controller.type == "position" and not shape:
         raise ScenarioError("position control needs the VRS: give [shape].positions")
     for i, ev in enumerate(cfg.events):
@@ -810,4 +861,6 @@ def parse(doc: dict, *, label: str = "<dict>") -> ScenarioConfig:
         simulation=_parse_simulation(doc.get("simulation", {})), outputs=_parse_outputs(doc.get("outputs", {})),
         deployment=_parse_deployment(doc.get("deployment")), events=_parse_events(doc.get("events", [])))
     _check_together(cfg)
+    if cfg.agents.model == "quadrotor" and "wrap" in doc.get("orientation", {}):
+        raise ScenarioError("[orientation].wrap does not apply to quadrotors (their attitude loop is on SO(3))")
     return cfg

@@ -76,9 +76,10 @@ class InitialState:
     velocities : (n, d) array [m/s]
         Initial velocities.
     angles : (n,) array [rad], optional
-        Initial headings (rigid bodies only).
+        Initial headings (rigid bodies only); for quadrotors unit quaternions (n, 4) (w, x, y, z),
+        default level at the desired yaw.
     angular_velocities : (n,) array [rad/s], optional
-        Initial turn rates (rigid bodies only).
+        Initial turn rates (rigid bodies only); for quadrotors body rates (n, 3) [rad/s].
     zt : (m,) array [m], optional
         Initial controller state of the dynamic law (default: on the Casimir leaf).
     """
@@ -288,7 +289,20 @@ class Problem:
             raise FormatrixValueError(f"initial positions must be ({n}, {d}), got {r.shape}")
         v = _validate.float_array(ini.velocities, "initial velocities", shape=(n, d))
         phi = w = None
-        if cl.plant.rigid_body:
+        lay = cl.layout
+        if lay.attitude:
+            # quadrotors: unit quaternions (n, 4) and body rates (n, 3); default level at the desired yaw
+            phi0, w0 = cl.plant.hover_attitude()
+            phi = phi0 if ini.angles is None else _validate.float_array(ini.angles, "initial attitude quaternions",
+                                                                        shape=(n,) + lay.attitude)
+            norm = np.linalg.norm(phi, axis=-1)
+            if np.any(np.abs(norm - 1.0) > 1e-9):
+                k = int(np.argmax(np.abs(norm - 1.0)))
+                raise FormatrixValueError(f"initial attitude quaternions must have norm 1, got {norm[k]:.12g} for "
+                                          f"agent {cl.graph.label(k)}")
+            w = w0 if ini.angular_velocities is None else _validate.float_array(
+                ini.angular_velocities, "initial body rates", shape=(n,) + lay.rate)
+        elif cl.plant.rigid_body:
             phi = np.zeros(n) if ini.angles is None else _validate.float_array(ini.angles, "initial angles", shape=(n,))
             w = np.zeros(n) if ini.angular_velocities is None else _validate.float_array(ini.angular_velocities, "initial angular velocities", shape=(n,))
         zt = None if ini.zt is None else _validate.float_array(ini.zt, "initial zt", shape=(cl.graph.m,))

@@ -163,7 +163,12 @@ class Result:
                   "edge_tail": ("edge", g.edges[:, 0]), "edge_head": ("edge", g.edges[:, 1])}
         dv = {"positions": (("time", "agent", "axis"), R, {"units": "m"}),
               "velocities": (("time", "agent", "axis"), V, {"units": "m/s"})}
-        if lay.rigid:
+        if lay.attitude:
+            coords["quaternion"] = ("quaternion", ["w", "x", "y", "z"])
+            coords["body_axis"] = ("body_axis", ["b1", "b2", "b3"])
+            dv["attitude"] = (("time", "agent", "quaternion"), np.array(phi_), {"units": "1"})
+            dv["body_rates"] = (("time", "agent", "body_axis"), np.array(w_), {"units": "rad/s"})
+        elif lay.rigid:
             dv["angles"] = (("time", "agent"), np.array(phi_), {"units": "rad"})
             dv["angular_velocities"] = (("time", "agent"), np.array(w_), {"units": "rad/s"})
         if lay.nonholonomic:
@@ -195,6 +200,13 @@ class Result:
             kind = cl.plant.commands_kind
             dv[kind if kind == "wheel_torques" else "wheel_accelerations"] = (
                 ("time", "agent", "side"), ser["wheel_commands"], {"units": "N m" if kind == "wheel_torques" else "rad/s^2"})
+        if "thrust_torques" in ser:
+            coords["command"] = ("command", ["f", "M1", "M2", "M3"])
+            coords["rotor"] = ("rotor", [1, 2, 3, 4])
+            dv["thrust_torques"] = (("time", "agent", "command"), ser["thrust_torques"], {"units": "N, N m, N m, N m"})
+            dv["rotor_thrusts"] = (("time", "agent", "rotor"), ser["rotor_thrusts"], {"units": "N"})
+            dv["thrust"] = (("time", "agent"), ser["thrust"], {"units": "N"})
+            dv["attitude_error"] = (("time", "agent"), ser["attitude_error"], {"units": "rad"})
         if "leader_error" in ser:
             spatial = ser["leader_error"].shape[-1] == 6
             coords["leader_component"] = ("leader_component", LEADER_COMPONENTS[spatial])
@@ -207,8 +219,8 @@ class Result:
             k = np.shape(sampled_commands)[-1]
             coords["actuator"] = ("actuator", np.arange(1, k + 1))
             dv["sampled_commands"] = (("time", "agent", "actuator"), np.asarray(sampled_commands, dtype=float),
-                                      {"units": "N" if cl.plant.commands_kind == "forces" else
-                                       "N m" if cl.plant.commands_kind == "wheel_torques" else "rad/s^2"})
+                                      {"units": {"forces": "N", "wheel_torques": "N m",
+                                                 "thrust_torques": "N, N m, N m, N m"}.get(cl.plant.commands_kind, "rad/s^2")})
         meta = _typed_metadata(cl, t, float(problem.t_end), coords, dv)
         # the bodies contacts and near misses are measured between (figures draw them this size)
         dv["body_radius"] = (("agent",), np.asarray(problem.body_radius, dtype=float), {"units": "m"})
@@ -263,6 +275,13 @@ class Result:
     position_error = _view("position_error", "Position error rt = r* - r (n_t, n, 2) [m] (position control only).")
     omega = _view("omega", "Sliding term omega (n_t, n, 2) [N] (position control only).")
     wheel_torques = _view("wheel_torques", "Wheel torques (n_t, n, 3) [N m] (omni robots only).")
+    attitude = _view("attitude", "Attitude quaternions (w, x, y, z) (n_t, n, 4) (quadrotors only).")
+    body_rates = _view("body_rates", "Body rates Omega (n_t, n, 3) [rad/s] (quadrotors only).")
+    thrust_torques = _view("thrust_torques", "Commands: collective thrust [N] and body moments [N m] (n_t, n, 4) "
+                                             "(quadrotors only, before the rotor limits).")
+    rotor_thrusts = _view("rotor_thrusts", "Rotor thrusts the plant applies (clipped) (n_t, n, 4) [N] (quadrotors only).")
+    thrust = _view("thrust", "Collective thrust the plant applies (n_t, n) [N] (quadrotors only).")
+    attitude_error = _view("attitude_error", "Angle of R_d^T R (n_t, n) [rad] (quadrotors only).")
     kinetic_energy = _view("kinetic_energy", "Kinetic energy (n_t,) [J].")
     spring_energy = _view("spring_energy", "Spring energy H_s(zt) (n_t,) [J].")
     total_energy = _view("total_energy", "Total energy W = kinetic + spring (n_t,) [J].")
@@ -460,6 +479,11 @@ def _typed_metadata(cl: ClosedLoop, t, t_end: float, coords: dict, dv: dict) -> 
             value = getattr(cl.plant, key, None)
             if value is not None:
                 dv[key] = (("agent",), np.asarray(value, dtype=float), {"units": unit})
+    if cl.layout.attitude:
+        # the rotor limits and the weight, for the thrust figures
+        for key in ("max_thrust", "min_thrust"):
+            dv[key] = (("agent",), np.asarray(getattr(cl.plant, key), dtype=float), {"units": "N"})
+        dv["weight"] = (("agent",), np.asarray(cl.plant.mass * cl.plant.gravity, dtype=float), {"units": "N"})
     return attrs
 
 
