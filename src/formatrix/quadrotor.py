@@ -513,7 +513,8 @@ class Quadrotor(_Holonomic):
     # ------------------------------------------------------------------ diagnostics
     def attitude_error(self, angles, u_r):
         """The angle [rad] (..., n) of the rotation ``R_d^T R`` from the attitude the loop asks for to
-        the attitude the robot has: ``arccos((tr(R_d^T R) - 1) / 2)``.
+        the attitude the robot has: ``atan2(|e_R|, (tr(R_d^T R) - 1) / 2)`` (``|e_R|`` is its sine;
+        arccos alone loses half the digits near 0).
 
         Parameters
         ----------
@@ -525,7 +526,7 @@ class Quadrotor(_Holonomic):
         out = self.attitude.evaluate(np.asarray(angles, float), np.zeros(np.shape(angles)[:-1] + (3,)),
                                      self.desired_force(np.asarray(u_r, float)), self.inertia)
         E = out["E"]
-        return np.arccos(np.clip(0.5 * (E[0][0] + E[1][1] + E[2][2] - 1.0), -1.0, 1.0))
+        return np.arctan2(np.linalg.norm(out["rotation_error"], axis=-1), 0.5 * (E[0][0] + E[1][1] + E[2][2] - 1.0))
 
     def diagnostics(self, angles, velocities, angular_velocities, commands, u_r) -> dict:
         """The quadrotor's own quantities at a batch of states (numpy): the commands
