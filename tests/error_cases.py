@@ -81,6 +81,23 @@ def space_position(**position_keys):
     return lambda: fx.load_scenario("space-cube-position", overrides={"controller": {"position": position_keys}})
 
 
+QUAD = {
+    "name": "quad", "agents": {"count": 3, "model": "quadrotor"},
+    "initial": {"positions": [[0, 0, 1], [0.5, 0, 1], [0, 0.5, 1]]},
+    "graph": {"generator": "complete"},
+    "ecb": {"mu": 0.02, "damping": 0.03, "z_star": [0.5, 0.5, 0.5 * 2 ** 0.5]},
+    "simulation": {"t_end": 1.0},
+}
+
+
+def quad(**changes):
+    """A small valid team of three quadrotors with ``section={key: value}`` changes merged in."""
+    d = copy.deepcopy(QUAD)
+    for section, upd in changes.items():
+        d.setdefault(section, {}).update(upd)
+    return lambda: scenario_from_dict(d)
+
+
 G1 = G1_EDGES_1BASED
 
 
@@ -212,6 +229,15 @@ CASES = [
      lambda: fx.load_scenario("turtlebot-square", overrides={"initial": {"angular_velocities": 1.0}}), E.ScenarioError),
     ("bond-graph picture: wrong shape", "formation_layout(Graph(3, ...), a shape of 2 agents)",
      lambda: formation_layout(fx.Graph(3, [(0, 1), (1, 2)]), np.zeros((2, 2))), BondGraphError),
+    ("quadrotor: unknown preset", "`robot = \"crazyflie\"` in [agents]", quad(agents={"robot": "crazyflie"}), E.ScenarioError),
+    ("quadrotor: key of another model", "`wheel_radius = 0.02` for quadrotors", quad(agents={"wheel_radius": 0.02}), E.ScenarioError),
+    ("quadrotor key on a point mass", "`inertia = [1e-5, 1e-5, 2e-5]` for point masses", tiny(agents={"inertia": [1e-5, 1e-5, 2e-5]}), E.ScenarioError),
+    ("quadrotor: cannot hover", "`max_thrust = 0.05` [N] per rotor (m g / 4 = 0.066 N)", quad(agents={"max_thrust": 0.05}), E.ScenarioError),
+    ("quadrotor: inertia shape", "`inertia = [1.7e-5, 1.7e-5]`", quad(agents={"inertia": [1.7e-5, 1.7e-5]}), E.ScenarioError),
+    ("quadrotor: attitude gain <= 0", "`KP = [400, -1, 100]` in [orientation]", quad(orientation={"KP": [400, -1, 100]}), E.ScenarioError),
+    ("quadrotor: headings", "`angles_deg = 30` in [initial] for quadrotors", quad(initial={"angles_deg": 30}), E.ScenarioError),
+    ("quadrotor: attitude shape", "`attitude_deg = [[10, 0, 0]]` for 3 quadrotors", quad(initial={"attitude_deg": [[10, 0, 0]]}), E.ScenarioError),
+    ("quadrotor: wrap", "`wrap = false` in [orientation] for quadrotors", quad(orientation={"wrap": False}), E.ScenarioError),
 ]
 
 

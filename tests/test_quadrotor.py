@@ -209,3 +209,18 @@ def test_bad_parameters_are_named():
     with pytest.raises(fx.FormatrixValueError, match="quaternions must have norm 1"):
         fx.Problem(closed_loop=cl, initial=fx.InitialState(positions=r0, velocities=np.zeros((2, 3)),
                                                            angles=np.ones((2, 4))), t_end=1.0).y0()
+
+
+def test_controller_alone_gives_thrust_and_torques():
+    cl, r0 = _team(3)
+    ctl = fx.controller(cl, engine="numpy")
+    assert ctl.commands_kind == "thrust_torques" and ctl.commands_shape == (3, 4)
+    q = quaternion_from_euler(np.array([0.2, 0.0, -0.1]), 0.1, 0.3)
+    w = np.array([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, -0.3]])
+    v = np.full((3, 3), 0.05)
+    out = ctl.step(0.0, {"positions": 1.1 * r0, "velocities": v, "angles": q, "angular_velocities": w})
+    np.testing.assert_array_equal(out, cl.commands(0.0, cl.initial_state(1.1 * r0, v, q, w)))
+    with pytest.raises(fx.FormatrixValueError, match="shape \\(3, 4\\)"):
+        ctl.step(0.1, positions=r0, velocities=v, angles=np.zeros(3), angular_velocities=w)
+    with pytest.raises(fx.FormatrixValueError, match="wheel torques exist for omni-wheel robots only; this team is quadrotors"):
+        fx.make_torque_law(cl)

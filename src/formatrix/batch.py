@@ -40,7 +40,8 @@ class BatchResult:
         ``final_position_error_norm`` [m] (by controller), ``final_max_abs_angle_error`` [rad]
         (omni robots), ``solver`` (``method``, ``rtol``, ``atol``, ``nsteps``).
     final : dict of stacked final states: ``t`` (N,), ``positions`` (N, n, d), ``velocities``,
-        and ``angles``, ``angular_velocities`` (N, n) for omni robots.
+        and ``angles``, ``angular_velocities`` (N, n) for omni robots (quadrotors: quaternions
+        (N, n, 4) and body rates (N, n, 3)).
     results : list of Result, or None (``full_results=False``).
     engine, wall_time_s, compile_time_s : how it ran.
     """
@@ -80,7 +81,10 @@ class BatchResult:
         axes = ("agent", "axis")
         dv["final_positions"] = (("run",) + axes, self.final["positions"], {"units": "m"})
         dv["final_velocities"] = (("run",) + axes, self.final["velocities"], {"units": "m/s"})
-        if "angles" in self.final:
+        if "angles" in self.final and np.ndim(self.final["angles"]) == 3:      # quadrotors
+            dv["final_attitude"] = (("run", "agent", "quaternion"), self.final["angles"], {"units": "1"})
+            dv["final_body_rates"] = (("run", "agent", "body_axis"), self.final["angular_velocities"], {"units": "rad/s"})
+        elif "angles" in self.final:
             dv["final_angles"] = (("run", "agent"), self.final["angles"], {"units": "rad"})
             dv["final_angular_velocities"] = (("run", "agent"), self.final["angular_velocities"], {"units": "rad/s"})
         return xr.Dataset(dv, coords={"run": np.arange(N)}, attrs={"engine": self.engine,
@@ -227,8 +231,8 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
             status[q], message[q] = res.status, res.message
             t_final[q] = res.t[-1]
             Y_final[q] = lay.pack(res.positions[-1], res.speeds[-1] if lay.nonholonomic else res.velocities[-1],
-                                  res.angles[-1] if lay.rigid else None,
-                                  res.angular_velocities[-1] if lay.rigid else None,
+                                  (res.attitude if lay.attitude else res.angles)[-1] if lay.rigid else None,
+                                  (res.body_rates if lay.attitude else res.angular_velocities)[-1] if lay.rigid else None,
                                   res.dataset["controller_zt"].values[-1] if lay.m_dynamic else None)
             mp[q], mpt[q] = res.min_pair_distance, res.min_pair_distance_time
             nsteps[q] = res.solver_stats["nsteps"]

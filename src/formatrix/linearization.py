@@ -191,7 +191,9 @@ def target_state(closed_loop: ClosedLoop, t: float = 0.0, shape=None) -> np.ndar
         r = np.asarray(shape, dtype=float)
         v = np.zeros_like(r)
     phi = w = None
-    if cl.plant.rigid_body:
+    if cl.layout.attitude:
+        phi, w = cl.plant.hover_attitude()          # quadrotors: level at the desired yaw
+    elif cl.plant.rigid_body:
         ori = cl.orientation
         if ori.reference is None:
             phi = w = np.zeros(cl.graph.n)
@@ -206,7 +208,9 @@ def _names(cl: ClosedLoop):
     ax = "xyz"[:lay.d] if lay.d <= 3 else [f"q{k}" for k in range(lay.d)]
     lab = [g.label(i) for i in range(g.n)]
     states = [f"{a}_{i}" for i in lab for a in ax] + [f"v{a}_{i}" for i in lab for a in ax]
-    if lay.rigid:
+    if lay.attitude:
+        states += [f"q{c}_{i}" for i in lab for c in "wxyz"] + [f"w{c}_{i}" for i in lab for c in "123"]
+    elif lay.rigid:
         states += [f"phi_{i}" for i in lab] + [f"w_{i}" for i in lab]
     edges = [f"({g.label(int(a))},{g.label(int(b))})" for a, b in g.edges]
     states += [f"zt_{e}" for e in edges][:lay.m_dynamic]

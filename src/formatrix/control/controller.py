@@ -5,7 +5,9 @@
 law applies at that state (:meth:`ClosedLoop.commands`, the one definition), in the units robot
 drivers take: forces [N] (n, d) for point masses, wheel torques [N m] (n, 3) for omni-wheel bases,
 wheel torques [N m] (n, 2) (left, right) for dynamic differential drives and wheel speeds [rad/s]
-(n, 2) for kinematic ones. It keeps the controller's own state between calls: the dynamic formation
+(n, 2) for kinematic ones, collective thrust [N] and body moments [N m] (n, 4) for quadrotors (the
+output of their geometric attitude loop, before the rotor limits; a flight controller's "thrust and
+torques" setpoint). It keeps the controller's own state between calls: the dynamic formation
 law's ``zt``, started on the Casimir leaf at the first step and integrated as ``zt' = F(r) rdot``
 (trapezoid rule) from one measurement to the next, and a kinematic differential drive's commanded
 forward speeds and yaw rates (the dynamic extension of docs/diffdrive.md, integrated from the held
@@ -49,9 +51,10 @@ class Controller:
     Attributes
     ----------
     commands_kind : str
-        ``"forces"`` [N], ``"wheel_torques"`` [N m] or ``"wheel_speeds"`` [rad/s] (the plant's).
+        ``"forces"`` [N], ``"wheel_torques"`` [N m], ``"wheel_speeds"`` [rad/s] or ``"thrust_torques"``
+        [N, N m, N m, N m] (the plant's).
     commands_shape : tuple
-        ``(n, d)``, ``(n, 3)`` (omni bases) or ``(n, 2)`` (differential drives).
+        ``(n, d)``, ``(n, 3)`` (omni bases), ``(n, 2)`` (differential drives) or ``(n, 4)`` (quadrotors).
     engine : str
         ``"numpy"``, ``"jax"`` (the law compiled ahead of time by XLA for one state) or ``"c"``
         (the law as generated C99, compiled by the system compiler: :func:`~formatrix.export_c`).
@@ -62,7 +65,8 @@ class Controller:
         lay = cl.layout
         self._n, self._d = lay.n, lay.d
         self.commands_kind = cl.plant.commands_kind
-        self.commands_shape = (lay.n, 2) if lay.nonholonomic else (lay.n, 3) if cl.plant.rigid_body else (lay.n, lay.d)
+        self.commands_shape = ((lay.n, 2) if lay.nonholonomic else (lay.n, 4) if lay.attitude else
+                               (lay.n, 3) if cl.plant.rigid_body else (lay.n, lay.d))
         if engine is None:
             from ..engines import available
 
@@ -130,15 +134,17 @@ class Controller:
             (n,) [rad] and ``angular_velocities`` (n,) [rad/s]; for differential drives the axle
             centres ``positions`` (n, 2) [m], ``angles`` (n,) [rad] and, for dynamic ones, the forward
             ``speeds`` (n,) [m/s] and yaw rates ``angular_velocities`` (n,) [rad/s] (a kinematic
-            one's are the controller's own; measured ones, if given, start them at the first step).
-            Or give them as keywords.
+            one's are the controller's own; measured ones, if given, start them at the first step);
+            for quadrotors unit quaternions ``angles`` (n, 4) (w, x, y, z) and body rates
+            ``angular_velocities`` (n, 3) [rad/s]. Or give them as keywords.
         positions, velocities, angles, angular_velocities, speeds : arrays
             The same, as keywords.
 
         Returns
         -------
         (n, d) forces [N] (point masses), (n, 3) wheel torques [N m] (omni bases), (n, 2) wheel
-        torques [N m] or wheel speeds [rad/s] (dynamic or kinematic differential drives).
+        torques [N m] or wheel speeds [rad/s] (dynamic or kinematic differential drives), (n, 4)
+        collective thrusts [N] and body moments [N m] (quadrotors).
         """
         keys = ("positions", "velocities", "angles", "angular_velocities", "speeds")
         if measurement is not None:
@@ -221,7 +227,14 @@ class Controller:
         v = self._array(velocities, "velocities", (n, d), "m/s")
         cl = self.closed_loop
         phi = w = None
-        if cl.plant.rigid_body:
+        lay = cl.layout
+        if lay.attitude:
+            if angles is None or angular_velocities is None:
+                raise FormatrixValueError("quadrotors need `angles` (unit quaternions) and `angular_velocities` "
+                                          "(body rates) in the measurement")
+            phi = self._array(angles, "angles", (n,) + lay.attitude, "unit quaternion w, x, y, z")
+            w = self._array(angular_velocities, "angular_velocities", (n,) + lay.rate, "rad/s")
+        elif cl.plant.rigid_body:
             if angles is None or angular_velocities is None:
                 raise FormatrixValueError("omni-wheel bases need `angles` and `angular_velocities` in the measurement")
             phi = self._array(angles, "angles", (n,), "rad")
@@ -236,8 +249,9 @@ def controller(scenario_or_loop, *, engine: str | None = None) -> Controller:
     ----------
     scenario_or_loop : Scenario, Problem or ClosedLoop
         Any team: point masses (commands: forces [N], (n, d)), omni-wheel bases (wheel torques
-        [N m], (n, 3)) or differential drives (wheel torques [N m] or wheel speeds [rad/s], (n, 2));
-        static or dynamic formation law, leader, position or no external control.
+        [N m], (n, 3)), differential drives (wheel torques [N m] or wheel speeds [rad/s], (n, 2)) or
+        quadrotors (collective thrust [N] and body moments [N m], (n, 4)); static or dynamic
+        formation law, leader, position or no external control.
     engine : "jax", "numpy", "c" or None
         None: "jax" (compiled ahead of time) when the JAX extra is installed, else "numpy"; "c":
         the law as generated C99 compiled by the system C compiler (needs JAX and ``cc``).

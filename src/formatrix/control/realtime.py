@@ -30,8 +30,10 @@ __all__ = ["make_torque_law"]
 
 def _closed_loop(scenario_or_loop) -> ClosedLoop:
     cl = closed_loop_of(scenario_or_loop, "make_torque_law")
-    if not cl.plant.rigid_body:
-        raise FormatrixValueError("wheel torques exist for omni-wheel robots only; this team is point masses")
+    if not cl.plant.rigid_body or cl.layout.attitude:
+        raise FormatrixValueError("wheel torques exist for omni-wheel robots only; this team is "
+                                  + ("quadrotors (use fx.controller: thrust and torques)" if cl.plant.rigid_body
+                                     else "point masses"))
     if not cl.plant.holonomic:
         raise FormatrixValueError("make_torque_law takes omni-wheel teams (q = (x, y, phi)); for differential drives "
                                   "use fx.controller, which measures axle centres, headings and forward speeds")

@@ -111,6 +111,9 @@ def simulate_sampled(problem, progress=None) -> Result:
     lay = cl.layout
     from ..control.controller import Controller
 
+    if lay.attitude and dep.noise_angle_deg:
+        raise FormatrixValueError("`noise_angle_deg` is the noise of planar headings; quadrotor attitudes take none "
+                                  "(set it to 0)")
     y, t_end, grid, prog, counters, wall0 = _begin(problem, progress)
     # the dynamic law's zt is the controller's state: the controller alone keeps it (one definition)
     stateful = Controller(cl, engine="numpy") if cl.formation.dynamic else None

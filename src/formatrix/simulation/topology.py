@@ -123,7 +123,8 @@ def simulate_with_changes(problem: Problem, progress=None) -> Result:
             for i in change.fail_agents:
                 y[n * d + d * i:n * d + d * (i + 1)] = 0.0
                 if lay.rigid:
-                    y[2 * n * d + n + i] = 0.0
+                    o, k = 2 * n * d + n * lay.attitude_size, lay.rate_size
+                    y[o + k * i:o + k * (i + 1)] = 0.0
         # the sample at the change shows the state the next segment starts from
         ys[-1] = y.copy()
         cl, t0 = new, t1
