@@ -10,6 +10,7 @@ for a run that stopped early, its status.
 
 * leader control: ``x(t)``, ``y(t)``, ``zt(t)``, ``at(t)``, the plane at 2.5, 10, 30, 60 s;
 * position control: ``|rt|(t)``, ``zt(t)``, ``z(t)``, ``|omega|(t)``, the plane at 4, 10, 30, 80 s;
+* quadrotors: thrust per robot against the limits, attitude error (their altitude: every team in space);
 * every run: energies and the Lyapunov function; differential drives: the wheel speeds (and
   torques) against their limits.
 
@@ -48,6 +49,8 @@ __all__ = [
     "plot_energies",
     "plot_lyapunov",
     "plot_plane",
+    "plot_thrust",
+    "plot_attitude_error",
     "plot_slowest_mode",
     "plot_sampled_commands",
     "plot_wheel_speeds",
@@ -674,6 +677,66 @@ def plot_lyapunov(result, *, log: bool = True) -> Figure:
     return fig
 
 
+# ---------------------------------------------------------------------- quadrotors
+def _quadrotor_run(result, what):
+    if "rotor_thrusts" not in result.dataset:
+        raise FormatrixValueError(f"the {what} figure needs a quadrotor run; this run's plant is "
+                                  f"{result.dataset.attrs.get('plant', '?')!r}")
+
+
+@_styled
+def plot_thrust(result) -> Figure:
+    """Quadrotors: the collective thrust of each robot [N] against its weight and the limit
+    ``4 f_max``, and below it the largest and smallest rotor thrust of each robot [N] against
+    the rotor limits ``f_min``, ``f_max`` (the thrusts the plant applies, after clipping)."""
+    _quadrotor_run(result, "thrust")
+    ds = result.dataset
+    fig = Figure(figsize=(6.4, 5.2), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax, ax2 = fig.subplots(2, 1, sharex=True)
+    t, rotors = result.t, ds["rotor_thrusts"].values
+    fmax, fmin, weight = (ds[k].values for k in ("max_thrust", "min_thrust", "weight"))
+    for i, name in enumerate(result.agent_names):
+        ax.plot(t, rotors[:, i].sum(axis=-1), color=agent_color(i), label=f"agent {name}")
+        ax2.plot(t, rotors[:, i].max(axis=-1), color=agent_color(i), lw=1.1)
+        ax2.plot(t, rotors[:, i].min(axis=-1), color=agent_color(i), lw=1.1, ls="--")
+    ax.axhline(float(np.max(4 * fmax)), color="tab:red", lw=1.0, ls="-.", label=r"limit $4 f_{max}$")
+    ax.axhline(float(np.mean(weight)), color="k", lw=0.9, ls=":", label="weight $m g$")
+    ax.set_ylim(0.0, 1.08 * float(np.max(4 * fmax)))
+    ax.set_ylabel("collective thrust $f$ [N]")
+    ax.set_title(_title(result, "thrust per robot"))
+    ax2.axhline(float(np.max(fmax)), color="tab:red", lw=1.0, ls="-.", label=r"rotor limits $f_{min}$, $f_{max}$")
+    ax2.axhline(float(np.min(fmin)), color="tab:red", lw=1.0, ls="-.")
+    ax2.plot([], [], color="0.3", lw=1.1, label="largest rotor")
+    ax2.plot([], [], color="0.3", lw=1.1, ls="--", label="smallest rotor")
+    span = float(np.max(fmax) - np.min(fmin))
+    ax2.set_ylim(float(np.min(fmin)) - 0.04 * span, float(np.max(fmax)) + 0.04 * span)
+    ax2.set_ylabel("rotor thrust $f_i$ [N]")
+    _time_axis(ax2, result)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    fig.legend(h1 + h2, l1 + l2, loc="outside right center", handlelength=1.8)
+    return fig
+
+
+@_styled
+def plot_attitude_error(result, *, log: bool = True) -> Figure:
+    """Quadrotors: the angle [deg] of ``R_d^T R`` per robot, from the attitude the geometric loop
+    asks for (the commanded force's direction, the desired yaw) to the robot's attitude."""
+    _quadrotor_run(result, "attitude error")
+    fig, ax = _figure()
+    err = np.degrees(result.attitude_error)
+    for i, name in enumerate(result.agent_names):
+        ax.plot(result.t, err[:, i], color=agent_color(i), label=f"agent {name}")
+    if log:
+        _log_floor(ax, err, decades=8.0)
+    _time_axis(ax, result)
+    ax.set_ylabel(r"attitude error $\angle(R_d^T R)$ [deg]")
+    ax.set_title(_title(result, "attitude error of the inner loop"))
+    _legend(fig, ax)
+    return fig
+
+
 # ---------------------------------------------------------------------- the plane
 class _Plane:
     """The artists of one plane view; :meth:`update` moves them to sample ``k`` (reused by
@@ -998,8 +1061,9 @@ def write_figures(result, folder, *, kind: str | None = None, dpi: int = 150) ->
     ``position_error_norm.png``, ``distance_errors.png``, ``distances.png``,
     ``omega_norm.png`` (position); ``distance_errors.png``, ``distances.png`` (formation);
     then ``plane_t=<t>s.png`` per snapshot time inside the run (planar teams; a team in space gets
-    ``altitude.png`` and ``space_t=<t>s.png``, :mod:`formatrix.plots3d`), ``energies.png`` and
-    ``lyapunov.png`` for every run. A stopped run gets the same set (status in the titles).
+    ``altitude.png`` and ``space_t=<t>s.png``, :mod:`formatrix.plots3d`), ``thrust.png`` and
+    ``attitude_error.png`` (quadrotors), ``energies.png`` and ``lyapunov.png`` for every run. A
+    stopped run gets the same set (status in the titles).
     """
     kind = result.controller if kind is None else kind
     if kind not in _KINDS:
@@ -1033,6 +1097,8 @@ def write_figures(result, folder, *, kind: str | None = None, dpi: int = 150) ->
     for s in (_snapshot_times(result, kind) if planar else ()):
         if s <= t_last + 1e-9 and s >= result.t[0] - 1e-9:
             jobs.append((f"plane_t={_fmt_time(s)}s", lambda s=s: plot_plane(result, s)))
+    if "rotor_thrusts" in result.dataset:        # quadrotors (their altitude: plots3d.plot_altitude)
+        jobs += [("thrust", lambda: plot_thrust(result)), ("attitude_error", lambda: plot_attitude_error(result))]
     jobs += [("energies", lambda: plot_energies(result)), ("lyapunov", lambda: plot_lyapunov(result))]
     if "sampled_commands" in result.dataset:
         jobs.append(("sampled_commands", lambda: plot_sampled_commands(result)))

@@ -268,10 +268,17 @@ class Scenario:
         ini = pr.initial
         init = {"positions": np.asarray(ini.positions, dtype=float).tolist(),
                 "velocities": np.asarray(ini.velocities, dtype=float).tolist()}
-        if ini.angles is not None:
-            init["angles_deg"] = np.degrees(np.asarray(ini.angles, dtype=float)).tolist()
-        if ini.angular_velocities is not None:
-            init["angular_velocities"] = np.asarray(ini.angular_velocities, dtype=float).tolist()
+        if pr.closed_loop.layout.attitude:
+            # quadrotors: the file's own Euler angles and rates (a quaternion written back as angles
+            # would not load back bit for bit); absent ones default to level and at rest again
+            for key in ("attitude_deg", "body_rates"):
+                if key in self.config.get("initial", {}):
+                    init[key] = self.config["initial"][key]
+        else:
+            if ini.angles is not None:
+                init["angles_deg"] = np.degrees(np.asarray(ini.angles, dtype=float)).tolist()
+            if ini.angular_velocities is not None:
+                init["angular_velocities"] = np.asarray(ini.angular_velocities, dtype=float).tolist()
         if ini.zt is not None:
             init["zt"] = np.asarray(ini.zt, dtype=float).tolist()
         doc["initial"] = init
