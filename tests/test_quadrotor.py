@@ -224,3 +224,36 @@ def test_controller_alone_gives_thrust_and_torques():
         ctl.step(0.1, positions=r0, velocities=v, angles=np.zeros(3), angular_velocities=w)
     with pytest.raises(fx.FormatrixValueError, match="wheel torques exist for omni-wheel robots only; this team is quadrotors"):
         fx.make_torque_law(cl)
+
+
+def _within_limits(res):
+    ds = res.dataset
+    thr = res.rotor_thrusts
+    return bool(np.all(thr <= ds["max_thrust"].values[None, :, None]) and
+                np.all(thr >= ds["min_thrust"].values[None, :, None]))
+
+
+@pytest.mark.slow
+def test_uav_octahedron_leader_converges_within_the_rotor_limits():
+    """Six Crazyflies from the built-in loose cluster, the leader's reference held at the helix's start."""
+    sc = fx.load_scenario("uav-octahedron-leader", overrides={
+        "simulation": {"t_end": 20.0, "rtol": 1e-6, "atol": 1e-8, "output_dt": 0.05},
+        "controller": {"leader": {"reference": {"turns": 0.0, "climb": 0.0}}}})
+    res = fx.simulate(sc)
+    assert res.success, res.message
+    assert np.abs(res.distance_errors[-1]).max() < 1e-2 and np.abs(res.leader_error[-1]).max() < 1e-2
+    assert res.min_pair_distance > 0.5 and _within_limits(res)
+    assert np.radians(30.0) < res.attitude_error[0].max() and res.attitude_error[-1].max() < 1e-3
+    np.testing.assert_allclose(res.thrust[-1].sum(), 6 * CRAZYFLIE2["mass"] * GRAVITY, rtol=1e-3)   # hovering
+
+
+@pytest.mark.slow
+def test_uav_cube_position_tracks_the_moving_vrs_within_the_rotor_limits():
+    sc = fx.load_scenario("uav-cube-position", overrides={"simulation": {"t_end": 10.0, "rtol": 1e-6, "atol": 1e-8,
+                                                                            "output_dt": 0.05}})
+    res = fx.simulate(sc)
+    assert res.success, res.message
+    assert res.position_error_norm[0] > 3.0 and res.position_error_norm[-1] < 2e-3      # while the VRS moves
+    assert res.min_pair_distance > 1.0 and _within_limits(res)
+    assert res.attitude_error[-1].max() < 1e-3
+    assert np.any(res.rotor_thrusts[0] == 0.0) or np.any(res.rotor_thrusts[0] == 0.15)       # the start saturates
