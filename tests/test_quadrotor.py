@@ -257,3 +257,15 @@ def test_uav_cube_position_tracks_the_moving_vrs_within_the_rotor_limits():
     assert res.min_pair_distance > 1.0 and _within_limits(res)
     assert res.attitude_error[-1].max() < 1e-3
     assert np.any(res.rotor_thrusts[0] == 0.0) or np.any(res.rotor_thrusts[0] == 0.15)       # the start saturates
+
+
+def test_summary_reports_the_rotor_limits():
+    from formatrix.analysis import summary
+
+    cl, r0 = _team(2)
+    ini = fx.InitialState(positions=r0, velocities=np.zeros((2, 3)),
+                          angles=quaternion_from_euler(np.array([np.radians(60.0), 0.0]), 0.0, 0.0))
+    res = fx.simulate(fx.Problem(closed_loop=cl, initial=ini, t_end=0.5, solver=fx.SolverOptions(output_dt=0.01)))
+    s = summary(res)
+    assert s["rotor_thrusts_within_limits"] and s["min_rotor_thrust"] == 0.0 and s["max_rotor_thrust"] <= 0.15
+    assert 0.0 < s["time_at_rotor_limits"] < 0.5 and s["final_max_attitude_error"] < 0.05

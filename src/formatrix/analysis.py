@@ -65,7 +65,9 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
     distance to the shape placed at a*, which catches a mirrored formation),
     ``min_rho_margin`` and ``rho_condition_violated_until_s`` (position control: the
     condition rho > |F^T f| of Proposition 6), ``final_max_speed``, ``final_kinetic_energy``,
-    ``final_max_abs_angle_error``,
+    ``final_max_abs_angle_error``, for quadrotors ``max_rotor_thrust`` / ``min_rotor_thrust`` [N],
+    ``rotor_thrusts_within_limits``, ``time_at_rotor_limits`` [s] (some rotor at a limit) and
+    ``final_max_attitude_error`` [rad],
     ``max_power_balance_residual``, ``lyapunov_max_increase``, ``events``, ``topology_changes`` (time [s],
     change, needed, rigid, minimally_rigid, ok, repair: agent pairs or None, reason), ``solver``
     (method, rtol, atol, nfev, nsteps) and ``wall_time_s``. Units and meanings: the table
@@ -103,6 +105,15 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
     }
     if "angle_error" in ds:
         out["final_max_abs_angle_error"] = float(np.max(np.abs(ds["angle_error"].values[-1])))
+    if "rotor_thrusts" in ds:
+        # quadrotors: the rotor thrusts the plant applied against their limits, and the attitude loop's error
+        thr = ds["rotor_thrusts"].values
+        hi, lo = ds["max_thrust"].values[None, :, None], ds["min_thrust"].values[None, :, None]
+        at_limit = np.any((thr >= hi) | (thr <= lo), axis=(1, 2))
+        out.update(max_rotor_thrust=float(thr.max()), min_rotor_thrust=float(thr.min()),
+                   rotor_thrusts_within_limits=bool(np.all((thr <= hi) & (thr >= lo))),
+                   time_at_rotor_limits=float(np.sum(np.diff(t)[at_limit[:-1]])) if t.size > 1 else 0.0,
+                   final_max_attitude_error=float(np.max(ds["attitude_error"].values[-1])))
     if result.controller == "leader":
         at = result.leader_error[-1]
         d = result.positions.shape[2]

@@ -563,6 +563,8 @@ _CAPTIONS = {
     "distance_errors": "distance errors z̃", "distances": "distances z", "leader_error": "leader error ã",
     "position_error_norm": "position error norm |r̃|", "omega_norm": "sliding term |ω|",
     "energies": "energies", "lyapunov": "Lyapunov function and power balance residual",
+    "altitude": "altitude z of every agent", "thrust": "thrust per quadrotor against the rotor limits",
+    "attitude_error": "attitude error of the quadrotors' inner loop",
 }
 
 _CSS = """
