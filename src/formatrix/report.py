@@ -245,7 +245,8 @@ def space_claims(name: str, result) -> list[Claim]:
     """The claims checked for a run in space (leader or position control, ``docs/leader3d.md``):
     the team converges to the desired formation (leader control: the shape placed at a*; position
     control: the VRS points) within :data:`SPACE_FORMATION_M`, the distances reach z*, and no two
-    agents come closer than :data:`SPACE_MIN_DISTANCE_M` (min pair distance over the run).
+    agents come closer than :data:`SPACE_MIN_DISTANCE_M` (min pair distance over the run); for
+    quadrotors, the rotor thrusts the plant applied stay within their limits.
 
     Parameters
     ----------
@@ -280,6 +281,12 @@ def space_claims(name: str, result) -> list[Claim]:
     add("no two agents come close (min pair distance)",
         f"min distance over all pairs {dmin:.3f} m at t = {tmin:.4g} s (need ≥ {SPACE_MIN_DISTANCE_M:g} m)",
         dmin >= SPACE_MIN_DISTANCE_M)
+    if "rotor_thrusts_within_limits" in s:
+        ds = result.dataset
+        lo, hi = float(np.min(ds["min_thrust"].values)), float(np.max(ds["max_thrust"].values))
+        add("the rotor thrusts stay within their limits (quadrotors)",
+            f"rotor thrusts {s['min_rotor_thrust']:.4g} to {s['max_rotor_thrust']:.4g} N (limits {lo:g} to {hi:g} N), "
+            f"some rotor at a limit for {s['time_at_rotor_limits']:.3g} s", s["rotor_thrusts_within_limits"])
     return rows
 
 
@@ -563,7 +570,7 @@ _CAPTIONS = {
     "distance_errors": "distance errors z̃", "distances": "distances z", "leader_error": "leader error ã",
     "position_error_norm": "position error norm |r̃|", "omega_norm": "sliding term |ω|",
     "energies": "energies", "lyapunov": "Lyapunov function and power balance residual",
-    "altitude": "altitude z of every agent", "thrust": "thrust per quadrotor against the rotor limits",
+    "thrust": "thrust per quadrotor against the rotor limits",
     "attitude_error": "attitude error of the quadrotors' inner loop",
 }
 
