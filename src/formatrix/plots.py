@@ -622,8 +622,10 @@ def plot_energies(result, *, log: bool = True) -> Figure:
     ax.plot(t, result.spring_energy, color="tab:green", ls="--", label=r"springs $H_c(\tilde z)$")
     ax.plot(t, W, color="k", label="total $W$")
     if "rotational_energy" in result.dataset:
+        quad = "body_rates" in result.dataset
         ax.plot(t, result.dataset["rotational_energy"].values, color="0.55", ls=":", lw=1.2,
-                label=r"rotational $\frac{1}{2}\dot\varphi^T I \dot\varphi$")
+                label=r"rotational $\frac{1}{2}\Omega^T J \Omega$" if quad else
+                r"rotational $\frac{1}{2}\dot\varphi^T I \dot\varphi$")
     if log:
         _log_floor(ax, W)
     else:
