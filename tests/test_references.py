@@ -39,3 +39,16 @@ def test_bad_waypoints():
         fx.WaypointSpline(times=[0, 0], points=[[0, 0], [1, 1]])
     with pytest.raises(fx.FormatrixValueError, match="one row per time"):
         fx.WaypointSpline(times=[0, 1, 2], points=[[0, 0], [1, 1]])
+
+
+def test_waypoint_spline_in_jax_is_numpys_piece_by_piece():
+    # JAX evaluates a short spline piece by piece (no searchsorted / take: the batch-last engine keeps
+    # every primitive); at the knots, between them and beyond the ends it is the numpy spline
+    jax = pytest.importorskip("jax")
+    from formatrix.engines import jax_engine  # noqa: F401  (float64)
+
+    ref = fx.WaypointSpline(times=[0.0, 15.0, 30.0, 40.0],
+                            points=[[-4.0, 2.0, 2.5], [0.0, 4.0, 4.0], [4.0, 0.0, 5.0], [5.0, -2.0, 4.0]])
+    t = np.concatenate([np.linspace(-2.0, 42.0, 221), ref.times])
+    for a, b in zip(ref.evaluate(t), jax.jit(ref.evaluate)(jax.numpy.asarray(t))):
+        np.testing.assert_allclose(np.asarray(b), a, rtol=1e-13, atol=1e-13 * np.abs(a).max())

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.interpolate import PPoly, make_interp_spline
 
 from . import _validate
-from ._backend import as_float, namespace, pytree, stack
+from ._backend import as_float, is_numpy, namespace, pytree, stack
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
 __all__ = ["Reference", "ConstantReference", "PaperPath", "HelixPath", "WaypointSpline", "StackedReference"]
@@ -230,6 +230,10 @@ class HelixPath(Reference):
                 "climb": self.climb, "phase_deg": self.phase_deg, "duration": self.duration}
 
 
+#: Splines with up to this many pieces are evaluated piece by piece in JAX (see WaypointSpline).
+UNROLL_PIECES = 32
+
+
 @pytree(data=("_breaks", "_coefficients"), static=("times", "points"))
 @dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class WaypointSpline(Reference):
@@ -286,6 +290,8 @@ class WaypointSpline(Reference):
         shape = tuple(t.shape)
         tf = xp.reshape(t, (-1,))
         tc = xp.minimum(xp.maximum(tf, self.times[0]), self.times[-1])
+        if not is_numpy(tc) and x.shape[0] - 1 <= UNROLL_PIECES:
+            return self._evaluate_unrolled(xp, tf, tc, shape)
         i = xp.minimum(xp.maximum(xp.searchsorted(x, tc, side="right") - 1, 0), x.shape[0] - 2)
         h = (tc - xp.take(x, i, axis=0))[:, None]
         # at and beyond the end waypoints the spline is at rest: its derivatives are exactly 0
@@ -298,6 +304,27 @@ class WaypointSpline(Reference):
             acc = acc if q == 0 else xp.where(inside, acc, 0.0)
             outs.append(xp.reshape(acc, shape + (C.shape[-1],)))
         return tuple(outs)
+
+    def _evaluate_unrolled(self, xp, tf, tc, shape):
+        """:meth:`evaluate` for JAX with few pieces: each piece's polynomial where t lies in it, summed
+        (only elementwise operations: no search, no gather, so the batch-last engine keeps every
+        primitive; ``searchsorted`` and ``take`` would go through vmap)."""
+        x, C = self._breaks, self._coefficients
+        w = x.shape[0]
+        inside = ((tf > self.times[0]) & (tf < self.times[-1]))[:, None]
+        outs = [0.0, 0.0, 0.0]
+        for k in range(w - 1):
+            # piece k holds x[k] <= t < x[k+1] (the last piece also its right end), as searchsorted - 1
+            conds = ([tc >= x[k]] if k > 0 else []) + ([tc < x[k + 1]] if k < w - 2 else [])
+            mask = (conds[0] & conds[1] if len(conds) == 2 else conds[0] if conds else tc == tc)[:, None]
+            h = (tc - x[k])[:, None]
+            for q in range(3):
+                acc = C[q, 0, k] + 0.0 * h
+                for p in range(1, C.shape[1]):
+                    acc = acc * h + C[q, p, k]
+                outs[q] = outs[q] + xp.where(mask, acc, 0.0)
+        return tuple(xp.reshape(o if q == 0 else xp.where(inside, o, 0.0), shape + (C.shape[-1],))
+                     for q, o in enumerate(outs))
 
     def params(self) -> dict:
         return {"type": "waypoints", "times": self.times.tolist(), "points": self.points.tolist()}
