@@ -360,7 +360,16 @@ class Quadrotor(_Holonomic):
         J = _per_axis(p["inertia"], "inertia", _count(n, "n", 1), "kg m^2")
         KP = _per_axis(CRAZYFLIE2["KP"] if KP is None else KP, "KP", n, "1/s^2")
         KD = _per_axis(CRAZYFLIE2["KD"] if KD is None else KD, "KD", n, "1/s")
-        return cls(**p, attitude=AttitudeControl(kR=J * KP, kOmega=J * KD, yaw=yaw, n=n), n=n)
+        gains = {}
+        for name, per_inertia, unit in (("KP", KP, "N m/rad"), ("KD", KD, "N m s/rad")):
+            k = J * per_inertia
+            bad = ~(np.isfinite(k) & (k > 0))
+            if np.any(bad):
+                i = tuple(int(v) for v in np.argwhere(bad)[0])
+                raise FormatrixValueError(f"`{name}` = {per_inertia[i]:g} at index {i} times the inertia J = {J[i]:g} kg m^2 "
+                                          f"is no positive finite gain ({k[i]:g} {unit})")
+            gains[name] = k
+        return cls(**p, attitude=AttitudeControl(kR=gains["KP"], kOmega=gains["KD"], yaw=yaw, n=n), n=n)
 
     @property
     def translational_mass(self) -> np.ndarray:
