@@ -269,7 +269,9 @@ def test_summary_reports_the_rotor_limits():
     s = summary(res)
     assert s["rotor_thrusts_within_limits"] and s["min_rotor_thrust"] == 0.0 and s["max_rotor_thrust"] <= 0.15
     assert 0.0 < s["time_at_rotor_limits"] < 0.5 and s["final_max_attitude_error"] < 0.05
-    from formatrix.report import space_claims
+    from formatrix.report import SUMMARY_LABELS, space_claims
+
+    assert set(s) <= set(SUMMARY_LABELS)                   # every key labelled for the report
 
     row = [c for c in space_claims("two", res) if "rotor thrusts" in c.claim]
     assert len(row) == 1 and row[0].holds and "limits 0 to 0.15 N" in row[0].measured
