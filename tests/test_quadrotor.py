@@ -275,3 +275,13 @@ def test_summary_reports_the_rotor_limits():
 
     row = [c for c in space_claims("two", res) if "rotor thrusts" in c.claim]
     assert len(row) == 1 and row[0].holds and "limits 0 to 0.15 N" in row[0].measured
+
+
+def test_c_export_of_the_quadrotor_law_is_the_numpy_law():
+    pytest.importorskip("jax")
+    cl, r0 = _team(2)
+    ctl = fx.controller(cl, engine="c")
+    q = quaternion_from_euler(np.array([0.3, -0.2]), np.array([0.1, 0.4]), np.array([0.0, 1.0]))
+    w, v = np.array([[0.5, -1.0, 0.2], [0.0, 0.3, -0.4]]), np.full((2, 3), 0.1)
+    out = ctl.step(0.0, positions=1.1 * r0, velocities=v, angles=q, angular_velocities=w)
+    np.testing.assert_allclose(out, cl.commands(0.0, cl.initial_state(1.1 * r0, v, q, w)), rtol=1e-12, atol=1e-15)

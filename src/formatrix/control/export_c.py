@@ -720,7 +720,11 @@ def generate_c(scenario_or_loop, *, prefix: str | None = None) -> CCode:
     blocks = [(nm, sh, u, lab) for nm, sh, u, lab in (
         ("positions", shapes[0], "m", xyz),
         ("velocities", shapes[1], "m/s", ["v" + c for c in xyz] if len(shapes[1]) == 2 else ["v"]),
-        ("angles", shapes[2], "rad", ["phi"]), ("angular_velocities", shapes[3], "rad/s", ["omega"])) if sh is not None]
+        # headings (n,) and turn rates, or a quadrotor's quaternions (n, 4) and body rates (n, 3)
+        ("angles", shapes[2], "rad" if shapes[2] is None or len(shapes[2]) == 1 else "1",
+         ["phi"] if shapes[2] is None or len(shapes[2]) == 1 else ["qw", "qx", "qy", "qz"]),
+        ("angular_velocities", shapes[3], "rad/s",
+         ["omega"] if shapes[3] is None or len(shapes[3]) == 1 else ["wx", "wy", "wz"])) if sh is not None]
 
     g = _Graph()
     # parameters: one named constant per pytree leaf
