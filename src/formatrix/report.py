@@ -245,7 +245,8 @@ def space_claims(name: str, result) -> list[Claim]:
     """The claims checked for a run in space (leader or position control, ``docs/leader3d.md``):
     the team converges to the desired formation (leader control: the shape placed at a*; position
     control: the VRS points) within :data:`SPACE_FORMATION_M`, the distances reach z*, and no two
-    agents come closer than :data:`SPACE_MIN_DISTANCE_M` (min pair distance over the run).
+    agents come closer than :data:`SPACE_MIN_DISTANCE_M` (min pair distance over the run); for
+    quadrotors, the rotor thrusts the plant applied stay within their limits.
 
     Parameters
     ----------
@@ -280,6 +281,12 @@ def space_claims(name: str, result) -> list[Claim]:
     add("no two agents come close (min pair distance)",
         f"min distance over all pairs {dmin:.3f} m at t = {tmin:.4g} s (need ≥ {SPACE_MIN_DISTANCE_M:g} m)",
         dmin >= SPACE_MIN_DISTANCE_M)
+    if "rotor_thrusts_within_limits" in s:
+        ds = result.dataset
+        lo, hi = float(np.min(ds["min_thrust"].values)), float(np.max(ds["max_thrust"].values))
+        add("the rotor thrusts stay within their limits (quadrotors)",
+            f"rotor thrusts {s['min_rotor_thrust']:.4g} to {s['max_rotor_thrust']:.4g} N (limits {lo:g} to {hi:g} N), "
+            f"some rotor at a limit for {s['time_at_rotor_limits']:.3g} s", s["rotor_thrusts_within_limits"])
     return rows
 
 
@@ -306,6 +313,11 @@ PARAMETER_LABELS = {
     "agents.max_wheel_torque": ("robots", "wheel-torque limit", "N m"),
     "agents.saturation": ("robots", "wheel limits enforced", None),
     "agents.radius": ("robots", "body radius", "m"),
+    "agents.inertia": ("robots", "quadrotor inertia J1, J2, J3", "kg m²"),
+    "agents.thrust_coefficient": ("robots", "rotor thrust coefficient k_F", "N s²/rad²"),
+    "agents.torque_coefficient": ("robots", "rotor drag-torque coefficient k_M", "N m s²/rad²"),
+    "agents.max_thrust": ("robots", "largest rotor thrust", "N"),
+    "agents.min_thrust": ("robots", "smallest rotor thrust", "N"),
     "shape.positions": ("formation", "target shape r*", "m"),
     "shape.generator": ("formation", "target shape generator", None),
     "shape.rows": ("formation", "lattice rows", "1"),
@@ -368,6 +380,8 @@ PARAMETER_LABELS = {
     "initial.angles_deg": ("initial state", "headings φ(0)", "deg"),
     "initial.angular_velocities": ("initial state", "angular velocities φ̇(0)", "rad/s"),
     "initial.zt": ("initial state", "ECB states z̃(0)", "m"),
+    "initial.attitude_deg": ("initial state", "quadrotor roll, pitch, yaw (Z-Y-X)", "deg"),
+    "initial.body_rates": ("initial state", "quadrotor body rates Ω(0)", "rad/s"),
     "simulation.t_end": ("solver", "horizon t_end", "s"),
     "simulation.method": ("solver", "integrator", None),
     "simulation.rtol": ("solver", "relative tolerance rtol", "1"),
@@ -407,6 +421,11 @@ SUMMARY_LABELS = {
     "events": ("events", None), "topology_changes": ("topology changes", None),
     "solver": ("solver", None), "wall_time_s": ("simulation wall time", "s"),
     "final_max_abs_angle_error": ("final largest heading error |φ̃|", "rad"),
+    "max_rotor_thrust": ("largest rotor thrust (quadrotors)", "N"),
+    "min_rotor_thrust": ("smallest rotor thrust (quadrotors)", "N"),
+    "rotor_thrusts_within_limits": ("rotor thrusts within their limits", None),
+    "time_at_rotor_limits": ("time with some rotor at a limit", "s"),
+    "final_max_attitude_error": ("final largest attitude error ∠(R_dᵀR)", "rad"),
     "final_formation_error": ("final distance to the shape placed at a*", "m"),
     "min_rho_margin": ("smallest margin ρ − ‖Fᵀf‖", "N"),
     "rho_condition_violated_until_s": ("ρ > ‖Fᵀf‖ violated until", "s"),
@@ -563,6 +582,8 @@ _CAPTIONS = {
     "distance_errors": "distance errors z̃", "distances": "distances z", "leader_error": "leader error ã",
     "position_error_norm": "position error norm |r̃|", "omega_norm": "sliding term |ω|",
     "energies": "energies", "lyapunov": "Lyapunov function and power balance residual",
+    "thrust": "thrust per quadrotor against the rotor limits",
+    "attitude_error": "attitude error of the quadrotors' inner loop",
 }
 
 _CSS = """
