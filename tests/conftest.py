@@ -77,19 +77,3 @@ def position_result(short_paper_results):
 @pytest.fixture(scope="session")
 def no_omega_result(short_paper_results):
     return short_paper_results["paper-position-no-omega"]
-
-
-@pytest.hookimpl(tryfirst=True)       # before pytest-xdist reads the groups off the markers
-def pytest_collection_modifyitems(config, items):
-    """Keep each module whose module-scoped fixtures run simulations on one pytest-xdist worker.
-
-    ``make test`` runs the suite on every core (``-n auto --dist loadgroup``); a module-scoped
-    fixture (``formatrix reproduce`` in test_paper.py, say) would otherwise run once on every
-    worker that takes one of the module's tests. Tests without such a fixture are spread freely.
-    """
-    for item in items:
-        info = getattr(item, "_fixtureinfo", None)
-        if info is None:
-            continue
-        if any(fd.scope == "module" for defs in info.name2fixturedefs.values() for fd in defs):
-            item.add_marker(pytest.mark.xdist_group(item.module.__name__))

@@ -23,7 +23,7 @@ LAYERS = [
     {"closedloop", "_literal"},
     {"simulation", "engines", "batch", "control"},
     {"scenarios"},
-    {"analysis", "linearization", "margins", "plots", "plots3d", "animation", "report", "bondgraph", "studies"},
+    {"analysis", "linearization", "margins", "plots", "plots3d", "animation", "report", "bondgraph", "studies", "drives"},
     {"cli"},
 ]
 RANK = {name: k for k, layer in enumerate(LAYERS) for name in layer}

@@ -211,3 +211,24 @@ def test_figures_draw_the_differential_drives(tmp_path):
     np.testing.assert_allclose(np.linalg.norm(np.diff(wheels.get_segments()[0], axis=0)), 2 * 0.033)
     with pytest.raises(fx.FormatrixValueError, match="no differential-drive"):
         fp.plot_wheel_speeds(fx.simulate(fx.load_scenario("paper-leader", overrides={"simulation": {"t_end": 0.2}})))
+
+
+def test_reproduce_section_compares_differential_drives_with_omni_bases(tmp_path):
+    """``formatrix reproduce``'s differential-drive section: both diff-drive paper scenarios run and
+    compared with the omni runs saved beside them (short horizons here)."""
+    import json
+
+    from formatrix.cli import _Reporter, drive_section
+
+    short = {"simulation": {"t_end": 1.0}}
+    for name in ("paper-leader", "paper-position"):
+        (tmp_path / name).mkdir()
+        fx.simulate(fx.load_scenario(name, overrides=short).problem).save(tmp_path / name / "result.nc")
+    entry = drive_section(str(tmp_path), str(tmp_path / "diffdrive"), _Reporter(True), short)
+    assert [c.scenario for c in entry.claims] == ["paper-leader-diffdrive", "paper-position-diffdrive"]
+    assert all(not c.holds for c in entry.claims)              # 1 s is too short to converge
+    table = json.loads((tmp_path / "diffdrive" / "comparison.json").read_text())["runs"]
+    assert set(table) == {"paper-leader", "paper-leader-diffdrive", "paper-position", "paper-position-diffdrive"}
+    for row in table.values():
+        assert row["time_to_converge_s"] is None and row["peak_wheel_speed_rad_s"] > 0
+    assert (tmp_path / "diffdrive" / "comparison.png").stat().st_size > 0

@@ -4,7 +4,7 @@
     formatrix show SCENARIO|FILE [--toml]
     formatrix new FILE.toml [--from SCENARIO|FILE] [--force]
     formatrix run SCENARIO|FILE --out DIR [--force] [--no-animation] [--t-end T]
-    formatrix reproduce --out DIR [--force] [--no-animation] [--jobs N]
+    formatrix reproduce --out DIR [--force] [--no-animation] [--no-diffdrive] [--jobs N]
     formatrix bondgraph SCENARIO|FILE --out DIR [--force]
     formatrix margins SCENARIO|FILE --out DIR [--factors LIST] [--resolution R] [--t-end T]
     formatrix export-c SCENARIO|FILE --out DIR [--prefix NAME] [--force]
@@ -436,6 +436,52 @@ def paper_study(folder, rep, runs: int, *, t_end: float | None = None, workers: 
     return entry
 
 
+def drive_section(out: str, folder: str, rep, overrides: dict | None = None):
+    """The differential-drive section of ``formatrix reproduce``: ``paper-leader-diffdrive`` and
+    ``paper-position-diffdrive`` run (numpy) and compared with the omni runs saved in ``out``
+    (``docs/diffdrive.md``); their results, ``comparison.json`` and ``comparison.png`` in
+    ``folder``; returns the report entry."""
+    from .drives import TOLERANCE_M, drive_metrics, plot_drive_comparison
+    from .report import Claim, ReportEntry
+    from .scenarios import load_scenario
+    from .simulation import Result, simulate
+
+    os.makedirs(folder, exist_ok=True)
+    pairs, claims, table = [], [], {}
+    for omni_name in ("paper-leader", "paper-position"):
+        name = f"{omni_name}-diffdrive"
+        omni = Result.load(os.path.join(out, omni_name, "result.nc"))
+        omni_row = drive_metrics(omni, load_scenario(omni_name, overrides=overrides).problem.closed_loop.plant)
+        sc = load_scenario(name, overrides=overrides)
+        rep.info(f"formatrix: {name}: simulating {sc.problem.t_end:g} s (numpy engine)")
+        res = simulate(sc.problem)
+        res.save(os.path.join(folder, f"{name}.nc"))
+        row = drive_metrics(res, sc.problem.closed_loop.plant)
+        table[omni_name], table[name] = omni_row, row
+
+        def conv(r):
+            return "not within the run" if r["time_to_converge_s"] is None else f"{r['time_to_converge_s']:.3g} s"
+        measured = (f"converged (max |z̃| and the controller's error < {TOLERANCE_M:g}) at {conv(row)} (omni {conv(omni_row)}); "
+                    f"final max |z̃| {row['final_formation_error_m']:.2g} m (omni {omni_row['final_formation_error_m']:.2g} m); "
+                    f"peak wheel speed {row['peak_wheel_speed_rad_s']:.3g} rad/s (omni {omni_row['peak_wheel_speed_rad_s']:.3g} rad/s); "
+                    f"min pair distance {row['min_pair_distance_m']:.3f} m")
+        claims.append(Claim(name, f"the {omni_name} scenario converges with differential-drive bases", measured,
+                            res.success and row["time_to_converge_s"] is not None))
+        pairs.append((omni_name, omni, res))
+    fig = plot_drive_comparison(pairs)
+    png = os.path.join(folder, "comparison.png")
+    fig.savefig(png, dpi=110)
+    with open(os.path.join(folder, "comparison.json"), "w") as f:
+        json.dump({"tolerance_m": TOLERANCE_M, "runs": table}, f, indent=1)
+        f.write("\n")
+    return ReportEntry("diffdrive", "Differential drives against omni-wheel bases",
+                       "The paper's two scenarios with differential-drive bases: the formation laws act on each "
+                       "robot's hand point, feedback-linearised (docs/diffdrive.md).",
+                       figures=(png,), claims=tuple(claims),
+                       links=tuple((f"{n}.nc", f"{os.path.basename(folder)}/{n}.nc") for n in
+                                   ("paper-leader-diffdrive", "paper-position-diffdrive")))
+
+
 def _cmd_reproduce(args, rep):
     from .report import write_report
 
@@ -460,6 +506,8 @@ def _cmd_reproduce(args, rep):
                 done = list(pool.map(_reproduce_one, *zip(*work)))
         entries = [entry for entry, _ in done]
         failed = [name for name, (_, ok) in zip(PAPER_SCENARIOS, done) if not ok]
+        if not args.no_diffdrive:
+            entries.append(drive_section(out, os.path.join(out, "diffdrive"), rep, overrides))
         if args.study_runs:
             entries.append(paper_study(os.path.join(out, "study"), rep, args.study_runs, seed=args.seed))
         staged = write_report(entries, os.path.join(out, "report.html"),
@@ -607,6 +655,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the scenarios in N worker processes (default 1: one after the other)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")
+    s.add_argument("--no-diffdrive", action="store_true",
+                   help="skip the section comparing differential drives with the omni bases")
     s.add_argument("--study-runs", type=int, default=50, metavar="N",
                    help="runs per perturbation scale of the paper-leader-robustness study section (0: none)")
     s.add_argument("--seed", type=int, default=None, metavar="N",

@@ -405,7 +405,7 @@ _NOT_PARAMETERS = ("name", "description", "extends", "unset", "outputs", "events
 #: Summary keys -> (quantity, unit); unit None: not a number, "1": dimensionless.
 SUMMARY_LABELS = {
     "scenario": ("scenario", None), "status": ("status", None), "message": ("message", None),
-    "controller": ("controller", None), "t_end": ("time reached", "s"), "final_kinetic_energy": ("final kinetic energy", "J"),
+    "controller": ("controller", None), "t_end": ("time reached", "s"), "final_kinetic_energy": ("final kinetic energy", "J"), "method_choice": ("solver method and why", None),
     "final_max_abs_distance_error": ("final largest distance error |z̃|", "m"),
     "min_pair_distance": ("smallest distance between two robots", "m"),
     "min_pair_distance_time": ("time of the smallest distance", "s"),
