@@ -116,3 +116,16 @@ def test_report_is_valid_html_with_every_image_embedded(reproduced):
     assert len(chk.imgs) >= 3 * 8
     assert all(src.startswith("data:image/png;base64,") for src in chk.imgs)
     assert re.search(r"holds", text, re.I)
+
+
+def test_differential_drives_converge_like_the_omni_bases(reproduced):
+    """The report's differential-drive section: both paper scenarios converge with differential
+    drives too (docs/diffdrive.md), compared with the omni runs of the same report."""
+    table = json.loads((reproduced / "diffdrive" / "comparison.json").read_text())["runs"]
+    for omni in ("paper-leader", "paper-position"):
+        dd = table[f"{omni}-diffdrive"]
+        assert dd["status"] == "success" and dd["time_to_converge_s"] is not None
+        assert dd["final_formation_error_m"] < 1e-3
+        # the hand points need faster wheels than the omni bases (b / 2l > 1), within the limit
+        assert table[omni]["peak_wheel_speed_rad_s"] < dd["peak_wheel_speed_rad_s"] <= 100.0 * (1 + 1e-7)
+    assert "Differential drives against omni-wheel bases" in (reproduced / "report.html").read_text()
