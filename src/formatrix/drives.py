@@ -23,6 +23,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from .agents import omni_input_matrix
+from .plots import _clipped_log, _floor_band, distance_floor
 from .studies.outcome import convergence_time
 
 __all__ = ["TOLERANCE_M", "drive_metrics", "plot_drive_comparison"]
@@ -93,9 +94,14 @@ def plot_drive_comparison(pairs) -> Figure:
     FigureCanvasAgg(fig)
     axes = np.atleast_1d(fig.subplots(len(pairs), 1, sharex=True))
     for ax, (title, omni, dd) in zip(axes, pairs):
-        for res, style, label in ((omni, "-", "omni-wheel bases"), (dd, "--", "differential drives (hand points)")):
-            zt, _ = _errors(res)
-            ax.semilogy(res.t, np.maximum(zt, 1e-14), ls=style, label=label)
+        floors = [f for f in (distance_floor(omni), distance_floor(dd)) if f is not None]
+        floor = max(floors) if floors else 1e-14
+        errors = [(res, _errors(res)[0]) for res in (omni, dd)]
+        _clipped_log(ax, np.concatenate([e for _, e in errors]), floor)
+        if floors:
+            _floor_band(ax, floor, floor / 10.0, f"below the solver's resolution $\\sqrt{{2d}}\\,$atol = {floor:.2g} m")
+        for (res, zt), style, label in zip(errors, ("-", "--"), ("omni-wheel bases", "differential drives (hand points)")):
+            ax.plot(res.t, np.maximum(zt, floor), ls=style, label=label)
         ax.axhline(TOLERANCE_M, color="0.3", ls=":", lw=0.9, label=f"tolerance {TOLERANCE_M:g} m")
         ax.set_ylabel(r"max$_k |\tilde z_k|$ [m]")
         ax.set_title(f"{title}: formation error, omni against differential drive", fontsize=10)

@@ -288,6 +288,14 @@ def _atol(result) -> float | None:
     return atol if math.isfinite(atol) and atol > 0 else None
 
 
+def distance_floor(result) -> float | None:
+    """The smallest edge-length error |z̃_k| [m] the solver resolves: ``sqrt(2 d) atol`` (the
+    difference of two positions, each of d coordinates known to about atol; see
+    :func:`position_floor`). None when the result does not record atol."""
+    atol = _atol(result)
+    return None if atol is None else math.sqrt(2 * result.positions.shape[2]) * atol
+
+
 def position_floor(result) -> float | None:
     """The smallest team position error norm |rt| [m] the solver resolves: ``sqrt(n d) atol``.
 
