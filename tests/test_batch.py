@@ -86,3 +86,19 @@ def test_jax_batch_equals_numpy_loop():
     np.testing.assert_allclose(b.final["positions"], a.final["positions"], atol=1e-9)
     res = b.results[5]
     assert res.status == "collision" and abs(res.t[-1] - a.summaries[5]["t_end"]) < 1e-9
+
+
+def test_large_batches_take_the_unrolled_loop_with_the_same_runs(monkeypatch):
+    """Batches of UNROLLED_BATCH_RUNS runs or more compile the DOP853 loop with every stage written
+    out (a longer compilation, a faster loop): the same steps and ends as the rolled loop."""
+    pytest.importorskip("jax")
+    from formatrix.engines import jax_engine
+
+    sc = _scenario()
+    ics = _perturbed(sc, 3)
+    rolled = fx.simulate_batch(sc, ics, t_end=1.0, engine="jax")
+    monkeypatch.setattr(jax_engine, "UNROLLED_BATCH_RUNS", 2)
+    unrolled = fx.simulate_batch(sc, ics, t_end=1.0, engine="jax")
+    for a, b in zip(rolled.summaries, unrolled.summaries):
+        assert a["solver"]["nsteps"] == b["solver"]["nsteps"]
+    np.testing.assert_allclose(rolled.final["positions"], unrolled.final["positions"], rtol=0, atol=1e-12)

@@ -190,11 +190,18 @@ def _call(name, fn, args):
 _jitted: dict = {}
 
 
-def _dop853_jitted(mode, check, observe=None):
-    key = ("dop853", mode, check, observe)
+#: Batches of at least this many runs use the DOP853 loop with every stage written out: it compiles
+#: 3-5x longer (paper-leader: 22-23 s against 5 s) and then runs 10-18 % faster (1,024 runs: 7.1-7.3 s
+#: against 7.9-8.5 s, measured alternately on the 2-core machine), which pays from about 18,000 runs on.
+#: Single runs and smaller batches (study chunks) use the rolled loop.
+UNROLLED_BATCH_RUNS = 16384
+
+
+def _dop853_jitted(mode, check, observe=None, rolled=True):
+    key = ("dop853", mode, check, observe, rolled)
     if key not in _jitted:
         obs = None if observe is None else (lambda args, t, y: observe(args[0], t, y))
-        _jitted[key] = jax.jit(dop853.program(_runs, _contact if check else None, mode, observe=obs))
+        _jitted[key] = jax.jit(dop853.program(_runs, _contact if check else None, mode, rolled, observe=obs))
     return _jitted[key]
 
 
@@ -423,7 +430,8 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     if observe is not None and (full or not check):
         raise FormatrixValueError(f"`observe` needs full=False and n <= {EVENT_AGENTS} agents")
     mode = "full" if full else ("observe" if observe is not None else "summary")
-    fn = _dop853_jitted(mode, check, observe)
+    rolled = N < UNROLLED_BATCH_RUNS
+    fn = _dop853_jitted(mode, check, observe, rolled=rolled)
     gp = _padded(grid)
     contact = _centre_contact(problem)
     args = (cl, jnp.asarray(contact))
@@ -443,7 +451,7 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
         Yd = jnp.asarray(Yc)
         if ndev > 1:
             Yd = _shard(Yd, devices)
-        c, w, cp = _call("dop853-" + mode, fn, (args, Yd, gp) + _scalars(problem))
+        c, w, cp = _call("dop853-" + mode + ("" if rolled else "-unrolled"), fn, (args, Yd, gp) + _scalars(problem))
         comp += cp
         wall += w
         for k in range(cnt):
