@@ -1,10 +1,11 @@
 # Two commands: `make demo` (reproduce the paper) and `make test` (the whole suite).
+# `make test-lower`: the same suite in .venv-lower, every direct dependency at its lower bound.
 PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: test demo bench clean
+.PHONY: test test-lower demo bench clean
 
 $(BIN)/python:
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found; set PYTHON=/path/to/python3.11" >&2; exit 2; }
@@ -18,6 +19,18 @@ $(STAMP): $(BIN)/python pyproject.toml constraints.txt
 test: $(STAMP)
 	$(BIN)/python -m pytest -n auto --dist loadfile
 
+LOWER := .venv-lower
+
+$(LOWER)/.installed: pyproject.toml constraints-lower.txt
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found; set PYTHON=/path/to/python3.11" >&2; exit 2; }
+	test -x $(LOWER)/bin/python || { $(PYTHON) -m venv $(LOWER) && echo '*' > $(LOWER)/.gitignore; }
+	$(LOWER)/bin/python -m pip install --quiet --upgrade pip
+	$(LOWER)/bin/python -m pip install --quiet -c constraints-lower.txt -e ".[test,jax,linear]"
+	@touch $@
+
+test-lower: $(LOWER)/.installed
+	$(LOWER)/bin/python -m pytest -n auto --dist loadfile
+
 demo: $(STAMP)
 	$(BIN)/formatrix reproduce --out out/paper --force
 
@@ -27,4 +40,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/discrete_gradient.py
 
 clean:
-	rm -rf $(VENV) out build src/*.egg-info .pytest_cache .hypothesis
+	rm -rf $(VENV) $(LOWER) out build src/*.egg-info .pytest_cache .hypothesis
