@@ -168,14 +168,14 @@ class Graph:
         return (self.n, self.edges.tobytes(), self.names)
 
     def label(self, i: int) -> str:
-        """Display name of agent ``i``.
+        """Display name of agent ``i``: its name, else its 1-based number (``"1"`` for index 0).
 
         Parameters
         ----------
         i : int
             Agent index (0-based).
         """
-        return self.names[i] if self.names is not None else str(i)
+        return self.names[i] if self.names is not None else str(i + 1)
 
     def adjacency(self) -> sp.csr_matrix:
         """Symmetric 0/1 adjacency matrix, sparse ``(n, n)``."""
