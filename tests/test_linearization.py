@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import formatrix as fx
@@ -25,16 +25,25 @@ def _pair(d, m, k, b, z=1.5):
 
 @settings(max_examples=15, deadline=None)
 @given(d=st.sampled_from([2, 3]), m=st.floats(0.2, 5.0), k=st.floats(0.1, 50.0), b=st.floats(0.05, 20.0))
+@example(d=2, m=0.2, k=0.1, b=0.2)          # critical damping: a double root (found by hypothesis)
 def test_two_masses_one_quadratic_ecb_have_the_analytic_eigenvalues(d, m, k, b):
     # relative motion along the edge: (m/2) x'' + b x' + k x = 0; the rest are trivial motions
     loop, y = _pair(d, m, k, b)
     p = predict_convergence(loop, y, exact=False)
     expected = np.roots([m / 2, b, k])
-    got = np.sort_complex(p.eigenvalues)
-    np.testing.assert_allclose(got, np.sort_complex(expected), rtol=1e-6, atol=1e-8)
+    got = p.eigenvalues[np.abs(p.eigenvalues) > 1e-6 * np.max(np.abs(expected))]
+    # the two modes of the edge: their sum and product (Vieta) are well conditioned everywhere
+    assert got.size == 2
+    assert np.sum(got).real == pytest.approx(-2 * b / m, rel=1e-6)
+    assert np.prod(got).real == pytest.approx(2 * k / m, rel=1e-6)
+    # the roots themselves: a double root (critical damping, b^2 = 2 m k) splits by the square root of
+    # the Jacobian's error (central differences, ~1e-9 relative), so near it they agree to ~1e-4 only
+    near_double = abs(b * b - 2 * m * k) < 1e-3 * b * b
+    tol = 1e-4 if near_double else 1e-6
+    np.testing.assert_allclose(np.sort_complex(got), np.sort_complex(expected), rtol=tol, atol=tol * abs(expected[0]))
     # 2D: 2 translations + 1 rotation; 3D: 3 translations + 2 rotations (the pair is a line)
     assert p.neutral == 2 * (3 if d == 2 else 5)
-    assert p.decay_rate == pytest.approx(-max(expected.real), rel=1e-6)
+    assert p.decay_rate == pytest.approx(-max(expected.real), rel=tol)
     assert p.settling_time == pytest.approx(math.log(50) / p.decay_rate)
     # the slowest mode stretches the edge: the two agents move apart along it
     mode = p.mode
