@@ -14,6 +14,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from formatrix._literal import LiteralModel
+from formatrix.simulation.stiffness import resolve_method
 
 __all__ = ["LiteralModel", "run_literal", "run_python_control"]
 
@@ -26,7 +27,9 @@ def _grid(problem):
 
 
 def run_literal(problem):
-    """Integrate the literal model: ``(seconds, t (n_t,), Y (n_t, size), nfev)``."""
+    """Integrate the literal model: ``(seconds, t (n_t,), Y (n_t, size), nfev)`` (a method "auto"
+    resolved as the engines resolve it)."""
+    problem, _ = resolve_method(problem)
     model = LiteralModel(problem.closed_loop)
     grid = _grid(problem)
     y0 = problem.y0()
@@ -44,6 +47,8 @@ def run_python_control(problem):
     row measures python-control's machinery around the same model.
     """
     import control as ct
+
+    problem, _ = resolve_method(problem)
 
     cl = problem.closed_loop
     size = cl.layout.size
