@@ -94,11 +94,20 @@ def test_large_batches_take_the_unrolled_loop_with_the_same_runs(monkeypatch):
     pytest.importorskip("jax")
     from formatrix.engines import jax_engine
 
-    sc = _scenario()
-    ics = _perturbed(sc, 3)
-    rolled = fx.simulate_batch(sc, ics, t_end=1.0, engine="jax")
+    # a small team (a damped triangle of point masses): the unrolled program's compilation grows
+    # with the vector field, and the equality of the two loops does not depend on its size
+    g = fx.Graph(3, [(0, 1), (1, 2), (0, 2)])
+    law = fx.FormationLaw(graph=g, coupling=fx.QuadraticSpring(z_star=1.0, k=4.0, m=3), damping=0.5)
+    start = fx.InitialState(positions=[[0.0, 0.0], [1.6, 0.3], [0.4, 1.2]], velocities=np.zeros((3, 2)))
+    problem = fx.Problem(closed_loop=fx.ClosedLoop(plant=fx.PointMass(masses=1.0, n=3), formation=law),
+                         initial=start, t_end=4.0)
+    rng = np.random.default_rng(3)
+    ics = {"positions": start.positions + 0.3 * rng.standard_normal((3, 3, 2)),
+           "velocities": 0.1 * rng.standard_normal((3, 3, 2))}
+    rolled = fx.simulate_batch(problem, ics, engine="jax")
     monkeypatch.setattr(jax_engine, "UNROLLED_BATCH_RUNS", 2)
-    unrolled = fx.simulate_batch(sc, ics, t_end=1.0, engine="jax")
+    unrolled = fx.simulate_batch(problem, ics, engine="jax")
+    assert rolled.summaries[0]["solver"]["nsteps"] > 10
     for a, b in zip(rolled.summaries, unrolled.summaries):
         assert a["solver"]["nsteps"] == b["solver"]["nsteps"]
     np.testing.assert_allclose(rolled.final["positions"], unrolled.final["positions"], rtol=0, atol=1e-12)

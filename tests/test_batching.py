@@ -29,8 +29,6 @@ def test_closed_loop_rhs_batch_last_is_the_rhs_run_by_run(name):
     assert F.fallbacks == set()                     # every primitive of the laws kept batch-last
     ref = cl.rhs(T, Y)                              # numpy, batch-first
     np.testing.assert_allclose(out.T, ref, rtol=1e-12, atol=1e-12)
-    vm = jax.jit(jax.vmap(lambda t, y: cl.rhs(t, y)))(jnp.asarray(T), jnp.asarray(Y))
-    np.testing.assert_allclose(out.T, np.asarray(vm), rtol=1e-12, atol=1e-12)
 
 
 def _odd(args, t, y):

@@ -225,10 +225,16 @@ def test_reproduce_section_compares_differential_drives_with_omni_bases(tmp_path
         (tmp_path / name).mkdir()
         fx.simulate(fx.load_scenario(name, overrides=short).problem).save(tmp_path / name / "result.nc")
     entry = drive_section(str(tmp_path), str(tmp_path / "diffdrive"), _Reporter(True), short)
+    assert entry.title == "Differential drives against omni-wheel bases"
     assert [c.scenario for c in entry.claims] == ["paper-leader-diffdrive", "paper-position-diffdrive"]
     assert all(not c.holds for c in entry.claims)              # 1 s is too short to converge
     table = json.loads((tmp_path / "diffdrive" / "comparison.json").read_text())["runs"]
     assert set(table) == {"paper-leader", "paper-leader-diffdrive", "paper-position", "paper-position-diffdrive"}
     for row in table.values():
         assert row["time_to_converge_s"] is None and row["peak_wheel_speed_rad_s"] > 0
+    for omni in ("paper-leader", "paper-position"):
+        # the hand points need faster wheels than the omni bases (b / 2l > 1), within the limit
+        dd = table[f"{omni}-diffdrive"]
+        assert dd["status"] == "success"
+        assert table[omni]["peak_wheel_speed_rad_s"] < dd["peak_wheel_speed_rad_s"] <= 100.0 * (1 + 1e-7)
     assert (tmp_path / "diffdrive" / "comparison.png").stat().st_size > 0

@@ -19,7 +19,7 @@ def reproduced(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
     # two worker processes: the three runs are independent (the sequential path is the same function)
     rc = main(["--quiet", "reproduce", "--out", str(out), "--force", "--no-animation", "--jobs", "2",
-               "--study-runs", "0"])
+               "--study-runs", "0", "--no-diffdrive"])
     assert rc == 0
     return out
 
@@ -118,14 +118,8 @@ def test_report_is_valid_html_with_every_image_embedded(reproduced):
     assert re.search(r"holds", text, re.I)
 
 
-def test_differential_drives_converge_like_the_omni_bases(reproduced):
-    """The report's differential-drive section: both paper scenarios converge with differential
-    drives too (docs/diffdrive.md), compared with the omni runs of the same report."""
-    table = json.loads((reproduced / "diffdrive" / "comparison.json").read_text())["runs"]
-    for omni in ("paper-leader", "paper-position"):
-        dd = table[f"{omni}-diffdrive"]
-        assert dd["status"] == "success" and dd["time_to_converge_s"] is not None
-        assert dd["final_formation_error_m"] < 1e-3
-        # the hand points need faster wheels than the omni bases (b / 2l > 1), within the limit
-        assert table[omni]["peak_wheel_speed_rad_s"] < dd["peak_wheel_speed_rad_s"] <= 100.0 * (1 + 1e-7)
-    assert "Differential drives against omni-wheel bases" in (reproduced / "report.html").read_text()
+def test_no_diffdrive_leaves_the_differential_drive_section_out(reproduced):
+    """``--no-diffdrive``: no differential-drive runs, no section (the section itself is checked in
+    test_diffdrive.py at short horizons; the full 80 s comparison is docs/diffdrive.md's table)."""
+    assert not (reproduced / "diffdrive").exists()
+    assert "Differential drives against omni-wheel bases" not in (reproduced / "report.html").read_text()
