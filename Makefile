@@ -17,7 +17,7 @@ $(STAMP): $(BIN)/python pyproject.toml constraints.txt
 	@touch $(STAMP)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -n auto --dist loadfile
+	$(BIN)/python -m pytest -n auto --dist loadfile --no-loadscope-reorder
 
 LOWER := .venv-lower
 
@@ -29,7 +29,7 @@ $(LOWER)/.installed: pyproject.toml constraints-lower.txt
 	@touch $@
 
 test-lower: $(LOWER)/.installed
-	$(LOWER)/bin/python -m pytest -n auto --dist loadfile
+	$(LOWER)/bin/python -m pytest -n auto --dist loadfile --no-loadscope-reorder
 
 demo: $(STAMP)
 	$(BIN)/formatrix reproduce --out out/paper --force

@@ -77,3 +77,18 @@ def position_result(short_paper_results):
 @pytest.fixture(scope="session")
 def no_omega_result(short_paper_results):
     return short_paper_results["paper-position-no-omega"]
+
+
+#: The test files that take the most CPU time, heaviest first (measured per file, session 5 of
+#: the project: test_paper's `formatrix reproduce` about a fifth of the suite). `make test`
+#: hands whole files to the xdist workers in collection order (`--dist loadfile
+#: --no-loadscope-reorder`); starting with the longest files and ending with the many short
+#: ones keeps one worker from finishing a long file alone at the end (longest job first).
+HEAVY_FIRST = ("test_paper.py", "test_cli.py", "test_engines.py", "test_batch.py", "test_batching.py",
+               "test_studies.py", "test_discrete_gradient.py", "test_diffdrive.py", "test_dop853.py",
+               "test_quadrotor.py", "test_study_cli.py", "test_space3d.py", "test_faults.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(HEAVY_FIRST)))    # stable: the rest in order
