@@ -117,7 +117,8 @@ damping = 2.0
 t_end = 20.0
 """)
     out = tmp_path / "out"
-    assert main(["--quiet", "run", str(f), "--out", str(out)]) == 0
+    # the 3D animation: test_space3d.py
+    assert main(["--quiet", "run", str(f), "--out", str(out), "--no-animation"]) == 0
     res = fx.Result.load(out / "result.nc")
     assert res.positions.shape[2] == 3
     assert abs(res.distance_errors[-1]).max() < 1e-3
