@@ -764,7 +764,8 @@ def write_bondgraph_outputs(graph, out_dir, *, coupling=None, damping=None, mass
 
 
 def _numeric_checks(graph, bg, eqs, law, coupling, damping, masses, with_input) -> dict:
-    from ..geometry import distances, formation_matrix
+    from ..controllers import FormationLaw
+    from ..geometry import distances
     from ..porthamiltonian import IPSModel
     from .equations import ips_numeric
 
@@ -781,8 +782,10 @@ def _numeric_checks(graph, bg, eqs, law, coupling, damping, masses, with_input) 
     a, b = f(x, nu), model.vector_field(x, nu)
     err = float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))))
     v = (p / model.masses[:, None]).ravel()
-    F = formation_matrix(r, graph.edges)
-    static = -F.T @ (coupling.force(zt) + model.damping * (F @ v)) + (nu if nu is not None else 0.0)
+    # the library's formation law (not a copy of it), at the bond graph's zt
+    law_u = FormationLaw(graph=graph, coupling=coupling, damping=model.damping, dynamic=True).evaluate(
+        r, v.reshape(n, 2), zt)["u"]
+    static = law_u.ravel() + (nu if nu is not None else 0.0)
     u = law.lambdify(values, efforts)(r.ravel(), v, zt, nu)
     err_u = float(np.max(np.abs(u - static) / np.maximum(1.0, np.abs(static))))
     return {
