@@ -235,13 +235,20 @@ def _within_limits(res):
 
 @pytest.mark.slow
 def test_uav_octahedron_leader_converges_within_the_rotor_limits():
-    """Six Crazyflies from the built-in loose cluster, the leader's reference held at the helix's start."""
+    """Six Crazyflies from the built-in loose cluster on the ground, the leader's reference held at the
+    helix's start 3 m up: they take off (the leader first) and converge."""
+    from formatrix.analysis import summary
+
     sc = fx.load_scenario("uav-octahedron-leader", overrides={
         "simulation": {"t_end": 20.0, "rtol": 1e-6, "atol": 1e-8, "output_dt": 0.05},
         "controller": {"leader": {"reference": {"turns": 0.0, "climb": 0.0}}}})
     res = fx.simulate(sc)
     assert res.success, res.message
-    assert np.abs(res.distance_errors[-1]).max() < 1e-2 and np.abs(res.leader_error[-1]).max() < 1e-2
+    assert np.all(res.positions[0, :, 2] == 0.0) and np.all(res.velocities[0] == 0.0)       # standing, at rest
+    s = summary(res)
+    assert s["takeoff_time"] < 2.0 and s["max_ground_penetration"] < 1e-3                 # 1.4 s, 0.5 mm
+    assert res.positions[-1, :, 2].min() > 0.5                                            # all of them flying
+    assert np.abs(res.distance_errors[-1]).max() < 1e-2 and np.abs(res.leader_error[-1]).max() < 2e-2
     assert res.min_pair_distance > 0.5 and _within_limits(res)
     assert np.radians(30.0) < res.attitude_error[0].max() and res.attitude_error[-1].max() < 1e-3
     np.testing.assert_allclose(res.thrust[-1].sum(), 6 * CRAZYFLIE2["mass"] * GRAVITY, rtol=1e-3)   # hovering

@@ -16,7 +16,7 @@ engine (numpy, JAX) and the controller alone evaluate that one definition; see
 """
 
 from ._backend import namespace, pytree
-from .agents import OmniRobot, PointMass
+from .agents import Ground, OmniRobot, PointMass
 from .diffdrive import DiffDriveRobot, KinematicDiffDrive
 from .closedloop import ClosedLoop, StateLayout
 from .controllers import FormationLaw, LeaderControl, OrientationControl, PositionControl, lyapunov_matrix, sliding_term

@@ -6,13 +6,17 @@ simulator integrates. All parameters are per robot, shape (n,), SI units.
 A robot model provides two pure functions (array API, batch-first), the only places the
 closed loop, every engine and the controller alone take them from:
 
-* ``inverse_dynamics(angles, velocities, angular_velocities, u_r, u_phi) -> commands``: the
+* ``inverse_dynamics(angles, velocities, angular_velocities, u_r, u_phi, positions=None) -> commands``: the
   actuator commands that realise the translational efforts ``u_r`` (..., n, d) [N] and the
   rotational ones ``u_phi`` (..., n) [N m] (point masses: the forces themselves; omni bases:
   wheel torques ``tau = G(q)^-1 (u_r + u_phi + C qdot)``);
-* ``dynamics(angles, velocities, angular_velocities, commands, external_forces=None) -> (acc, alpha)``:
+* ``dynamics(angles, velocities, angular_velocities, commands, external_forces=None, positions=None) -> (acc, alpha)``:
   the accelerations the plant answers with (``alpha`` None without an angle), external forces on
   the bodies (..., n, d) [N] added to the commands' effect.
+
+Both take the ``positions`` (..., n, d) [m] too: robots in space with a :class:`Ground` need them
+(the contact, and the quadrotor's attitude loop holds a robot level near the ground); the others
+ignore them.
 """
 
 from __future__ import annotations
@@ -26,7 +30,140 @@ from ._backend import as_float, cos_sin, matrix, matvec, namespace, pytree, stac
 from .exceptions import FormatrixValueError
 from .graph import _count
 
-__all__ = ["PointMass", "OmniRobot", "omni_input_matrix", "omni_input_matrix_inverse"]
+__all__ = ["PointMass", "OmniRobot", "Ground", "omni_input_matrix", "omni_input_matrix_inverse"]
+
+
+@pytree(data=("height", "rate", "clearance"))
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Ground:
+    """The ground under robots in space (d = 3, z up): a unilateral contact at ``z = height``
+    (``docs/quadrotor.md``, "The ground").
+
+    A robot is on the ground where ``z <= height`` (``height``: where its centre is when it stands on
+    its landing gear). There, with the penetration ``delta = height - z`` and ``omega`` = ``rate``,
+
+    * vertically ``zddot = max(a, omega^2 delta - 2 omega zdot)``, with ``a`` the acceleration without
+      the ground: a robot standing at ``delta = 0`` and at rest stays there exactly while ``a <= 0``,
+      the ground then pushing with ``m (zddot - a) = m g - T_z`` (weight less the thrust), and lifts off
+      as soon as ``a > 0``; an impact is caught by the critically damped penalty (a robot landing at
+      ``v0`` sinks at most ``v0 / (e omega)``, then rises back to the surface without bouncing);
+    * horizontally ``rddot_xy = -2 omega rdot_xy``: friction large enough that no applied horizontal
+      force makes a robot slide; a sliding one stops at the rate ``2 omega``.
+
+    The ground never does positive work on a robot under a constant force besides it (the free fall,
+    a constant thrust): ``1/2 m |v|^2 + m g z + m (1/2 omega^2 delta^2 - a delta)`` does not grow
+    (tested). Rigid bodies (quadrotors) add the legs' hold on the attitude (:meth:`rotational`).
+
+    Parameters
+    ----------
+    height : float [m]
+        Height of a standing robot's centre (the ground plane plus the landing gear; default 0).
+    rate : float [1/s], > 0
+        omega, the contact's rate (default 100: a 1 m/s impact sinks at most 3.7 mm).
+    clearance : float [m], > 0
+        Below ``height + clearance`` a quadrotor's attitude loop asks for no tilt (default 0.02):
+        robots take off straight up and land level (:meth:`near`).
+    """
+
+    height: float = 0.0
+    rate: float = 100.0
+    clearance: float = 0.02
+
+    def __post_init__(self):
+        object.__setattr__(self, "height", _validate.scalar(self.height, "height", unit="m"))
+        object.__setattr__(self, "rate", _validate.scalar(self.rate, "rate", positive=True, unit="1/s"))
+        object.__setattr__(self, "clearance", _validate.scalar(self.clearance, "clearance", positive=True, unit="m"))
+
+    def near(self, positions):
+        """Whether each robot is on or just above the ground, ``z <= height + clearance`` (..., n)
+        (booleans): where a quadrotor's attitude loop holds it level (take-off and landing).
+
+        Parameters
+        ----------
+        positions : (..., n, 3) array [m]
+            Positions (z up).
+        """
+        return positions[..., 2] <= self.height + self.clearance
+
+    def on_ground(self, positions):
+        """Whether each robot touches the ground, ``z <= height`` (..., n) (booleans).
+
+        Parameters
+        ----------
+        positions : (..., n, 3) array [m]
+            Positions (z up).
+        """
+        return positions[..., 2] <= self.height
+
+    def translational(self, positions, velocities, acc):
+        """The accelerations (..., n, 3) [m/s^2] with the ground, from those without it ``acc``.
+
+        Parameters
+        ----------
+        positions, velocities : (..., n, 3) arrays [m], [m/s]
+            The robots' state.
+        acc : (..., n, 3) array [m/s^2]
+            Their accelerations without the ground (commands, gravity, external forces).
+        """
+        xp = namespace(positions, velocities, acc)
+        w = self.rate
+        vertical = xp.maximum(acc[..., 2], (w * w) * (self.height - positions[..., 2]) - (2.0 * w) * velocities[..., 2])
+        held = xp.where(_VERTICAL, vertical[..., None], (-2.0 * w) * velocities)
+        return xp.where(self.on_ground(positions)[..., None], held, acc)
+
+    def rotational(self, positions, angular_velocities, alpha):
+        """The angular accelerations (..., n, 3) [rad/s^2] of rigid bodies with the ground: on it, the
+        legs take every moment of the rotors and damp the body rates, ``Omegadot = -2 omega Omega``
+        (the attitude is held; a robot standing level stays level, exactly; the rotational energy
+        ``1/2 Omega^T J Omega`` only falls).
+
+        Parameters
+        ----------
+        positions : (..., n, 3) array [m]
+            Positions (z up).
+        angular_velocities : (..., n, 3) array [rad/s]
+            Body rates Omega.
+        alpha : (..., n, 3) array [rad/s^2]
+            The angular accelerations without the ground.
+        """
+        xp = namespace(positions, angular_velocities, alpha)
+        return xp.where(self.on_ground(positions)[..., None], (-2.0 * self.rate) * angular_velocities, alpha)
+
+    def normal_force(self, positions, velocities, acc, masses):
+        """The ground's push ``m (zddot - a)`` (..., n) [N] (0 off the ground) for the accelerations
+        ``acc`` (..., n, 3) [m/s^2] without it (numpy; for diagnostics).
+
+        Parameters
+        ----------
+        positions, velocities : (..., n, 3) arrays [m], [m/s]
+            The robots' state.
+        acc : (..., n, 3) array [m/s^2]
+            Their accelerations without the ground.
+        masses : (n,) array [kg]
+            Their masses.
+        """
+        with_ground = np.asarray(self.translational(positions, velocities, acc))
+        return masses * (with_ground[..., 2] - np.asarray(acc)[..., 2])
+
+    def params(self) -> dict:
+        """The parameters as plain data."""
+        return {"height": self.height, "rate": self.rate, "clearance": self.clearance}
+
+
+#: The vertical axis among (x, y, z): the ground's normal.
+_VERTICAL = np.array([False, False, True])
+
+
+def _check_ground(ground, d: int):
+    """``ground`` (None or a Ground) for robots in d dimensions."""
+    if ground is None:
+        return None
+    if not isinstance(ground, Ground):
+        from .exceptions import FormatrixTypeError
+        raise FormatrixTypeError(f"`ground` must be a Ground or None, got {type(ground).__name__}")
+    if d != 3:
+        raise FormatrixValueError(f"a `ground` needs robots in space (d = 3, z up), these move in d = {d}")
+    return ground
 
 
 class _Holonomic:
@@ -88,7 +225,7 @@ class _Holonomic:
         return velocities, angular_velocities
 
 
-@pytree(data=("masses",), static=("n", "d"))
+@pytree(data=("masses", "ground"), static=("n", "d"))
 @dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class PointMass(_Holonomic):
     """n point masses in d dimensions (paper eq. pto_mat_din): ``rdot = M^-1 p``, ``pdot = u``.
@@ -100,6 +237,11 @@ class PointMass(_Holonomic):
         Number of agents.
     d : int
         Dimension (2 in the paper; any d >= 1).
+    ground : Ground or None
+        A ground under masses in space (d = 3, z up; default None: none). The point mass stays the
+        gravity-compensated abstraction of an aerial robot (its own loop carries its weight): on the
+        ground it stays while the commanded force points down or is zero, and lifts off when it
+        points up.
 
     >>> PointMass(masses=1.5, n=2).acceleration(np.ones((2, 2)))
     array([[0.66666667, 0.66666667],
@@ -109,13 +251,15 @@ class PointMass(_Holonomic):
     masses: np.ndarray
     n: int
     d: int
+    ground: Ground | None = None
     rigid_body = False
     commands_kind = "forces"
 
-    def __init__(self, *, masses, n: int, d: int = 2):
+    def __init__(self, *, masses, n: int, d: int = 2, ground: Ground | None = None):
         object.__setattr__(self, "n", _count(n, "n", 1))
         object.__setattr__(self, "d", _count(d, "d", 1))
         object.__setattr__(self, "masses", _validate.per_item(masses, "masses", int(n), positive=True, unit="kg"))
+        object.__setattr__(self, "ground", _check_ground(ground, self.d))
 
     @property
     def translational_mass(self) -> np.ndarray:
@@ -137,7 +281,7 @@ class PointMass(_Holonomic):
         """
         return forces / self.masses[:, None]
 
-    def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi=None):
+    def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi=None, positions=None):
         """The commands are the forces ``u_r`` (..., n, d) [N] themselves.
 
         Parameters
@@ -152,12 +296,15 @@ class PointMass(_Holonomic):
             Translational efforts (formation law plus leader or position control).
         u_phi : (..., n) array [N m] or None
             Rotational efforts (orientation control; None for point masses).
+        positions : (..., n, d) array [m], optional
+            Positions (unused: the forces are the commands, on the ground too).
         """
         return u_r
 
-    def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None):
+    def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None, positions=None):
         """``(M^-1 (u + f_ext), None)``; ``external_forces`` (..., n, d) [N] act on the masses
-        besides the commands (disturbances, the inputs of :func:`formatrix.linearize`).
+        besides the commands (disturbances, the inputs of :func:`formatrix.linearize`); with a
+        :class:`Ground` the contact (:meth:`Ground.translational`) at the ``positions``.
 
         Parameters
         ----------
@@ -171,12 +318,20 @@ class PointMass(_Holonomic):
             What :meth:`inverse_dynamics` returned (forces [N] or wheel torques [N m]).
         external_forces : (..., n, d) array [N], optional
             Forces on the agents besides the commands (disturbances, linearisation inputs).
+        positions : (..., n, d) array [m], optional
+            Positions (needed with a ground).
         """
-        return self.acceleration(commands if external_forces is None else commands + external_forces), None
+        acc = self.acceleration(commands if external_forces is None else commands + external_forces)
+        if self.ground is None:
+            return acc, None
+        if positions is None:
+            raise FormatrixValueError("point masses with a ground need the `positions` for their dynamics")
+        return self.ground.translational(positions, velocities, acc), None
 
     def params(self) -> dict:
         """The parameters as plain data (for saving a configuration)."""
-        return {"model": "point_mass", "masses": self.masses.tolist(), "d": self.d}
+        return {"model": "point_mass", "masses": self.masses.tolist(), "d": self.d,
+                **({} if self.ground is None else {"ground": self.ground.params()})}
 
 
 def _floats(*xs):
@@ -395,7 +550,7 @@ class OmniRobot(_Holonomic):
         return xp.concat([w[..., :2] / self.translational_mass[:, None],
                           w[..., 2:] / self.rotational_inertia[:, None]], axis=-1)
 
-    def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi):
+    def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi, positions=None):
         """The paper's inverse-dynamics law ``tau = G(q)^-1 (u_r + u_phi + C(q, qdot) qdot)``,
         (..., n, 3) [N m], for efforts u_r (..., n, 2) [N] and u_phi (..., n) [N m].
 
@@ -411,12 +566,14 @@ class OmniRobot(_Holonomic):
             Translational efforts (formation law plus leader or position control).
         u_phi : (..., n) array [N m]
             Rotational efforts (orientation control).
+        positions : (..., n, 2) array [m], optional
+            Positions (unused).
         """
         cw = self.coriolis_coefficient * angular_velocities        # C(q, qdot) qdot = (cw vy, -cw vx, 0)
         wrench = [u_r[..., 0] + cw * velocities[..., 1], u_r[..., 1] - cw * velocities[..., 0], u_phi]
         return matvec(_inverse_rows(angles, self.wheel_radius, self.arm), wrench)
 
-    def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None):
+    def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None, positions=None):
         """The plant ``M_b qddot = G(q) tau - C(q, qdot) qdot + (f_ext, 0)``: ``(acc (..., n, 2),
         alpha (..., n))``; ``external_forces`` (..., n, 2) [N] act on the bases' centres of mass.
 
@@ -432,6 +589,8 @@ class OmniRobot(_Holonomic):
             Wheel torques.
         external_forces : (..., n, d) array [N], optional
             Forces on the agents besides the commands (disturbances, linearisation inputs).
+        positions : (..., n, 2) array [m], optional
+            Positions (unused: omni bases drive on their floor).
         """
         if self.max_wheel_torque is not None:        # the motors deliver at most their limit
             lim = self.max_wheel_torque[:, None]

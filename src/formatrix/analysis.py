@@ -11,7 +11,17 @@ import numpy as np
 
 from .geometry import place_shape
 
-__all__ = ["summary", "leader_index", "leader_target", "leader_formation_target"]
+__all__ = ["summary", "leader_index", "leader_target", "leader_formation_target", "takeoff_times"]
+
+
+def takeoff_times(result) -> np.ndarray | None:
+    """For runs with a ground (``attrs["ground_height"]``): the first sample time [s] (n,) at which
+    each robot is above the ground's height plus its clearance (NaN: it never took off), else None."""
+    attrs = result.dataset.attrs
+    if "ground_height" not in attrs:
+        return None
+    up = result.positions[..., 2] > float(attrs["ground_height"]) + float(attrs["ground_clearance"])
+    return np.where(up.any(axis=0), result.t[np.argmax(up, axis=0)], np.nan)
 
 
 def leader_index(result) -> int:
@@ -67,7 +77,9 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
     condition rho > |F^T f| of Proposition 6), ``final_max_speed``, ``final_kinetic_energy``,
     ``final_max_abs_angle_error``, for quadrotors ``max_rotor_thrust`` / ``min_rotor_thrust`` [N],
     ``rotor_thrusts_within_limits``, ``time_at_rotor_limits`` [s] (some rotor at a limit) and
-    ``final_max_attitude_error`` [rad],
+    ``final_max_attitude_error`` [rad], with a ground ``takeoff_time`` [s] (when the last robot rose
+    above the ground's clearance; None if one never did) and ``max_ground_penetration`` [m] (the
+    deepest any robot sank below the ground's height),
     ``max_power_balance_residual``, ``lyapunov_max_increase``, ``events``, ``topology_changes`` (time [s],
     change, needed, rigid, minimally_rigid, ok, repair: agent pairs or None, reason), ``solver``
     (method, rtol, atol, nfev, nsteps) and ``wall_time_s``. Units and meanings: the table
@@ -115,6 +127,10 @@ def summary(result, *, wall_time_s: float | None = None) -> dict:
                    rotor_thrusts_within_limits=bool(np.all((thr <= hi) & (thr >= lo))),
                    time_at_rotor_limits=float(np.sum(np.diff(t)[at_limit[:-1]])) if t.size > 1 else 0.0,
                    final_max_attitude_error=float(np.max(ds["attitude_error"].values[-1])))
+    takeoff = takeoff_times(result)
+    if takeoff is not None:
+        out["takeoff_time"] = None if np.any(np.isnan(takeoff)) else float(np.max(takeoff))
+        out["max_ground_penetration"] = float(max(0.0, ds.attrs["ground_height"] - np.min(result.positions[..., 2])))
     if result.controller == "leader":
         at = result.leader_error[-1]
         d = result.positions.shape[2]

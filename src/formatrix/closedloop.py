@@ -270,10 +270,10 @@ class ClosedLoop:
         u_r = fo["u"] if ext is None else fo["u"] + ext["nu"]
         out = {"formation": fo, "external": ext, "u_r": u_r, "points": p, "point_velocities": pdot}
         ori = self.orientation.evaluate(t, phi, w) if self.orientation is not None else None
-        commands = self.plant.inverse_dynamics(phi, v, w, u_r, None if ori is None else ori["u_phi"])
+        commands = self.plant.inverse_dynamics(phi, v, w, u_r, None if ori is None else ori["u_phi"], positions=r)
         if commands_only:
             return {"commands": commands, "formation": fo}
-        acc, alpha = self.plant.dynamics(phi, v, w, commands, external_forces)
+        acc, alpha = self.plant.dynamics(phi, v, w, commands, external_forces, positions=r)
         if ori is not None:
             out.update(orientation=ori, torques=commands)
         out["commands"] = commands
@@ -323,7 +323,7 @@ class ClosedLoop:
         """
         lay = self.layout
         r, v, phi, w, zt = lay.unpack(y)
-        acc, alpha = self.plant.dynamics(phi, v, w, commands)
+        acc, alpha = self.plant.dynamics(phi, v, w, commands, positions=r)
         dphi = None if w is None else (self.plant.attitude_rate(phi, w) if lay.attitude else w)
         return lay.pack(self.plant.position_rates(phi, v), acc, dphi, alpha, None if zt is None else np.zeros_like(zt))
 

@@ -194,7 +194,7 @@ class DiffDrive:
         return stack([(velocities - half) / self.wheel_radius, (velocities + half) / self.wheel_radius])
 
     # ---------------------------------------------------------------- the law
-    def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi=None):
+    def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi=None, positions=None):
         """The feedback-linearising law: the commands under which the hand points obey
         ``m pddot = u_r`` (exactly while no wheel limit acts).
 
@@ -210,6 +210,8 @@ class DiffDrive:
             The point-mass force on each hand point (formation law plus leader or position control).
         u_phi : None
             A differential drive takes no orientation effort (the heading is internal dynamics).
+        positions : (..., n, 2) array [m], optional
+            Axle centres (unused).
         """
         xp = namespace(angles)
         c, s = xp.cos(angles), xp.sin(angles)
@@ -231,7 +233,7 @@ class DiffDrive:
         left, right = (xp.clip(a, -SPEED_RATE * (lim + om), SPEED_RATE * (lim - om)) for om, a in zip(speeds, accels))
         return 0.5 * R * (left + right), R * (right - left) / self.track_width
 
-    def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None):
+    def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None, positions=None):
         """``(vdot, omegadot)``, each (..., n), under the commands; ``external_forces`` (..., n, 2) [N]
         act on the hand points (their generalised forces ``(e . f, l e_perp . f)``).
 
@@ -247,6 +249,8 @@ class DiffDrive:
             What :meth:`inverse_dynamics` returned.
         external_forces : (..., n, 2) array [N], optional
             Forces on the hand points besides the commands.
+        positions : (..., n, 2) array [m], optional
+            Axle centres (unused: differential drives drive on their floor).
         """
         vdot, wdot = self._rates(commands)
         if external_forces is not None:

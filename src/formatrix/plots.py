@@ -35,7 +35,7 @@ from matplotlib.patches import Circle
 
 from ._io import atomic_path
 from .exceptions import FormatrixValueError, suggest
-from .analysis import leader_formation_target, leader_index, leader_target
+from .analysis import leader_formation_target, leader_index, leader_target, takeoff_times
 
 __all__ = [
     "agent_color",
@@ -698,7 +698,8 @@ def _quadrotor_run(result, what):
 def plot_thrust(result) -> Figure:
     """Quadrotors: the collective thrust of each robot [N] against its weight and the limit
     ``4 f_max``, and below it the largest and smallest rotor thrust of each robot [N] against
-    the rotor limits ``f_min``, ``f_max`` (the thrusts the plant applies, after clipping)."""
+    the rotor limits ``f_min``, ``f_max`` (the thrusts the plant applies, after clipping); a run
+    from the ground adds an inset on the take-off."""
     _quadrotor_run(result, "thrust")
     ds = result.dataset
     fig = Figure(figsize=(6.4, 5.2), layout="constrained")
@@ -723,10 +724,36 @@ def plot_thrust(result) -> Figure:
     ax2.set_ylim(float(np.min(fmin)) - 0.04 * span, float(np.max(fmax)) + 0.04 * span)
     ax2.set_ylabel("rotor thrust $f_i$ [N]")
     _time_axis(ax2, result)
+    up = takeoff_times(result)
+    if up is not None and np.any(np.isfinite(up)):
+        _takeoff_inset(ax, result, rotors.sum(axis=-1), weight, up)
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
     fig.legend(h1 + h2, l1 + l2, loc="outside right center", handlelength=1.8)
     return fig
+
+
+def _takeoff_inset(ax, result, thrust, weight, up):
+    """The collective thrusts [N] over the take-off (to 1.5 times the last robot's take-off time),
+    each robot's take-off marked: on the ground a robot's thrust below its weight is carried by the
+    ground, and it lifts off once its thrust exceeds its weight."""
+    t = result.t
+    end = 1.5 * float(np.nanmax(up)) + 2.0 * float(t[1] - t[0])
+    if end >= 0.5 * float(t[-1]):
+        return                                  # the take-off fills the run: the main axes show it
+    k = t <= end
+    inset = ax.inset_axes([0.45, 0.5, 0.53, 0.36])
+    for i in range(thrust.shape[1]):
+        inset.plot(t[k], thrust[k, i], color=agent_color(i), lw=1.0)
+        if np.isfinite(up[i]):
+            inset.axvline(up[i], color=agent_color(i), lw=0.8, ls=":")
+    inset.axhline(float(np.mean(weight)), color="k", lw=0.9, ls=":")
+    inset.set_xlim(0.0, end)
+    inset.set_ylim(ax.get_ylim())
+    inset.text(0.98, 0.95, "take-off (dotted: leaves the ground)", transform=inset.transAxes, ha="right", va="top",
+               fontsize=6.5)
+    inset.set_xlabel("$t$ [s]", fontsize=7, labelpad=1)
+    inset.tick_params(labelsize=6)
 
 
 @_styled

@@ -16,7 +16,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from .analysis import leader_formation_target, leader_index, leader_target
+from .analysis import leader_formation_target, leader_index, leader_target, takeoff_times
 from .exceptions import FormatrixValueError
 from .plots import _figure, _legend, _reference_path, _styled, _time_axis, _title, agent_color
 
@@ -193,7 +193,7 @@ def plot_space(result, time: float) -> Figure:
 @_styled
 def plot_altitude(result) -> Figure:
     """Altitude ``z(t)`` [m] of every agent; the leader's reference z* dashed (leader control), the
-    VRS points' heights dotted (position control).
+    VRS points' heights dotted (position control); on a ground, the ground and each robot's take-off.
 
     Parameters
     ----------
@@ -213,6 +213,16 @@ def plot_altitude(result) -> Figure:
         ax.plot(t, leader_target(result)[:, 2], "k--", lw=1.1, label=f"leader reference $z_{{{result.agent_names[L]}}}^*$")
     elif result.controller == "position":
         ax.plot([], [], color="0.3", ls=":", lw=1.0, label="VRS point heights")
+    up = takeoff_times(result)
+    if up is not None:
+        # the ground (robots standing at its height) and where each robot rose above its clearance
+        h = float(result.dataset.attrs["ground_height"])
+        top = max(float(np.max(r[..., 2])), h + 1.0)
+        ax.axhspan(h - 0.04 * (top - h), h, color="tab:brown", alpha=0.35, lw=0, label="ground (standing height)")
+        for i in np.flatnonzero(np.isfinite(up)):
+            k = int(np.argmax(t >= up[i]))
+            ax.plot(up[i], r[k, i, 2], "^", color=agent_color(i), ms=6, mec="k", mew=0.6)
+        ax.plot([], [], "^", color="0.6", mec="k", mew=0.6, label=f"take-off (above {float(result.dataset.attrs['ground_clearance']) * 100:g} cm)")
     _time_axis(ax, result)
     ax.set_ylabel("altitude $z$ [m]")
     ax.set_title(_title(result, "altitude of the agents"))

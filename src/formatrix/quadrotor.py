@@ -41,7 +41,7 @@ import numpy as np
 
 from . import _validate
 from ._backend import as_float, matrix, namespace, pytree, stack
-from .agents import _Holonomic
+from .agents import Ground, _check_ground, _Holonomic
 from .exceptions import FormatrixValueError
 from .graph import _count
 
@@ -205,9 +205,11 @@ class AttitudeControl:
         b2 = [b * inv2 for b in b2]
         return _cross(b2, b3), b2, b3
 
-    def evaluate(self, angles, angular_velocities, force, inertia) -> dict:
+    def evaluate(self, angles, angular_velocities, force, inertia, level=None) -> dict:
         """Thrust f (..., n) [N], moments M (..., n, 3) [N m], ``e_R`` (..., n, 3) [rad] and
-        ``E = R_d^T R`` (nested lists of (..., n)).
+        ``E = R_d^T R`` (nested lists of (..., n)); where ``level`` holds (a robot on or just above
+        the ground) the moments only damp the rates (``e_R`` taken as 0: no tilt demand, and
+        nothing that builds up while the ground holds the body).
 
         Parameters
         ----------
@@ -219,6 +221,8 @@ class AttitudeControl:
             Desired forces ``f_des`` (world frame).
         inertia : (n, 3) array [kg m^2]
             Principal inertias J.
+        level : (..., n) booleans, optional
+            Robots to hold level (default None: none).
         """
         R = _rotation_rows(angles)
         b = self.desired_frame(force)
@@ -226,7 +230,8 @@ class AttitudeControl:
         eR = [0.5 * (E[2][1] - E[1][2]), 0.5 * (E[0][2] - E[2][0]), 0.5 * (E[1][0] - E[0][1])]
         w = [angular_velocities[..., k] for k in range(3)]
         gyro = _cross(w, [inertia[:, k] * w[k] for k in range(3)])
-        M = [-self.kR[:, k] * eR[k] - self.kOmega[:, k] * w[k] + gyro[k] for k in range(3)]
+        tilt = eR if level is None else [namespace(angles).where(level, 0.0, e) for e in eR]
+        M = [-self.kR[:, k] * tilt[k] - self.kOmega[:, k] * w[k] + gyro[k] for k in range(3)]
         f = force[..., 0] * R[0][2] + force[..., 1] * R[1][2] + force[..., 2] * R[2][2]
         return {"thrust": f, "moments": stack(M), "rotation_error": stack(eR), "E": E}
 
@@ -251,7 +256,7 @@ def _per_axis(value, name, n, unit):
 
 
 @pytree(data=("mass", "arm", "inertia", "thrust_coefficient", "torque_coefficient", "max_thrust", "min_thrust",
-              "gravity", "norm_gain", "attitude"), static=("n",))
+              "gravity", "norm_gain", "attitude", "ground"), static=("n",))
 @dataclass(frozen=True, eq=False, init=False, kw_only=True)
 class Quadrotor(_Holonomic):
     """n quadrotors (rigid bodies with four rotors in X configuration) and their attitude loop.
@@ -277,6 +282,9 @@ class Quadrotor(_Holonomic):
         g (default 9.80665).
     norm_gain : float [1/s]
         lambda of the quaternion norm stabilisation (default 1).
+    ground : Ground or None
+        The ground the robots stand on, take off from and land on (default None: none);
+        ``docs/quadrotor.md``, "The ground".
     n : int
 
     >>> quad = Quadrotor.crazyflie2(n=2)
@@ -297,6 +305,7 @@ class Quadrotor(_Holonomic):
     norm_gain: float
     attitude: AttitudeControl
     n: int
+    ground: Ground | None = None
     d = 3
     rigid_body = True
     #: Per-robot shapes of the attitude (a quaternion) and rate (body rates) blocks of the state.
@@ -305,7 +314,7 @@ class Quadrotor(_Holonomic):
     commands_kind = "thrust_torques"
 
     def __init__(self, *, mass, arm, inertia, thrust_coefficient, torque_coefficient, max_thrust, attitude,
-                 min_thrust=0.0, gravity: float = GRAVITY, norm_gain: float = 1.0, n: int):
+                 min_thrust=0.0, gravity: float = GRAVITY, norm_gain: float = 1.0, ground: Ground | None = None, n: int):
         n = _count(n, "n", 1)
         object.__setattr__(self, "n", n)
         for name, value, unit in (("mass", mass, "kg"), ("arm", arm, "m"),
@@ -327,6 +336,7 @@ class Quadrotor(_Holonomic):
         if attitude.n != n:
             raise FormatrixValueError(f"the attitude loop is set for {attitude.n} robots, the model has {n}")
         object.__setattr__(self, "attitude", attitude)
+        object.__setattr__(self, "ground", _check_ground(ground, 3))
         hover = self.mass * self.gravity / 4.0
         if np.any(hover >= self.max_thrust):
             k = int(np.argmax(hover >= self.max_thrust))
@@ -346,9 +356,10 @@ class Quadrotor(_Holonomic):
         yaw : float or (n,) [rad]
             Desired heading.
         **overrides
-            mass, arm, inertia, thrust_coefficient, torque_coefficient, max_thrust, min_thrust, gravity, norm_gain.
+            mass, arm, inertia, thrust_coefficient, torque_coefficient, max_thrust, min_thrust, gravity, norm_gain,
+            ground.
         """
-        allowed = set(CRAZYFLIE2) - {"KP", "KD"} | {"gravity", "norm_gain"}
+        allowed = set(CRAZYFLIE2) - {"KP", "KD"} | {"gravity", "norm_gain", "ground"}
         unknown = set(overrides) - allowed
         if unknown:
             from .exceptions import suggest
@@ -451,9 +462,10 @@ class Quadrotor(_Holonomic):
         u_r = as_float(u_r)
         return stack([u_r[..., 0], u_r[..., 1], u_r[..., 2] + self.mass * self.gravity])
 
-    def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi=None):
+    def inverse_dynamics(self, angles, velocities, angular_velocities, u_r, u_phi=None, positions=None):
         """The geometric attitude loop: commands (..., n, 4) ``(f [N], M [N m])`` that realise the
-        force ``u_r + m g e3``.
+        force ``u_r + m g e3``; with a ground, robots on it or within its ``clearance`` are held
+        level (no tilt demand: they take off straight up and land level).
 
         Parameters
         ----------
@@ -467,14 +479,24 @@ class Quadrotor(_Holonomic):
             The formation law's force (plus leader or position control).
         u_phi : None
             Quadrotors take no separate orientation effort (the yaw is the attitude loop's).
+        positions : (..., n, 3) array [m], optional
+            Positions (needed with a ground).
         """
-        out = self.attitude.evaluate(as_float(angles), as_float(angular_velocities), self.desired_force(u_r), self.inertia)
+        level = None
+        if self.ground is not None:
+            if positions is None:
+                raise FormatrixValueError("quadrotors with a ground need the `positions` for their attitude loop")
+            level = self.ground.near(as_float(positions))
+        out = self.attitude.evaluate(as_float(angles), as_float(angular_velocities), self.desired_force(u_r), self.inertia,
+                                     level)
         M = out["moments"]
         return stack([out["thrust"], M[..., 0], M[..., 1], M[..., 2]])
 
-    def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None):
+    def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None, positions=None):
         """``(rddot (..., n, 3) [m/s^2], Omegadot (..., n, 3) [rad/s^2])`` under commands (..., n, 4)
-        (through the mixer with the rotor thrusts clipped) and external forces (..., n, 3) [N].
+        (through the mixer with the rotor thrusts clipped) and external forces (..., n, 3) [N]; with
+        a :class:`~formatrix.agents.Ground` the contact at the ``positions`` (its translational and
+        rotational parts).
 
         Parameters
         ----------
@@ -488,6 +510,8 @@ class Quadrotor(_Holonomic):
             Collective thrust and body moments (before the rotor limits).
         external_forces : (..., n, 3) array [N], optional
             Forces on the bodies besides the rotors and gravity.
+        positions : (..., n, 3) array [m], optional
+            Positions (needed with a ground).
         """
         wrench = self.mixer(self.rotor_thrusts(commands))
         R = _rotation_rows(as_float(angles))
@@ -500,7 +524,12 @@ class Quadrotor(_Holonomic):
         J = self.inertia
         gyro = _cross(w, [J[:, k] * w[k] for k in range(3)])
         alpha = [(wrench[..., k + 1] - gyro[k]) / J[:, k] for k in range(3)]
-        return stack(acc), stack(alpha)
+        if self.ground is None:
+            return stack(acc), stack(alpha)
+        if positions is None:
+            raise FormatrixValueError("quadrotors with a ground need the `positions` for their dynamics")
+        return (self.ground.translational(positions, velocities, stack(acc)),
+                self.ground.rotational(positions, angular_velocities, stack(alpha)))
 
     def attitude_rate(self, angles, angular_velocities):
         """``qdot = 1/2 q (x) (0, Omega) + lambda (1 - |q|^2) q`` (..., n, 4).
@@ -577,4 +606,5 @@ class Quadrotor(_Holonomic):
         return {"model": "quadrotor", **{k: np.asarray(getattr(self, k)).tolist() for k in
                 ("mass", "arm", "inertia", "thrust_coefficient", "torque_coefficient", "max_thrust", "min_thrust")},
                 "gravity": self.gravity, "norm_gain": self.norm_gain, "kR": self.attitude.kR.tolist(),
-                "kOmega": self.attitude.kOmega.tolist(), "yaw": self.attitude.yaw.tolist()}
+                "kOmega": self.attitude.kOmega.tolist(), "yaw": self.attitude.yaw.tolist(),
+                **({} if self.ground is None else {"ground": self.ground.params()})}

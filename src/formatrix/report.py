@@ -287,6 +287,12 @@ def space_claims(name: str, result) -> list[Claim]:
         add("the rotor thrusts stay within their limits (quadrotors)",
             f"rotor thrusts {s['min_rotor_thrust']:.4g} to {s['max_rotor_thrust']:.4g} N (limits {lo:g} to {hi:g} N), "
             f"some rotor at a limit for {s['time_at_rotor_limits']:.3g} s", s["rotor_thrusts_within_limits"])
+    if "takeoff_time" in s:
+        up = s["takeoff_time"]
+        add("the team takes off from the ground",
+            ("some robot never left the ground" if up is None else
+             f"every robot above the ground's clearance by t = {up:.3g} s") +
+            f"; deepest sinking into the ground {s['max_ground_penetration'] * 1e3:.3g} mm", up is not None)
     return rows
 
 
@@ -318,6 +324,8 @@ PARAMETER_LABELS = {
     "agents.torque_coefficient": ("robots", "rotor drag-torque coefficient k_M", "N m s²/rad²"),
     "agents.max_thrust": ("robots", "largest rotor thrust", "N"),
     "agents.min_thrust": ("robots", "smallest rotor thrust", "N"),
+    "agents.ground_height": ("robots", "ground: height of a standing robot's centre", "m"),
+    "agents.ground_rate": ("robots", "ground: contact rate ω", "1/s"),
     "shape.positions": ("formation", "target shape r*", "m"),
     "shape.generator": ("formation", "target shape generator", None),
     "shape.rows": ("formation", "lattice rows", "1"),
@@ -426,6 +434,8 @@ SUMMARY_LABELS = {
     "rotor_thrusts_within_limits": ("rotor thrusts within their limits", None),
     "time_at_rotor_limits": ("time with some rotor at a limit", "s"),
     "final_max_attitude_error": ("final largest attitude error ∠(R_dᵀR)", "rad"),
+    "takeoff_time": ("every robot off the ground by", "s"),
+    "max_ground_penetration": ("deepest sinking into the ground", "m"),
     "final_formation_error": ("final distance to the shape placed at a*", "m"),
     "min_rho_margin": ("smallest margin ρ − ‖Fᵀf‖", "N"),
     "rho_condition_violated_until_s": ("ρ > ‖Fᵀf‖ violated until", "s"),

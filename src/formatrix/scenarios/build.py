@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from ..agents import OmniRobot, PointMass
+from ..agents import Ground, OmniRobot, PointMass
 from ..diffdrive import ROBOT_PRESETS, DiffDriveRobot, KinematicDiffDrive
 from ..quadrotor import Quadrotor, quaternion_from_euler
 from ..closedloop import ClosedLoop
@@ -162,12 +162,20 @@ def _build_quadrotor(cfg: AgentsConfig, orientation: OrientationConfig | None, n
         gains = {k: _gain(getattr(orientation, k)) for k in ("KP", "KD") if getattr(orientation, k) is not None}
         gains["yaw"] = np.radians(_per(orientation.target_deg, "[orientation].target_deg", n))
     try:
-        return Quadrotor.crazyflie2(n=n, **over, **gains)
+        return Quadrotor.crazyflie2(n=n, **over, **gains, ground=_build_ground(cfg))
     except FormatrixError as exc:
         # the constructor names its parameter: the gains and the yaw are [orientation]'s, the rest [agents]'
         gain = any(f"`{k}`" in str(exc) for k in ("KP", "KD", "yaw"))
         with _ctx("[orientation]" if gain else "[agents]", {"yaw": "target_deg"}):
             raise exc from None
+
+
+def _build_ground(cfg: AgentsConfig) -> Ground | None:
+    """The ground of ``[agents].ground_height`` / ``ground_rate`` (None without ``ground_height``)."""
+    if cfg.ground_height is None:
+        return None
+    with _ctx("[agents]", {"height": "ground_height", "rate": "ground_rate"}):
+        return Ground(height=cfg.ground_height, **({} if cfg.ground_rate is None else {"rate": cfg.ground_rate}))
 
 
 def _build_agents(cfg: AgentsConfig, n: int, shape, orientation: OrientationConfig | None = None):
@@ -179,7 +187,8 @@ def _build_agents(cfg: AgentsConfig, n: int, shape, orientation: OrientationConf
         if shape is not None and shape.shape[1] != 3:
             raise ScenarioError(f"[shape] points have {shape.shape[1]} coordinates, quadrotors fly in d = 3")
         return plant
-    with _ctx("[agents]", {"masses": "mass", "d": "dimension"}):
+    ground = _build_ground(cfg)
+    with _ctx("[agents]", {"masses": "mass", "d": "dimension", "ground": "ground_height"}):
         if cfg.model in DIFFDRIVE_KEYS:
             keys = DIFFDRIVE_KEYS[cfg.model]
             values = {k: v for k, v in ROBOT_PRESETS.get(cfg.robot, {}).items() if k in keys}
@@ -192,7 +201,7 @@ def _build_agents(cfg: AgentsConfig, n: int, shape, orientation: OrientationConf
             plant = OmniRobot(**{k: getattr(cfg, k) for k in OMNI_KEYS}, max_wheel_torque=cfg.max_wheel_torque, n=n)
         else:
             d = cfg.dimension if cfg.dimension is not None else (shape.shape[1] if shape is not None else 2)
-            plant = PointMass(masses=cfg.mass, n=n, d=d)
+            plant = PointMass(masses=cfg.mass, n=n, d=d, ground=ground)
     if shape is not None and shape.shape[1] != plant.d:
         raise ScenarioError(f"[shape] points have {shape.shape[1]} coordinates, the agents move in d = {plant.d}")
     return plant

@@ -51,7 +51,8 @@ SCHEMA = {
                "robot": ("turtlebot3-burger", "gritsbot", "crazyflie2"), "yaw_inertia": "numbers", "track_width": "numbers",
                "hand_offset": "numbers", "max_wheel_speed": "numbers", "max_wheel_torque": "numbers",
                "saturation": "bool", "radius": "numbers", "inertia": _ANY, "thrust_coefficient": "numbers",
-               "torque_coefficient": "numbers", "max_thrust": "numbers", "min_thrust": "numbers"},
+               "torque_coefficient": "numbers", "max_thrust": "numbers", "min_thrust": "numbers",
+               "ground_height": "number", "ground_rate": "number"},
     "initial": {"positions": _ANY, "velocities": "matrix", "angles_deg": "numbers",
                 "angular_velocities": "numbers", "zt": "numbers", "attitude_deg": _ANY, "body_rates": _ANY},
     "initial.positions": {"from_shape": "bool", "scale": "number", "rotation_deg": "number", "offset": "numbers",
@@ -101,6 +102,8 @@ DIFFDRIVE_REQUIRED = {"diffdrive": ("mass", "yaw_inertia", "wheel_radius", "trac
                       "diffdrive_kinematic": ("mass", "wheel_radius", "track_width")}
 #: The quadrotor's parameters a file may override (the rest come from the ``robot`` preset).
 QUADROTOR_KEYS = ("mass", "arm", "inertia", "thrust_coefficient", "torque_coefficient", "max_thrust", "min_thrust")
+#: The ground's keys (robots in space: quadrotors, point masses in d = 3).
+GROUND_KEYS = ("ground_height", "ground_rate")
 #: The strength parameter of each Hamiltonian.
 STRENGTH = {"barrier": "mu", "quadratic": "stiffness"}
 
@@ -127,7 +130,10 @@ class AgentsConfig:
     omni robots, 0 for point masses).    Quadrotors: the ``robot`` preset ("crazyflie2") and any of ``mass``
     [kg], ``arm`` [m], ``inertia`` (J1, J2, J3) [kg m^2] (or one row per robot),
     ``thrust_coefficient`` [N s^2/rad^2], ``torque_coefficient`` [N m s^2/rad^2], ``max_thrust``
-    and ``min_thrust`` [N] per rotor overriding it (None: the preset's).
+    and ``min_thrust`` [N] per rotor overriding it (None: the preset's). Robots in space (quadrotors,
+    point masses in d = 3): ``ground_height`` [m], the height of a standing robot's centre above
+    z = 0 (the ground plane plus the landing gear; None: no ground), and ``ground_rate`` [1/s], the
+    contact's rate (None: :class:`formatrix.Ground`'s default).
     """
 
     names: tuple[str, ...] | None = None
@@ -153,6 +159,8 @@ class AgentsConfig:
     torque_coefficient: Numbers | None = None
     max_thrust: Numbers | None = None
     min_thrust: Numbers | None = None
+    ground_height: float | None = None
+    ground_rate: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -537,11 +545,21 @@ def _parse_agents(t: dict) -> AgentsConfig:
     if "count" in t and names is not None and t["count"] != len(names):
         raise ScenarioError(f"[agents].count = {t['count']} but [agents].names lists {len(names)} agents")
     model = t.get("model", "point_mass")
+    if "ground_rate" in t and "ground_height" not in t:
+        raise ScenarioError("[agents].ground_rate needs [agents].ground_height (the height [m] of a standing robot's "
+                            "centre): without it there is no ground")
+    if model not in ("quadrotor", "point_mass"):
+        for k in GROUND_KEYS:
+            if k in t:
+                raise ScenarioError(f"[agents].{k} applies to robots in space (model 'quadrotor', or 'point_mass' "
+                                    f"with dimension 3), not to model {model!r}")
+    ground = {k: (_num(t[k], f"[agents].{k}") if k in t else None) for k in GROUND_KEYS}
     if model == "quadrotor":
-        for k in sorted(set(t) - set(QUADROTOR_KEYS) - {"names", "count", "model", "robot", "dimension", "radius"}) + \
+        for k in sorted(set(t) - set(QUADROTOR_KEYS) - set(GROUND_KEYS) - {"names", "count", "model", "robot",
+                                                                            "dimension", "radius"}) + \
                 (["dimension"] if t.get("dimension", 3) != 3 else []):
             raise ScenarioError(f"[agents].{k} does not apply to model 'quadrotor' (it takes robot, "
-                                f"{', '.join(QUADROTOR_KEYS)}, radius; quadrotors fly in d = 3)")
+                                f"{', '.join(QUADROTOR_KEYS + GROUND_KEYS)}, radius; quadrotors fly in d = 3)")
         if "inertia" in t:
             _check_kind(t["inertia"], "numbers" if not (isinstance(t["inertia"], list) and t["inertia"]
                                                         and isinstance(t["inertia"][0], list)) else "matrix",
@@ -549,14 +567,14 @@ def _parse_agents(t: dict) -> AgentsConfig:
         if t.get("robot", "crazyflie2") != "crazyflie2":
             raise ScenarioError(f"[agents].robot = {t['robot']!r} is a differential drive; quadrotors have the preset 'crazyflie2'")
         return AgentsConfig(names=names, count=t.get("count"), model=model, dimension=3,
-                            robot=t.get("robot", "crazyflie2"),
+                            robot=t.get("robot", "crazyflie2"), **ground,
                             **{k: _opt(t, k, "[agents]") for k in QUADROTOR_KEYS + ("radius",)})
     for k in set(QUADROTOR_KEYS) - set(OMNI_KEYS) - {"mass"}:
         if k in t:
             raise ScenarioError(f"[agents].{k} applies to model 'quadrotor' only")
     dd = DIFFDRIVE_KEYS.get(model, ())
     for k in set(SCHEMA["agents"]) - {"names", "count", "model", "dimension"} - set(OMNI_KEYS) - {"mass", "radius"} \
-            - set(QUADROTOR_KEYS):
+            - set(QUADROTOR_KEYS) - set(GROUND_KEYS):
         if k in t and not dd and not (k == "max_wheel_torque" and model == "omni"):
             raise ScenarioError(f"[agents].{k} applies to the differential drives only (model = 'diffdrive' or "
                                 f"'diffdrive_kinematic'), not to model {model!r}")
@@ -590,7 +608,7 @@ def _parse_agents(t: dict) -> AgentsConfig:
                 raise ScenarioError(f"[agents].{k} applies to model 'omni' only; a point mass has `mass`")
         if "mass" not in t:
             raise ScenarioError("[agents].mass is required")
-    return AgentsConfig(names=names, count=t.get("count"), model=model, dimension=t.get("dimension"),
+    return AgentsConfig(names=names, count=t.get("count"), model=model, dimension=t.get("dimension"), **ground,
                         **{k: _opt(t, k, "[agents]") for k in ("mass", "radius", "max_wheel_torque") + OMNI_KEYS})
 
 

@@ -491,6 +491,9 @@ def _typed_metadata(cl: ClosedLoop, t, t_end: float, coords: dict, dv: dict) -> 
         for key in ("max_thrust", "min_thrust"):
             dv[key] = (("agent",), np.asarray(getattr(cl.plant, key), dtype=float), {"units": "N"})
         dv["weight"] = (("agent",), np.asarray(cl.plant.mass * cl.plant.gravity, dtype=float), {"units": "N"})
+    ground = getattr(cl.plant, "ground", None)
+    if ground is not None:      # robots in space on a ground: where they stand, and below which they fly level
+        attrs["ground_height"], attrs["ground_clearance"] = float(ground.height), float(ground.clearance)
     return attrs
 
 
