@@ -237,6 +237,14 @@ CASES = [
     ("quadrotor: attitude gain <= 0", "`KP = [400, -1, 100]` in [orientation]", quad(orientation={"KP": [400, -1, 100]}), E.ScenarioError),
     ("quadrotor: headings", "`angles_deg = 30` in [initial] for quadrotors", quad(initial={"angles_deg": 30}), E.ScenarioError),
     ("quadrotor: attitude shape", "`attitude_deg = [[10, 0, 0]]` for 3 quadrotors", quad(initial={"attitude_deg": [[10, 0, 0]]}), E.ScenarioError),
+    ("ground: rate <= 0", "`ground_rate = 0` in [agents]", quad(agents={"ground_height": 0.0, "ground_rate": 0.0}), E.ScenarioError),
+    ("ground: rate without a height", "`ground_rate = 50` without `ground_height`", quad(agents={"ground_rate": 50.0}),
+     E.ScenarioError),
+    ("ground: not a number", "`ground_height = \"low\"` in [agents]", quad(agents={"ground_height": "low"}), E.ScenarioError),
+    ("ground under robots in the plane", "`ground_height = 0` for point masses in d = 2", tiny(agents={"ground_height": 0.0}),
+     E.ScenarioError),
+    ("ground under omni robots", "`ground_height = 0` for model 'omni'",
+     leader(agents={"ground_height": 0.0}), E.ScenarioError),
     ("quadrotor: wrap", "`wrap = false` in [orientation] for quadrotors", quad(orientation={"wrap": False}), E.ScenarioError),
 ]
 

@@ -146,3 +146,17 @@ def test_numpy_and_jax_engines_agree_on_the_ground():
     assert a.positions[:, 1, 2].min() < -1e-3                                   # the impact
     np.testing.assert_allclose(b.positions, a.positions, atol=1e-8)
     np.testing.assert_allclose(b.attitude, a.attitude, atol=1e-8)
+
+
+def test_controller_alone_and_its_c_export_hold_landed_robots_level():
+    pytest.importorskip("jax")
+    cl, r0 = _pair(spacing=0.35)
+    r = r0 + np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.4]])                       # one standing, one flying
+    q = quaternion_from_euler(np.array([0.0, 0.2]), np.array([0.0, -0.1]), np.array([0.0, 0.3]))
+    w, v = np.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.1]]), np.array([[0.0, 0.0, 0.0], [0.1, 0.0, -0.2]])
+    want = cl.commands(0.0, cl.initial_state(r, v, q, w))
+    np.testing.assert_array_equal(want[0, 1:], 0.0)                              # standing: no tilt demand
+    assert np.abs(want[1, 1:3]).min() > 1e-6                                      # flying: the loop turns it
+    for engine in ("numpy", "c"):
+        out = fx.controller(cl, engine=engine).step(0.0, positions=r, velocities=v, angles=q, angular_velocities=w)
+        np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-15)

@@ -50,8 +50,8 @@ class Ground:
     * horizontally ``rddot_xy = -2 omega rdot_xy``: friction large enough that no applied horizontal
       force makes a robot slide; a sliding one stops at the rate ``2 omega``.
 
-    The ground never does positive work on a robot under a constant force besides it (the free fall,
-    a constant thrust): ``1/2 m |v|^2 + m g z + m (1/2 omega^2 delta^2 - a delta)`` does not grow
+    The ground does no positive work: under a constant vertical force ``m a <= 0`` besides it (a free
+    fall: ``a = -g``), ``1/2 m |v|^2 - m a z + m (1/2 omega^2 delta^2 - a delta)`` does not grow
     (tested). Rigid bodies (quadrotors) add the legs' hold on the attitude (:meth:`rotational`).
 
     Parameters

@@ -36,6 +36,8 @@ HELP = {
     "agents.base_inertia": "I_b [kg m^2]",
     "agents.wheel_inertia": "J_r [kg m^2]",
     "agents.radius": "[m] body radius: contacts and near misses are measured between bodies",
+    "agents.ground_height": "[m] robots in space: a ground, where a standing robot's centre is (no key: no ground)",
+    "agents.ground_rate": "[1/s] the ground contact's rate omega (an impact at v0 sinks at most v0 / (e omega))",
     "initial.positions": "[m] one row per agent",
     "initial.velocities": "[m/s] one row per agent",
     "initial.angles_deg": "[deg] headings (omni)",
