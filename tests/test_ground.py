@@ -160,3 +160,15 @@ def test_controller_alone_and_its_c_export_hold_landed_robots_level():
     for engine in ("numpy", "c"):
         out = fx.controller(cl, engine=engine).step(0.0, positions=r, velocities=v, angles=q, angular_velocities=w)
         np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-15)
+
+
+def test_point_masses_in_space_on_a_ground_from_a_scenario():
+    # space-octahedron-leader with a ground under its lowest robot: it stands until its ECBs lift it
+    sc = fx.load_scenario("space-octahedron-leader", overrides={"agents": {"ground_height": 0.55, "ground_rate": 300.0},
+                                                                "simulation": {"t_end": 0.5, "output_dt": 0.05}})
+    ground = sc.problem.closed_loop.plant.ground
+    assert (ground.height, ground.rate) == (0.55, 300.0)
+    assert fx.load_scenario("space-octahedron-leader").problem.closed_loop.plant.ground is None
+    res = fx.simulate(sc)
+    assert res.success and res.positions[:, 5, 2].min() == 0.55          # held on it (without: down to 0.23 m)
+    assert res.positions[:, :5, 2].min() > 0.7 and "ground_height" in res.dataset.attrs
