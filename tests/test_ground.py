@@ -8,6 +8,8 @@ import pytest
 import scipy.integrate as si
 
 import formatrix as fx
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from formatrix.quadrotor import GRAVITY, Quadrotor, quaternion_from_euler
 
 RATE = 100.0
@@ -172,3 +174,25 @@ def test_point_masses_in_space_on_a_ground_from_a_scenario():
     res = fx.simulate(sc)
     assert res.success and res.positions[:, 5, 2].min() == 0.55          # held on it (without: down to 0.23 m)
     assert res.positions[:, :5, 2].min() > 0.7 and "ground_height" in res.dataset.attrs
+
+
+@settings(max_examples=200, deadline=None)
+@given(z=st.floats(-0.05, 0.05), v=st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3),
+       a=st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3), rate=st.floats(1.0, 1e3))
+def test_contact_pushes_never_pulls_and_stores_no_energy_it_did_not_get(z, v, a, rate):
+    g = fx.Ground(rate=rate)
+    r, v, a = np.array([[0.0, 0.0, z]]), np.array([v]), np.array([a])
+    out = g.translational(r, v, a)
+    N = g.normal_force(r, v, a, np.ones(1))
+    assert N[0] >= 0.0
+    if z > 0.0:
+        np.testing.assert_array_equal(out, a)                                   # off the ground: untouched
+        return
+    np.testing.assert_allclose(out[0, :2], -2.0 * rate * v[0, :2])              # friction
+    if a[0, 2] <= 0.0:
+        # under a vertical force m a <= 0 alone, dE/dt of E = 1/2 |v|^2 - a z + 1/2 omega^2 delta^2 - a delta
+        # (unit mass) is never positive
+        az, delta, zdot = a[0, 2], -z, v[0, 2]
+        acc = g.translational(r, v, np.array([[0.0, 0.0, az]]))[0]
+        dE = v[0] @ acc - az * zdot + (rate**2 * delta - az) * (-zdot)
+        assert dE <= 1e-9 * (1.0 + rate**2 * abs(delta * zdot) + abs(az * zdot) + rate * v[0] @ v[0])
