@@ -196,3 +196,14 @@ def test_contact_pushes_never_pulls_and_stores_no_energy_it_did_not_get(z, v, a,
         acc = g.translational(r, v, np.array([[0.0, 0.0, az]]))[0]
         dE = v[0] @ acc - az * zdot + (rate**2 * delta - az) * (-zdot)
         assert dE <= 1e-9 * (1.0 + rate**2 * abs(delta * zdot) + abs(az * zdot) + rate * v[0] @ v[0])
+
+
+def test_stiffness_estimate_on_the_ground_reads_the_contact_not_its_switch():
+    # standing robots pressed down (leader control pushes two of them): a step up leaves the ground
+    # and would read the push's end as a rate of ~2e4 1/s; the one-sided Jacobian takes the other side
+    from formatrix.simulation import stiffness
+
+    sc = fx.load_scenario("uav-octahedron-leader")
+    ratio, rho = stiffness.stiffness_ratio(sc.problem.closed_loop, 0.0, sc.problem.y0())
+    assert rho == pytest.approx(2.0 * RATE, rel=1e-3) and ratio < 2.0                  # the contact's 2 omega
+    assert stiffness.choose_method(sc.problem)[0] == "DOP853"

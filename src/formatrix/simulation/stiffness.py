@@ -7,9 +7,10 @@ trajectory. Measured: ``paper-leader`` with ``mu = 1e5`` N and ``damping = 1e4``
 DOP853 20,338 steps, Radau 1,006 steps, the same result to 1e-13.
 
 The estimate (:func:`stiffness_ratio`): the eigenvalues of the Jacobian of
-:meth:`ClosedLoop.rhs <formatrix.closedloop.ClosedLoop.rhs>` at the start, by forward
+:meth:`ClosedLoop.rhs <formatrix.closedloop.ClosedLoop.rhs>` at the start, by one-sided
 differences (all columns in one batch-first call of the vector field, the engines' own
-function) and ``numpy.linalg.eigvals``; the *stiffness ratio* is the spectral radius over the
+function; per column the side without a switch of the field, :func:`jacobian`) and
+``numpy.linalg.eigvals``; the *stiffness ratio* is the spectral radius over the
 median magnitude of the nonzero eigenvalues: how much faster the fastest mode is than the
 bulk of the motion the run has to follow. It does not depend on the horizon or the output
 grid. The paper's scenarios have ratios of 14-22; the stiff example above about 1,300.
@@ -48,15 +49,22 @@ CRAWL_STEPS = 5000
 
 
 def jacobian(closed_loop, t: float, y) -> np.ndarray:
-    """Forward-difference Jacobian (S, S) of ``closed_loop.rhs`` at (t, y (S,)); every column
-    in one batch-first call of the vector field (steps ``sqrt(eps) max(1, |y_k|)``)."""
+    """One-sided difference Jacobian (S, S) of ``closed_loop.rhs`` at (t, y (S,)); the forward and
+    the backward columns each in one batch-first call of the vector field (steps
+    ``sqrt(eps) max(1, |y_k|)``), and per column the side with the smaller quotient. Where the
+    vector field is smooth the two agree; on a switch of it (a robot standing on the ground: the
+    ground's push stops a step above it) the step across reads the jump over the step as a rate
+    (about 2e4 1/s in ``uav-octahedron-leader``), the other side gives the derivative."""
     y = np.asarray(y, dtype=float)
     S = y.size
     eps = np.sqrt(np.finfo(float).eps) * np.maximum(1.0, np.abs(y))
+    ts = np.full(S, float(t))
     with np.errstate(all="ignore"):
         f0 = np.asarray(closed_loop.rhs(t, y), dtype=float)
-        F = np.asarray(closed_loop.rhs(np.full(S, float(t)), y[None, :] + np.diag(eps)), dtype=float)
-    return ((F - f0[None, :]) / eps[:, None]).T
+        forward = (np.asarray(closed_loop.rhs(ts, y[None, :] + np.diag(eps)), dtype=float) - f0) / eps[:, None]
+        backward = (f0 - np.asarray(closed_loop.rhs(ts, y[None, :] - np.diag(eps)), dtype=float)) / eps[:, None]
+        smaller = ~(np.max(np.abs(backward), axis=1) < np.max(np.abs(forward), axis=1))      # NaN: forward
+    return np.where(smaller[:, None], forward, backward).T
 
 
 def stiffness_ratio(closed_loop, t: float, y) -> tuple[float, float]:
