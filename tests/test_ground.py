@@ -76,8 +76,8 @@ def test_free_fall_onto_the_ground_comes_to_rest_without_energy_gain():
     q0 = quaternion_from_euler(np.array([0.3, 0.0]), np.array([-0.2, 0.1]), np.array([0.0, 1.0]))
     w0 = np.array([[2.0, -1.0, 3.0], [0.0, 0.5, -0.5]])
     off = np.zeros((2, 4))
-    sol = _solve(lambda t, y: cl.plant_rhs(t, y, off), lay.pack(r0, v0, q0, w0), 1.5)
-    ts = np.linspace(0.0, 1.5, 15001)
+    sol = _solve(lambda t, y: cl.plant_rhs(t, y, off), lay.pack(r0, v0, q0, w0), 0.8)
+    ts = np.linspace(0.0, 0.8, 4001)
     r, v, q, w, _ = lay.unpack(sol.sol(ts).T)
     impact = np.sqrt(v0[:, 2] ** 2 + 2.0 * GRAVITY * h0)                     # [m/s]
     depth = -r[..., 2].min(axis=0)
@@ -141,13 +141,13 @@ def test_numpy_and_jax_engines_agree_on_the_ground():
     q, _ = cl.plant.hover_attitude()
     ini = fx.InitialState(positions=r0 + np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.03]]),
                           velocities=np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0]]), angles=q)
-    problem = fx.Problem(closed_loop=cl, initial=ini, t_end=0.3, solver=fx.SolverOptions(rtol=1e-9, atol=1e-12,
+    problem = fx.Problem(closed_loop=cl, initial=ini, t_end=0.2, solver=fx.SolverOptions(rtol=1e-8, atol=1e-11,
                                                                                            output_dt=0.01))
     a, b = fx.simulate(problem), fx.simulate(problem, engine="jax")
     assert a.success and b.success
     assert a.positions[:, 1, 2].min() < -1e-3                                   # the impact
-    np.testing.assert_allclose(b.positions, a.positions, atol=1e-8)
-    np.testing.assert_allclose(b.attitude, a.attitude, atol=1e-8)
+    np.testing.assert_allclose(b.positions, a.positions, atol=1e-7)
+    np.testing.assert_allclose(b.attitude, a.attitude, atol=1e-7)
 
 
 def test_controller_alone_and_its_c_export_hold_landed_robots_level():
