@@ -240,6 +240,8 @@ CASES = [
     ("ground: rate <= 0", "`ground_rate = 0` in [agents]", quad(agents={"ground_height": 0.0, "ground_rate": 0.0}), E.ScenarioError),
     ("ground: rate without a height", "`ground_rate = 50` without `ground_height`", quad(agents={"ground_rate": 50.0}),
      E.ScenarioError),
+    ("ground: clearance <= 0", "`ground_clearance = -0.01` in [agents]",
+     quad(agents={"ground_height": 0.0, "ground_clearance": -0.01}), E.ScenarioError),
     ("ground: not a number", "`ground_height = \"low\"` in [agents]", quad(agents={"ground_height": "low"}), E.ScenarioError),
     ("ground under robots in the plane", "`ground_height = 0` for point masses in d = 2", tiny(agents={"ground_height": 0.0}),
      E.ScenarioError),

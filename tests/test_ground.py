@@ -169,7 +169,9 @@ def test_point_masses_in_space_on_a_ground_from_a_scenario():
     sc = fx.load_scenario("space-octahedron-leader", overrides={"agents": {"ground_height": 0.55, "ground_rate": 300.0},
                                                                 "simulation": {"t_end": 0.5, "output_dt": 0.05}})
     ground = sc.problem.closed_loop.plant.ground
-    assert (ground.height, ground.rate) == (0.55, 300.0)
+    assert (ground.height, ground.rate, ground.clearance) == (0.55, 300.0, 0.02)
+    uav = fx.load_scenario("uav-octahedron-leader", overrides={"agents": {"ground_clearance": 0.05}})
+    assert uav.problem.closed_loop.plant.ground.clearance == 0.05
     assert fx.load_scenario("space-octahedron-leader").problem.closed_loop.plant.ground is None
     res = fx.simulate(sc)
     assert res.success and res.positions[:, 5, 2].min() == 0.55          # held on it (without: down to 0.23 m)

@@ -326,6 +326,7 @@ PARAMETER_LABELS = {
     "agents.min_thrust": ("robots", "smallest rotor thrust", "N"),
     "agents.ground_height": ("robots", "ground: height of a standing robot's centre", "m"),
     "agents.ground_rate": ("robots", "ground: contact rate ω", "1/s"),
+    "agents.ground_clearance": ("robots", "ground: clearance flown level", "m"),
     "shape.positions": ("formation", "target shape r*", "m"),
     "shape.generator": ("formation", "target shape generator", None),
     "shape.rows": ("formation", "lattice rows", "1"),

@@ -171,11 +171,13 @@ def _build_quadrotor(cfg: AgentsConfig, orientation: OrientationConfig | None, n
 
 
 def _build_ground(cfg: AgentsConfig) -> Ground | None:
-    """The ground of ``[agents].ground_height`` / ``ground_rate`` (None without ``ground_height``)."""
+    """The ground of ``[agents].ground_height``, ``ground_rate``, ``ground_clearance`` (None without
+    ``ground_height``)."""
     if cfg.ground_height is None:
         return None
-    with _ctx("[agents]", {"height": "ground_height", "rate": "ground_rate"}):
-        return Ground(height=cfg.ground_height, **({} if cfg.ground_rate is None else {"rate": cfg.ground_rate}))
+    given = {"rate": cfg.ground_rate, "clearance": cfg.ground_clearance}
+    with _ctx("[agents]", {"height": "ground_height", "rate": "ground_rate", "clearance": "ground_clearance"}):
+        return Ground(height=cfg.ground_height, **{k: v for k, v in given.items() if v is not None})
 
 
 def _build_agents(cfg: AgentsConfig, n: int, shape, orientation: OrientationConfig | None = None):

@@ -52,7 +52,7 @@ SCHEMA = {
                "hand_offset": "numbers", "max_wheel_speed": "numbers", "max_wheel_torque": "numbers",
                "saturation": "bool", "radius": "numbers", "inertia": _ANY, "thrust_coefficient": "numbers",
                "torque_coefficient": "numbers", "max_thrust": "numbers", "min_thrust": "numbers",
-               "ground_height": "number", "ground_rate": "number"},
+               "ground_height": "number", "ground_rate": "number", "ground_clearance": "number"},
     "initial": {"positions": _ANY, "velocities": "matrix", "angles_deg": "numbers",
                 "angular_velocities": "numbers", "zt": "numbers", "attitude_deg": _ANY, "body_rates": _ANY},
     "initial.positions": {"from_shape": "bool", "scale": "number", "rotation_deg": "number", "offset": "numbers",
@@ -103,7 +103,7 @@ DIFFDRIVE_REQUIRED = {"diffdrive": ("mass", "yaw_inertia", "wheel_radius", "trac
 #: The quadrotor's parameters a file may override (the rest come from the ``robot`` preset).
 QUADROTOR_KEYS = ("mass", "arm", "inertia", "thrust_coefficient", "torque_coefficient", "max_thrust", "min_thrust")
 #: The ground's keys (robots in space: quadrotors, point masses in d = 3).
-GROUND_KEYS = ("ground_height", "ground_rate")
+GROUND_KEYS = ("ground_height", "ground_rate", "ground_clearance")
 #: The strength parameter of each Hamiltonian.
 STRENGTH = {"barrier": "mu", "quadratic": "stiffness"}
 
@@ -132,8 +132,9 @@ class AgentsConfig:
     ``thrust_coefficient`` [N s^2/rad^2], ``torque_coefficient`` [N m s^2/rad^2], ``max_thrust``
     and ``min_thrust`` [N] per rotor overriding it (None: the preset's). Robots in space (quadrotors,
     point masses in d = 3): ``ground_height`` [m], the height of a standing robot's centre above
-    z = 0 (the ground plane plus the landing gear; None: no ground), and ``ground_rate`` [1/s], the
-    contact's rate (None: :class:`formatrix.Ground`'s default).
+    z = 0 (the ground plane plus the landing gear; None: no ground), ``ground_rate`` [1/s], the
+    contact's rate, and ``ground_clearance`` [m], the height above it below which a quadrotor's
+    attitude loop holds it level (None: :class:`formatrix.Ground`'s defaults).
     """
 
     names: tuple[str, ...] | None = None
@@ -161,6 +162,7 @@ class AgentsConfig:
     min_thrust: Numbers | None = None
     ground_height: float | None = None
     ground_rate: float | None = None
+    ground_clearance: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -545,9 +547,10 @@ def _parse_agents(t: dict) -> AgentsConfig:
     if "count" in t and names is not None and t["count"] != len(names):
         raise ScenarioError(f"[agents].count = {t['count']} but [agents].names lists {len(names)} agents")
     model = t.get("model", "point_mass")
-    if "ground_rate" in t and "ground_height" not in t:
-        raise ScenarioError("[agents].ground_rate needs [agents].ground_height (the height [m] of a standing robot's "
-                            "centre): without it there is no ground")
+    for k in GROUND_KEYS[1:]:
+        if k in t and "ground_height" not in t:
+            raise ScenarioError(f"[agents].{k} needs [agents].ground_height (the height [m] of a standing robot's "
+                                "centre): without it there is no ground")
     if model not in ("quadrotor", "point_mass"):
         for k in GROUND_KEYS:
             if k in t:

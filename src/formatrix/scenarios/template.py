@@ -38,6 +38,7 @@ HELP = {
     "agents.radius": "[m] body radius: contacts and near misses are measured between bodies",
     "agents.ground_height": "[m] robots in space: a ground, where a standing robot's centre is (no key: no ground)",
     "agents.ground_rate": "[1/s] the ground contact's rate omega (an impact at v0 sinks at most v0 / (e omega))",
+    "agents.ground_clearance": "[m] quadrotors fly level below ground_height + this (take-off, landing)",
     "initial.positions": "[m] one row per agent",
     "initial.velocities": "[m/s] one row per agent",
     "initial.angles_deg": "[deg] headings (omni)",
