@@ -12,7 +12,8 @@ import pandas as pd
 import pytest
 
 import formatrix as fx
-from formatrix.studies import Tolerances, classify, convergence_time, load_study, shape_errors, study_from_dict
+from formatrix.studies import (Tolerances, classify, convergence_time, load_study, run_metrics, shape_errors,
+                               study_from_dict)
 from formatrix.studies.execute import COLUMNS, chunk_path, read_table, run_chunk, run_study
 
 from paper_data import G1_EDGES, SHAPE
@@ -271,3 +272,33 @@ def test_jax_chunk_metrics_from_the_compiled_loop_match_the_numpy_results():
                 "min_pair_time", "peak_command", "final_energy"):
         np.testing.assert_allclose(b[col], a[col], rtol=1e-6, atol=1e-8, err_msg=col)
     np.testing.assert_array_equal(b["nsteps"], a["nsteps"])
+    # the tolerance is data of the observer, an argument of the compiled program: no new compile
+    from formatrix.engines.jax_engine import compile_time
+
+    before = compile_time()
+    tol = 1.5 * float(np.min(a["final_max_abs_distance_error"]))    # a run ends within it
+    loose = {"outcome": {"distance_tolerance": tol, "fold_tolerance": max(tol, 0.25)}}
+    c = run_chunk(study_from_dict({**doc, **loose, "execution": {"engine": "jax", "chunk_size": 4}}), 0).to_pandas()
+    assert compile_time() == before
+    d = run_chunk(study_from_dict({**doc, **loose}), 0).to_pandas()
+    np.testing.assert_allclose(c["convergence_time"], d["convergence_time"], rtol=1e-6, atol=1e-8)
+    assert np.isfinite(c["convergence_time"]).any() and not np.allclose(c["convergence_time"], b["convergence_time"],
+                                                                        equal_nan=True)
+    np.testing.assert_array_equal(c["peak_command"], b["peak_command"])
+
+
+def test_peak_command_of_point_masses_is_the_largest_force_on_an_agent():
+    """``peak_command`` for point masses: the largest |u_i| [N] of ``ClosedLoop.commands`` over
+    the samples, each sample evaluated on its own here (the dataset-based rule it replaced added
+    the per-edge ECB forces (time, edge) to nu (time, agent, axis) and failed to broadcast)."""
+    import formatrix as fx
+    from formatrix.batch import flat_states
+
+    sc = fx.load_scenario("four-robots", overrides={"simulation": {"t_end": 0.3, "rtol": 1e-6, "atol": 1e-8}})
+    cl = sc.problem.closed_loop
+    res = fx.simulate(sc.problem)
+    row = run_metrics(res, closed_loop=cl)
+    forces = [np.linalg.norm(cl.commands(float(t), y), axis=-1).max() for t, y in zip(res.t, flat_states(cl.layout, res))]
+    assert row["peak_command"] == pytest.approx(max(forces), rel=1e-12)
+    assert row["final_max_abs_distance_error"] == pytest.approx(np.abs(res.distance_errors[-1]).max(), rel=1e-12)
+

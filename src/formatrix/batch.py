@@ -48,10 +48,13 @@ class BatchResult:
     method_choice : str
         The method the runs took and why (``method = "auto"``: the stiffness estimate's verdict).
     observed : dict or None
-        With ``observe=`` (JAX engine): ``t`` (n_t,) the output grid, ``observed`` (N, n_t, k) the
-        observation at every sample (NaN past ``n_samples`` (N,) and for invalid runs; a
-        collision's last row is at the contact, time ``final["t"]``), ``y_last`` (N, size) the
-        state at the last sample and ``y_min_pair`` (N, size) the state at ``min_pair_time``.
+        With ``observe=`` (JAX engine): ``t`` (n_t,) the output grid, ``n_samples`` (N,) the
+        samples of each run (a collision's last sample is the contact, time ``final["t"]``), the
+        observation reduced over them: ``observed_max`` (N, k) the largest value (NaN ignored),
+        ``observed_argmax`` (N, k) the last sample index at which it was reached,
+        ``observed_last`` (N, k) the value at the last sample (NaN and 0 for invalid runs);
+        ``y_last`` (N, size) the state at the last sample and ``y_min_pair`` (N, size) the state
+        at ``min_pair_time``.
     """
 
     summaries: list
@@ -169,6 +172,16 @@ def _summaries(problem: Problem, t_final, Y_final, status, message, mp, mpt, nst
     return out
 
 
+def flat_states(layout, result, index=slice(None)):
+    """The flat states (``ClosedLoop.initial_state`` layout) of a :class:`Result`'s samples
+    ``index`` (all: (n_t, size); one index: (size,))."""
+    lay, res = layout, result
+    return lay.pack(res.positions[index], (res.speeds if lay.nonholonomic else res.velocities)[index],
+                    (res.attitude if lay.attitude else res.angles)[index] if lay.rigid else None,
+                    (res.body_rates if lay.attitude else res.angular_velocities)[index] if lay.rigid else None,
+                    res.dataset["controller_zt"].values[index] if lay.m_dynamic else None)
+
+
 def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_results: bool = False,
                    progress=None, chunk: int | None = None, observe=None, **overrides) -> BatchResult:
     """Run one scenario from many initial states.
@@ -188,10 +201,11 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
     chunk : int, optional
         jax engine: at most this many runs per compiled call (default 4096; the runs go in equal chunks).
     observe : callable ``observe(closed_loop, t, y) -> (..., k)``, optional
-        jax engine: a few numbers of the state (array API, batch-first, a module-level function)
-        evaluated inside the compiled loop at every output sample, returned in
-        ``BatchResult.observed`` instead of the trajectories (what a study needs per run;
-        :func:`formatrix.studies.outcome.sample_observables`).
+        jax engine: a few numbers of the state (array API, batch-first; a module-level function,
+        or a pytree such as :class:`formatrix.studies.outcome.SampleObservables`, whose data are
+        arguments of the compiled program) evaluated inside the compiled loop at every output
+        sample and reduced over the samples (largest value, where, last value), returned in
+        ``BatchResult.observed`` instead of the trajectories (what a study needs per run).
     **overrides
         Fields of the Problem to replace (e.g. ``t_end=10``).
 
@@ -251,10 +265,7 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
             res = simulate(dataclasses.replace(problem, initial=initials[q]))
             status[q], message[q] = res.status, res.message
             t_final[q] = res.t[-1]
-            Y_final[q] = lay.pack(res.positions[-1], res.speeds[-1] if lay.nonholonomic else res.velocities[-1],
-                                  (res.attitude if lay.attitude else res.angles)[-1] if lay.rigid else None,
-                                  (res.body_rates if lay.attitude else res.angular_velocities)[-1] if lay.rigid else None,
-                                  res.dataset["controller_zt"].values[-1] if lay.m_dynamic else None)
+            Y_final[q] = flat_states(lay, res, -1)
             mp[q], mpt[q] = res.min_pair_distance, res.min_pair_distance_time
             nsteps[q] = res.solver_stats["nsteps"]
             if full_results:
@@ -273,11 +284,14 @@ def simulate_batch(scenario, initial_conditions, *, engine: str = "numpy", full_
             kw = {} if observe is None else {"observe": observe}
             out = mod.simulate_many(problem, Y0[idx], full=full_results, chunk=chunk, progress=progress, **kw)
             if observe is not None:
-                obs = out["observed"]
-                observed = {"t": out["t"], "observed": np.full((N,) + obs.shape[1:], np.nan),
-                            "n_samples": np.zeros(N, np.int64), "y_last": Y0.copy(), "y_min_pair": Y0.copy()}
-                observed["observed"][idx], observed["n_samples"][idx] = obs, out["n_samples"]
-                observed["y_last"][idx], observed["y_min_pair"][idx] = out["y_last"], out["y_min_pair"]
+                observed = {"t": out["t"], "n_samples": np.zeros(N, np.int64), "y_last": Y0.copy(),
+                            "y_min_pair": Y0.copy()}
+                for key in ("n_samples", "y_last", "y_min_pair", "observed_max", "observed_argmax", "observed_last"):
+                    if key not in observed:
+                        observed[key] = np.zeros((N,) + out[key].shape[1:], out[key].dtype)
+                        if out[key].dtype.kind == "f":
+                            observed[key][:] = np.nan
+                    observed[key][idx] = out[key]
             compile_s = float(out["compile_time_s"])
             status[idx], message[idx] = out["status"], out["message"]
             t_final[idx], Y_final[idx] = out["t_final"], out["y_final"]

@@ -95,6 +95,10 @@ def dense_output(t_old: float, h: float, y_old: np.ndarray, F: np.ndarray):
     return sol
 
 
+#: What the summary and observe modes carry through the loop over the output samples.
+_CARRIED = ("gmin", "gmin_index", "gmin_y", "obs_max", "obs_argmax", "obs_last", "ylast")
+
+
 def _runs_event(event):
     """The event of one run, ``event(args, y)``, over runs: ``g(args, t (N,), Y (S, N)) -> (N,)``."""
     return batch_last(lambda args, t, y: event(args, y))
@@ -109,9 +113,13 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None):
     running. Output samples come from DOP853's own dense output. ``mode`` "full" stores every
     sample in ``carry["out"]`` (G, N, S); "summary" keeps the smallest event value over the
     samples (``carry["gmin"]``, ``carry["gmin_index"]``); "observe" does the same, keeps the
-    state there (``carry["gmin_y"]``) and stores ``observe(args, t, y) -> (k,)`` (a few numbers of one
-    run at one sample) at every sample, ``carry["obs"]`` (G, N, k), and keeps the last sample,
-    ``carry["ylast"]`` (N, S): what a study needs of each run without its trajectory. With an
+    state there (``carry["gmin_y"]``) and reduces ``observe(args, t, y) -> (k,)`` (a few numbers of
+    one run at one sample) over the samples: ``carry["obs_max"]`` (N, k) the largest value of each
+    (NaN ignored), ``carry["obs_argmax"]`` (N, k) the last sample index at which it was reached,
+    ``carry["obs_last"]`` (N, k) its value at the last sample, and keeps that sample,
+    ``carry["ylast"]`` (N, S): what a study needs of each run without its trajectory. (Reductions
+    rather than the series: writing a (G, N, k) series at every sample cost as much again as the
+    observation itself.) With an
     ``event``, it is tested at the samples and the step ends, and the step holding its first zero
     is kept (``hit_*``: times, state and dense-output coefficients) for an exact root search on
     the host.
@@ -131,7 +139,7 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None):
     def run(args, Y0, grid, t_end, rtol, atol):
         N, S = Y0.shape
         out = _loop(args, Y0.T, grid, t_end, rtol, atol)
-        for key in ("y", "f", "hit_y", "gmin_y", "ylast"):
+        for key in ("y", "f", "hit_y", "gmin_y", "ylast", "obs_max", "obs_argmax", "obs_last"):
             if key in out:
                 out[key] = out[key].T
         out["hit_F"] = jnp.swapaxes(out["hit_F"], 1, 2)                   # (7, N, S)
@@ -165,7 +173,7 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None):
         if mode == "observe":
             c["gmin_y"] = Y0
             o0 = observe(args, t0, Y0)                                    # (k, N)
-            c["obs"] = jnp.full((G, N, o0.shape[0]), jnp.nan).at[0].set(o0.T)
+            c["obs_max"], c["obs_argmax"], c["obs_last"] = o0, jnp.zeros(o0.shape, jnp.int32), o0
             c["ylast"] = Y0
 
         def body(c):
@@ -255,9 +263,13 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None):
                     if mode == "observe":
                         s["gmin_y"] = jnp.where(_c(better), yk, s["gmin_y"])
                 if mode == "observe":
-                    row = jnp.where(keep, gi, G)                 # out of range (dropped) unless kept
-                    s["obs"] = s["obs"].at[row, jnp.arange(N)].set(observe(args, tk, yk).T, mode="drop")
-                    s["ylast"] = jnp.where(_c(keep), yk, s["ylast"])
+                    val = observe(args, tk, yk)                  # (k, N)
+                    kept = _c(keep)
+                    top = jnp.where(kept, jnp.fmax(s["obs_max"], val), s["obs_max"])
+                    s["obs_argmax"] = jnp.where(kept & (val >= top), _c(gi), s["obs_argmax"])
+                    s["obs_max"] = top
+                    s["obs_last"] = jnp.where(kept, val, s["obs_last"])
+                    s["ylast"] = jnp.where(kept, yk, s["ylast"])
                 s["gi"] = gi + keep.astype(jnp.int32)
                 s["tprev"] = jnp.where(keep, tk, s["tprev"])
                 return s
@@ -266,7 +278,7 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None):
             if mode == "full":
                 s0["out"] = c["out"]
             else:
-                for key in ("gmin", "gmin_index", "gmin_y", "obs", "ylast"):
+                for key in _CARRIED:
                     if key in c:
                         s0[key] = c[key]
             s1 = jax.lax.while_loop(lambda s: jnp.any(pending(s)), inner_body, s0)
@@ -280,7 +292,7 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None):
             if mode == "full":
                 new["out"] = s1["out"]
             else:
-                for key in ("gmin", "gmin_index", "gmin_y", "obs", "ylast"):
+                for key in _CARRIED:
                     if key in s1:
                         new[key] = s1[key]
             new["hit_a"] = jnp.where(hit, s1["a"], c["hit_a"])

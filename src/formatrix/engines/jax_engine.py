@@ -197,10 +197,22 @@ _jitted: dict = {}
 UNROLLED_BATCH_RUNS = 16384
 
 
-def _dop853_jitted(mode, check, observe=None, rolled=True):
-    key = ("dop853", mode, check, observe, rolled)
+def _observed(args, t, y):
+    """The observation of one run at one sample: the observer (the third argument) of the closed loop."""
+    return args[2](args[0], t, y)
+
+
+def _observer_argument(observe):
+    """``observe`` as an argument of the compiled program: a pytree (e.g. a ``formatrix.pytree``
+    dataclass with ``__call__``) as it is, so its data (a tolerance) changes without compiling
+    again; a plain function wrapped as a static ``jax.tree_util.Partial``."""
+    return jax.tree_util.Partial(observe) if jax.tree_util.all_leaves([observe]) else observe
+
+
+def _dop853_jitted(mode, check, rolled=True):
+    key = ("dop853", mode, check, rolled)
     if key not in _jitted:
-        obs = None if observe is None else (lambda args, t, y: observe(args[0], t, y))
+        obs = _observed if mode == "observe" else None
         _jitted[key] = jax.jit(dop853.program(_runs, _contact if check else None, mode, rolled, observe=obs))
     return _jitted[key]
 
@@ -390,9 +402,11 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     progress : callable ``(done, total)``, optional
         Called after each chunk.
     observe : callable ``observe(closed_loop, t, y) -> (..., k)``, optional
-        A few numbers of a state, array-API and batch-first like the laws (a module-level
-        function: the compiled program is kept per function). Evaluated inside the compiled loop
-        at every output sample of every run, instead of returning the trajectories (not with
+        A few numbers of a state, array-API and batch-first like the laws: a module-level
+        function (the compiled program is kept per function) or a pytree with ``__call__`` (a
+        ``formatrix.pytree`` dataclass: its data fields are arguments of the program, so changing
+        them compiles nothing). Evaluated inside the compiled loop at every output sample of
+        every run and reduced over the samples, instead of returning the trajectories (not with
         ``full``).
 
     Returns
@@ -401,10 +415,12 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     ``t_final`` (N,) [s], ``y_final`` (N, size), ``min_pair_distance`` (N,) [m] over the output
     samples and ``min_pair_time`` (N,) [s], ``nsteps`` (N,), ``n_samples`` (N,) and with ``full``
     ``ys`` (N, n_t, size) (rows past ``n_samples`` are unused; a collision's last sample is at
-    ``t_final``); with ``observe`` also ``observed`` (N, n_t, k) (NaN past ``n_samples``; a
-    collision's last row is at the contact), ``y_last`` (N, size) the state at the last sample
-    (the contact for a collision) and ``y_min_pair`` (N, size) the state at ``min_pair_time``;
-    ``compile_time_s``, ``wall_time_s``.
+    ``t_final``); with ``observe`` also, over each run's samples (a collision's last sample is
+    the contact), ``observed_max`` (N, k) the largest value of each observable (NaN ignored),
+    ``observed_argmax`` (N, k) the index of the last sample at which it was reached,
+    ``observed_last`` (N, k) the values at the last sample, ``y_last`` (N, size) the state at the
+    last sample and ``y_min_pair`` (N, size) the state at ``min_pair_time``; ``compile_time_s``,
+    ``wall_time_s``.
     """
     problem, choice = resolve_method(problem, "jax")
     _check_options(problem)
@@ -431,10 +447,10 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
         raise FormatrixValueError(f"`observe` needs full=False and n <= {EVENT_AGENTS} agents")
     mode = "full" if full else ("observe" if observe is not None else "summary")
     rolled = N < UNROLLED_BATCH_RUNS
-    fn = _dop853_jitted(mode, check, observe, rolled=rolled)
+    fn = _dop853_jitted(mode, check, rolled=rolled)
     gp = _padded(grid)
     contact = _centre_contact(problem)
-    args = (cl, jnp.asarray(contact))
+    args = (cl, jnp.asarray(contact)) + (() if observe is None else (_observer_argument(observe),))
     res = {"t": grid, "status": np.empty(N, dtype=object), "message": np.empty(N, dtype=object),
            "t_final": np.empty(N), "y_final": np.empty((N, S)), "min_pair_distance": np.empty(N),
            "min_pair_time": np.empty(N), "nsteps": np.empty(N, np.int64), "n_samples": np.empty(N, np.int64)}
@@ -442,6 +458,10 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
         res["ys"] = np.full((N, grid.size, S), np.nan)
     if observe is not None:
         res["y_last"], res["y_min_pair"] = np.empty((N, S)), np.empty((N, S))
+        k_obs = np.shape(observe(cl, 0.0, Y0[0]))[-1]
+        for key in ("observed_max", "observed_last"):
+            res[key] = np.empty((N, k_obs))
+        res["observed_argmax"] = np.empty((N, k_obs), np.int64)
     comp = wall = 0.0
     for i0 in range(0, N, per):
         Yc = Y0[i0:i0 + per]
@@ -483,16 +503,17 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
                         mp, tk, closer = dend, end[0], True
                 res["min_pair_distance"][q], res["min_pair_time"][q] = mp, tk
                 if observe is not None:
-                    obs = c["obs"][:, k]
-                    if "observed" not in res:
-                        res["observed"] = np.full((N, grid.size) + obs.shape[1:], np.nan)
-                    if end is not None:          # the samples before the contact, then the contact
-                        res["observed"][q, :t.size] = obs[:t.size]
-                        res["observed"][q, t.size] = np.asarray(observe(cl, end[0], end[1]))
+                    top, arg, last = c["obs_max"][k], c["obs_argmax"][k], c["obs_last"][k]
+                    if end is not None:
+                        # the loop saw the samples before the contact (its step was cut there);
+                        # the contact is the last sample
+                        last = np.asarray(observe(cl, end[0], end[1]), dtype=float)
+                        top = np.fmax(top, last)
+                        arg = np.where(last >= top, t.size, arg)
                         res["y_last"][q] = end[1]
                     else:
-                        res["observed"][q, :t.size] = obs[:t.size]
                         res["y_last"][q] = c["ylast"][k]
+                    res["observed_max"][q], res["observed_argmax"][q], res["observed_last"][q] = top, arg, last
                     res["y_min_pair"][q] = end[1] if closer else c["gmin_y"][k]
         if progress is not None:
             progress(min(i0 + per, N), N)

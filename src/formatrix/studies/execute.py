@@ -23,7 +23,7 @@ import numpy as np
 from .._io import atomic_path, write_text
 from ..batch import simulate_batch
 from ..exceptions import FormatrixError, StudyError
-from .outcome import OUTCOMES, batch_metrics, run_metrics, sample_observables
+from .outcome import OUTCOMES, SampleObservables, batch_metrics, run_metrics
 from .spec import Study, load_study
 
 __all__ = ["COLUMNS", "UNITS", "run_chunk", "run_study", "read_table", "StudyRun", "chunk_path"]
@@ -110,14 +110,17 @@ def run_chunk(study: Study, index: int):
         initials = [study.initial_state(sc, rng, vals) for _, vals, rng in members]
         t0 = time.perf_counter()
         if study.engine == "jax":
-            # the per-sample series inside the compiled loop, the metrics over all runs at once
-            batch = simulate_batch(sc, initials, engine="jax", observe=sample_observables)
+            # the observables reduced over the samples inside the compiled loop, the metrics over all runs at once
+            observe = SampleObservables(distance=study.tolerances.distance)
+            batch = simulate_batch(sc, initials, engine="jax", observe=observe)
             metrics = (batch_metrics(batch.problem, batch, study.tolerances) if batch.observed is not None
                        else [None] * len(members))
         else:
             # the numpy engine builds each run's Result anyway: its series give the metrics
             batch = simulate_batch(sc, initials, engine=study.engine, full_results=True)
-            metrics = [None if res is None else run_metrics(res, study.tolerances) for res in batch.results]
+            cl = batch.problem.closed_loop
+            metrics = [None if res is None else run_metrics(res, study.tolerances, closed_loop=cl)
+                       for res in batch.results]
         wall = (time.perf_counter() - t0) / len(members)
         lay = batch.problem.closed_loop.layout
         for p, ((q, vals, _), summ, row, ini) in enumerate(zip(members, batch.summaries, metrics, initials)):

@@ -34,10 +34,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..exceptions import FormatrixValueError
+from .._backend import pytree
+from ..exceptions import FormatrixError, FormatrixValueError
 
 __all__ = ["OUTCOMES", "Tolerances", "aligned_error", "shape_errors", "convergence_time", "classify",
-           "run_metrics", "sample_observables", "batch_metrics"]
+           "run_metrics", "sample_observables", "SampleObservables", "batch_metrics"]
 
 #: Every outcome, in the order of tables and figures.
 OUTCOMES = ("converged", "mirror", "folded", "collision", "stalled", "failed", "invalid")
@@ -121,12 +122,14 @@ def convergence_time(t, max_abs_zt, tolerance: float) -> float:
     nan
     """
     t = np.asarray(t, dtype=float)
-    e = np.asarray(max_abs_zt, dtype=float)
-    above = ~(e <= tolerance)
-    if above[-1]:
-        return float("nan")
-    idx = np.flatnonzero(above)
-    return float(t[0] if idx.size == 0 else t[idx[-1] + 1])
+    idx = np.flatnonzero(~(np.asarray(max_abs_zt, dtype=float) <= tolerance))
+    return _settled(t, int(idx[-1]) if idx.size else -1)
+
+
+def _settled(t, last_above: int) -> float:
+    """The convergence time from the index of the last sample above the tolerance (-1: none):
+    the next sample's time, NaN if it is the last sample."""
+    return float("nan") if last_above >= len(t) - 1 else float(t[last_above + 1])
 
 
 def classify(status: str, final_max_abs_zt: float, shape_error: float, mirror_shape_error: float,
@@ -169,24 +172,15 @@ def classify(status: str, final_max_abs_zt: float, shape_error: float, mirror_sh
     return "stalled"
 
 
-def _peak_command(result) -> float:
-    """Largest actuator command over the run: wheel torque [N m] for omni robots, the force
-    on an agent |u| [N] for point masses."""
-    ds = result.dataset
-    if "wheel_torques" in ds:
-        return float(np.nanmax(np.abs(ds["wheel_torques"].values)))
-    u = ds["ecb_forces"].values + ds["nu"].values
-    return float(np.nanmax(np.sqrt(np.sum(u**2, axis=-1))))
-
-
 def sample_observables(closed_loop, t, y):
     """What a study needs of every output sample, ``(..., 2)``: the largest ``|zt|`` [m] and the
-    largest actuator command (wheel torque [N m] for omni robots, ``|u_i|`` [N] for point masses).
+    largest actuator command of :meth:`~formatrix.ClosedLoop.commands`, in the model's actuator
+    units: for point masses the largest force on an agent ``|u_i|`` [N], for rigid bodies the
+    largest ``|component|`` (omni robots: wheel torque [N m]).
 
     Array API and batch-first like the laws (``y`` (..., size), ``t`` (...)): the JAX engine
-    evaluates it inside its compiled loop at every sample of every run
-    (``simulate_batch(..., observe=sample_observables)``), so a study gets these series without
-    the trajectories. The same quantities as :func:`run_metrics` reads from a full result.
+    evaluates it (through :class:`SampleObservables`) inside its compiled loop at every sample
+    of every run; :func:`run_metrics` evaluates it with numpy on the samples of a full result.
 
     >>> import formatrix as fx
     >>> p = fx.load_scenario("paper-leader").problem
@@ -207,12 +201,58 @@ def sample_observables(closed_loop, t, y):
     return stack([worst, peak])
 
 
-def _row(*, status, t, max_zt, final_positions, shape, names, edges, min_pair, min_pair_time, peak_command,
-         final_energy, nsteps, tolerances) -> dict:
-    """The outcome columns from what every run gives: the status, the sample times ``t`` (n_t,)
-    with ``max_zt`` (n_t,) the largest |zt| at each, the final positions (n, d), the target
-    ``shape``, the agent names, the edges (m, 2), ``min_pair`` (d [m], i, j) at ``min_pair_time``."""
-    e = float(max_zt[-1])
+@pytree(data=("distance",))
+@dataclass(frozen=True, eq=False, kw_only=True)
+class SampleObservables:
+    """The observer of a study's JAX runs, ``(..., 3)`` per sample: the largest ``|zt|`` [m],
+    1.0 where it is above ``distance`` (or NaN) and 0.0 where not, and the largest actuator
+    command (:func:`sample_observables`).
+
+    The compiled loop keeps, over each run's samples, the largest value of each, the last
+    sample where it was reached and the value at the last sample
+    (``simulate_batch(..., observe=SampleObservables(distance=...))``): with the second
+    column's largest value and where it was reached, the last sample above the tolerance, so
+    the convergence time; no series is stored. A pytree: ``distance`` is an argument of the
+    compiled program (another tolerance compiles nothing).
+
+    >>> import formatrix as fx
+    >>> p = fx.load_scenario("paper-leader").problem
+    >>> SampleObservables(distance=0.01)(p.closed_loop, 0.0, p.y0()).tolist()[1]
+    1.0
+    """
+
+    distance: float = 0.01      # [m]
+
+    def __call__(self, closed_loop, t, y):
+        from .._backend import stack
+
+        obs = sample_observables(closed_loop, t, y)
+        worst = obs[..., 0]
+        return stack([worst, 1.0 - (worst <= self.distance) * 1.0, obs[..., 1]])
+
+
+def _observe_samples(closed_loop, t, Y):
+    """:func:`sample_observables` (numpy) on the samples ``t`` (n_t,), ``Y`` (n_t, size) of one
+    run, all at once; NaN at samples where the model cannot be evaluated (a degenerate state)."""
+    with np.errstate(all="ignore"):
+        try:
+            return np.asarray(sample_observables(closed_loop, t, Y))
+        except (FormatrixError, FloatingPointError):
+            out = np.full((len(t), 2), np.nan)
+            for k in range(len(t)):
+                try:
+                    out[k] = sample_observables(closed_loop, float(t[k]), Y[k])
+                except (FormatrixError, FloatingPointError):
+                    pass
+            return out
+
+
+def _row(*, status, final_max_abs_zt, convergence_time, final_positions, shape, names, edges, min_pair,
+         min_pair_time, peak_command, final_energy, nsteps, tolerances) -> dict:
+    """The outcome columns from what every run gives: the status, the largest |zt| at the last
+    sample, the convergence time, the final positions (n, d), the target ``shape``, the agent
+    names, the edges (m, 2), ``min_pair`` (d [m], i, j) at ``min_pair_time``."""
+    e = float(final_max_abs_zt)
     se, me = shape_errors(final_positions, shape)
     dist, i, j = min_pair
     adjacent = None
@@ -229,7 +269,7 @@ def _row(*, status, t, max_zt, final_positions, shape, names, edges, min_pair, m
         "final_max_abs_distance_error": e,
         "shape_error": se,
         "mirror_shape_error": me,
-        "convergence_time": convergence_time(t, max_zt, tolerances.distance),
+        "convergence_time": float(convergence_time),
         "min_pair_distance": float(dist),
         "min_pair_time": float(min_pair_time),
         "min_pair_agents": f"{names[i]}-{names[j]}",
@@ -239,30 +279,35 @@ def _row(*, status, t, max_zt, final_positions, shape, names, edges, min_pair, m
     }
 
 
-def run_metrics(result, tolerances: Tolerances = Tolerances()) -> dict:
-    """The outcome columns of one run from its :class:`~formatrix.simulation.Result`:
-    ``status``, ``outcome``, ``final_max_abs_distance_error`` [m], ``shape_error`` and
-    ``mirror_shape_error`` [m], ``convergence_time`` [s], ``min_pair_distance`` [m],
-    ``min_pair_time`` [s], ``min_pair_agents`` ("i-j", agent names), ``peak_command``,
+def run_metrics(result, tolerances: Tolerances = Tolerances(), *, closed_loop) -> dict:
+    """The outcome columns of one run from its :class:`~formatrix.simulation.Result` and the
+    ``closed_loop`` it ran: ``status``, ``outcome``, ``final_max_abs_distance_error`` [m],
+    ``shape_error`` and ``mirror_shape_error`` [m], ``convergence_time`` [s],
+    ``min_pair_distance`` [m], ``min_pair_time`` [s], ``min_pair_agents`` ("i-j", agent names),
+    ``peak_command`` (the largest of :func:`sample_observables`' commands over the samples),
     ``final_energy`` [J], ``nsteps``."""
-    zt = np.abs(result.distance_errors)
-    max_zt = np.max(zt, axis=1) if zt.shape[1] else np.zeros(zt.shape[0])
+    from ..batch import flat_states
+
+    obs = _observe_samples(closed_loop, result.t, flat_states(closed_loop.layout, result))
     ds = result.dataset
-    return _row(status=result.status, t=result.t, max_zt=max_zt, final_positions=result.positions[-1],
-                shape=ds["shape"].values if "shape" in ds else None, names=result.agent_names, edges=result.edges,
+    with np.errstate(all="ignore"):
+        peak = float(np.nanmax(obs[:, 1])) if np.any(np.isfinite(obs[:, 1])) else float("nan")
+    return _row(status=result.status, final_max_abs_zt=obs[-1, 0],
+                convergence_time=convergence_time(result.t, obs[:, 0], tolerances.distance),
+                final_positions=result.positions[-1], shape=ds["shape"].values if "shape" in ds else None,
+                names=result.agent_names, edges=result.edges,
                 min_pair=(result.min_pair_distance, *result.min_pair_agents),
-                min_pair_time=result.min_pair_distance_time, peak_command=_peak_command(result),
+                min_pair_time=result.min_pair_distance_time, peak_command=peak,
                 final_energy=float(result.total_energy[-1]), nsteps=result.solver_stats.get("nsteps", 0),
                 tolerances=tolerances)
 
 
 def batch_metrics(problem, batch, tolerances: Tolerances = Tolerances()) -> list:
     """:func:`run_metrics` of every run of a :class:`~formatrix.BatchResult` computed with
-    ``observe=sample_observables`` (no trajectories): the series of :func:`sample_observables`,
-    the states at the last sample and at the closest approach, and one vectorised
-    ``diagnostics_batch`` call over the last samples of all runs for the final energy. Invalid
-    runs give None."""
-    from ..exceptions import FormatrixError
+    ``observe=SampleObservables(distance=tolerances.distance)`` (no trajectories): the reductions of
+    its observations over the samples, the states at the last sample and at the closest approach,
+    and one vectorised ``diagnostics_batch`` call over the last samples of all runs for the final
+    energy. Invalid runs give None."""
     from ..simulation.events import agent_labels
     from ..simulation.problem import min_pair_distance
     from ..simulation.result import _typed_metadata
@@ -300,11 +345,13 @@ def batch_metrics(problem, batch, tolerances: Tolerances = Tolerances()) -> list
         t = grid[:k].copy()
         if s["status"] == "collision":
             t[-1] = batch.final["t"][q]
-        obs = ob["observed"][q, :k]
+        # the indicator's largest value (1: some sample above the tolerance) and its last sample
+        last_above = int(ob["observed_argmax"][q, 1]) if ob["observed_max"][q, 1] > 0 else -1
         r_last = np.asarray(lay.unpack(ob["y_last"][q])[0])
         r_min = np.asarray(lay.unpack(ob["y_min_pair"][q])[0])
-        rows.append(_row(status=s["status"], t=t, max_zt=obs[:, 0], final_positions=r_last, shape=shape,
+        rows.append(_row(status=s["status"], final_max_abs_zt=ob["observed_last"][q, 0],
+                         convergence_time=_settled(t, last_above), final_positions=r_last, shape=shape,
                          names=names, edges=np.asarray(cl.graph.edges), min_pair=min_pair_distance(r_min),
-                         min_pair_time=s["min_pair_distance_time"], peak_command=np.nanmax(obs[:, 1]),
+                         min_pair_time=s["min_pair_distance_time"], peak_command=ob["observed_max"][q, 2],
                          final_energy=energy[q], nsteps=s["solver"]["nsteps"], tolerances=tolerances))
     return rows
