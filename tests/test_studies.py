@@ -287,6 +287,17 @@ def test_jax_chunk_metrics_from_the_compiled_loop_match_the_numpy_results():
     np.testing.assert_array_equal(c["peak_command"], b["peak_command"])
 
 
+def test_shape_errors_of_a_stack_are_those_of_each_run():
+    """The stacked SVD (every run of a chunk at once) gives each run's own Kabsch errors."""
+    rng = np.random.default_rng(5)
+    r = SHAPE[None] + rng.normal(0.0, 0.5, (7,) + np.shape(SHAPE))
+    r[3] = SHAPE * [1, -1]                                     # one mirror image
+    se, me = shape_errors(r, SHAPE)
+    one = np.array([shape_errors(x, SHAPE) for x in r])
+    np.testing.assert_allclose(np.c_[se, me], one, rtol=1e-12, atol=1e-15)
+    assert me[3] < 1e-12 < se[3]
+
+
 def test_peak_command_of_point_masses_is_the_largest_force_on_an_agent():
     """``peak_command`` for point masses: the largest |u_i| [N] of ``ClosedLoop.commands`` over
     the samples, each sample evaluated on its own here (the dataset-based rule it replaced added

@@ -73,9 +73,10 @@ class Tolerances:
             raise FormatrixValueError(f"tolerance `fold` ({self.fold} m) must be >= `distance` ({self.distance} m)")
 
 
-def aligned_error(positions, target) -> float:
+def aligned_error(positions, target):
     """RMS distance [m] of ``positions`` (n, d) from ``target`` (n, d) after the best proper
     rotation and translation of ``positions`` (Kabsch: an SVD, the determinant fixed to +1).
+    A float; for positions with leading batch axes (..., n, d), an array (...) (one stacked SVD).
 
     >>> sq = [[0, 0], [1, 0], [1, 1], [0, 1]]
     >>> turned = [[2, 0], [2, 1], [1, 1], [1, 0]]          # sq turned by 90 deg and moved
@@ -86,19 +87,23 @@ def aligned_error(positions, target) -> float:
     """
     X = np.asarray(positions, dtype=float)
     Y = np.asarray(target, dtype=float)
-    if X.shape != Y.shape or X.ndim != 2:
-        raise FormatrixValueError(f"`positions` {X.shape} and `target` {Y.shape} must both be (n, d)")
-    Xc, Yc = X - X.mean(axis=0), Y - Y.mean(axis=0)
-    U, _, Vt = np.linalg.svd(Xc.T @ Yc)
-    D = np.eye(X.shape[1])
-    D[-1, -1] = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    R = U @ D @ Vt                                   # Xc @ R ~ Yc, det R = +1
-    return float(np.sqrt(np.mean(np.sum((Xc @ R - Yc) ** 2, axis=1))))
+    if Y.ndim != 2 or X.shape[-2:] != Y.shape:
+        raise FormatrixValueError(f"`positions` {X.shape} and `target` {Y.shape} must both be (n, d) "
+                                  "(positions may carry leading batch axes)")
+    Xc, Yc = X - X.mean(axis=-2, keepdims=True), Y - Y.mean(axis=0)
+    U, _, Vt = np.linalg.svd(np.swapaxes(Xc, -1, -2) @ Yc)
+    sign = np.sign(np.linalg.det(U @ Vt))
+    U = U.copy()
+    U[..., :, -1] *= np.where(sign == 0, 1.0, sign)[..., None]      # U diag(1, ..., +-1)
+    R = U @ Vt                                       # Xc @ R ~ Yc, det R = +1
+    err = np.sqrt(np.mean(np.sum((Xc @ R - Yc) ** 2, axis=-1), axis=-1))
+    return float(err) if X.ndim == 2 else err
 
 
-def shape_errors(positions, shape) -> tuple[float, float]:
+def shape_errors(positions, shape) -> tuple:
     """(``shape_error``, ``mirror_shape_error``) [m]: :func:`aligned_error` against the target
     shape and against its reflection (the last coordinate negated); NaN without a shape.
+    Floats, or arrays (...) for positions (..., n, d).
 
     >>> tri = [[0, 0], [1, 0], [0.5, 1]]
     >>> flipped = [[0, 0], [1, 0], [0.5, -1]]               # tri reflected in the x axis
@@ -106,7 +111,8 @@ def shape_errors(positions, shape) -> tuple[float, float]:
     [0.816497, 0.0]
     """
     if shape is None:
-        return float("nan"), float("nan")
+        nan = np.full(np.shape(positions)[:-2], np.nan)
+        return (float("nan"), float("nan")) if nan.ndim == 0 else (nan, nan.copy())
     S = np.asarray(shape, dtype=float)
     mirror = S * np.r_[np.ones(S.shape[1] - 1), -1.0]
     return aligned_error(positions, S), aligned_error(positions, mirror)
@@ -248,12 +254,13 @@ def _observe_samples(closed_loop, t, Y):
 
 
 def _row(*, status, final_max_abs_zt, convergence_time, final_positions, shape, names, edges, min_pair,
-         min_pair_time, peak_command, final_energy, nsteps, tolerances) -> dict:
+         min_pair_time, peak_command, final_energy, nsteps, tolerances, errors=None) -> dict:
     """The outcome columns from what every run gives: the status, the largest |zt| at the last
     sample, the convergence time, the final positions (n, d), the target ``shape``, the agent
-    names, the edges (m, 2), ``min_pair`` (d [m], i, j) at ``min_pair_time``."""
+    names, the edges (m, 2), ``min_pair`` (d [m], i, j) at ``min_pair_time``; ``errors``: the
+    :func:`shape_errors` of the final positions if already known."""
     e = float(final_max_abs_zt)
-    se, me = shape_errors(final_positions, shape)
+    se, me = shape_errors(final_positions, shape) if errors is None else (float(errors[0]), float(errors[1]))
     dist, i, j = min_pair
     adjacent = None
     if status == "collision":
@@ -336,6 +343,11 @@ def batch_metrics(problem, batch, tolerances: Tolerances = Tolerances()) -> list
                     except (FormatrixError, FloatingPointError):
                         pass
     names = agent_labels(cl.graph)
+    r_last_all = np.asarray(lay.unpack(ob["y_last"])[0])
+    se_all, me_all = np.full(len(summ), np.nan), np.full(len(summ), np.nan)
+    finite = np.isfinite(r_last_all).all(axis=(-2, -1))
+    if finite.any():                                            # every run at once (a stacked SVD)
+        se_all[finite], me_all[finite] = shape_errors(r_last_all[finite], shape)
     rows = []
     for q, s in enumerate(summ):
         if not valid[q]:
@@ -347,11 +359,12 @@ def batch_metrics(problem, batch, tolerances: Tolerances = Tolerances()) -> list
             t[-1] = batch.final["t"][q]
         # the indicator's largest value (1: some sample above the tolerance) and its last sample
         last_above = int(ob["observed_argmax"][q, 1]) if ob["observed_max"][q, 1] > 0 else -1
-        r_last = np.asarray(lay.unpack(ob["y_last"][q])[0])
+        r_last = r_last_all[q]
         r_min = np.asarray(lay.unpack(ob["y_min_pair"][q])[0])
         rows.append(_row(status=s["status"], final_max_abs_zt=ob["observed_last"][q, 0],
                          convergence_time=_settled(t, last_above), final_positions=r_last, shape=shape,
                          names=names, edges=np.asarray(cl.graph.edges), min_pair=min_pair_distance(r_min),
                          min_pair_time=s["min_pair_distance_time"], peak_command=ob["observed_max"][q, 2],
-                         final_energy=energy[q], nsteps=s["solver"]["nsteps"], tolerances=tolerances))
+                         final_energy=energy[q], nsteps=s["solver"]["nsteps"], tolerances=tolerances,
+                         errors=(se_all[q], me_all[q])))
     return rows
