@@ -13,7 +13,7 @@ $(BIN)/python:
 
 $(STAMP): $(BIN)/python pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test,jax,linear]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test,jax,linear,fast]"
 	@touch $(STAMP)
 
 test: $(STAMP)
@@ -25,7 +25,7 @@ $(LOWER)/.installed: pyproject.toml constraints-lower.txt
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found; set PYTHON=/path/to/python3.11" >&2; exit 2; }
 	test -x $(LOWER)/bin/python || { $(PYTHON) -m venv $(LOWER) && echo '*' > $(LOWER)/.gitignore; }
 	$(LOWER)/bin/python -m pip install --quiet --upgrade pip
-	$(LOWER)/bin/python -m pip install --quiet -c constraints-lower.txt -e ".[test,jax,linear]"
+	$(LOWER)/bin/python -m pip install --quiet -c constraints-lower.txt -e ".[test,jax,linear,fast]"
 	@touch $@
 
 test-lower: $(LOWER)/.installed

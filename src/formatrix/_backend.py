@@ -24,7 +24,7 @@ import array_api_compat
 import numpy as np
 
 __all__ = ["namespace", "is_numpy", "as_float", "cos_sin", "remainder", "stack", "sum_last", "matrix", "matvec", "linear", "edge_difference", "scatter_edges", "agent_rows", "pytree", "Static",
-           "register_all"]
+           "register_all", "fused_available", "agent_incidence", "fused_formation_forces"]
 
 #: Up to this many edges the JAX branch writes edge sums out edge by edge with static indices
 #: (XLA fuses them into one loop); larger graphs use a dense incidence product or segment sums.
@@ -325,6 +325,171 @@ def _scatter_jax(w, heads, tails, n):
     wk = jnp.moveaxis(w, -2, 0)
     out = jax.ops.segment_sum(wk, jnp.asarray(heads), n) - jax.ops.segment_sum(wk, jnp.asarray(tails), n)
     return jnp.moveaxis(out, 0, -2)
+
+
+# ---------------------------------------------------------------------------- the fused kernel
+#: From this many edges the numpy branch of the formation law's forces (the right-hand side of
+#: a large team) runs as one fused, multi-threaded numba kernel when numba is installed (the
+#: ``fast`` extra): measured break-even about 300 edges per call, set higher so that the kernel's
+#: compilation (about 1-2 s once per process and law) pays for itself (docs/performance.md,
+#: row ``rhs60k``). 0 disables the kernel.
+FUSED_EDGES = 5_000
+
+#: From this many edges the fused kernel runs on all of numba's threads (``NUMBA_NUM_THREADS``,
+#: default one per core), below it on one: a parallel call waits for every thread, and on a
+#: machine whose cores are busy a thread may wait milliseconds for a core (measured on the loaded
+#: 2-core project machine: 600 agents, median 19 us on two threads against 32 us on one, but a
+#: mean of 5.7 ms against 0.13 ms).
+PARALLEL_EDGES = 20_000
+
+#: The fused kernel takes force laws with up to this many per-edge parameters.
+FUSED_PARAMETERS = 4
+
+_KERNELS: dict = {}
+#: numba's default threading layer (workqueue) must not be entered by two threads at once
+#: (a Dask worker may run two simulations in threads): one kernel call at a time.
+_KERNEL_LOCK = None
+
+
+def fused_available(m: int) -> bool:
+    """Whether the fused numba kernel serves a formation law on ``m`` edges: numba importable
+    and ``m >= FUSED_EDGES`` (``FUSED_EDGES = 0`` turns it off)."""
+    if not FUSED_EDGES or m < FUSED_EDGES:
+        return False
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def agent_incidence(heads: np.ndarray, tails: np.ndarray, n: int):
+    """The edges sorted by agent (CSR): ``(offsets (n + 1,), other (2m,), edge (2m,))``; agent a's
+    incident edges are ``edge[offsets[a]:offsets[a + 1]]`` (each edge listed at both ends: the
+    edges a is the head of, then those it is the tail of, each in edge order), ``other`` the
+    agent at the far end.
+
+    >>> agent_incidence(np.array([1]), np.array([0]), 2)
+    (array([0, 1, 2]), array([1, 0], dtype=int32), array([0, 0], dtype=int32))
+    """
+    m = heads.shape[0]
+    ends = np.concatenate([heads, tails])
+    far = np.concatenate([tails, heads])
+    order = np.argsort(ends, kind="stable")
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(ends, minlength=n), out=offsets[1:])
+    return offsets, far[order].astype(np.int32), (order % m).astype(np.int32)
+
+
+def _scalar_where(condition, a, b):
+    """``where`` of one value: the numba kernel's namespace for a law written on plain values."""
+    return a if condition else b
+
+
+def _kernel(law, effort, npar: int):
+    """The fused kernel for one force law (compiled on first use, kept per law and parameter count).
+
+    Hand-written because it is the gather / scatter loop itself: for every agent a (in parallel,
+    numba's ``prange``) and each incident edge k to agent o, ``e = r_a - r_o``, ``z = |e|``,
+    ``zdot = e . (v_a - v_o) / z``, the law's force ``f = effort(law(where, z - z*_k, *p_k),
+    b_k, zdot)`` and ``u_a -= (e / z) f``: the scatter-add of ``scatter_edges`` as a sum over
+    the agent's own edges (no write conflicts, each edge evaluated at both ends). ``law`` and
+    ``effort`` are the model's own functions, compiled here by numba. The sums run over an
+    agent's edges in :func:`agent_incidence` order (``np.bincount`` sums heads and tails apart):
+    the forces agree with the unfused numpy branch to rounding (about 1e-15 relative).
+    """
+    key = (law, effort, npar)
+    if key in _KERNELS:
+        return _KERNELS[key]
+    import numba
+
+    jit = numba.njit(error_model="numpy")
+    law_nb, effort_nb, where_nb = jit(law), jit(effort), jit(_scalar_where)
+
+    @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
+    def kernel(r, v, offsets, other, edge, table, out):
+        n, d = r.shape                  # d = 2 or 3: the coordinates are written out (registers)
+        space = d == 3
+        zero = 0
+        for a in numba.prange(n):
+            ax, ay, az = r[a, 0], r[a, 1], r[a, 2] if space else 0.0
+            vx, vy, vz = v[a, 0], v[a, 1], v[a, 2] if space else 0.0
+            ux = uy = uz = 0.0
+            for q in range(offsets[a], offsets[a + 1]):
+                o, k = other[q], edge[q]
+                ex, ey = ax - r[o, 0], ay - r[o, 1]
+                ez = az - r[o, 2] if space else 0.0
+                z = np.sqrt(ex * ex + ey * ey + ez * ez)
+                if z == 0.0:
+                    zero += 1
+                ex, ey = ex / z, ey / z         # the unit vector, as _units divides
+                ez = ez / z if space else 0.0
+                zd = ex * (vx - v[o, 0]) + ey * (vy - v[o, 1]) + (ez * (vz - v[o, 2]) if space else 0.0)
+                zt = z - table[k, 0]
+                # one call per parameter count (npar is a constant: numba keeps one branch)
+                if npar == 0:
+                    f_r = law_nb(where_nb, zt)
+                elif npar == 1:
+                    f_r = law_nb(where_nb, zt, table[k, 2])
+                elif npar == 2:
+                    f_r = law_nb(where_nb, zt, table[k, 2], table[k, 3])
+                elif npar == 3:
+                    f_r = law_nb(where_nb, zt, table[k, 2], table[k, 3], table[k, 4])
+                else:
+                    f_r = law_nb(where_nb, zt, table[k, 2], table[k, 3], table[k, 4], table[k, 5])
+                f = effort_nb(f_r, table[k, 1], zd)
+                ux -= ex * f
+                uy -= ey * f
+                uz -= ez * f
+            out[a, 0] = ux
+            out[a, 1] = uy
+            if space:
+                out[a, 2] = uz
+        return zero
+
+    _KERNELS[key] = kernel
+    return kernel
+
+
+def fused_formation_forces(positions, velocities, incidence, table, law, effort):
+    """The formation law's agent forces ``-F(r)^T f`` (n, d) [N] in one pass: the gather of
+    :func:`edge_difference`, the law and the scatter-add of :func:`scatter_edges` fused into one
+    multi-threaded numba kernel (``_kernel``). numpy arrays of one state only.
+
+    Returns None when two coupled agents coincide (the caller's unfused path raises the error
+    that names them).
+
+    Parameters
+    ----------
+    positions, velocities : (n, d) arrays [m], [m/s]
+        One state.
+    incidence : tuple
+        :func:`agent_incidence` of the graph.
+    table : (m, 2 + p) array
+        Per edge: the rest length z*, the damping b and the p parameters of ``law``.
+    law : callable
+        ``law(where, zt, *params)``: the coupling's ``force_law``.
+    effort : callable
+        ``effort(f_r, b, zdot)``: the ECB effort (``FormationLaw.effort``).
+    """
+    global _KERNEL_LOCK
+    if _KERNEL_LOCK is None:
+        import threading
+
+        _KERNEL_LOCK = threading.Lock()
+    import numba
+
+    kernel = _kernel(law, effort, table.shape[1] - 2)
+    offsets, other, edge = incidence
+    out = np.empty(positions.shape)
+    with _KERNEL_LOCK:
+        threads = numba.get_num_threads()
+        numba.set_num_threads(threads if table.shape[0] >= PARALLEL_EDGES else 1)
+        try:
+            zero = kernel(np.ascontiguousarray(positions), np.ascontiguousarray(velocities), offsets, other, edge, table, out)
+        finally:
+            numba.set_num_threads(threads)
+    return None if zero else out
 
 
 def agent_rows(n: int, rows):

@@ -253,10 +253,12 @@ class ClosedLoop:
         return "formation"
 
     # ------------------------------------------------------------------ hot path
-    def _step(self, t, y, external_forces=None, *, commands_only=False):
+    def _step(self, t, y, external_forces=None, *, commands_only=False, rhs_only=False):
         """Everything the right-hand side computes, at time t and state y (external forces on
         the agents (..., n, d) [N] optional: disturbances, the inputs of a linearisation);
-        ``commands_only`` stops once the actuator commands are known (the controller alone).
+        ``commands_only`` stops once the actuator commands are known (the controller alone);
+        ``rhs_only``: only ``ydot`` is wanted (the formation law may then return its forces alone,
+        from the fused kernel of large graphs).
 
         Vectorised over edges and agents; y may also carry leading batch axes (B, size) with
         t of shape (B,) (the time series of a run, or many runs), for which every output gains
@@ -265,7 +267,7 @@ class ClosedLoop:
         lay = self.layout
         r, v, phi, w, zt = lay.unpack(y)
         p, pdot = self.plant.controlled_points(r, v, phi, w)    # r, v themselves but for differential drives
-        fo = self.formation.evaluate(p, pdot, zt)
+        fo = self.formation.evaluate(p, pdot, zt, forces_only=rhs_only)
         ext = self.external.evaluate(t, p, pdot) if self.external is not None else None
         u_r = fo["u"] if ext is None else fo["u"] + ext["nu"]
         out = {"formation": fo, "external": ext, "u_r": u_r, "points": p, "point_velocities": pdot}
@@ -340,7 +342,7 @@ class ClosedLoop:
         external_forces : (..., n, d) array [N], optional
             Forces on the agents besides the commands (disturbances, linearisation inputs).
         """
-        return self._step(t, y, external_forces)["ydot"]
+        return self._step(t, y, external_forces, rhs_only=True)["ydot"]
 
     # ------------------------------------------------------------------ diagnostics
     def initial_state(self, positions, velocities, angles=None, angular_velocities=None, zt=None) -> np.ndarray:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import math
 
@@ -26,8 +27,8 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _validate
-from ._backend import (agent_rows, edge_difference, edge_lists, is_numpy, linear, namespace, pytree, scatter_edges, stack,
-                       sum_last)
+from ._backend import (FUSED_PARAMETERS, agent_incidence, agent_rows, edge_difference, edge_lists, fused_available, fused_formation_forces,
+                       is_numpy, linear, namespace, pytree, scatter_edges, stack, sum_last)
 from .couplings import Coupling
 from .exceptions import DegenerateConfigurationError, FormatrixValueError, GraphError, RigidityError
 from .geometry import _leader_geometry3, _units, place_shape, transformation_matrix, wrap_angle
@@ -102,7 +103,23 @@ class FormationLaw:
         """The rest lengths z* (m,) [m] of the coupling."""
         return self.coupling.z_star
 
-    def evaluate(self, positions, velocities, zt=None) -> dict:
+    @staticmethod
+    def effort(f_r, damping, zdot):
+        """The ECB effort ``f = f_r + b zdot`` [N] per edge (paper eq. model_ECBk), from plain
+        values (arrays of any namespace, or floats in the fused kernel).
+
+        Parameters
+        ----------
+        f_r : array or float [N]
+            Spring forces.
+        damping : array or float [N s/m]
+            Damper coefficients b.
+        zdot : array or float [m/s]
+            Length rates.
+        """
+        return f_r + damping * zdot
+
+    def evaluate(self, positions, velocities, zt=None, *, forces_only=False) -> dict:
         """Forces and edge quantities at a state.
 
         Returns a dict with ``u`` (n, d) [N] (``-F^T f``), ``z``, ``zt``, ``zdot`` (m,),
@@ -118,17 +135,47 @@ class FormationLaw:
             Agent velocities.
         zt : (..., m) array [m], optional
             The controller state (dynamic law; the static law computes it).
+        forces_only : bool
+            Only ``u`` is wanted (the right-hand side): a large graph (``m >=
+            formatrix._backend.FUSED_EDGES``) with numpy arrays of one state, the static law and a
+            coupling with a ``force_law`` then gets ``{"u": ...}`` from the fused numba kernel
+            (the same law, compiled; ``docs/performance.md``), otherwise the full dict.
         """
         g = self.graph
+        if forces_only and zt is None and is_numpy(positions) and is_numpy(velocities) and positions.ndim == 2 \
+                and self._fused:
+            u = fused_formation_forces(positions, velocities, self._incidence, self._table,
+                                       type(self.coupling).force_law, FormationLaw.effort)
+            if u is not None:
+                return {"u": u}
         heads, tails = (g.heads, g.tails) if self.edge_index is None else (self.edge_index[0], self.edge_index[1])
         z, u = _units(edge_difference(positions, heads, tails), g.edges)
         zdot = sum_last(u * edge_difference(velocities, heads, tails))
         if zt is None:
             zt = z - self.coupling.z_star
         f_r = self.coupling.force(zt)
-        f = f_r + self.damping * zdot
+        f = self.effort(f_r, self.damping, zdot)
         forces = -scatter_edges(u * f[..., None], heads, tails, g.n)
         return {"u": forces, "z": z, "zt": zt, "zdot": zdot, "f_r": f_r, "f": f, "units": u}
+
+    @cached_property
+    def _fused(self) -> bool:
+        """Whether :meth:`evaluate` may take the fused kernel (large graph, numba, a ``force_law``)."""
+        return (type(self.coupling).force_law is not None and len(self.coupling.law_parameters) <= FUSED_PARAMETERS
+                and fused_available(self.graph.m))
+
+    @cached_property
+    def _incidence(self):
+        """The edges sorted by agent, for the fused kernel (``formatrix._backend.agent_incidence``)."""
+        return agent_incidence(self.graph.heads, self.graph.tails, self.graph.n)
+
+    @cached_property
+    def _table(self) -> np.ndarray:
+        """Per edge (m, 2 + p): z*, b and the coupling's ``law_parameters``, for the fused kernel."""
+        m = self.graph.m
+        cols = [self.coupling.z_star, self.damping] + [np.broadcast_to(np.asarray(p, dtype=float), (m,))
+                                                      for p in self.coupling.law_parameters]
+        return np.ascontiguousarray(np.column_stack(cols))
 
 
 #: Leader control in space refuses a target within this angle [deg] of a singular case of

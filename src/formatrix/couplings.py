@@ -14,6 +14,7 @@ controller alone all evaluate the same definition; decorate it with
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -38,6 +39,19 @@ class Coupling(ABC):
     """
 
     z_star: np.ndarray
+
+    #: The force as arithmetic on plain values, ``force_law(where, zt, *law_parameters)``, or None.
+    #: A coupling that gives it writes :meth:`force` as this one function, called with its
+    #: namespace's ``where`` (numpy or JAX arrays); the fused kernel of large graphs compiles
+    #: the same function with numba for one edge at a time (floats, a scalar ``where``;
+    #: ``formatrix._backend.fused_formation_forces``). Only operators, ``where`` and constants:
+    #: no namespace calls.
+    force_law = None
+
+    @property
+    def law_parameters(self) -> tuple:
+        """The per-edge parameter arrays (m,) that :attr:`force_law` takes after ``zt``, in order."""
+        return ()
 
     @property
     def m(self) -> int:
@@ -167,15 +181,33 @@ class BarrierSpring(Coupling):
             comp = mu * zt**2 * (3.0 * zs + 2.0 * zt) / (2.0 * z**2)
             return xp.where(zt < 0, xp.where(z > 0, comp, np.inf), 1.5 * mu * zt**2 / zs)
 
+    @staticmethod
+    def force_law(where, zt, z_star, mu):
+        """``dH/dzt`` [N] from plain values (arrays of any namespace, or floats with a scalar
+        ``where``): the one definition of the barrier force.
+
+        Parameters
+        ----------
+        where : callable
+            ``where(condition, a, b)`` of the values' namespace.
+        zt : array or float [m]
+            Length errors ``z - z*``.
+        z_star, mu : arrays or floats [m], [N]
+            Rest lengths and strengths.
+        """
+        z = zt + z_star
+        # mu (1 - z*^3 / z^3) written as mu zt (z^2 + z z* + z*^2) / z^3 (no cancellation near zt = 0)
+        comp = mu * zt * (z**2 + z * z_star + z_star**2) / z**3
+        return where(zt < 0, where(z > 0, comp, -math.inf), 3.0 * mu * zt / z_star)
+
+    @property
+    def law_parameters(self) -> tuple:
+        return (self.z_star, self.mu)
+
     def force(self, zt):
         zt = as_float(zt)
-        xp = namespace(zt)
-        zs, mu = self.z_star, self.mu
-        z = zt + zs
-        # mu (1 - z*^3 / z^3) written as mu zt (z^2 + z z* + z*^2) / z^3 (no cancellation near zt = 0)
         with np.errstate(all="ignore"):
-            comp = mu * zt * (z**2 + z * zs + zs**2) / z**3
-            return xp.where(zt < 0, xp.where(z > 0, comp, -np.inf), 3.0 * mu * zt / zs)
+            return self.force_law(namespace(zt).where, zt, self.z_star, self.mu)
 
     def stiffness(self, zt):
         zt = as_float(zt)
@@ -221,8 +253,27 @@ class QuadraticSpring(Coupling):
     def energy(self, zt):
         return 0.5 * self.k * as_float(zt) ** 2
 
+    @staticmethod
+    def force_law(where, zt, k):
+        """``k zt`` [N] from plain values: the one definition of the linear spring's force.
+
+        Parameters
+        ----------
+        where : callable
+            ``where(condition, a, b)`` of the values' namespace (unused: no branch).
+        zt : array or float [m]
+            Length errors ``z - z*``.
+        k : array or float [N/m]
+            Stiffnesses.
+        """
+        return k * zt
+
+    @property
+    def law_parameters(self) -> tuple:
+        return (self.k,)
+
     def force(self, zt):
-        return self.k * as_float(zt)
+        return self.force_law(None, as_float(zt), self.k)
 
     def stiffness(self, zt):
         return self.k + 0.0 * as_float(zt)
