@@ -16,15 +16,21 @@ batch      10,000 perturbed starts of paper-leader (positions + N(0, 0.3^2) m, v
            N(0, 0.1^2) m/s, seed 2024): the JAX batch against the numpy engine looped over a
            subset (scaled to all runs).
 rhs60k     one right-hand-side evaluation, n = 60,000 point masses on a triangular lattice
-           (about 180,000 edges), position control: numpy and JAX against the memory-bandwidth
-           bound (bytes the evaluation must move at least / bandwidth of a 1 GiB array copy).
+           (about 180,000 edges), position control: the numpy engine's rhs (the formation law in
+           the fused numba kernel when numba is installed), the same rhs unfused, the kernel alone,
+           and JAX, against the memory-bandwidth bound (bytes the evaluation must move at least /
+           bandwidth of a 1 GiB array copy), measured alternately in one process (minima).
 run100k    a whole run, n = 100,000, position control, 10 s, in a subprocess: wall time and
-           peak RSS (resource.getrusage).
+           peak RSS (resource.getrusage); JAX, the numpy engine, and the numpy engine unfused.
 latency    torques from a measured state, 6-robot paper team: the controller alone per call
            (ClosedLoop.commands, AOT-compiled with JAX, and with numpy).
 solvers    the DOP853 loop against diffrax's Dopri8 + PIDController over 256 runs: throughput,
            compile time, steps (why DOP853 is the JAX default).
-sweep      how cost grows with n (rhs, numpy and JAX) and with the number of runs (JAX batch).
+sweep      how cost grows with n (rhs, numpy fused and unfused, JAX) up to 10^6 agents (the largest
+           in a subprocess, with peak RSS per agent for one rhs and a short run) and with the
+           number of runs (JAX batch, 256 to 4,096 runs).
+batch100k  (not in the default list: about 5 minutes on an idle 2-core machine) JAX batches of
+           paper-leader runs up to 10^5 runs, 20 s each: wall time against runs.
 c_latency  the exported C controller (formatrix export-c, cc -O2) per call for the 6-robot paper teams,
            beside the JAX and numpy controllers in the same run (benchmarks/c_latency.py).
 stiff      the stiff team of issue 17 (paper-leader, mu = 1e5 N, damping = 1e4 N s/m, 5 s): the
@@ -236,12 +242,25 @@ def rhs_bytes(p):
     return 8 * size * 2 + 4 * 2 * cl.graph.m
 
 
-def rhs_times(p, repeats, jax_ok):
+def loadavg():
+    """The 1-minute load average (the machine is shared: figures are noisy when it is high)."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return None
+
+
+def rhs_calls(p, jax_ok):
+    """The right-hand sides to time, as zero-argument callables: ``numpy`` (ClosedLoop.rhs, the
+    numpy engine's: the fused kernel for large graphs when numba is installed), ``numpy_unfused``
+    (the same model through ``_step``, which evaluates every edge quantity: the unfused law),
+    ``kernel`` (the formation law's forces alone, fused) and ``jax`` (jit of the vector field)."""
     cl = p.closed_loop
     y = p.y0()
-    cl.rhs(0.3, y)
-    t_np = median_time(lambda: cl.rhs(0.3, y), repeats)[0]
-    t_jx = None
+    r, v, *_ = cl.layout.unpack(y)
+    calls = {"numpy": lambda: cl.rhs(0.3, y), "numpy_unfused": lambda: cl._step(0.3, y)["ydot"]}
+    if cl.formation.evaluate(r, v, forces_only=True).keys() == {"u"}:       # the kernel serves (and is compiled)
+        calls["kernel"] = lambda: cl.formation.evaluate(r, v, forces_only=True)
     if jax_ok:
         import jax
         import jax.numpy as jnp
@@ -251,24 +270,66 @@ def rhs_times(p, repeats, jax_ok):
         f = jax.jit(je.vector_field)             # the closed loop itself is the compiled program's argument
         yj = jnp.asarray(y)
         f(cl, 0.3, yj).block_until_ready()
-        t_jx = median_time(lambda: f(cl, 0.3, yj).block_until_ready(), 3 * repeats)[0]
-    return t_np, t_jx
+        calls["jax"] = lambda: f(cl, 0.3, yj).block_until_ready()
+    for fn in calls.values():
+        fn()
+    return calls
+
+
+def alternate_minima(calls, rounds, per_round):
+    """Minimum wall time of each callable, the callables taking turns ``rounds`` times (a loaded
+    machine slows whatever runs while it is busy: turns and minima compare like with like)."""
+    best = dict.fromkeys(calls, float("inf"))
+    for _ in range(rounds):
+        for name, fn in calls.items():
+            for _ in range(per_round):
+                t0 = time.perf_counter()
+                fn()
+                best[name] = min(best[name], time.perf_counter() - t0)
+    return best
+
+
+def rhs_times(p, repeats, jax_ok):
+    calls = rhs_calls(p, jax_ok)
+    return alternate_minima(calls, max(2, repeats // 2), 3)
 
 
 def bench_rhs60k(repeats, out):
     p = lattice_problem(200, 300)
     g = p.closed_loop.graph
-    bw = copy_bandwidth()
     nbytes = rhs_bytes(p)
+    load0 = loadavg()
+    calls = rhs_calls(p, have_jax())
+    a = np.ones(2**27)
+    b = np.ones_like(a)
+    calls["copy_1GiB"] = lambda: np.copyto(b, a)       # the bandwidth, taking turns with the kernels
+    best = alternate_minima(calls, max(4, repeats), 3)
+    bw = 2 * a.nbytes / best.pop("copy_1GiB")
+    del a, b
     bound = nbytes / bw
-    t_np, t_jx = rhs_times(p, repeats, have_jax())
     # the parameters the law reads as per-edge / per-agent arrays (z*, mu, b; VRS, masses, gains, Q)
     param_bytes = 8 * (3 * g.m + 2 * g.n * 6 + g.n)
+    t_np, t_jx, t_k = best["numpy"], best.get("jax"), best.get("kernel")
+    # the kernel alone must at least read r, v (n, d), the edge list (int32) and z*, b, mu, and write u (n, d)
+    kernel_bytes = 8 * 3 * g.n * 2 + 4 * 2 * g.m + 8 * 3 * g.m
+    import formatrix._backend as be
+
+    try:
+        import numba
+
+        threads = numba.get_num_threads()
+    except ImportError:
+        threads = None
     row = {"n": g.n, "m": g.m, "copy_bandwidth_GBps": bw / 1e9, "bytes_min": nbytes, "bound_s": bound,
            "bytes_with_parameters": nbytes + param_bytes, "bound_with_parameters_s": (nbytes + param_bytes) / bw,
-           "numpy_s": t_np, "numpy_over_bound": t_np / bound, "jax_s": t_jx,
+           "numpy_s": t_np, "numpy_over_bound": t_np / bound, "numpy_unfused_s": best["numpy_unfused"],
+           "numpy_unfused_over_bound": best["numpy_unfused"] / bound,
+           "kernel_s": t_k, "kernel_bytes_min": kernel_bytes, "kernel_over_its_bound": None if t_k is None else t_k / (kernel_bytes / bw),
+           "kernel_over_bound": None if t_k is None else t_k / bound, "numba_threads": threads,
+           "fused_edges_threshold": be.FUSED_EDGES, "jax_s": t_jx,
            "jax_over_bound": None if t_jx is None else t_jx / bound,
-           "jax_over_bound_with_parameters": None if t_jx is None else t_jx / ((nbytes + param_bytes) / bw)}
+           "jax_over_bound_with_parameters": None if t_jx is None else t_jx / ((nbytes + param_bytes) / bw),
+           "load_average_1min": [load0, loadavg()]}
     out["rhs60k"] = row
     return row
 
@@ -286,10 +347,14 @@ def bench_run100k(engine, out):
 
 
 def child_run100k(engine):
+    if engine == "numpy-unfused":            # the numpy engine without the fused kernel (before it)
+        import formatrix._backend as be
+
+        be.FUSED_EDGES = 0
     t0 = time.perf_counter()
     p = lattice_problem(250, 400)
     t1 = time.perf_counter()
-    res = fx.simulate(p, engine=engine)
+    res = fx.simulate(p, engine=engine.split("-")[0])
     t2 = time.perf_counter()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024   # Linux: KiB
     # ru_maxrss keeps the parent's high-water mark across fork + exec on Linux (the row runs first,
@@ -300,7 +365,7 @@ def child_run100k(engine):
             hwm = next(int(ln.split()[1]) * 1024 for ln in fh if ln.startswith("VmHWM"))
     except (OSError, StopIteration):
         pass
-    print(json.dumps({"engine": engine, "n": p.closed_loop.graph.n, "m": p.closed_loop.graph.m, "t_end_s": p.t_end,
+    print(json.dumps({"engine": engine, "fused": engine == "numpy" and bool(p.closed_loop.formation._fused), "n": p.closed_loop.graph.n, "m": p.closed_loop.graph.m, "t_end_s": p.t_end,
                       "rtol": p.solver.rtol, "atol": p.solver.atol, "output_dt_s": p.solver.output_dt,
                       "build_s": t1 - t0, "simulate_s": t2 - t1, "total_s": t2 - t0, "status": res.status,
                       "nsteps": res.solver_stats["nsteps"], "nfev": res.solver_stats["nfev"],
@@ -418,11 +483,19 @@ def bench_sweep(quick, out):
     pts = []
     for rows, cols in sizes:
         p = lattice_problem(rows, cols)
-        t_np, t_jx = rhs_times(p, 5, jax_ok)
-        pts.append({"n": rows * cols, "m": p.closed_loop.graph.m, "numpy_s": t_np, "jax_s": t_jx})
-    row = {"rhs_vs_n": pts, "numpy_exponent": fit_exponent([q["n"] for q in pts[1:]], [q["numpy_s"] for q in pts[1:]])}
+        t = rhs_times(p, 5, jax_ok)
+        pts.append({"n": rows * cols, "m": p.closed_loop.graph.m, "numpy_s": t["numpy"], "numpy_unfused_s": t["numpy_unfused"],
+                    "jax_s": t.get("jax")})
+    row = {"rhs_vs_n": pts, "load_average_1min": loadavg()}
+    if not quick:     # 10^6 agents in a fresh process: its peak RSS is the team's
+        big = child_json(["--child-million", "1"], timeout=1800)
+        row["million"] = big
+        if "numpy_s" in big:
+            pts.append({k: big[k] for k in ("n", "m", "numpy_s", "numpy_unfused_s", "jax_s")})
+    for key in ("numpy", "numpy_unfused", "jax"):
+        if all(q.get(key + "_s") for q in pts[1:]):
+            row[key + "_exponent"] = fit_exponent([q["n"] for q in pts[1:]], [q[key + "_s"] for q in pts[1:]])
     if jax_ok:
-        row["jax_exponent"] = fit_exponent([q["n"] for q in pts[1:]], [q["jax_s"] for q in pts[1:]])
         sc = fx.load_scenario("paper-leader", overrides=POINTS)
         runs = [256, 1024] + ([] if quick else [4096])
         bt = []
@@ -434,6 +507,120 @@ def bench_sweep(quick, out):
         row["batch_vs_runs"] = bt
         row["batch_exponent"] = fit_exponent([q["runs"] for q in bt], [q["s"] for q in bt])
     out["sweep"] = row
+    return row
+
+
+def child_json(args, timeout):
+    """Run this script with ``args`` in a fresh process; its last JSON line."""
+    proc = subprocess.run([sys.executable, os.path.abspath(__file__)] + args, capture_output=True, text=True,
+                          timeout=timeout)
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    return json.loads(line[-1]) if line else {"error": proc.stderr[-2000:]}
+
+
+def _rss():
+    """(current RSS, peak RSS) of this process [bytes] (VmRSS, VmHWM)."""
+    with open("/proc/self/status") as fh:
+        vals = {ln.split(":")[0]: int(ln.split()[1]) * 1024 for ln in fh if ln.startswith(("VmRSS", "VmHWM"))}
+    return vals["VmRSS"], vals["VmHWM"]
+
+
+def model_bytes(cl):
+    """Bytes of the closed loop's arrays, split into per-agent and per-edge ones (first axis n or
+    d n, or m), and those of the fused kernel's incidence and table (if built)."""
+    import dataclasses
+
+    n, m, d = cl.graph.n, cl.graph.m, cl.plant.d
+    per = {"agent": 0, "edge": 0, "other": 0}
+    seen = set()
+
+    def walk(obj):
+        if id(obj) in seen:
+            return
+        seen.add(id(obj))
+        if isinstance(obj, np.ndarray):
+            lead = obj.shape[0] if obj.ndim else 0
+            kind = ("edge" if lead in (m, 2 * m) or obj.shape == (2, m) else
+                    "agent" if lead in (n, d * n, n + 1) else "other")
+            per[kind] += obj.nbytes
+        elif dataclasses.is_dataclass(obj):
+            for f in dataclasses.fields(obj):
+                walk(getattr(obj, f.name, None))
+            for v in vars(obj).values():     # cached properties (the kernel's incidence and table)
+                walk(v)
+        elif isinstance(obj, (tuple, list)):
+            for v in obj:
+                walk(v)
+        elif hasattr(obj, "__dict__") and type(obj).__module__.startswith("formatrix"):
+            for v in vars(obj).values():
+                walk(v)
+
+    walk(cl)
+    return {"per_agent_bytes": per["agent"] / n, "per_edge_bytes": per["edge"] / m, "other_bytes": per["other"]}
+
+
+def child_million():
+    """10^6 agents (1,000 x 1,000 lattice, 2,997,001 edges): build, one rhs (numpy fused, unfused,
+    JAX) and a short numpy-engine run, with the process's RSS after each."""
+    row = {}
+    base = _rss()[0]
+    row["rss_after_import_bytes"] = base
+    t0 = time.perf_counter()
+    p = lattice_problem(1000, 1000, t_end=0.2, output_dt=0.1)
+    row["build_s"] = time.perf_counter() - t0
+    cl = p.closed_loop
+    n, m = cl.graph.n, cl.graph.m
+    row.update(n=n, m=m, rss_after_build_bytes=_rss()[0])
+    y = p.y0()
+    t0 = time.perf_counter()
+    cl.rhs(0.3, y)
+    row["first_rhs_s"] = time.perf_counter() - t0          # the kernel's compilation and incidence included
+    t = alternate_minima({"numpy": lambda: cl.rhs(0.3, y)}, 3, 1)
+    row["numpy_s"] = t["numpy"]
+    row["rss_after_rhs_bytes"], row["peak_rss_rhs_bytes"] = _rss()
+    row["numpy_unfused_s"] = alternate_minima({"u": lambda: cl._step(0.3, y)["ydot"]}, 2, 1)["u"]
+    row["peak_rss_unfused_rhs_bytes"] = _rss()[1]
+    row.update(model_bytes(cl))
+    t0 = time.perf_counter()
+    res = fx.simulate(p, method="DOP853")
+    row["run"] = {"t_end_s": p.t_end, "wall_s": time.perf_counter() - t0, "status": res.status,
+                  "nsteps": res.solver_stats["nsteps"], "nfev": res.solver_stats["nfev"]}
+    row["peak_rss_run_bytes"] = _rss()[1]
+    del res
+    if have_jax():
+        import jax
+        import jax.numpy as jnp
+
+        from formatrix.engines import jax_engine as je
+
+        f = jax.jit(je.vector_field)
+        yj = jnp.asarray(y)
+        t0 = time.perf_counter()
+        f(cl, 0.3, yj).block_until_ready()
+        row["jax_first_s"] = time.perf_counter() - t0
+        row["jax_s"] = alternate_minima({"j": lambda: f(cl, 0.3, yj).block_until_ready()}, 3, 1)["j"]
+        row["peak_rss_jax_bytes"] = _rss()[1]
+    for key in ("rhs", "run"):
+        row[f"peak_rss_{key}_per_agent_bytes"] = (row[f"peak_rss_{key}_bytes"] - base) / n
+    print(json.dumps(row))
+
+
+def bench_batch100k(out, runs=(4096, 16384, 65536, 100_000), t_end=20.0):
+    """JAX batches of perturbed paper-leader starts, t_end s each, up to 10^5 runs (the engine's
+    default chunking): wall time (compilation apart) against runs, and the exponent."""
+    sc = fx.load_scenario("paper-leader", overrides={**POINTS, "simulation": {**POINTS["simulation"], "t_end": t_end}})
+    pts = []
+    for N in runs:
+        ics = perturbed(sc.problem, N, seed=SEED + 3)
+        t0 = time.perf_counter()
+        b = fx.simulate_batch(sc, ics, engine="jax")
+        wall = time.perf_counter() - t0
+        pts.append({"runs": N, "s": wall - b.compile_time_s, "compile_s": b.compile_time_s, "wall_s": wall,
+                    "status_counts": b.status_counts(), "load_average_1min": loadavg()})
+        print(f"[bench] batch100k: {N} runs {wall:.1f} s", file=sys.stderr, flush=True)
+    row = {"t_end_s": t_end, "points": pts, "exponent": fit_exponent([q["runs"] for q in pts], [q["s"] for q in pts]),
+           "per_run_ms": [1e3 * q["s"] / q["runs"] for q in pts]}
+    out["batch100k"] = row
     return row
 
 
@@ -467,8 +654,11 @@ def table(out):
     r = out.get("rhs60k")
     if r:
         best = min(x for x in (r["numpy_s"], r["jax_s"]) if x is not None)
+        kern = (f"; the fused formation kernel alone {fmt(r['kernel_s'])} ({r['kernel_over_bound']:.1f}x)"
+                if r.get("kernel_s") else "")
         lines.append(f"| one rhs, n = {r['n']:,}, m = {r['m']:,} | bound {fmt(r['bound_s'])} ({r['bytes_min'] / 1e6:.1f} MB at "
-                     f"{r['copy_bandwidth_GBps']:.1f} GB/s) | numpy {fmt(r['numpy_s'])}, JAX {fmt(r['jax_s'])} | "
+                     f"{r['copy_bandwidth_GBps']:.1f} GB/s) | numpy {fmt(r['numpy_s'])} (unfused {fmt(r.get('numpy_unfused_s'))}), "
+                     f"JAX {fmt(r['jax_s'])}{kern} | "
                      f"{best / r['bound_s']:.1f}x the bound | <= 3x | {'yes' if best / r['bound_s'] <= 3 else 'no'} |")
     for eng, q in (out.get("run100k") or {}).items():
         if "total_s" in q:
@@ -476,6 +666,11 @@ def table(out):
             lines.append(f"| whole run n = {q['n']:,}, 10 s ({eng}) | - | {fmt(q['total_s'])}, peak RSS "
                          f"{peak / 1e9:.2f} GB | - | < 120 s, < 4 GB | "
                          f"{'yes' if q['total_s'] < 120 and peak < 4e9 else 'no'} |")
+    bb = out.get("batch100k")
+    if bb:
+        q = bb["points"][-1]
+        lines.append(f"| JAX batches to {q['runs']:,} paper-leader runs, {bb['t_end_s']:g} s each | - | {q['runs']:,} runs "
+                     f"{fmt(q['s'])} (+ {fmt(q['compile_s'])} compile) | exponent {bb['exponent']:.2f} | - | - |")
     lat = out.get("latency")
     if lat:
         q = lat["paper-leader"]
@@ -516,6 +711,7 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(HERE, "results.json"))
     ap.add_argument("--child-run100k", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-latency", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-million", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child_run100k:
         child_run100k(args.child_run100k)
@@ -523,11 +719,14 @@ def main(argv=None):
     if args.child_latency:
         child_latency()
         return 0
+    if args.child_million:
+        child_million()
+        return 0
     only = set(args.only.split(","))
     repeats = 2 if args.quick else 3
     out = {"machine": machine(), "started": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": args.quick}
     t0 = time.perf_counter()
-    steps = [("run100k", lambda: bench_run100k("jax" if have_jax() else "numpy", out)),   # first: small parent
+    steps = [("run100k", lambda: [bench_run100k(e, out) for e in (["jax"] if have_jax() else []) + ["numpy", "numpy-unfused"]]),   # first: small parent
              ("single", lambda: bench_single(repeats, out)),
              ("batch", lambda: bench_batch(args.runs or (2000 if args.quick else 10_000), 3 if args.quick else 5, out)),
              ("rhs60k", lambda: bench_rhs60k(10 if args.quick else 20, out)),
@@ -536,7 +735,8 @@ def main(argv=None):
              ("solvers", lambda: bench_solvers(out) if have_jax() else None),
              ("sweep", lambda: bench_sweep(args.quick, out)),
              ("stiff", lambda: bench_stiff(out, t_end=2.0 if args.quick else 5.0)),
-             ("study", lambda: bench_study(out, runs=16 if args.quick else 32))]
+             ("study", lambda: bench_study(out, runs=16 if args.quick else 32)),
+             ("batch100k", lambda: bench_batch100k(out, runs=(1024, 4096) if args.quick else (4096, 16384, 65536, 100_000)))]
     for name, fn in steps:
         if name not in only:
             continue

@@ -500,11 +500,20 @@ def sliding_term(lam, rho: float, eps: float) -> np.ndarray:
     return _sliding(lam.ravel(), rho, eps).reshape(lam.shape)
 
 
+#: Up to this many coordinates the numpy sliding term's norm is a BLAS dot (``vecdot``).
+SLIDING_BLAS = 4096
+
+
 def _sliding(lam, rho, eps):
     """The sliding term per sample, lam (..., k): the norm is over the last axis."""
     xp = namespace(lam)
-    # numpy: vecdot is the old single-state dot, bit for bit; JAX: additions that fuse
-    sq = xp.vecdot(lam, lam, axis=-1) if is_numpy(lam) else sum_last(lam * lam)
+    # numpy: vecdot is the old single-state dot, bit for bit; JAX: additions that fuse. A large
+    # team's (k > SLIDING_BLAS) by einsum's own loop: vecdot calls a BLAS dot, whose threads then
+    # spin on the cores that the fused kernel's threads want next (a 4x slower rhs at n = 8,000)
+    if is_numpy(lam):
+        sq = xp.vecdot(lam, lam, axis=-1) if lam.shape[-1] <= SLIDING_BLAS else np.einsum("...i,...i->...", lam, lam)
+    else:
+        sq = sum_last(lam * lam)
     # |lambda| through a safe sqrt: the same values, and a finite derivative at lambda = 0
     # (the linearisation differentiates the law there; d sqrt(s) at s = 0 would give 0 * inf)
     den = xp.maximum(xp.where(sq > 0.0, xp.sqrt(xp.where(sq > 0.0, sq, 1.0)), 0.0), eps)
