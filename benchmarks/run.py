@@ -605,7 +605,7 @@ def child_million():
     print(json.dumps(row))
 
 
-def bench_batch100k(out, runs=(4096, 16384, 65536, 100_000), t_end=20.0):
+def bench_batch100k(out, runs=(4096, 16384, 100_000), t_end=20.0):
     """JAX batches of perturbed paper-leader starts, t_end s each, up to 10^5 runs (the engine's
     default chunking): wall time (compilation apart) against runs, and the exponent."""
     sc = fx.load_scenario("paper-leader", overrides={**POINTS, "simulation": {**POINTS["simulation"], "t_end": t_end}})
@@ -736,7 +736,7 @@ def main(argv=None):
              ("sweep", lambda: bench_sweep(args.quick, out)),
              ("stiff", lambda: bench_stiff(out, t_end=2.0 if args.quick else 5.0)),
              ("study", lambda: bench_study(out, runs=16 if args.quick else 32)),
-             ("batch100k", lambda: bench_batch100k(out, runs=(1024, 4096) if args.quick else (4096, 16384, 65536, 100_000)))]
+             ("batch100k", lambda: bench_batch100k(out, runs=(1024, 4096) if args.quick else (4096, 16384, 100_000)))]
     for name, fn in steps:
         if name not in only:
             continue

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 
 import array_api_compat
 import numpy as np
@@ -330,9 +331,10 @@ def _scatter_jax(w, heads, tails, n):
 # ---------------------------------------------------------------------------- the fused kernel
 #: From this many edges the numpy branch of the formation law's forces (the right-hand side of
 #: a large team) runs as one fused, multi-threaded numba kernel when numba is installed (the
-#: ``fast`` extra): measured break-even about 300 edges per call, set higher so that the kernel's
-#: compilation (about 1-2 s once per process and law) pays for itself (docs/performance.md,
-#: row ``rhs60k``). 0 disables the kernel.
+#: ``fast`` extra). Per call the kernel is faster at every size measured (9 edges: 6 us against
+#: 33 us unfused; 5,821 edges: 107 against 358 us); the threshold is where its compilation (1-2 s
+#: once per process and law) is repaid within one run of a few thousand right-hand sides
+#: (docs/performance.md, "Large teams"). 0 disables the kernel.
 FUSED_EDGES = 5_000
 
 #: From this many edges the fused kernel runs on all of numba's threads (``NUMBA_NUM_THREADS``,
@@ -348,7 +350,7 @@ FUSED_PARAMETERS = 4
 _KERNELS: dict = {}
 #: numba's default threading layer (workqueue) must not be entered by two threads at once
 #: (a Dask worker may run two simulations in threads): one kernel call at a time.
-_KERNEL_LOCK = None
+_KERNEL_LOCK = threading.Lock()
 
 
 def fused_available(m: int) -> bool:
@@ -472,11 +474,6 @@ def fused_formation_forces(positions, velocities, incidence, table, law, effort)
     effort : callable
         ``effort(f_r, b, zdot)``: the ECB effort (``FormationLaw.effort``).
     """
-    global _KERNEL_LOCK
-    if _KERNEL_LOCK is None:
-        import threading
-
-        _KERNEL_LOCK = threading.Lock()
     import numba
 
     kernel = _kernel(law, effort, table.shape[1] - 2)
