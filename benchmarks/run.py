@@ -30,7 +30,7 @@ sweep      how cost grows with n (rhs, numpy fused and unfused, JAX) up to 10^6 
            in a subprocess, with peak RSS per agent for one rhs and a short run) and with the
            number of runs (JAX batch, 256 to 4,096 runs).
 batch100k  (not in the default list: about 5 minutes on an idle 2-core machine) JAX batches of
-           paper-leader runs up to 10^5 runs, 20 s each: wall time against runs.
+           paper-leader runs up to 10^5 runs, 5 s each: wall time against runs.
 c_latency  the exported C controller (formatrix export-c, cc -O2) per call for the 6-robot paper teams,
            beside the JAX and numpy controllers in the same run (benchmarks/c_latency.py).
 stiff      the stiff team of issue 17 (paper-leader, mu = 1e5 N, damping = 1e4 N s/m, 5 s): the
@@ -571,6 +571,7 @@ def child_million():
     cl = p.closed_loop
     n, m = cl.graph.n, cl.graph.m
     row.update(n=n, m=m, rss_after_build_bytes=_rss()[0])
+    print(json.dumps(row), flush=True)             # partial rows: a slow machine still leaves figures
     y = p.y0()
     t0 = time.perf_counter()
     cl.rhs(0.3, y)
@@ -581,11 +582,13 @@ def child_million():
     row["numpy_unfused_s"] = alternate_minima({"u": lambda: cl._step(0.3, y)["ydot"]}, 2, 1)["u"]
     row["peak_rss_unfused_rhs_bytes"] = _rss()[1]
     row.update(model_bytes(cl))
+    print(json.dumps(row), flush=True)             # partial rows: a slow machine still leaves figures
     t0 = time.perf_counter()
     res = fx.simulate(p, method="DOP853")
     row["run"] = {"t_end_s": p.t_end, "wall_s": time.perf_counter() - t0, "status": res.status,
                   "nsteps": res.solver_stats["nsteps"], "nfev": res.solver_stats["nfev"]}
     row["peak_rss_run_bytes"] = _rss()[1]
+    print(json.dumps(row), flush=True)             # partial rows: a slow machine still leaves figures
     del res
     if have_jax():
         import jax
@@ -605,7 +608,7 @@ def child_million():
     print(json.dumps(row))
 
 
-def bench_batch100k(out, runs=(4096, 16384, 100_000), t_end=20.0):
+def bench_batch100k(out, runs=(4096, 16384, 100_000), t_end=5.0):
     """JAX batches of perturbed paper-leader starts, t_end s each, up to 10^5 runs (the engine's
     default chunking): wall time (compilation apart) against runs, and the exponent."""
     sc = fx.load_scenario("paper-leader", overrides={**POINTS, "simulation": {**POINTS["simulation"], "t_end": t_end}})
@@ -617,7 +620,7 @@ def bench_batch100k(out, runs=(4096, 16384, 100_000), t_end=20.0):
         wall = time.perf_counter() - t0
         pts.append({"runs": N, "s": wall - b.compile_time_s, "compile_s": b.compile_time_s, "wall_s": wall,
                     "status_counts": b.status_counts(), "load_average_1min": loadavg()})
-        print(f"[bench] batch100k: {N} runs {wall:.1f} s", file=sys.stderr, flush=True)
+        print(f"[bench] batch100k: {json.dumps(pts[-1])}", file=sys.stderr, flush=True)
     row = {"t_end_s": t_end, "points": pts, "exponent": fit_exponent([q["runs"] for q in pts], [q["s"] for q in pts]),
            "per_run_ms": [1e3 * q["s"] / q["runs"] for q in pts]}
     out["batch100k"] = row
