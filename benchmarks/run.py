@@ -29,7 +29,7 @@ solvers    the DOP853 loop against diffrax's Dopri8 + PIDController over 256 run
 sweep      how cost grows with n (rhs, numpy fused and unfused, JAX) up to 10^6 agents (the largest
            in a subprocess, with peak RSS per agent for one rhs and a short run) and with the
            number of runs (JAX batch, 256 to 4,096 runs).
-batch100k  (not in the default list: about 5 minutes on an idle 2-core machine) JAX batches of
+batch100k  (not in the default list: many minutes; 4,096 runs took 189 s on a loaded machine) JAX batches of
            paper-leader runs up to 10^5 runs, 5 s each: wall time against runs.
 c_latency  the exported C controller (formatrix export-c, cc -O2) per call for the 6-robot paper teams,
            beside the JAX and numpy controllers in the same run (benchmarks/c_latency.py).
