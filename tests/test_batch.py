@@ -69,21 +69,28 @@ def test_batch_rejects_unknown_keys_and_engines():
         fx.simulate_batch(sc, 3)
 
 
-def test_jax_batch_equals_numpy_loop():
+def test_jax_batch_equals_numpy_loop(monkeypatch):
+    """The JAX batch, with the trajectories (lock-step) and as summaries through the work queue
+    (one slot per device here: each run steps in a slot freed by the one before), is the numpy loop."""
     pytest.importorskip("jax")
     pytest.importorskip("diffrax")
+    from formatrix.engines import jax_engine
+
     sc = _scenario()
     ics = _perturbed(sc, 6)            # run 5 has two agents meeting at 2.53 s
     a = fx.simulate_batch(sc, ics, t_end=T_END)
     b = fx.simulate_batch(sc, ics, t_end=T_END, engine="jax", full_results=True)
-    assert a.status.tolist() == b.status.tolist()
-    assert "collision" in a.status.tolist()
-    for sa, sb in zip(a.summaries, b.summaries):
-        assert sa["solver"]["nsteps"] == sb["solver"]["nsteps"]
-        assert abs(sa["t_end"] - sb["t_end"]) < 1e-9
-        assert abs(sa["min_pair_distance"] - sb["min_pair_distance"]) < 1e-9
-        assert abs(sa["final_max_abs_distance_error"] - sb["final_max_abs_distance_error"]) < 1e-9
-    np.testing.assert_allclose(b.final["positions"], a.final["positions"], atol=1e-9)
+    monkeypatch.setattr(jax_engine, "SLOTS", 1)
+    q = fx.simulate_batch(sc, ics, t_end=T_END, engine="jax")
+    for jx in (b, q):
+        assert a.status.tolist() == jx.status.tolist()
+        assert "collision" in a.status.tolist()
+        for sa, sb in zip(a.summaries, jx.summaries):
+            assert sa["solver"]["nsteps"] == sb["solver"]["nsteps"]
+            assert abs(sa["t_end"] - sb["t_end"]) < 1e-9
+            assert abs(sa["min_pair_distance"] - sb["min_pair_distance"]) < 1e-9
+            assert abs(sa["final_max_abs_distance_error"] - sb["final_max_abs_distance_error"]) < 1e-9
+        np.testing.assert_allclose(jx.final["positions"], a.final["positions"], atol=1e-9)
     res = b.results[5]
     assert res.status == "collision" and abs(res.t[-1] - a.summaries[5]["t_end"]) < 1e-9
 

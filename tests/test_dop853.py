@@ -104,3 +104,28 @@ def test_dop853_event_stops_at_the_first_zero():
     ref = si.solve_ivp(lambda t, y: f(t, y, np), (0, t_end), [2.0, 0.0], method="DOP853", rtol=rtol, atol=atol,
                        events=lambda t, y: y[0])
     assert abs(t0 - ref.t_events[0][0]) < 1e-7
+
+
+@pytest.mark.parametrize("mode", ["summary", "observe", "full"])
+def test_dop853_work_queue_gives_every_run_its_own_result(mode):
+    """With ``slots`` fewer than the runs, a run that stops hands its slot to the next one waiting:
+    every run ends as in one lock-step batch (status, steps, state, event bracket, samples), runs
+    stopped early by the event (x < -1.5 before t_end = 3) and runs that reach t_end alike."""
+    f, _, t_end, rtol, atol = PROBLEMS["van-der-pol"]
+    rng = np.random.default_rng(7)
+    starts = np.column_stack([rng.uniform(-2.5, 2.5, 11), rng.uniform(-3.0, 3.0, 11)])
+    grid = np.linspace(0.0, 3.0, 25)
+    event = lambda args, Y: Y[..., 0] + 1.5                                       # noqa: E731
+    out = {}
+    for slots in (None, 3):
+        observe = (lambda args, t, y: y[:1] * y[1:]) if mode == "observe" else None         # x v
+        run = jax.jit(dop853.program(_field(f), event, mode, observe=observe, slots=slots))
+        c = run(None, jnp.asarray(starts), jnp.asarray(grid), 3.0, rtol, atol)
+        out[slots] = jax.tree_util.tree_map(np.asarray, c)
+    lock, queued = out[None], out[3]
+    assert set(lock["status"]) == {dop853.DONE, dop853.EVENT}                     # both kinds of ending
+    assert sorted(lock) == sorted(queued)
+    for key in ("status", "nacc", "natt", "gi"):
+        np.testing.assert_array_equal(queued[key], lock[key], err_msg=key)
+    for key in sorted(lock):
+        np.testing.assert_allclose(queued[key], lock[key], rtol=0, atol=1e-12, err_msg=key)

@@ -105,7 +105,7 @@ def _runs_event(event):
 
 
 @functools.lru_cache(maxsize=64)
-def program(fun, event, mode: str, rolled: bool = True, observe=None):
+def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int | None = None):
     """The batched DOP853 loop ``run(args, Y0 (N, S), grid (G,), t_end, rtol, atol) -> carry``.
 
     Every run keeps its own time, step size and status (:data:`RUNNING`, :data:`DONE`,
@@ -128,6 +128,11 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None):
     field appears once in the program: compilation is 3-4x shorter (paper-leader: 15 s against
     50-60 s on a loaded 2-core machine). ``rolled=False`` writes every stage out (XLA fuses
     across stages; the stage sums skip the tableau's zeros).
+
+    ``slots`` (fewer than the runs N): at most this many runs step at once, and a run that stops
+    hands its slot to the next run waiting (:func:`_queued`), so that the loop does not keep
+    stepping (masked) the runs that ended early while the slowest finishes. The result is that of
+    the whole batch in one loop, run by run (each run's arithmetic does not depend on its slot).
     """
     check = event is not None
     fun = batch_last(fun)
@@ -177,6 +182,7 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None):
             c["ylast"] = Y0
 
         def body(c):
+            N = c["t"].shape[0]                 # the runs in the loop (the slots, with a queue)
             running = c["status"] == RUNNING
             t, y, f = c["t"], c["y"], c["f"]
             min_step = 10.0 * jnp.abs(jnp.nextafter(t, jnp.inf) - t)
@@ -316,9 +322,80 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None):
             new["status"] = status
             return new
 
+        if slots is not None and slots < N:
+            return _queued(body, c, slots)
         return jax.lax.while_loop(lambda c: jnp.any(c["status"] == RUNNING), body, c)
 
     return run
+
+
+#: Carry entries whose run axis is not the last one (their axis 1: (G, N, ...)).
+_RUN_AXIS_1 = ("out",)
+
+
+def _take(x, key, idx):
+    """Columns ``idx`` (runs) of one carry entry."""
+    return jnp.take(x, idx, axis=1 if key in _RUN_AXIS_1 else x.ndim - 1)
+
+
+def _put(x, key, idx, v):
+    """Columns ``idx`` of one carry entry set to ``v`` (indices out of range dropped)."""
+    if key in _RUN_AXIS_1:
+        return x.at[:, idx].set(v, mode="drop")
+    return x.at[..., idx].set(v, mode="drop")
+
+
+def _where_runs(mask, key, new, old):
+    """``new`` where ``mask`` (per run, (B,)) else ``old``, for one carry entry."""
+    shape = [1] * old.ndim
+    shape[1 if key in _RUN_AXIS_1 else old.ndim - 1] = mask.shape[0]
+    return jnp.where(mask.reshape(shape), new, old)
+
+
+def _queued(body, c, slots):
+    """The loop ``body`` over N runs with at most ``slots`` stepping at once: a work queue.
+
+    ``c`` is the initial carry of all N runs (every entry with the runs along its run axis). The
+    loop steps a working carry of ``slots`` runs; after a step, once enough of them have stopped
+    (1/32 of the slots, or all), their carries are written back to their columns of the N-run
+    carry and the next waiting runs' initial carries are taken from it in their place (a waiting
+    run's column still holds its initial carry). Slots left when the queue is empty idle (not
+    running) until the last run stops. Returns the N-run carry, as the plain loop would.
+    """
+    N = c["t"].shape[0]
+    keys = sorted(c)
+    work = {k: _take(c[k], k, jnp.arange(slots)) for k in keys}
+    least = max(1, slots // 32)
+
+    def harvest(state):
+        work, res, slot_run, nxt = state
+        stopped = (work["status"] != RUNNING) & (slot_run >= 0)
+        idx = jnp.where(stopped, slot_run, N)                      # N: out of range, dropped
+        res = {k: _put(res[k], k, idx, work[k]) for k in keys}
+        new = nxt + jnp.cumsum(stopped.astype(jnp.int32), dtype=jnp.int32) - 1   # the next waiting runs, in slot order
+        take = stopped & (new < N)
+        src = jnp.where(take, new, 0)
+        work = {k: _where_runs(take, k, _take(res[k], k, src), work[k]) for k in keys}
+        slot_run = jnp.where(take, new, jnp.where(stopped, -1, slot_run)).astype(jnp.int32)
+        nxt = jnp.minimum(nxt + jnp.sum(stopped.astype(jnp.int32)), N).astype(jnp.int32)
+        return work, res, slot_run, nxt
+
+    def step(state):
+        work, res, slot_run, nxt = state
+        work = body(work)
+        stopped = (work["status"] != RUNNING) & (slot_run >= 0)
+        count = jnp.sum(stopped.astype(jnp.int32))
+        running = jnp.any(work["status"] == RUNNING)
+        state = (work, res, slot_run, nxt)
+        return jax.lax.cond((count >= least) | ((count > 0) & ~running), harvest, lambda s: s, state)
+
+    def more(state):
+        work, res, slot_run, nxt = state
+        return jnp.any(work["status"] == RUNNING) | (nxt < N)
+
+    state = (work, c, jnp.arange(slots, dtype=jnp.int32), jnp.asarray(slots, jnp.int32))
+    work, res, slot_run, nxt = jax.lax.while_loop(more, step, state)
+    return harvest((work, res, slot_run, nxt))[1]
 
 
 def nfev(n_accepted: int, n_attempted: int) -> int:

@@ -25,7 +25,10 @@ constants). Floats are 64-bit.
   checked on the output samples afterwards.
 * A batch (:func:`simulate_many`) splits the runs over the JAX devices: one CPU device per core
   (``jax_num_cpu_devices``, set when this module is imported before JAX starts; override with
-  ``FORMATRIX_JAX_CPU_DEVICES``), or the GPU.
+  ``FORMATRIX_JAX_CPU_DEVICES``), or the GPU; each device runs its own loop over its share
+  (``shard_map``). Without ``full`` at most :data:`SLOTS` runs per device step at once and a run
+  that stops hands its slot to the next one waiting (a work queue in the loop), so no device
+  keeps stepping finished runs while its slowest run ends.
 """
 
 from __future__ import annotations
@@ -195,6 +198,10 @@ _jitted: dict = {}
 #: against 7.9-8.5 s, measured alternately on the 2-core machine), which pays from about 18,000 runs on.
 #: Single runs and smaller batches (study chunks) use the rolled loop.
 UNROLLED_BATCH_RUNS = 16384
+#: Runs stepping at once per device in a batch without trajectories (a work queue refills a slot when its run
+#: stops: ``dop853.program(slots=)``), and the runs per compiled call then (``chunk``'s default).
+SLOTS = 128
+QUEUE_CHUNK = 16384
 
 
 def _observed(args, t, y):
@@ -209,12 +216,34 @@ def _observer_argument(observe):
     return jax.tree_util.Partial(observe) if jax.tree_util.all_leaves([observe]) else observe
 
 
-def _dop853_jitted(mode, check, rolled=True):
-    key = ("dop853", mode, check, rolled)
+def _dop853_jitted(mode, check, rolled=True, slots=None, ndev=1):
+    """The compiled DOP853 loop; ``slots`` per device (a work queue, :func:`dop853.program`);
+    with ``ndev`` > 1 devices the runs are split evenly and each device runs its own loop
+    (``shard_map``: no device waits for another between steps)."""
+    key = ("dop853", mode, check, rolled, slots, ndev)
     if key not in _jitted:
         obs = _observed if mode == "observe" else None
-        _jitted[key] = jax.jit(dop853.program(_runs, _contact if check else None, mode, rolled, observe=obs))
+        run = dop853.program(_runs, _contact if check else None, mode, rolled, observe=obs, slots=slots)
+        _jitted[key] = jax.jit(run if ndev == 1 else _per_device(run, ndev))
     return _jitted[key]
+
+
+def _per_device(run, ndev):
+    """``run(args, Y0 (N, S), grid, *scalars)`` with the runs split over the first ``ndev`` JAX
+    devices, one independent loop per device (the outputs' run axes: 0, or 1 for (k, N, ...))."""
+    from jax.sharding import Mesh, PartitionSpec as P
+
+    mesh = Mesh(np.array(jax.devices()[:ndev]), ("run",))
+
+    def split(args, Y0, grid, t_end, rtol, atol):
+        local = jax.ShapeDtypeStruct((Y0.shape[0] // ndev,) + Y0.shape[1:], Y0.dtype)
+        keys = jax.eval_shape(run, args, local, grid, t_end, rtol, atol)
+        specs = {k: P(None, "run") if k in ("hit_F", "out") else P("run") for k in keys}
+        f = jax.shard_map(run, mesh=mesh, in_specs=(P(), P("run"), P(), P(), P(), P()), out_specs=specs,
+                          check_vma=False)
+        return f(args, Y0, grid, t_end, rtol, atol)
+
+    return split
 
 
 def _diffrax_jitted(solver_name, check):
@@ -397,8 +426,10 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     full : bool
         True: also return every sampled trajectory (memory N x n_t x size; for small N).
     chunk : int, optional
-        At most this many runs per compiled call (default 4096): the N runs go in equal chunks
-        (10,000 runs: three of 3,334), each split evenly over the JAX devices.
+        At most this many runs per compiled call (default 4096 with ``full``, where all runs of
+        a chunk step together; 16,384 otherwise, stepping :data:`SLOTS` at a time per device
+        from a work queue): the N runs go in equal chunks (10,000 runs with ``full``: three of
+        3,334), each split evenly over the JAX devices.
     progress : callable ``(done, total)``, optional
         Called after each chunk.
     observe : callable ``observe(closed_loop, t, y) -> (..., k)``, optional
@@ -437,17 +468,19 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     Y0 = np.asarray(Y0, dtype=float)
     N, S = Y0.shape
     grid = output_grid(problem)
-    devices = jax.devices()
-    ndev = len(devices)
-    chunk = max(1, min(chunk or 4096, N))
-    # equal chunks (one compiled shape, and no last chunk padded with copies of a run)
-    per = -(-N // -(-N // chunk))
-    per = -(-per // ndev) * ndev
+    ndev = len(jax.devices())
     if observe is not None and (full or not check):
         raise FormatrixValueError(f"`observe` needs full=False and n <= {EVENT_AGENTS} agents")
     mode = "full" if full else ("observe" if observe is not None else "summary")
+    queue = mode != "full"        # summaries and observations: a few numbers per run, cheap to move
+    chunk = max(1, min(chunk or (QUEUE_CHUNK if queue else 4096), N))
+    # equal chunks (one compiled shape, and no last chunk padded with copies of a run)
+    per = -(-N // -(-N // chunk))
+    ndev = max(1, min(ndev, per))
+    per = -(-per // ndev) * ndev
     rolled = N < UNROLLED_BATCH_RUNS
-    fn = _dop853_jitted(mode, check, rolled=rolled)
+    slots = SLOTS if queue and per // ndev > SLOTS else None
+    fn = _dop853_jitted(mode, check, rolled=rolled, slots=slots, ndev=ndev)
     gp = _padded(grid)
     contact = _centre_contact(problem)
     args = (cl, jnp.asarray(contact)) + (() if observe is None else (_observer_argument(observe),))
@@ -468,10 +501,8 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
         cnt = Yc.shape[0]
         if cnt < per:
             Yc = np.concatenate([Yc, np.repeat(Yc[:1], per - cnt, axis=0)])
-        Yd = jnp.asarray(Yc)
-        if ndev > 1:
-            Yd = _shard(Yd, devices)
-        c, w, cp = _call("dop853-" + mode + ("" if rolled else "-unrolled"), fn, (args, Yd, gp) + _scalars(problem))
+        c, w, cp = _call(f"dop853-{mode}{'' if rolled else '-unrolled'}-{slots}-{ndev}", fn,
+                         (args, jnp.asarray(Yc), gp) + _scalars(problem))
         comp += cp
         wall += w
         for k in range(cnt):
@@ -520,10 +551,3 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     res["compile_time_s"], res["wall_time_s"] = comp, wall
     return res
 
-
-def _shard(Y, devices):
-    """Y (N, size) split along the runs over the devices."""
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    mesh = Mesh(np.array(devices), ("run",))
-    return jax.device_put(Y, NamedSharding(mesh, PartitionSpec("run", None)))
