@@ -14,7 +14,9 @@ single     paper-leader, 80 s, rtol 1e-6 / atol 1e-9: the literal dense baseline
            the numpy engine, the JAX engine (after compilation), and their trajectory agreement.
 batch      10,000 perturbed starts of paper-leader (positions + N(0, 0.3^2) m, velocities +
            N(0, 0.1^2) m/s, seed 2024): the JAX batch against the numpy engine looped over a
-           subset (scaled to all runs).
+           subset (scaled to all runs) and the literal baseline's time per run, beside the
+           per-run arithmetic floor (rhs per run x flops and transcendentals per rhs / the
+           machine's rates; `arithmetic_floor`).
 rhs60k     one right-hand-side evaluation, n = 60,000 point masses on a triangular lattice
            (about 180,000 edges), position control: numpy and JAX against the memory-bandwidth
            bound (bytes the evaluation must move at least / bandwidth of a 1 GiB array copy).
@@ -37,6 +39,7 @@ study      a study of paper-leader (perturbed starts) on a LocalCluster of 1 and
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -184,11 +187,77 @@ def perturbed(p, N, seed=SEED):
             "velocities": ini.velocities + 0.1 * rng.standard_normal((N, n, 2))}
 
 
+def flat_starts(p, ics, k):
+    """The first ``k`` perturbed starts as flat states (k, size), headings and turn rates as in ``p``."""
+    ini = p.initial
+    return np.stack([dataclasses.replace(p, initial=dataclasses.replace(ini, positions=ics["positions"][q],
+                                                                        velocities=ics["velocities"][q])).y0()
+                     for q in range(k)])
+
+
+#: Transcendental primitives the floor counts at the rate of a sine (square roots and divisions are flops).
+TRIG = ("sin", "cos", "tan", "atan2", "asin", "acos", "atan", "exp", "log", "log1p", "expm1", "pow", "tanh")
+
+
+def trig_elements(jaxpr):
+    """Elements computed by the TRIG primitives in a jaxpr (nested calls entered)."""
+    total = 0
+    for e in jaxpr.eqns:
+        inner = next((e.params[k] for k in ("jaxpr", "call_jaxpr", "fun_jaxpr") if k in e.params), None)
+        if inner is not None:
+            total += trig_elements(getattr(inner, "jaxpr", inner))
+        elif e.primitive.name in TRIG:
+            total += sum(int(np.prod(v.aval.shape)) for v in e.outvars)
+    return total
+
+
+def arithmetic_floor(p, Y0):
+    """The per-run arithmetic floor of a batch: rhs per run x (flops / flop rate + trigonometric
+    functions / their rate). Flops of one right-hand side: XLA's cost analysis of the compiled
+    one-run ``ClosedLoop.rhs``; its sines, cosines and arctangents (elements): counted in its
+    jaxpr; rhs per run: scipy's count (12 per attempted DOP853 step, 3 per accepted one, 2 to
+    start; the loop evaluates 15 per attempt) over ``Y0``'s runs; the machine's rates: a
+    3,000 x 3,000 float64 matrix product (numpy's BLAS) and ``jnp.sin`` over 2^24 floats (XLA's
+    float64 sine, what the compiled laws call), best of 5, each per second of process CPU time
+    (so that other load on the shared machine does not lower them) times the cores. A lower
+    bound: the stage sums, the error norm, the dense output and the contact checks add
+    arithmetic of their own."""
+    import jax
+    import jax.numpy as jnp
+    from formatrix.engines import jax_engine as je
+
+    args = (p.closed_loop, jnp.asarray(je._centre_contact(p)))
+    cost = jax.jit(je._runs).lower(args, 0.0, jnp.asarray(p.y0())).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost["flops"])
+    trans = float(trig_elements(jax.make_jaxpr(je._runs)(args, 0.0, jnp.asarray(p.y0())).jaxpr))
+    def cpu_time(fn):
+        c0 = os.times()
+        fn()
+        c1 = os.times()
+        return (c1.user + c1.system) - (c0.user + c0.system)
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((3000, 3000))
+    t_mm = min(cpu_time(lambda: a @ a) for _ in range(5))
+    x = jnp.asarray(rng.standard_normal(2**24))
+    sin = jax.jit(jnp.sin)
+    sin(x).block_until_ready()
+    t_sin = min(cpu_time(lambda: sin(x).block_until_ready()) for _ in range(5))
+    nfev = float(np.mean(je.simulate_many(p, Y0)["nfev"]))
+    cores = os.cpu_count() or 1
+    flop_rate, trans_rate = 2 * 3000**3 / t_mm * cores, 2**24 / t_sin * cores
+    return {"rhs_flops": flops, "rhs_trig": trans, "rhs_per_run": nfev, "runs_counted": len(Y0), "cores": cores,
+            "flop_rate_GFLOPs": flop_rate / 1e9, "trig_rate_G_per_s": trans_rate / 1e9,
+            "floor_ms_per_run": nfev * (flops / flop_rate + trans / trans_rate) * 1e3}
+
+
 def bench_batch(N, subset, out):
     sc = fx.load_scenario("paper-leader", overrides=POINTS)
     p = sc.problem
     ics = perturbed(p, N)
-    row = {"runs": N, "t_end_s": p.t_end, "rtol": p.solver.rtol, "atol": p.solver.atol, "seed": SEED}
+    row = {"runs": N, "t_end_s": p.t_end, "rtol": p.solver.rtol, "atol": p.solver.atol, "seed": SEED,
+           "load_average_1min": os.getloadavg()[0]}
     sub = {k: v[:subset] for k, v in ics.items()}
     t0 = time.perf_counter()
     loop = fx.simulate_batch(sc, sub)
@@ -198,14 +267,27 @@ def bench_batch(N, subset, out):
     row["numpy_loop_estimated_s"] = loop_t / subset * N
     if have_jax():
         fx.simulate_batch(sc, {k: v[:4] for k, v in ics.items()}, engine="jax", t_end=1.0)   # warm JAX itself
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), os.times()
         b = fx.simulate_batch(sc, ics, engine="jax")
-        total = time.perf_counter() - t0
+        total, c1 = time.perf_counter() - t0, os.times()
         row["jax_total_s"] = total
+        row["jax_cpu_s"] = (c1.user + c1.system) - (c0.user + c0.system)     # compile included
         row["jax_compile_s"] = b.compile_time_s
         row["jax_after_compile_s"] = total - b.compile_time_s
+        row["jax_ms_per_run"] = row["jax_after_compile_s"] / N * 1e3
         row["status_counts"] = b.status_counts()
         row["speedup_vs_numpy_loop"] = row["numpy_loop_estimated_s"] / row["jax_after_compile_s"]
+        lit = (out.get("single") or {}).get("literal_s")
+        if lit is None:             # `--only batch`: one literal run of the nominal scenario
+            from literal import run_literal
+
+            lit = median_time(lambda: run_literal(fx.load_scenario("paper-leader", overrides=TOL).problem), 1)[0]
+        row["literal_s"] = lit
+        row["speedup_vs_literal"] = lit / (row["jax_after_compile_s"] / N)
+        floor = arithmetic_floor(p, flat_starts(p, ics, 256))
+        row["floor"] = floor
+        row["floor_ms_per_run"] = floor["floor_ms_per_run"]
+        row["jax_vs_floor"] = row["jax_ms_per_run"] / floor["floor_ms_per_run"]
         # the subset agrees run by run with the numpy loop
         agree = [abs(a["min_pair_distance"] - c["min_pair_distance"]) for a, c in zip(loop.summaries, b.summaries[:subset])]
         row["subset_max_min_pair_diff_m"] = float(max(agree))
@@ -454,16 +536,22 @@ def table(out):
         lines.append(f"| paper-leader 80 s, rtol 1e-6 | literal dense {fmt(s['literal_s'])}; python-control "
                      f"{fmt(s.get('python_control_s'))}; numpy engine {fmt(s['numpy_s'])} | JAX {fmt(jx)} "
                      f"(+ {fmt(s.get('jax_compile_s'))} compile), agrees to {s.get('jax_vs_literal_m', float('nan')):.1e} m "
-                     f"| {s['literal_s'] / jx:.0f}x vs literal | >= 50x, 1e-5 m | "
-                     f"{'yes' if jx and s['literal_s'] / jx >= 50 and s['jax_vs_literal_m'] <= 1e-5 else 'no'} |"
+                     f"| {s['literal_s'] / jx:.0f}x vs literal | >= 100x, 1e-5 m | "
+                     f"{'yes' if jx and s['literal_s'] / jx >= 100 and s['jax_vs_literal_m'] <= 1e-5 else 'no'} |"
                      if jx else f"| paper-leader | literal {fmt(s['literal_s'])} | numpy {fmt(s['numpy_s'])} | "
                      f"{s['speedup_numpy_vs_literal']:.1f}x | >= 50x | no (no JAX) |")
     b = out.get("batch")
     if b and "jax_after_compile_s" in b:
+        lit = b.get("speedup_vs_literal")
+        floor = b.get("floor_ms_per_run")
         lines.append(f"| batch {b['runs']:,} runs | numpy loop {fmt(b['numpy_loop_estimated_s'])} (from "
-                     f"{b['numpy_loop_subset_runs']} runs) | JAX {fmt(b['jax_after_compile_s'])} (+ {fmt(b['jax_compile_s'])} "
-                     f"compile) | {b['speedup_vs_numpy_loop']:.0f}x | <= 30 s, >= 20x | "
-                     f"{'yes' if b['jax_after_compile_s'] <= 30 and b['speedup_vs_numpy_loop'] >= 20 else 'no'} |")
+                     f"{b['numpy_loop_subset_runs']} runs); literal {fmt(b.get('literal_s'))} per run | JAX "
+                     f"{fmt(b['jax_after_compile_s'])} (+ {fmt(b['jax_compile_s'])} compile), "
+                     f"{b['jax_after_compile_s'] / b['runs'] * 1e3:.2f} ms per run"
+                     + (f"; arithmetic floor {floor:.3f} ms per run" if floor else "") + " | "
+                     f"{b['speedup_vs_numpy_loop']:.0f}x the loop" + (f", {lit:.0f}x literal" if lit else "") + " | "
+                     f">= 500x the loop, >= 2000x literal | "
+                     f"{'yes' if b['speedup_vs_numpy_loop'] >= 500 and (lit or 0) >= 2000 else 'no'} |")
     r = out.get("rhs60k")
     if r:
         best = min(x for x in (r["numpy_s"], r["jax_s"]) if x is not None)

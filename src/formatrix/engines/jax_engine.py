@@ -444,7 +444,8 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     -------
     dict: ``t`` (n_t,) the grid; per run ``status`` (N,) str, ``message`` (N,) str,
     ``t_final`` (N,) [s], ``y_final`` (N, size), ``min_pair_distance`` (N,) [m] over the output
-    samples and ``min_pair_time`` (N,) [s], ``nsteps`` (N,), ``n_samples`` (N,) and with ``full``
+    samples and ``min_pair_time`` (N,) [s], ``nsteps`` (N,), ``nfev`` (N,) (right-hand sides as
+    scipy counts them, :func:`dop853.nfev`), ``n_samples`` (N,) and with ``full``
     ``ys`` (N, n_t, size) (rows past ``n_samples`` are unused; a collision's last sample is at
     ``t_final``); with ``observe`` also, over each run's samples (a collision's last sample is
     the contact), ``observed_max`` (N, k) the largest value of each observable (NaN ignored),
@@ -486,7 +487,8 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
     args = (cl, jnp.asarray(contact)) + (() if observe is None else (_observer_argument(observe),))
     res = {"t": grid, "status": np.empty(N, dtype=object), "message": np.empty(N, dtype=object),
            "t_final": np.empty(N), "y_final": np.empty((N, S)), "min_pair_distance": np.empty(N),
-           "min_pair_time": np.empty(N), "nsteps": np.empty(N, np.int64), "n_samples": np.empty(N, np.int64)}
+           "min_pair_time": np.empty(N), "nsteps": np.empty(N, np.int64), "n_samples": np.empty(N, np.int64),
+           "nfev": np.empty(N, np.int64)}
     if full:
         res["ys"] = np.full((N, grid.size, S), np.nan)
     if observe is not None:
@@ -510,6 +512,7 @@ def simulate_many(problem: Problem, Y0, *, full: bool = False, chunk: int | None
             t, status, message, end = _finish(problem, c, k, grid)
             res["status"][q], res["message"][q] = status, message
             res["nsteps"][q] = int(c["nacc"][k])
+            res["nfev"][q] = dop853.nfev(int(c["nacc"][k]), int(c["natt"][k]))
             if end is not None:
                 res["t_final"][q], res["y_final"][q] = end
             else:
