@@ -200,7 +200,9 @@ _jitted: dict = {}
 UNROLLED_BATCH_RUNS = 16384
 #: Runs stepping at once per device in a batch without trajectories (a work queue refills a slot when its run
 #: stops: ``dop853.program(slots=)``), and the runs per compiled call then (``chunk``'s default).
-SLOTS = 128
+#: Fewer slots keep the 16 stages in the core's L2 cache: 2,048 paper-leader runs took 4.1-4.3 ms of
+#: CPU per run with 64 slots, 4.3-4.5 with 96, 4.8 with 128, 6.0 with 256 (loaded 2-core machine).
+SLOTS = 64
 QUEUE_CHUNK = 16384
 
 
