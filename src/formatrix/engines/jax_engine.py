@@ -267,6 +267,9 @@ def _check_options(problem):
                                   "engine's implicit one")
     if not math.isinf(opts.max_step):
         raise FormatrixValueError("the jax engine does not support `max_step`; use engine='numpy'")
+    if opts.step_limit is not None:
+        raise FormatrixValueError("the jax engine does not support `step_limit` (it stops at its own limit of "
+                                  f"{MAX_STEPS} steps); use engine='numpy'")
 
 
 def _finish(problem, c, k, grid):

@@ -288,6 +288,8 @@ class Scenario:
                    collision_distance=float(pr.collision_distance))
         if _math.isfinite(opts.max_step):
             sim["max_step"] = float(opts.max_step)
+        if opts.step_limit is not None:
+            sim["step_limit"] = int(opts.step_limit)
         if pr.near_distance is not None:
             sim["near_distance"] = float(pr.near_distance)
         doc["simulation"] = sim

@@ -77,7 +77,7 @@ SCHEMA = {
     "orientation": {"KP": "numbers", "KD": "numbers", "target_deg": "numbers", "wrap": "bool"},
     "simulation": {"t_end": "number", "method": ("auto", "DOP853", "RK45", "RK23", "Radau", "BDF", "LSODA", "discrete-gradient"),
                    "rtol": "number", "atol": "number", "max_step": "number", "output_dt": "number",
-                   "collision_distance": "number", "near_distance": "number"},
+                   "step_limit": "int", "collision_distance": "number", "near_distance": "number"},
     "outputs": {"snapshots": "numbers", "figures": "bool", "animation": "bool", "animation_fps": "int",
                 "animation_speed": "number", "animation_dpi": "int"},
     "deployment": {"rate": "number", "delay": "number", "noise_position": "number", "noise_velocity": "number",
@@ -337,12 +337,13 @@ class SimulationConfig:
     atol: float | None = None
     max_step: float | None = None
     output_dt: float | None = None
+    step_limit: int | None = None
     collision_distance: float | None = None
     near_distance: float | None = None
 
     def solver_options(self) -> dict:
         """The solver keywords the file gives."""
-        return {k: getattr(self, k) for k in ("method", "rtol", "atol", "max_step", "output_dt")
+        return {k: getattr(self, k) for k in ("method", "rtol", "atol", "max_step", "output_dt", "step_limit")
                 if getattr(self, k) is not None}
 
 
@@ -777,7 +778,7 @@ def _parse_simulation(t: dict) -> SimulationConfig:
     _check_table(t, "simulation", "[simulation].")
     if "t_end" not in t:
         raise ScenarioError("[simulation].t_end is required (the horizon, in s)")
-    return SimulationConfig(method=t.get("method"), **{k: _opt(t, k, "[simulation]", _num) for k in
+    return SimulationConfig(method=t.get("method"), step_limit=t.get("step_limit"), **{k: _opt(t, k, "[simulation]", _num) for k in
                                                        ("t_end", "rtol", "atol", "max_step", "output_dt",
                                                         "collision_distance", "near_distance")})
 

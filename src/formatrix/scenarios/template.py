@@ -76,6 +76,7 @@ HELP = {
     "simulation.rtol": "relative tolerance",
     "simulation.atol": "absolute tolerance",
     "simulation.max_step": "[s] largest solver step",
+    "simulation.step_limit": "most solver steps of a run (numpy engine); reached: solver_failure",
     "simulation.output_dt": "[s] sample interval of the saved result",
     "simulation.collision_distance": "[m] stop when two bodies come this close",
     "simulation.near_distance": "[m] record near misses closer than this (between bodies)",

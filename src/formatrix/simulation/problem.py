@@ -44,6 +44,9 @@ class SolverOptions:
     rtol, atol : tolerances (defaults 1e-8, 1e-10: final errors of 1e-6 m need atol << 1e-6).
     max_step : float [s], largest step (default inf).
     output_dt : float [s], spacing of the sampled output (default 0.02 s).
+    step_limit : int or None, the most solver steps a run may take (numpy engine; None, the
+        default: no limit). A run that reaches it stops with status ``solver_failure``: a
+        deterministic stop for runs that crawl (an unstable sampled loop, ``formatrix margins``).
     """
 
     method: str = "auto"
@@ -51,6 +54,7 @@ class SolverOptions:
     atol: float = 1e-10
     max_step: float = math.inf
     output_dt: float = 0.02
+    step_limit: int | None = None
 
     def __post_init__(self):
         if self.method not in METHODS and self.method != "auto":
@@ -62,6 +66,10 @@ class SolverOptions:
         if not (isinstance(self.max_step, (int, float)) and self.max_step > 0):
             raise FormatrixValueError(f"`max_step` must be > 0 s, got {self.max_step!r}")
         _validate.scalar(self.output_dt, "output_dt", positive=True, unit="s")
+        if self.step_limit is not None and (isinstance(self.step_limit, bool) or not isinstance(self.step_limit, int)
+                                            or self.step_limit < 1):
+            raise FormatrixValueError(f"`step_limit` must be a positive integer (solver steps) or None, "
+                                      f"got {self.step_limit!r}")
         if self.rtol < 1e-13:
             raise FormatrixValueError(f"`rtol` must be >= 1e-13 (below that it is beneath double precision), got {self.rtol}")
 

@@ -14,7 +14,7 @@ __all__ = ["simulate", "resolve_problem", "ENGINES", "SOLVER_KEYS"]
 ENGINES = {"numpy": "formatrix.simulation.solvers", "jax": "formatrix.engines.jax_engine"}
 
 #: Solver options that simulate() and simulate_batch() take directly (fields of SolverOptions).
-SOLVER_KEYS = ("method", "rtol", "atol", "max_step", "output_dt")
+SOLVER_KEYS = ("method", "rtol", "atol", "max_step", "output_dt", "step_limit")
 
 
 def resolve_problem(problem, overrides: dict, engine: str, caller: str, initial=None) -> Problem:
@@ -62,9 +62,9 @@ def resolve_problem(problem, overrides: dict, engine: str, caller: str, initial=
         from ..exceptions import suggest
         raise FormatrixValueError(f"`engine` must be one of {', '.join(repr(e) for e in ENGINES)}, got {engine!r}"
                                   f"{suggest(engine, ENGINES)}")
-    if problem.deployment is not None and (engine != "numpy" or caller != "simulate"):
-        raise FormatrixValueError(f"a sampled deployment runs on the numpy engine, one run at a time: "
-                                  f"{caller}(engine={engine!r}) does not take it")
+    if problem.deployment is not None and engine != "numpy":
+        raise FormatrixValueError(f"a sampled deployment runs on the numpy engine: {caller}(engine={engine!r}) "
+                                  "does not take it; use engine='numpy'")
     if problem.topology_changes and (engine != "numpy" or caller != "simulate"):
         raise FormatrixValueError(f"topology changes ([[events]]) run on the numpy engine, one run at a time: "
                                   f"{caller}(engine={engine!r}) does not take them")
@@ -86,7 +86,7 @@ def simulate(problem, initial=None, *, engine: str = "numpy", progress=None, **o
     progress : callable ``(t, t_end)``, optional
         Called at most twice a second during the run.
     **overrides
-        Solver options ``method``, ``rtol``, ``atol``, ``max_step``, ``output_dt`` and fields of
+        Solver options ``method``, ``rtol``, ``atol``, ``max_step``, ``output_dt``, ``step_limit`` and fields of
         :class:`Problem` (``t_end=10``, ``collision_distance=...``); anything else is an error.
 
     The run stops cleanly (``result.status`` says why) when two agents meet, the solver

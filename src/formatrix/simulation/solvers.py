@@ -50,6 +50,11 @@ def _integrate(problem: Problem, y0, t0: float, t1: float, grid, prog, counters,
             solver = cls(fun, float(t0), y0, float(t1), rtol=opts.rtol, atol=opts.atol, max_step=opts.max_step, **extra)
             idx = 0
             while solver.status == "running":
+                if opts.step_limit is not None and counters["nsteps"] >= opts.step_limit:   # over the whole run
+                    status = "solver_failure"
+                    message = failure_message(opts.method, solver.t, f"it took step_limit = {opts.step_limit} "
+                                              "steps before t_end")
+                    break
                 msg = solver.step()
                 counters["nsteps"] += 1
                 if counters["nsteps"] >= crawl.next:

@@ -144,6 +144,7 @@ class _EngineOptions:
     atol: float
     max_step: float
     output_dt: float
+    step_limit: int | None = None
 
 
 class _Crawl:
