@@ -59,7 +59,7 @@ def test_bad_deployments_are_named(problem):
         fx.Deployment(rate=10.0, loss=1.0)
     with pytest.raises(fx.FormatrixValueError, match="delay"):
         fx.Deployment(rate=10.0, delay=-0.1)
-    with pytest.raises(fx.FormatrixValueError, match="numpy engine, one run at a time"):
+    with pytest.raises(fx.FormatrixValueError, match="runs on the numpy engine"):
         fx.simulate(dataclasses.replace(problem, deployment=fx.Deployment(rate=10.0)), engine="jax")
     with pytest.raises(fx.ScenarioError, match=r"\[deployment\] needs `rate`"):
         fx.load_scenario("paper-leader", overrides={"deployment": {"delay": 0.1}})

@@ -291,14 +291,18 @@ def run_metrics(result, tolerances: Tolerances = Tolerances(), *, closed_loop) -
     ``closed_loop`` it ran: ``status``, ``outcome``, ``final_max_abs_distance_error`` [m],
     ``shape_error`` and ``mirror_shape_error`` [m], ``convergence_time`` [s],
     ``min_pair_distance`` [m], ``min_pair_time`` [s], ``min_pair_agents`` ("i-j", agent names),
-    ``peak_command`` (the largest of :func:`sample_observables`' commands over the samples),
-    ``final_energy`` [J], ``nsteps``."""
+    ``peak_command`` (the largest of :func:`sample_observables`' commands over the samples; for a
+    sampled controller, ``[deployment]``, the largest command the robots held, in the same
+    measure), ``final_energy`` [J], ``nsteps``."""
     from ..batch import flat_states
 
     obs = _observe_samples(closed_loop, result.t, flat_states(closed_loop.layout, result))
     ds = result.dataset
     with np.errstate(all="ignore"):
         peak = float(np.nanmax(obs[:, 1])) if np.any(np.isfinite(obs[:, 1])) else float("nan")
+    if "sampled_commands" in ds:       # what the robots held, not the law at the true state
+        u = ds["sampled_commands"].values
+        peak = float(np.nanmax(np.abs(u) if closed_loop.layout.rigid else np.sqrt(np.sum(u**2, axis=-1))))
     return _row(status=result.status, final_max_abs_zt=obs[-1, 0],
                 convergence_time=convergence_time(result.t, obs[:, 0], tolerances.distance),
                 final_positions=result.positions[-1], shape=ds["shape"].values if "shape" in ds else None,

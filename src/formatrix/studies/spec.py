@@ -501,8 +501,18 @@ def study_from_dict(doc: dict, *, label: str = "<dict>", base_dir=None, engine: 
         from ..simulation.stiffness import choose_method
 
         method = choose_method(sc.problem, "numpy")[0]
+    # a sampled controller ([deployment], or a factor of it) runs on the numpy engine only
+    sampled = sc.problem.deployment is not None or any(f.key.startswith("deployment.") for f in factors + grid)
+    if sampled and sc.problem.deployment is None:
+        f = next(f for f in factors + grid if f.key.startswith("deployment."))
+        if f.key != "deployment.rate":
+            raise StudyError(f"{label}: {f.key!r} varies the sampled controller, but the scenario has no [deployment]; "
+                             "give [scenario.deployment] at least `rate` (the controller's sample rate [Hz])")
     if eng == "auto":
-        eng = "jax" if has_jax and method == "DOP853" else "numpy"
+        eng = "jax" if has_jax and method == "DOP853" and not sampled else "numpy"
+    elif eng == "jax" and sampled:
+        raise StudyError(f"{label}: engine 'jax' does not run a sampled controller ([deployment]); "
+                         "use engine 'numpy' (or 'auto')")
     elif eng == "jax" and not has_jax:
         raise StudyError(f"{label}: engine 'jax' is not installed; install it with `pip install formatrix[jax]`, "
                          "or use engine 'numpy'")
