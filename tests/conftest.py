@@ -92,3 +92,15 @@ HEAVY_FIRST = ("test_paper.py", "test_cli.py", "test_engines.py", "test_batch.py
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(HEAVY_FIRST)))    # stable: the rest in order
+
+
+@pytest.fixture(scope="module")
+def client():
+    """A real ``distributed.LocalCluster`` of two worker processes (one thread each), per test module."""
+    distributed = pytest.importorskip("distributed")
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                       silence_logs=40)
+    cl = distributed.Client(cluster)
+    yield cl
+    cl.close()
+    cluster.close()

@@ -151,17 +151,6 @@ def test_scenario_extends_a_path_relative_to_the_study_file(tmp_path):
 
 
 # ---------------------------------------------------------------- execution on Dask
-@pytest.fixture(scope="module")
-def client():
-    distributed = pytest.importorskip("distributed")
-    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                       silence_logs=40)
-    cl = distributed.Client(cluster)
-    yield cl
-    cl.close()
-    cluster.close()
-
-
 def _table(out):
     return read_table(out).drop(columns=["wall_time_s"])
 
@@ -313,3 +302,18 @@ def test_peak_command_of_point_masses_is_the_largest_force_on_an_agent():
     assert row["peak_command"] == pytest.approx(max(forces), rel=1e-12)
     assert row["final_max_abs_distance_error"] == pytest.approx(np.abs(res.distance_errors[-1]).max(), rel=1e-12)
 
+
+def test_peak_command_of_a_sampled_controller_is_what_the_robots_held():
+    """A study of a sampled controller ([scenario.deployment]) runs on the numpy engine; its peak
+    command is the largest force the robots held (the sampled, delayed commands)."""
+    import formatrix as fx
+
+    doc = {"agents": {"count": 3, "model": "point_mass", "mass": 1.0},
+           "initial": {"positions": [[0, 0], [1.6, 0], [0.9, 1.5]]}, "graph": {"edges": [[1, 2], [2, 3], [1, 3]]},
+           "ecb": {"mu": 2.0, "damping": 1.0, "z_star": 1.0}, "deployment": {"rate": 20.0, "delay": 0.01},
+           "simulation": {"t_end": 0.4, "output_dt": 0.05, "rtol": 1e-6, "atol": 1e-8}}
+    st = study_from_dict({"runs": 1, "scenario": doc})
+    assert st.engine == "numpy"
+    row = run_chunk(st, 0).to_pylist()[0]
+    u = fx.simulate(st.base_scenario()).dataset["sampled_commands"].values
+    assert row["peak_command"] == pytest.approx(np.max(np.linalg.norm(u, axis=-1)), rel=1e-12)

@@ -72,6 +72,7 @@ from .batch import simulate_batch
 from .control import CCode, Controller, controller, export_c, generate_c, make_torque_law
 from . import studies
 from .studies import Study, load_study, run_study
+from .margins import margins
 
 __version__ = "0.1.0"
 

@@ -7,6 +7,7 @@
     formatrix reproduce --out DIR [--force] [--no-animation] [--no-diffdrive] [--jobs N]
     formatrix bondgraph SCENARIO|FILE --out DIR [--force]
     formatrix margins SCENARIO|FILE --out DIR [--factors LIST] [--resolution R] [--t-end T]
+                      [--candidates K] [--workers N | --scheduler ADDRESS]
     formatrix export-c SCENARIO|FILE --out DIR [--prefix NAME] [--force]
     formatrix plot RESULT.nc --out DIR [--force] [--animation]
     formatrix report DIR... --out FILE.html [--force] [--title TITLE]
@@ -573,19 +574,24 @@ def _cmd_margins(args, rep):
     unknown = [f for f in factors if f not in FACTORS]
     if unknown:
         raise _UsageError(f"unknown factor {unknown[0]!r} in --factors; factors: {', '.join(FACTORS)}")
+    if args.workers is not None and args.scheduler is not None:
+        raise _UsageError("--workers sizes the local cluster; with --scheduler the cluster is yours, give one of them")
     sc = load_scenario(args.scenario, overrides=_overrides(args))
     t_start = time.perf_counter()
 
     def progress(factor, value, ok):
-        rep.info(f"formatrix: {sc.name}: {factor} = {value:.4g}: {'converges' if ok else 'does not converge'}")
+        at = "the base deployment" if value is None else f"{factor} = {value:.4g}"
+        rep.info(f"formatrix: {sc.name}: {at}: {'converges' if ok else 'does not converge'}")
 
-    found = margins(sc, factors=factors, resolution=args.resolution, progress=progress)
+    found = margins(sc, factors=factors, resolution=args.resolution, candidates=args.candidates,
+                    scheduler=args.scheduler, workers=args.workers, progress=progress)
     with _prepare_out(args.out, args.force) as out:
         _write_json(os.path.join(out.staging, "margins.json"), {"scenario": sc.name, **found})
         _save(plot_margins(found, name=sc.name), os.path.join(out.staging, "margins.png"), 150)
     for f in factors:
-        rep.info(f"formatrix: {f} margin: {found[f]['margin']}")
-    rep.info(f"formatrix: margins of {sc.name} in {out.path} ({time.perf_counter() - t_start:.1f} s)")
+        rep.info(f"formatrix: {f} margin: {found[f]['margin']} ({found[f]['n_runs']} runs, {found[f]['rounds']} rounds)")
+    rep.info(f"formatrix: margins of {sc.name} in {out.path} ({found['n_runs']} runs on {found['workers']} workers, "
+             f"{time.perf_counter() - t_start:.1f} s)")
     return EXIT_OK
 
 
@@ -681,6 +687,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--factors", default="delay,rate,noise_position,loss", metavar="LIST",
                    help="comma-separated factors (default all four)")
     s.add_argument("--resolution", type=float, default=0.05, metavar="R", help="relative width of the final bracket")
+    s.add_argument("--candidates", type=int, default=None, metavar="K",
+                   help="values of a factor run at once per round (default: the workers shared among the factors, >= 1; 1: bisection)")
+    s.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="worker processes of the local Dask cluster (default: one per core)")
+    s.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="connect to an existing Dask scheduler (e.g. tcp://10.0.0.5:8786) instead")
     s.add_argument("--t-end", type=float, default=None, metavar="T", help="override the horizon [s]")
     s.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario key (TOML value), e.g. --set ecb.mu=12 (repeatable)")

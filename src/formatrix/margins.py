@@ -1,159 +1,329 @@
 """Robustness margins of the sampled controller: how much delay, how low a rate, how much position
 noise and how much message loss a design tolerates, one factor at a time.
 
-Each factor is varied with the others at the scenario's ``[deployment]`` values (or the defaults
-of :data:`BASE`), and the run is judged by :func:`converges`. The margin is found by bracketing
-(the factor doubled, or the rate halved, from the base until a run fails) and then bisection
-until the bracket is narrower than ``resolution`` times its upper end; the answer is the largest
-value (lowest rate) seen to converge. Each evaluation is one sampled run on the numpy engine; a
-run that takes more than ten times the wall time of the base run (at least 5 s) is stopped and
-counts as not converging (an unstable sampled loop spins its robots ever faster and the solver
-crawls).
+Each factor is varied with the others at the scenario's ``[deployment]`` values (or those of
+:data:`BASE` when it has none). A run **converges** when its study outcome
+(:mod:`formatrix.studies.outcome`) is ``converged`` under :data:`TOLERANCES`: it reaches t_end,
+its largest final edge error ``|zt|`` is at most :data:`TOLERANCE_M` and its shape error after
+the best rotation and translation is at most :data:`TOLERANCE_M` (the edges alone without a
+``[shape]``). The rate is searched as its period ``1 / rate``, so that every factor is a "largest
+value that converges".
+
+The search runs on the study machinery: every candidate value is a run of a real
+:class:`~formatrix.studies.Study` (the scenario with the sampled deployment in ``[scenario]``
+and a ``[grid]`` over ``deployment.<factor>``), executed by :func:`~formatrix.studies.run_chunk`
+as a task on one Dask client, all factors and rounds on the same client. Each round evaluates
+``candidates`` values of every unfinished factor at once:
+
+* the **base** run (the scenario's deployment itself) goes with the first round: when it does
+  not converge there is no margin;
+* **bracketing**: the ``k`` values ``x 2, x 4, ..., x 2^k`` above the largest value seen to
+  converge (from :data:`FACTORS`' start value when the base has 0), until one fails;
+* **k-section**: ``k`` equally spaced values inside the bracket [converging, failing], which
+  narrows it by ``k + 1`` a round, until its width is at most ``resolution`` times its upper
+  end (for the rate: ``(good - bad) <= resolution * good``).
+
+The margin is the largest value (lowest rate) seen to converge below the smallest value seen to
+fail. Every run has ``[simulation].step_limit`` = 2 :data:`STEPS_PER_PERIOD` solver steps per
+sample period of the base rate over t_end (at least :data:`MIN_STEP_LIMIT`; a sampled run takes one
+to three steps per period and per delayed arrival): a run that reaches it stops with status
+``solver_failure`` and does not converge (an unstable sampled loop can make the solver crawl). The
+limit is a count, so the verdicts do not depend on the machine's load.
+
+``k`` (``candidates``) defaults to the workers shared among the factors (at least 1: with as many
+factors as workers every factor is bisected, the factors side by side): every run costs the same,
+so candidates beyond what idle workers can take would only add runs.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
 
-import numpy as np
+from .exceptions import FormatrixTypeError, FormatrixValueError
+from .simulation import Deployment
+from .studies.outcome import Tolerances, run_metrics
 
-from .exceptions import FormatrixValueError
-from .simulation import Deployment, simulate
-
-__all__ = ["converges", "margins", "FACTORS", "BASE", "TOLERANCE_M"]
+__all__ = ["converges", "margins", "FACTORS", "BASE", "TOLERANCE_M", "TOLERANCES", "STEPS_PER_PERIOD",
+           "MIN_STEP_LIMIT", "LOSS_MAX"]
 
 #: The deployment used when the scenario gives none: a 50 Hz controller, everything else ideal.
 BASE = Deployment(rate=50.0)
-#: Convergence criterion [m]: the run reaches t_end and ends within this distance of its target.
+#: Convergence tolerance [m] on the final edge errors and on the shape error.
 TOLERANCE_M = 0.05
+#: The study outcome rules' thresholds the margins use (``converged`` is the criterion).
+TOLERANCES = Tolerances(distance=TOLERANCE_M, shape=TOLERANCE_M)
 #: The factors, each with its direction ("max": the largest value that converges, "min": the lowest)
 #: and the value the bracket search starts from when the base has none (0).
 FACTORS = {"delay": ("max", 0.01), "rate": ("min", None), "noise_position": ("max", 0.01), "loss": ("max", 0.05)}
-
-
-def final_error(result) -> float:
-    """The distance of the run's end to its target [m]: the largest robot distance to the VRS
-    (position control) or to the shape placed at a* (leader control), the largest |zt| otherwise."""
-    from .analysis import leader_formation_target
-
-    if result.controller == "position":
-        return float(np.max(np.linalg.norm(result.dataset["position_error"].values[-1], axis=1)))
-    form = leader_formation_target(result) if result.controller == "leader" else None
-    if form is not None:
-        return float(np.max(np.linalg.norm(result.positions[-1] - form[-1], axis=1)))
-    return float(np.nanmax(np.abs(result.distance_errors[-1])))
+#: A run may take this many solver steps per sample period of the base rate (a sampled run takes one
+#: to three per period and per delayed arrival: the step limit is twice this per period) ...
+STEPS_PER_PERIOD = 20
+#: ... and at least this many.
+MIN_STEP_LIMIT = 1000
+#: The largest loss probability tried (a loss of 1 would send nothing).
+LOSS_MAX = 0.999
 
 
 def converges(result, tolerance: float = TOLERANCE_M) -> bool:
-    """The run reached t_end without a stop and ended within ``tolerance`` [m] of its target."""
-    return bool(result.success and final_error(result) <= tolerance)
-
-
-class _Budget:
-    """A progress callback that stops a run (as Ctrl-C would: status ``interrupted``) once it has
-    taken ``seconds`` of wall time: an unstable sampled loop can spin its robots ever faster, and
-    the solver then crawls; such a run does not converge."""
-
-    def __init__(self, seconds):
-        self.seconds = seconds
-        self.t0 = time.perf_counter()
-        self.fired = False
-
-    def __call__(self, t, t_end):
-        if not self.fired and time.perf_counter() - self.t0 > self.seconds:
-            self.fired = True          # once: the run's own final progress report must not stop again
-            raise KeyboardInterrupt
-
-
-def _run(problem, dep, budget):
-    t0 = time.perf_counter()
-    res = simulate(dataclasses.replace(problem, deployment=dep), progress=_Budget(budget))
-    return converges(res), (final_error(res) if res.success else math.inf), time.perf_counter() - t0
-
-
-def margins(scenario_or_problem, *, factors=tuple(FACTORS), resolution: float = 0.05, max_runs: int = 12,
-            progress=None) -> dict:
-    """Margins of the sampled controller, one factor at a time.
+    """Whether a run converges: its study outcome (:func:`~formatrix.studies.run_metrics`) is
+    ``converged`` with the distance and shape tolerances ``tolerance`` [m].
 
     Parameters
     ----------
-    scenario_or_problem : Scenario or Problem
-        Its ``deployment`` (or :data:`BASE`) gives the other factors' values.
+    result : Result
+        A finished run.
+    tolerance : float [m]
+        Largest final edge error and shape error.
+    """
+    return run_metrics(result, Tolerances(distance=tolerance, shape=tolerance))["outcome"] == "converged"
+
+
+class _Search:
+    """The bracket of one factor, in the searched coordinate ``x`` (the value, or the period
+    ``1 / rate``), and every run it took."""
+
+    def __init__(self, name, base):
+        self.name = name
+        self.direction, self.start = FACTORS[name]
+        b = getattr(base, name)
+        self.good = 1.0 / b if name == "rate" else float(b)      # the base converges (checked first)
+        self.bad = None
+        self.runs, self.outcomes, self.rounds = [], [], 0
+        self.done, self.note = False, None
+
+    def value(self, x):
+        return 1.0 / x if self.name == "rate" else x
+
+    def candidates(self, k, resolution):
+        """The next round's x values (empty: the search is over)."""
+        if self.bad is None:
+            xs = ([self.good * 2.0 ** j for j in range(1, k + 1)] if self.good > 0
+                  else [self.start * 2.0 ** j for j in range(k)])
+            if self.name == "loss":
+                xs = sorted({min(x, LOSS_MAX) for x in xs if x > self.good})
+            return xs
+        lo, hi = self.good, self.bad
+        if hi - lo <= resolution * hi:
+            return []
+        return [lo + (hi - lo) * i / (k + 1) for i in range(1, k + 1)]
+
+    def record(self, xs, verdicts):
+        """Narrow the bracket with one round's verdicts (x, converged)."""
+        self.rounds += 1
+        fails = [x for x, ok in zip(xs, verdicts) if not ok]
+        if fails:
+            self.bad = min(fails + ([self.bad] if self.bad is not None else []))
+        oks = [x for x, ok in zip(xs, verdicts) if ok and (self.bad is None or x < self.bad)]
+        if oks:
+            self.good = max([self.good] + oks)
+        if self.name == "loss" and self.bad is None and self.good >= LOSS_MAX:
+            self.done, self.note = True, f"converges up to the largest loss tried, {LOSS_MAX}"
+
+    @property
+    def monotone(self) -> bool:
+        """No run above a failing value converged (in x)."""
+        worst = min((x for x, ok, _ in self.runs if not ok), default=math.inf)
+        return not any(ok and x > worst for x, ok, _ in self.runs)
+
+    def report(self):
+        conv = lambda x: None if x is None else float(self.value(x))    # noqa: E731
+        runs = [[float(self.value(x)), ok, err] for x, ok, err in self.runs]
+        out = {"margin": conv(self.good), "bracket": [conv(self.good), conv(self.bad)], "runs": runs,
+               "outcomes": list(self.outcomes), "direction": self.direction, "rounds": self.rounds,
+               "n_runs": len(runs), "monotone": self.monotone}
+        if self.note:
+            out["note"] = self.note
+        return out
+
+
+def _document(scenario, base: Deployment) -> dict:
+    """The scenario's document with the base deployment written out and "auto" resolved (once:
+    every run then takes the same method without its own stiffness estimate)."""
+    from .simulation.stiffness import choose_method
+
+    doc = copy.deepcopy(scenario.config)
+    for key in ("extends", "name", "description"):
+        doc.pop(key, None)
+    doc["deployment"] = {k: v for k, v in dataclasses.asdict(base).items() if v is not None}
+    sim = doc.setdefault("simulation", {})
+    if scenario.problem.solver.method == "auto":
+        sim["method"] = choose_method(scenario.problem, "numpy")[0]
+    return doc
+
+
+def _study(doc, name, factor=None, values=(), step_limit=None):
+    from .studies import study_from_dict
+
+    d = copy.deepcopy(doc)
+    if step_limit is not None:
+        d["simulation"]["step_limit"] = int(step_limit)
+    spec = {"name": f"margins-{name}", "runs": 1, "seed": 0, "scenario": d,
+            "outcome": {"distance_tolerance": TOLERANCES.distance, "shape_tolerance": TOLERANCES.shape,
+                        "fold_tolerance": TOLERANCES.fold},
+            "execution": {"engine": "numpy", "chunk_size": 1}}
+    if factor is not None:
+        spec["grid"] = {f"deployment.{factor}": [float(v) for v in values]}
+    return study_from_dict(spec, label=f"margins of {name}")
+
+
+def _evaluate(client, jobs):
+    """Run every ``(study, index)`` of ``jobs`` as a task; their rows (dicts), in order."""
+    from .studies import run_chunk
+
+    futures = [client.submit(run_chunk, st, i, pure=False, retries=1) for st, i in jobs]
+    rows = []
+    for table in client.gather(futures):
+        row = table.to_pylist()[0]
+        row.pop("final_positions", None)
+        rows.append(row)
+    return rows
+
+
+def _metric(row) -> float | None:
+    e = row["final_max_abs_distance_error"]
+    return None if e is None or not math.isfinite(e) else float(e)
+
+
+def margins(scenario, *, factors=tuple(FACTORS), resolution: float = 0.05, candidates: int | None = None,
+            max_runs: int = 40, client=None, scheduler: str | None = None, workers: int | None = None,
+            progress=None) -> dict:
+    """Margins of the sampled controller, one factor at a time, on Dask (module docstring).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        ``fx.load_scenario(...)``; its ``[deployment]`` (or :data:`BASE`) gives the other
+        factors' values. Its document is the ``[scenario]`` of every run's study.
     factors : sequence of str
         Among ``delay`` [s], ``rate`` [Hz], ``noise_position`` [m], ``loss`` (probability).
     resolution : float
-        Relative width of the final bracket (default 5 %).
+        Relative width of the final bracket, in (0, 1) (default 5 %).
+    candidates : int, optional
+        Values of a factor evaluated at once in each round (k; default: the workers shared
+        among the factors, at least 1; k = 1 is bisection).
     max_runs : int
-        Largest number of runs per factor.
+        Largest number of runs per factor (besides the base run).
+    client : distributed.Client, optional
+        The cluster to use (left running). Without one: a client of ``scheduler``, else a
+        ``LocalCluster`` of ``workers`` processes, closed at the end.
+    scheduler : str, optional
+        Address of a running Dask scheduler.
+    workers : int, optional
+        Worker processes of the local cluster (default: one per core).
     progress : callable ``(factor, value, converged)``, optional
-        Called after each run.
+        Called after each run (the base run as factor ``"base"``).
 
     Returns
     -------
     dict: per factor ``margin`` (the largest value, or lowest rate, seen to converge; None when the
-    base itself does not), ``bracket`` [converging, failing], ``runs`` (value, converged, final error
-    [m]) and ``direction``; plus ``base`` (the deployment) and ``tolerance_m``.
+    base itself does not), ``bracket`` [converging, failing (None: none failed)], ``runs`` (value,
+    converged, final largest ``|zt|`` [m]: the convergence metric), ``outcomes`` (each run's
+    study outcome), ``direction``, ``rounds``, ``n_runs``, ``monotone`` (no value beyond a
+    failing one converged); plus ``base`` (the deployment), ``tolerance_m``, ``resolution``,
+    ``criterion``, ``step_limit``, ``candidates``, ``workers``, ``n_runs`` (all runs, the base
+    included), ``rounds``, ``wall_time_s`` [s].
+
+    >>> import formatrix as fx
+    >>> sc = fx.load_scenario("paper-position", overrides={"simulation": {"t_end": 1.0}})
+    >>> margins(sc, factors=["jitter"])
+    Traceback (most recent call last):
+    ...
+    formatrix.exceptions.FormatrixValueError: unknown factor 'jitter'; factors: delay, rate, noise_position, loss
     """
-    problem = scenario_or_problem.problem if hasattr(scenario_or_problem, "problem") else scenario_or_problem
-    base = problem.deployment or BASE
+    if not hasattr(scenario, "config") or not hasattr(scenario, "problem"):
+        raise FormatrixTypeError("margins() needs a scenario (fx.load_scenario(...)): its document is the "
+                                 f"[scenario] of the runs' studies; got {type(scenario).__name__}")
+    factors = list(factors)
     unknown = [f for f in factors if f not in FACTORS]
     if unknown:
         raise FormatrixValueError(f"unknown factor {unknown[0]!r}; factors: {', '.join(FACTORS)}")
-    if not (0 < resolution < 1):
-        raise FormatrixValueError(f"`resolution` must be in (0, 1), got {resolution!r}")
-    out = {"base": dataclasses.asdict(base), "tolerance_m": TOLERANCE_M, "resolution": resolution}
-    budget = [math.inf]
-    for name in factors:
-        direction, start = FACTORS[name]
-        runs = []
+    if not factors or len(set(factors)) != len(factors):
+        raise FormatrixValueError(f"`factors` must name each factor once, at least one, got {factors!r}")
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, float)) or not 0 < resolution < 1:
+        raise FormatrixValueError(f"`resolution` (the final bracket's width relative to its upper end) must be "
+                                  f"in (0, 1), got {resolution!r}")
+    for name, v in (("candidates", candidates), ("max_runs", max_runs)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise FormatrixValueError(f"`{name}` must be a positive integer, got {v!r}")
+    base = scenario.problem.deployment or BASE
+    if scenario.problem.topology_changes:
+        raise FormatrixValueError("margins need a scenario without [[events]]: a run cannot have both topology "
+                                  "changes and a sampled deployment (yet)")
+    doc = _document(scenario, base)
+    t0 = time.perf_counter()
+    own = None
+    if client is None:
+        from .studies.execute import _client
 
-        def trial(value):
-            if name == "rate":
-                dep = dataclasses.replace(base, rate=value)
-            elif name == "loss":
-                dep = dataclasses.replace(base, loss=min(value, 0.999))
-            else:
-                dep = dataclasses.replace(base, **{name: value})
-            ok, err, wall = _run(problem, dep, budget[0])
-            if math.isinf(budget[0]):
-                budget[0] = max(5.0, 10.0 * wall)     # the first (base) run sets the budget of the others
-            runs.append([float(value), ok, err])
-            if progress is not None:
-                progress(name, value, ok)
-            return ok
-
-        b = getattr(base, name)
-        # "min" (the rate) works on the period: a longer period is the harder direction
-        good = b if trial(b) else None
-        if good is None:
-            out[name] = {"margin": None, "bracket": None, "runs": runs, "direction": direction,
-                         "note": "the base deployment itself does not converge"}
-            continue
-        bad = None
-        step = (b if b > 0 else start)
-        value = b
-        while len(runs) < max_runs:
-            value = value / 2 if direction == "min" else (value * 2 if value > 0 else step)
-            if name == "loss" and value >= 0.999:
-                value = 0.999
-            if trial(value):
-                good = value
-                if name == "loss" and value >= 0.999:
+        client, own = _client(scheduler, workers)
+    try:
+        n_workers = max(1, sum(client.nthreads().values()))
+        k = candidates or max(1, math.ceil(n_workers / len(factors)))
+        out = {"base": dataclasses.asdict(base), "tolerance_m": TOLERANCE_M, "resolution": resolution,
+               "criterion": (f"study outcome 'converged': reaches t_end, final max |zt| <= {TOLERANCES.distance} m "
+                             f"and shape error <= {TOLERANCES.shape} m"),
+               "candidates": k, "workers": n_workers}
+        limit = max(MIN_STEP_LIMIT, int(math.ceil(STEPS_PER_PERIOD * 2 * scenario.problem.t_end * base.rate)))
+        out["step_limit"] = limit
+        searches = [_Search(f, base) for f in factors]
+        base_row, rounds, n_runs = None, 0, 0
+        while True:
+            plan = []
+            for s in searches:
+                xs = [] if s.done else s.candidates(k, resolution)
+                if xs and len(s.runs) >= max_runs:
+                    s.note, xs = f"stopped at max_runs = {max_runs} before the resolution was reached", []
+                xs = xs[:max_runs - len(s.runs)]
+                if not xs:
+                    s.done = True
+                    continue
+                plan.append((s, xs, _study(doc, s.name, s.name, [s.value(x) for x in xs], limit)))
+            if not plan and base_row is not None:
+                break
+            jobs = [(st, i) for _, xs, st in plan for i in range(len(xs))]
+            if base_row is None:          # the base run goes with the first round
+                jobs.insert(0, (_study(doc, "base", step_limit=limit), 0))
+            rows = _evaluate(client, jobs)
+            rounds += 1
+            n_runs += len(rows)
+            if base_row is None:
+                base_row = rows.pop(0)
+                ok = base_row["outcome"] == "converged"
+                if progress is not None:
+                    progress("base", None, ok)
+                if not ok:
+                    for s in searches:
+                        s.done = True
+                        s.note = f"the base deployment itself does not converge (outcome {base_row['outcome']})"
                     break
-            else:
-                bad = value
-                break
-        while bad is not None and len(runs) < max_runs:
-            lo, hi = sorted((good, bad))
-            if (hi - lo) <= resolution * hi:
-                break
-            mid = math.sqrt(lo * hi) if direction == "min" else 0.5 * (lo + hi)
-            if trial(mid):
-                good = mid
-            else:
-                bad = mid
-        out[name] = {"margin": float(good), "bracket": [float(good), None if bad is None else float(bad)],
-                     "runs": runs, "direction": direction}
-    return out
+            at = 0
+            for s, xs, _ in plan:
+                got = rows[at:at + len(xs)]
+                at += len(xs)
+                verdicts = [r["outcome"] == "converged" for r in got]
+                for x, v, r in zip(xs, verdicts, got):
+                    s.runs.append((x, v, _metric(r)))
+                    s.outcomes.append(r["outcome"])
+                    if progress is not None:
+                        progress(s.name, s.value(x), v)
+                s.record(xs, verdicts)
+        ok = base_row is not None and base_row["outcome"] == "converged"
+        if base_row is not None:
+            out["base_run"] = {"outcome": base_row["outcome"], "final_max_abs_distance_error": _metric(base_row),
+                               "nsteps": int(base_row["nsteps"]), "wall_time_s": base_row["wall_time_s"]}
+        for s in searches:
+            out[s.name] = s.report()
+            if not ok:
+                out[s.name].update(margin=None, bracket=None)
+        out.update(n_runs=n_runs, rounds=rounds,
+                   wall_time_s=time.perf_counter() - t0)
+        return out
+    finally:
+        if own is not None:
+            client.close()
+            own.close()
+        elif scheduler is not None:
+            client.close()

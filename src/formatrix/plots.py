@@ -591,31 +591,49 @@ _FACTOR_LABELS = {"delay": "delay [s]", "rate": "sample rate [Hz]", "noise_posit
 
 @_styled
 def plot_margins(margins: dict, *, name: str = "") -> Figure:
-    """The margins of :func:`formatrix.margins.margins`: per factor, each run's final distance to
-    the target [m] against the factor's value (filled: converged, hollow: not), the convergence
-    tolerance and the margin found."""
+    """The margins of :func:`formatrix.margins.margins`: per factor, every run's convergence metric
+    (the final largest edge error |zt| [m]; at the contact for a run that stopped on one) against
+    the factor's value (filled: converged, hollow: not; the base run as a square), the tolerance,
+    the final bracket (shaded) and the margin found."""
     factors = [f for f in _FACTOR_LABELS if f in margins]
-    fig = Figure(figsize=(3.3 * max(1, len(factors)), 3.4), layout="constrained")
+    fig = Figure(figsize=(3.3 * max(1, len(factors)), 3.6), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, max(1, len(factors)), squeeze=False)[0]
     tol = margins["tolerance_m"]
+    base = margins.get("base_run") or {}
     for ax, f in zip(axes, factors):
-        runs = np.array([(v, ok, e if np.isfinite(e) else np.nan) for v, ok, e in margins[f]["runs"]], dtype=float)
+        fm = margins[f]
+        runs = np.array([(v, ok, np.nan if e is None or not np.isfinite(e) else e) for v, ok, e in fm["runs"]],
+                        dtype=float).reshape(-1, 3)
         ok = runs[:, 1] > 0
         top = np.nanmax(runs[:, 2]) if np.any(np.isfinite(runs[:, 2])) else 10 * tol
-        err = np.where(np.isfinite(runs[:, 2]), runs[:, 2], 3 * max(top, tol))     # a stopped run: drawn on top
-        ax.plot(runs[ok, 0], err[ok], "o", color="tab:green", label="converged")
-        ax.plot(runs[~ok, 0], err[~ok], "o", mfc="none", color="tab:red", label="did not")
+        err = np.where(np.isfinite(runs[:, 2]), runs[:, 2], 3 * max(top, tol))     # no metric: drawn on top
+        ax.plot(runs[ok, 0], err[ok], "o", color="tab:green", ms=5, label="converged")
+        ax.plot(runs[~ok, 0], err[~ok], "o", mfc="none", color="tab:red", ms=5, label="did not")
+        b = margins["base"][f]
+        e0 = base.get("final_max_abs_distance_error")
+        if e0 is not None:
+            ax.plot([b], [e0], "s", color="tab:green" if base.get("outcome") == "converged" else "tab:red",
+                    mfc="none", ms=7, label="base run")
+        lo, hi = fm["bracket"] or (None, None)
+        if lo is not None and hi is not None:
+            ax.axvspan(min(lo, hi), max(lo, hi), color="tab:blue", alpha=0.12, lw=0, label="final bracket")
         ax.axhline(tol, color="0.3", ls="--", lw=0.9, label=f"tolerance {tol:g} m")
-        m = margins[f]["margin"]
+        m = fm["margin"]
         if m is not None:
             ax.axvline(m, color="tab:blue", lw=1.0, label=f"margin {m:.3g}")
         ax.set_yscale("log")
         if f == "rate":
+            from matplotlib.ticker import FormatStrFormatter, LogLocator, NullFormatter
+
             ax.set_xscale("log")
+            ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+            ax.xaxis.set_major_formatter(FormatStrFormatter("%g"))
+            ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel(_FACTOR_LABELS[f])
-        ax.set_ylabel("final distance to target [m]")
-        ax.legend(loc="best", fontsize=7)
+        ax.set_ylabel("final max |edge error| [m]")
+        ax.set_title(f"{len(fm['runs'])} runs, {fm.get('rounds', '?')} rounds", fontsize=8)
+        ax.legend(loc="best", fontsize=6.5)
     fig.suptitle(f"{name + ': ' if name else ''}robustness margins (one factor at a time)")
     return fig
 
