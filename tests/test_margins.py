@@ -77,7 +77,7 @@ def test_the_command_line_on_an_existing_scheduler(client, tmp_path):
     found = json.loads((out / "margins.json").read_text())
     assert (out / "margins.png").stat().st_size > 0
     for key in ("base", "tolerance_m", "resolution", "criterion", "step_limit", "candidates", "workers", "n_runs",
-                "rounds", "wall_time_s", "base_run"):
+                "rounds", "wall_time_s", "cluster_start_s", "base_run"):
         assert key in found
     assert found["candidates"] == 3
     rate = found["rate"]

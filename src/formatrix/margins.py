@@ -12,11 +12,12 @@ value that converges".
 The search runs on the study machinery: every candidate value is a run of a real
 :class:`~formatrix.studies.Study` (the scenario with the sampled deployment in ``[scenario]``
 and a ``[grid]`` over ``deployment.<factor>``), executed by :func:`~formatrix.studies.run_chunk`
-as a task on one Dask client, all factors and rounds on the same client. Each round evaluates
-``candidates`` values of every unfinished factor at once:
+as a task on one Dask client, all factors and rounds on the same client. A round of a factor
+evaluates ``candidates`` (k) values of it at once; each factor starts its next round as soon as
+its own round is done, so the factors run side by side without waiting for each other:
 
-* the **base** run (the scenario's deployment itself) goes with the first round: when it does
-  not converge there is no margin;
+* the **base** run (the scenario's deployment itself) goes out with the first rounds: when it
+  does not converge there is no margin;
 * **bracketing**: the ``k`` values ``x 2, x 4, ..., x 2^k`` above the largest value seen to
   converge (from :data:`FACTORS`' start value when the base has 0), until one fails;
 * **k-section**: ``k`` equally spaced values inside the bracket [converging, failing], which
@@ -81,6 +82,11 @@ def converges(result, tolerance: float = TOLERANCE_M) -> bool:
     return run_metrics(result, Tolerances(distance=tolerance, shape=tolerance))["outcome"] == "converged"
 
 
+def _round(x: float) -> float:
+    """``x`` to 12 significant digits (0.6, not 0.6000000000000001, in margins.json)."""
+    return float(f"{x:.12g}")
+
+
 class _Search:
     """The bracket of one factor, in the searched coordinate ``x`` (the value, or the period
     ``1 / rate``), and every run it took."""
@@ -95,7 +101,7 @@ class _Search:
         self.done, self.note = False, None
 
     def value(self, x):
-        return 1.0 / x if self.name == "rate" else x
+        return _round(1.0 / x if self.name == "rate" else x)
 
     def candidates(self, k, resolution):
         """The next round's x values (empty: the search is over)."""
@@ -108,7 +114,7 @@ class _Search:
         lo, hi = self.good, self.bad
         if hi - lo <= resolution * hi:
             return []
-        return [lo + (hi - lo) * i / (k + 1) for i in range(1, k + 1)]
+        return [_round(lo + (hi - lo) * i / (k + 1)) for i in range(1, k + 1)]
 
     def record(self, xs, verdicts):
         """Narrow the bracket with one round's verdicts (x, converged)."""
@@ -169,17 +175,84 @@ def _study(doc, name, factor=None, values=(), step_limit=None):
     return study_from_dict(spec, label=f"margins of {name}")
 
 
-def _evaluate(client, jobs):
-    """Run every ``(study, index)`` of ``jobs`` as a task; their rows (dicts), in order."""
+def _row(table) -> dict:
+    row = table.to_pylist()[0]
+    row.pop("final_positions", None)
+    return row
+
+
+def _search(client, doc, searches, k, resolution, max_runs, limit, progress):
+    """Run the searches on ``client``: the base run and every factor's first round at once, then
+    each factor's next round as soon as its own round is done (the factors do not wait for each
+    other). Returns (the base run's row, the number of runs)."""
+    from distributed import as_completed
+
     from .studies import run_chunk
 
-    futures = [client.submit(run_chunk, st, i, pure=False, retries=1) for st, i in jobs]
-    rows = []
-    for table in client.gather(futures):
-        row = table.to_pylist()[0]
-        row.pop("final_positions", None)
-        rows.append(row)
-    return rows
+    ac = as_completed()
+    pending = {}                     # future key -> search
+    rounds = {}                      # search -> (xs, futures)
+    n_runs = 0
+
+    def submit(s):
+        xs = [] if s.done else s.candidates(k, resolution)
+        if xs and len(s.runs) >= max_runs:
+            s.note, xs = f"stopped at max_runs = {max_runs} before the resolution was reached", []
+        xs = xs[:max_runs - len(s.runs)]
+        if not xs:
+            s.done = True
+            return 0
+        st = _study(doc, s.name, s.name, [s.value(x) for x in xs], limit)
+        futs = [client.submit(run_chunk, st, i, pure=False, retries=1) for i in range(len(xs))]
+        rounds[s] = (xs, futs)
+        for f in futs:
+            pending[f.key] = s
+            ac.add(f)
+        return len(futs)
+
+    def finish(s):
+        xs, futs = rounds.pop(s)
+        got = [_row(f.result()) for f in futs]
+        verdicts = [r["outcome"] == "converged" for r in got]
+        for x, v, r in zip(xs, verdicts, got):
+            s.runs.append((x, v, _metric(r)))
+            s.outcomes.append(r["outcome"])
+            if progress is not None:
+                progress(s.name, s.value(x), v)
+        s.record(xs, verdicts)
+        return submit(s)
+
+    base = client.submit(run_chunk, _study(doc, "base", step_limit=limit), 0, pure=False, retries=1)
+    ac.add(base)
+    n_runs = 1 + sum(submit(s) for s in searches)
+    base_row, ready = None, []
+    try:
+        for fut in ac:
+            if fut.key == base.key:
+                base_row = _row(fut.result())
+                ok = base_row["outcome"] == "converged"
+                if progress is not None:
+                    progress("base", None, ok)
+                if not ok:
+                    for s in searches:
+                        s.done = True
+                        s.note = f"the base deployment itself does not converge (outcome {base_row['outcome']})"
+                    break
+                for s in ready:
+                    n_runs += finish(s)
+                ready = []
+                continue
+            s = pending.pop(fut.key)
+            if s in rounds and all(f.done() for f in rounds[s][1]):
+                if base_row is None:           # a factor's verdicts count once the base converged
+                    ready.append(s)
+                else:
+                    n_runs += finish(s)
+    finally:
+        left = [f for _, futs in rounds.values() for f in futs if not f.done()]
+        if left:
+            client.cancel(left)
+    return base_row, n_runs
 
 
 def _metric(row) -> float | None:
@@ -224,7 +297,8 @@ def margins(scenario, *, factors=tuple(FACTORS), resolution: float = 0.05, candi
     study outcome), ``direction``, ``rounds``, ``n_runs``, ``monotone`` (no value beyond a
     failing one converged); plus ``base`` (the deployment), ``tolerance_m``, ``resolution``,
     ``criterion``, ``step_limit``, ``candidates``, ``workers``, ``n_runs`` (all runs, the base
-    included), ``rounds``, ``wall_time_s`` [s].
+    included), ``rounds``, ``wall_time_s`` [s] (all of it) and ``cluster_start_s`` [s] (of which
+    starting the local cluster or connecting to the scheduler).
 
     >>> import formatrix as fx
     >>> sc = fx.load_scenario("paper-position", overrides={"simulation": {"t_end": 1.0}})
@@ -259,6 +333,7 @@ def margins(scenario, *, factors=tuple(FACTORS), resolution: float = 0.05, candi
         from .studies.execute import _client
 
         client, own = _client(scheduler, workers)
+    started = time.perf_counter() - t0
     try:
         n_workers = max(1, sum(client.nthreads().values()))
         k = candidates or max(1, math.ceil(n_workers / len(factors)))
@@ -269,56 +344,15 @@ def margins(scenario, *, factors=tuple(FACTORS), resolution: float = 0.05, candi
         limit = max(MIN_STEP_LIMIT, int(math.ceil(STEPS_PER_PERIOD * 2 * scenario.problem.t_end * base.rate)))
         out["step_limit"] = limit
         searches = [_Search(f, base) for f in factors]
-        base_row, rounds, n_runs = None, 0, 0
-        while True:
-            plan = []
-            for s in searches:
-                xs = [] if s.done else s.candidates(k, resolution)
-                if xs and len(s.runs) >= max_runs:
-                    s.note, xs = f"stopped at max_runs = {max_runs} before the resolution was reached", []
-                xs = xs[:max_runs - len(s.runs)]
-                if not xs:
-                    s.done = True
-                    continue
-                plan.append((s, xs, _study(doc, s.name, s.name, [s.value(x) for x in xs], limit)))
-            if not plan and base_row is not None:
-                break
-            jobs = [(st, i) for _, xs, st in plan for i in range(len(xs))]
-            if base_row is None:          # the base run goes with the first round
-                jobs.insert(0, (_study(doc, "base", step_limit=limit), 0))
-            rows = _evaluate(client, jobs)
-            rounds += 1
-            n_runs += len(rows)
-            if base_row is None:
-                base_row = rows.pop(0)
-                ok = base_row["outcome"] == "converged"
-                if progress is not None:
-                    progress("base", None, ok)
-                if not ok:
-                    for s in searches:
-                        s.done = True
-                        s.note = f"the base deployment itself does not converge (outcome {base_row['outcome']})"
-                    break
-            at = 0
-            for s, xs, _ in plan:
-                got = rows[at:at + len(xs)]
-                at += len(xs)
-                verdicts = [r["outcome"] == "converged" for r in got]
-                for x, v, r in zip(xs, verdicts, got):
-                    s.runs.append((x, v, _metric(r)))
-                    s.outcomes.append(r["outcome"])
-                    if progress is not None:
-                        progress(s.name, s.value(x), v)
-                s.record(xs, verdicts)
-        ok = base_row is not None and base_row["outcome"] == "converged"
-        if base_row is not None:
-            out["base_run"] = {"outcome": base_row["outcome"], "final_max_abs_distance_error": _metric(base_row),
-                               "nsteps": int(base_row["nsteps"]), "wall_time_s": base_row["wall_time_s"]}
+        base_row, n_runs = _search(client, doc, searches, k, resolution, max_runs, limit, progress)
+        ok = base_row["outcome"] == "converged"
+        out["base_run"] = {"outcome": base_row["outcome"], "final_max_abs_distance_error": _metric(base_row),
+                           "nsteps": int(base_row["nsteps"]), "wall_time_s": base_row["wall_time_s"]}
         for s in searches:
             out[s.name] = s.report()
             if not ok:
                 out[s.name].update(margin=None, bracket=None)
-        out.update(n_runs=n_runs, rounds=rounds,
+        out.update(n_runs=n_runs, rounds=max(s.rounds for s in searches), cluster_start_s=started,
                    wall_time_s=time.perf_counter() - t0)
         return out
     finally:
