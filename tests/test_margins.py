@@ -104,6 +104,8 @@ def test_bad_margin_requests():
         margins(sc, factors=["delay"], resolution=1.5)
     with pytest.raises(fx.FormatrixValueError, match="resolution"):
         margins(sc, factors=["delay"], resolution=0)
+    with pytest.raises(fx.FormatrixValueError, match="`workers` sizes a local cluster"):
+        margins(sc, factors=["delay"], scheduler="tcp://127.0.0.1:1", workers=2)
     with pytest.raises(fx.FormatrixTypeError, match="needs a scenario"):
         margins(sc.problem, factors=["delay"])
     assert main(["--quiet", "margins", "paper-position", "--factors", "jitter", "--out", "/tmp/never"]) == 2

@@ -322,6 +322,11 @@ def margins(scenario, *, factors=tuple(FACTORS), resolution: float = 0.05, candi
     for name, v in (("candidates", candidates), ("max_runs", max_runs)):
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise FormatrixValueError(f"`{name}` must be a positive integer, got {v!r}")
+    if client is not None and (scheduler is not None or workers is not None):
+        raise FormatrixValueError("give `client`, or `scheduler`, or `workers` (the local cluster's size): "
+                                  "`scheduler` and `workers` make the client that `client` already is")
+    if scheduler is not None and workers is not None:
+        raise FormatrixValueError("`workers` sizes a local cluster; with `scheduler` the cluster is yours: give one")
     base = scenario.problem.deployment or BASE
     if scenario.problem.topology_changes:
         raise FormatrixValueError("margins need a scenario without [[events]]: a run cannot have both topology "
