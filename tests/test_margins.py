@@ -44,7 +44,7 @@ def test_the_parallel_search_finds_the_serial_bisections_delay_margin(found, tin
     d = found["delay"]
     lo, hi = d["bracket"]
     assert d["margin"] == lo and hi is not None and lo < hi and (hi - lo) <= RES * hi
-    assert found["candidates"] == 2 and found["workers"] == 2 and d["n_runs"] == len(d["runs"]) == len(d["outcomes"])
+    assert found["candidates"] == "auto" and set(d["candidates"]) == {2} and found["workers"] == 2 and d["n_runs"] == len(d["runs"]) == len(d["outcomes"])
     assert found["n_runs"] == 1 + d["n_runs"] and d["rounds"] >= 2 and d["monotone"]
     # every run at or below the margin converged, every run above it did not
     for value, ok, _ in d["runs"]:
@@ -79,7 +79,7 @@ def test_the_command_line_on_an_existing_scheduler(client, tmp_path):
     for key in ("base", "tolerance_m", "resolution", "criterion", "step_limit", "candidates", "workers", "n_runs",
                 "rounds", "wall_time_s", "cluster_start_s", "base_run"):
         assert key in found
-    assert found["candidates"] == 3
+    assert found["candidates"] == 3 and set(found["rate"]["candidates"]) == {3}
     rate = found["rate"]
     good, bad = rate["bracket"]
     assert rate["direction"] == "min" and bad < good <= 20.0 and (good - bad) <= 0.3 * good

@@ -31,9 +31,10 @@ to three steps per period and per delayed arrival): a run that reaches it stops 
 ``solver_failure`` and does not converge (an unstable sampled loop can make the solver crawl). The
 limit is a count, so the verdicts do not depend on the machine's load.
 
-``k`` (``candidates``) defaults to the workers shared among the factors (at least 1: with as many
-factors as workers every factor is bisected, the factors side by side): every run costs the same,
-so candidates beyond what idle workers can take would only add runs.
+``k`` (``candidates``) defaults, at each round, to the workers shared among the factors still
+searching (at least 1: with as many factors as workers every factor is bisected, the factors side
+by side; the last factor left gets every worker): every run costs about the same, so candidates
+beyond what idle workers can take would only add runs.
 """
 
 from __future__ import annotations
@@ -97,7 +98,7 @@ class _Search:
         b = getattr(base, name)
         self.good = 1.0 / b if name == "rate" else float(b)      # the base converges (checked first)
         self.bad = None
-        self.runs, self.outcomes, self.rounds = [], [], 0
+        self.runs, self.outcomes, self.rounds, self.ks = [], [], 0, []
         self.done, self.note = False, None
 
     def value(self, x):
@@ -119,6 +120,7 @@ class _Search:
     def record(self, xs, verdicts):
         """Narrow the bracket with one round's verdicts (x, converged)."""
         self.rounds += 1
+        self.ks.append(len(xs))
         fails = [x for x, ok in zip(xs, verdicts) if not ok]
         if fails:
             self.bad = min(fails + ([self.bad] if self.bad is not None else []))
@@ -138,7 +140,7 @@ class _Search:
         conv = lambda x: None if x is None else float(self.value(x))    # noqa: E731
         runs = [[float(self.value(x)), ok, err] for x, ok, err in self.runs]
         out = {"margin": conv(self.good), "bracket": [conv(self.good), conv(self.bad)], "runs": runs,
-               "outcomes": list(self.outcomes), "direction": self.direction, "rounds": self.rounds,
+               "outcomes": list(self.outcomes), "direction": self.direction, "rounds": self.rounds, "candidates": list(self.ks),
                "n_runs": len(runs), "monotone": self.monotone}
         if self.note:
             out["note"] = self.note
@@ -181,10 +183,11 @@ def _row(table) -> dict:
     return row
 
 
-def _search(client, doc, searches, k, resolution, max_runs, limit, progress):
+def _search(client, doc, searches, k, n_workers, resolution, max_runs, limit, progress):
     """Run the searches on ``client``: the base run and every factor's first round at once, then
     each factor's next round as soon as its own round is done (the factors do not wait for each
-    other). Returns (the base run's row, the number of runs)."""
+    other), with ``k`` values a round, or (``k`` None) the workers shared among the factors still
+    searching. Returns (the base run's row, the number of runs)."""
     from distributed import as_completed
 
     from .studies import run_chunk
@@ -195,7 +198,8 @@ def _search(client, doc, searches, k, resolution, max_runs, limit, progress):
     n_runs = 0
 
     def submit(s):
-        xs = [] if s.done else s.candidates(k, resolution)
+        active = sum(not t.done for t in searches)
+        xs = [] if s.done else s.candidates(k or max(1, math.ceil(n_workers / max(1, active))), resolution)
         if xs and len(s.runs) >= max_runs:
             s.note, xs = f"stopped at max_runs = {max_runs} before the resolution was reached", []
         xs = xs[:max_runs - len(s.runs)]
@@ -275,8 +279,9 @@ def margins(scenario, *, factors=tuple(FACTORS), resolution: float = 0.05, candi
     resolution : float
         Relative width of the final bracket, in (0, 1) (default 5 %).
     candidates : int, optional
-        Values of a factor evaluated at once in each round (k; default: the workers shared
-        among the factors, at least 1; k = 1 is bisection).
+        Values of a factor evaluated at once in each round (k; k = 1 is bisection). Default
+        ("auto" in the result): at each round the workers shared among the factors still
+        searching, at least 1.
     max_runs : int
         Largest number of runs per factor (besides the base run).
     client : distributed.Client, optional
@@ -294,7 +299,8 @@ def margins(scenario, *, factors=tuple(FACTORS), resolution: float = 0.05, candi
     dict: per factor ``margin`` (the largest value, or lowest rate, seen to converge; None when the
     base itself does not), ``bracket`` [converging, failing (None: none failed)], ``runs`` (value,
     converged, final largest ``|zt|`` [m]: the convergence metric), ``outcomes`` (each run's
-    study outcome), ``direction``, ``rounds``, ``n_runs``, ``monotone`` (no value beyond a
+    study outcome), ``direction``, ``rounds``, ``candidates`` (values per round), ``n_runs``,
+    ``monotone`` (no value beyond a
     failing one converged); plus ``base`` (the deployment), ``tolerance_m``, ``resolution``,
     ``criterion``, ``step_limit``, ``candidates``, ``workers``, ``n_runs`` (all runs, the base
     included), ``rounds``, ``wall_time_s`` [s] (all of it) and ``cluster_start_s`` [s] (of which
@@ -341,15 +347,15 @@ def margins(scenario, *, factors=tuple(FACTORS), resolution: float = 0.05, candi
     started = time.perf_counter() - t0
     try:
         n_workers = max(1, sum(client.nthreads().values()))
-        k = candidates or max(1, math.ceil(n_workers / len(factors)))
+        k = candidates
         out = {"base": dataclasses.asdict(base), "tolerance_m": TOLERANCE_M, "resolution": resolution,
                "criterion": (f"study outcome 'converged': reaches t_end, final max |zt| <= {TOLERANCES.distance} m "
                              f"and shape error <= {TOLERANCES.shape} m"),
-               "candidates": k, "workers": n_workers}
+               "candidates": k if k is not None else "auto", "workers": n_workers}
         limit = max(MIN_STEP_LIMIT, int(math.ceil(STEPS_PER_PERIOD * 2 * scenario.problem.t_end * base.rate)))
         out["step_limit"] = limit
         searches = [_Search(f, base) for f in factors]
-        base_row, n_runs = _search(client, doc, searches, k, resolution, max_runs, limit, progress)
+        base_row, n_runs = _search(client, doc, searches, k, n_workers, resolution, max_runs, limit, progress)
         ok = base_row["outcome"] == "converged"
         out["base_run"] = {"outcome": base_row["outcome"], "final_max_abs_distance_error": _metric(base_row),
                            "nsteps": int(base_row["nsteps"]), "wall_time_s": base_row["wall_time_s"]}
