@@ -53,10 +53,10 @@ def test_the_parallel_search_finds_the_serial_bisections_delay_margin(found, tin
     good, bad, start = 0.0, None, FACTORS["delay"][1]
     while bad is None:
         x = 2 * good if good else start
-        good, bad = (x, None) if converges(_delayed(tiny, x)) else (good, x)
+        good, bad = (x, None) if converges(_delayed(tiny, x), tiny.problem.closed_loop) else (good, x)
     while bad - good > RES * bad:
         mid = 0.5 * (good + bad)
-        good, bad = (mid, bad) if converges(_delayed(tiny, mid)) else (good, mid)
+        good, bad = (mid, bad) if converges(_delayed(tiny, mid), tiny.problem.closed_loop) else (good, mid)
     # both brackets hold the one threshold (monotone): the margins agree within the resolution
     assert max(lo, good) < min(hi, bad)
     assert abs(d["margin"] - good) <= RES * max(hi, bad)
@@ -65,7 +65,7 @@ def test_the_parallel_search_finds_the_serial_bisections_delay_margin(found, tin
 def test_convergence_at_the_found_delay_implies_it_at_smaller_delays(found, tiny):
     m = found["delay"]["margin"]
     for delay in np.random.default_rng(3).uniform(0.0, m, 3):
-        assert converges(_delayed(tiny, float(delay))), delay
+        assert converges(_delayed(tiny, float(delay)), tiny.problem.closed_loop), delay
 
 
 def test_the_command_line_on_an_existing_scheduler(client, tmp_path):
@@ -90,7 +90,7 @@ def test_a_run_that_takes_too_many_steps_does_not_converge():
     sc = scenario_from_dict({**copy.deepcopy(TINY), "simulation": {**TINY["simulation"], "step_limit": 30}})
     res = fx.simulate(sc)
     assert res.status == "solver_failure" and "step_limit = 30" in res.message
-    assert res.solver_stats["nsteps"] == 30 and not converges(res)
+    assert res.solver_stats["nsteps"] == 30 and not converges(res, sc.problem.closed_loop)
     assert fx.simulate(scenario_from_dict(copy.deepcopy(TINY))).solver_stats["nsteps"] > 30
     # a scenario key like the other solver options: written back by `show --toml`
     assert scenario_from_dict(tomllib.loads(sc.to_toml())).problem.solver.step_limit == 30

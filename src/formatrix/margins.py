@@ -69,7 +69,7 @@ MIN_STEP_LIMIT = 1000
 LOSS_MAX = 0.999
 
 
-def converges(result, tolerance: float = TOLERANCE_M) -> bool:
+def converges(result, closed_loop, tolerance: float = TOLERANCE_M) -> bool:
     """Whether a run converges: its study outcome (:func:`~formatrix.studies.run_metrics`) is
     ``converged`` with the distance and shape tolerances ``tolerance`` [m].
 
@@ -77,10 +77,13 @@ def converges(result, tolerance: float = TOLERANCE_M) -> bool:
     ----------
     result : Result
         A finished run.
+    closed_loop : ClosedLoop
+        The closed loop it ran (``problem.closed_loop``).
     tolerance : float [m]
         Largest final edge error and shape error.
     """
-    return run_metrics(result, Tolerances(distance=tolerance, shape=tolerance))["outcome"] == "converged"
+    tol = Tolerances(distance=tolerance, shape=tolerance)
+    return run_metrics(result, tol, closed_loop=closed_loop)["outcome"] == "converged"
 
 
 def _round(x: float) -> float:
