@@ -86,7 +86,8 @@ def no_omega_result(short_paper_results):
 #: ones keeps one worker from finishing a long file alone at the end (longest job first).
 HEAVY_FIRST = ("test_paper.py", "test_cli.py", "test_engines.py", "test_batch.py", "test_batching.py",
                "test_studies.py", "test_discrete_gradient.py", "test_diffdrive.py", "test_dop853.py",
-               "test_quadrotor.py", "test_study_cli.py", "test_space3d.py", "test_faults.py")
+               "test_margins.py", "test_quadrotor.py", "test_ground.py", "test_study_cli.py", "test_space3d.py",
+               "test_faults.py", "test_fused.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
