@@ -396,6 +396,7 @@ PARAMETER_LABELS = {
     "simulation.rtol": ("solver", "relative tolerance rtol", "1"),
     "simulation.atol": ("solver", "absolute tolerance atol", "(each state coordinate in its unit: m, m/s, rad, ...)"),
     "simulation.max_step": ("solver", "largest step", "s"),
+    "simulation.step_limit": ("solver", "most solver steps", "1"),
     "simulation.output_dt": ("solver", "output interval", "s"),
     "simulation.collision_distance": ("solver", "contact distance", "m"),
     "simulation.near_distance": ("solver", "near-miss distance", "m"),
