@@ -43,7 +43,7 @@ from ..scenarios import Scenario, list_scenarios, load_scenario, scenario_from_d
 from ..simulation import InitialState
 from .outcome import Tolerances
 
-__all__ = ["Study", "Factor", "load_study", "study_from_dict", "list_studies", "MAX_RUNS"]
+__all__ = ["Study", "Factor", "load_study", "study_from_dict", "list_studies", "MAX_RUNS", "default_chunk_size"]
 
 #: Largest number of runs a study may ask for.
 MAX_RUNS = 10_000_000
@@ -348,6 +348,21 @@ def list_studies() -> dict[str, str]:
     return out
 
 
+def default_chunk_size(n_runs: int, engine: str) -> int:
+    """Runs per task when the study does not say: 16 on the numpy engine (a run is its own
+    solve); on JAX an eighth of the runs, between 16 and 256 (a chunk is one compiled batch whose
+    work queue steps 64 runs per device at once: 1,000 paper-leader runs took 44.4 s in chunks of
+    256 against 53.3 s in chunks of 16 on 2 workers; at least eight tasks keep both workers busy
+    and the progress moving).
+
+    >>> default_chunk_size(100_000, "jax"), default_chunk_size(200, "jax"), default_chunk_size(100_000, "numpy")
+    (256, 25, 16)
+    """
+    if engine != "jax":
+        return 16
+    return max(16, min(256, -(-n_runs // 8)))
+
+
 def load_study(name_or_path, *, engine: str | None = None, chunk_size: int | None = None) -> Study:
     """Load a built-in study by name, or a study TOML file by path, validated.
 
@@ -489,8 +504,8 @@ def study_from_dict(doc: dict, *, label: str = "<dict>", base_dir=None, engine: 
                          f"{' x '.join(str(len(g.params)) for g in grid) or '1'}); at most {MAX_RUNS:,}")
     sc = _scenario(doc["scenario"], label, base_dir)
     ex = doc.get("execution", {})
-    chunk = chunk_size if chunk_size is not None else ex.get("chunk_size", 16)
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk <= 0:
+    chunk = chunk_size if chunk_size is not None else ex.get("chunk_size")
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk <= 0):
         raise StudyError(f"{label}: [execution].chunk_size must be a positive integer (runs per task), got {chunk!r}")
     eng = engine if engine is not None else ex.get("engine", "auto")
     if eng not in ("auto", "numpy", "jax"):
@@ -521,6 +536,8 @@ def study_from_dict(doc: dict, *, label: str = "<dict>", base_dir=None, engine: 
         raise StudyError(f"{label}: engine 'jax' integrates with DOP853, the scenario asks for "
                          f"[simulation].method = {asked!r}" + (f" (a stiff team: {method})" if asked == "auto" else "")
                          + "; use engine 'numpy' or method 'DOP853'")
+    if chunk is None:
+        chunk = default_chunk_size(n_runs, eng)
     if perturb["angles_deg"] and sc.problem.initial.angles is None:
         raise StudyError(f"{label}: [perturb].angles_deg perturbs headings; the scenario's robots "
                          f"({sc.config.get('agents', {}).get('model', 'point_mass')}) have none")
