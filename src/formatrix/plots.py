@@ -596,7 +596,8 @@ def plot_margins(margins: dict, *, name: str = "") -> Figure:
     the factor's value (filled: converged, hollow: not; the base run as a square), the tolerance,
     the final bracket (shaded) and the margin found."""
     factors = [f for f in _FACTOR_LABELS if f in margins]
-    fig = Figure(figsize=(3.3 * max(1, len(factors)), 3.6), layout="constrained")
+    width = max(5.2, 3.3 * len(factors))         # one factor: still room for the title
+    fig = Figure(figsize=(width, 3.6), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, max(1, len(factors)), squeeze=False)[0]
     tol = margins["tolerance_m"]
@@ -634,7 +635,10 @@ def plot_margins(margins: dict, *, name: str = "") -> Figure:
         ax.set_ylabel("final max |edge error| [m]")
         ax.set_title(f"{len(fm['runs'])} runs, {fm.get('rounds', '?')} rounds", fontsize=8)
         ax.legend(loc="best", fontsize=6.5)
-    fig.suptitle(f"{name + ': ' if name else ''}robustness margins (one factor at a time)")
+    import textwrap
+
+    fig.suptitle(textwrap.fill(f"{name + ': ' if name else ''}robustness margins (one factor at a time)",
+                               width=int(9 * width)))
     return fig
 
 
