@@ -579,9 +579,14 @@ def _agent_kernels(target_law, sliding, command, accel, agent_force, d: int):
       the sliding term's global norm; numba may sum in any order here (``fastmath``
       reassociation, this function's only: a vectorised reduction); ``norm``: all agents, parallel
       over chunks;
-    * ``tail`` (parallel over agents): the agent's edge forces ``u_a`` (``agent_force``, in the
-      same pass: u is never stored), then per coordinate ``nu = command(...)`` with the gain of the
-      norm, and ``dy/dt = (v, acceleration_law(u + nu, m))`` written once.
+    * ``tail`` (parallel over chunks of agents, a few per thread, ``agent_range`` each): the agent's
+      edge forces ``u_a`` (``agent_force``, in the same pass: u is never stored), then the VRS
+      target once and per coordinate ``nu = command(...)`` with the gain of the norm, and
+      ``dy/dt = (v, acceleration_law(u + nu, m))`` written once.
+
+    Agent indices are unsigned: a signed index makes numba wrap negative values around, and those
+    selects kept LLVM from vectorising the norm (0.14 against 0.09 ms at n = 60,000 on one thread)
+    and cost the agents' pass 10 %.
     """
     key = (target_law, sliding, command, accel, agent_force, d)
     if key in _AGENT_KERNELS:
@@ -596,23 +601,24 @@ def _agent_kernels(target_law, sliding, command, accel, agent_force, d: int):
     space = d == 3
     at = _value_at
     chunks = CHUNKS_PER_THREAD
+    one, two, dim = np.uint64(1), np.uint64(2), np.uint64(d)
 
     @numba.njit(inline="always")
-    def target(S, fr, a):
-        return target_nb(S[a, 0], S[a, 1], S[a, 2] if space else 0.0, fr[0], fr[1], fr[2], fr[3], fr[4], fr[5],
+    def target(S, fr, i):           # S flat (n d,), i = a d: index arithmetic by a constant
+        return target_nb(S[i], S[i + one], S[i + two] if space else 0.0, fr[0], fr[1], fr[2], fr[3], fr[4], fr[5],
                          fr[6], fr[7], fr[8], fr[9], fr[10], fr[11], fr[12])
 
     # not inlined at numba's level: the reassociation stays on this function's instructions
     @numba.njit(error_model="numpy", boundscheck=False, fastmath={"reassoc"})
-    def norm_range(a0, a1, r, v, S, fr, cp, cd):
+    def norm_range(a0, a1, r, v, S, fr, cp, cd):        # r, v, S flat (n d,)
         sq = 0.0
         if position:
-            for a in range(a0, a1):
-                g = target(S, fr, a)
-                i = a * d
-                lx = sliding_nb(g[0] - r[a, 0], g[3] - v[a, 0], at(cp, i), at(cd, i))
-                ly = sliding_nb(g[1] - r[a, 1], g[4] - v[a, 1], at(cp, i + 1), at(cd, i + 1))
-                lz = sliding_nb(g[2] - r[a, 2], g[5] - v[a, 2], at(cp, i + 2), at(cd, i + 2)) if space else 0.0
+            for a in range(np.uint64(a0), np.uint64(a1)):
+                i, i1, i2 = a * dim, a * dim + one, a * dim + two
+                g = target(S, fr, i)
+                lx = sliding_nb(g[0] - r[i], g[3] - v[i], at(cp, i), at(cd, i))
+                ly = sliding_nb(g[1] - r[i1], g[4] - v[i1], at(cp, i1), at(cd, i1))
+                lz = sliding_nb(g[2] - r[i2], g[5] - v[i2], at(cp, i2), at(cd, i2)) if space else 0.0
                 sq += lx * lx + ly * ly + lz * lz
         return sq
 
@@ -620,36 +626,51 @@ def _agent_kernels(target_law, sliding, command, accel, agent_force, d: int):
     def norm(r, v, S, fr, cp, cd):
         n = r.shape[0]
         P = chunks * numba.get_num_threads()
+        rf, vf, Sf = r.reshape(r.size), v.reshape(v.size), S.reshape(S.size)
         sq = 0.0
         for c in numba.prange(P):
-            sq += norm_range(c * n // P, (c + 1) * n // P, r, v, S, fr, cp, cd)
+            sq += norm_range(c * n // P, (c + 1) * n // P, rf, vf, Sf, fr, cp, cd)
         return sq
 
     @numba.njit(inline="always")
-    def acceleration(r, v, S, fr, a, c, u, mass, gain, m2, KP, KD, cp, cd):
-        if not position:
-            return accel_nb(u, mass)
-        g = target(S, fr, a)
-        i = a * d + c
-        rt, rtd = g[c] - r[a, c], g[3 + c] - v[a, c]
-        lam = sliding_nb(rt, rtd, at(cp, i), at(cd, i))
-        return accel_nb(u + command_nb(at(m2, i), g[6 + c], at(KD, i) * rtd, at(KP, i) * rt, gain * lam), mass)
+    def acceleration(r, v, g, j, c, u, mass, gain, m2, KP, KD, cp, cd):
+        rt, rtd = g[c] - r[j], g[3 + c] - v[j]
+        lam = sliding_nb(rt, rtd, at(cp, j), at(cd, j))
+        return accel_nb(u + command_nb(at(m2, j), g[6 + c], at(KD, j) * rtd, at(KP, j) * rt, gain * lam), mass)
+
+    @numba.njit(error_model="numpy", boundscheck=False)
+    def agent_range(a0, a1, r, v, tail_offsets, head_offsets, head_edges, w, out, masses, S, fr, gain, m2, KP, KD,
+                    cp, cd):
+        k0 = np.uint64(r.shape[0])                      # r, v, S flat (n d,)
+        fv = (fr[0], fr[1], fr[2], fr[3], fr[4], fr[5], fr[6], fr[7], fr[8], fr[9], fr[10], fr[11], fr[12])
+        for a in range(np.uint64(a0), np.uint64(a1)):
+            ux, uy, uz = agent_force(a, tail_offsets, head_offsets, head_edges, w)
+            i, j = a * dim, k0 + a * dim
+            mass = at(masses, a)
+            out[i] = v[i]
+            out[i + one] = v[i + one]
+            if space:
+                out[i + two] = v[i + two]
+            if position:
+                g = target(S, fv, i)
+                out[j] = acceleration(r, v, g, i, 0, ux, mass, gain, m2, KP, KD, cp, cd)
+                out[j + one] = acceleration(r, v, g, i + one, 1, uy, mass, gain, m2, KP, KD, cp, cd)
+                if space:
+                    out[j + two] = acceleration(r, v, g, i + two, 2, uz, mass, gain, m2, KP, KD, cp, cd)
+            else:
+                out[j] = accel_nb(ux, mass)
+                out[j + one] = accel_nb(uy, mass)
+                if space:
+                    out[j + two] = accel_nb(uz, mass)
 
     @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
     def tail(r, v, tail_offsets, head_offsets, head_edges, w, out, masses, S, fr, gain, m2, KP, KD, cp, cd):
         n = r.shape[0]
-        k0 = n * d
-        for a in numba.prange(n):
-            ux, uy, uz = agent_force(a, tail_offsets, head_offsets, head_edges, w)
-            mass = at(masses, a)
-            i = a * d
-            out[i] = v[a, 0]
-            out[i + 1] = v[a, 1]
-            out[k0 + i] = acceleration(r, v, S, fr, a, 0, ux, mass, gain, m2, KP, KD, cp, cd)
-            out[k0 + i + 1] = acceleration(r, v, S, fr, a, 1, uy, mass, gain, m2, KP, KD, cp, cd)
-            if space:
-                out[i + 2] = v[a, 2]
-                out[k0 + i + 2] = acceleration(r, v, S, fr, a, 2, uz, mass, gain, m2, KP, KD, cp, cd)
+        P = chunks * numba.get_num_threads()
+        rf, vf, Sf = r.reshape(r.size), v.reshape(v.size), S.reshape(S.size)
+        for c in numba.prange(P):
+            agent_range(c * n // P, (c + 1) * n // P, rf, vf, tail_offsets, head_offsets, head_edges, w, out, masses, Sf,
+                        fr, gain, m2, KP, KD, cp, cd)
 
     _AGENT_KERNELS[key] = (norm_range, norm, tail)
     return _AGENT_KERNELS[key]
@@ -683,13 +704,13 @@ def _rhs_kernel(laws, npar: int, d: int):
     def first(r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w, S, fr, cp, cd):
         m, n = heads.shape[0], r.shape[0]
         P = chunks * numba.get_num_threads()
-        rf, vf = r.reshape(r.size), v.reshape(v.size)
+        rf, vf, Sf = r.reshape(r.size), v.reshape(v.size), S.reshape(S.size)
         zero = 0
         sq = 0.0
         for c in numba.prange(P):
             zero += edge_range(c * m // P, (c + 1) * m // P, rf, vf, heads, tails, z_star, damping, p0, p1, p2, p3, w)
             if position:
-                sq += norm_range(c * n // P, (c + 1) * n // P, r, v, S, fr, cp, cd)
+                sq += norm_range(c * n // P, (c + 1) * n // P, rf, vf, Sf, fr, cp, cd)
         return zero, sq
 
     @numba.njit(error_model="numpy", boundscheck=False)
