@@ -25,7 +25,7 @@ import array_api_compat
 import numpy as np
 
 __all__ = ["namespace", "is_numpy", "as_float", "cos_sin", "remainder", "stack", "sum_last", "matrix", "matvec", "linear", "edge_difference", "scatter_edges", "agent_rows", "pytree", "Static",
-           "register_all", "fused_available", "agent_order", "uniform_or_array", "fused_formation_forces", "fused_rhs"]
+           "register_all", "fused_available", "agent_order", "uniform_or_array", "fused_formation_forces", "fused_rhs", "FusedRhs"]
 
 #: Up to this many edges the JAX branch writes edge sums out edge by edge with static indices
 #: (XLA fuses them into one loop); larger graphs use a dense incidence product or segment sums.
@@ -714,8 +714,11 @@ def _rhs_kernel(laws, npar: int, d: int):
         return zero, sq
 
     @numba.njit(error_model="numpy", boundscheck=False)
-    def whole(r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w, tail_offsets, head_offsets, head_edges, out,
-              masses, S, fr, rho, eps, m2, KP, KD, cp, cd):
+    def whole(y, out, fr, heads, tails, z_star, damping, p0, p1, p2, p3, w, tail_offsets, head_offsets, head_edges,
+              masses, S, rho, eps, m2, KP, KD, cp, cd):
+        n = tail_offsets.shape[0] - 1
+        k = n * d
+        r, v = y[:k].reshape((n, d)), y[k:2 * k].reshape((n, d))
         zero, sq = first(r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w, S, fr, cp, cd)
         if zero:
             return False
@@ -800,7 +803,8 @@ def fused_rhs(y, n: int, d: int, laws, formation: dict, masses, position: dict |
     multi-threaded numba regions (the edges and the sliding norm, then the agents:
     :func:`_edge_kernels`, :func:`_agent_kernels`) run by one compiled call (:func:`_rhs_kernel`): the state y = (r, v) (2 n d,) of one sample in, dy/dt
     written once. Returns None when two coupled agents coincide (the caller's unfused path raises
-    the error that names them).
+    the error that names them). :class:`FusedRhs` is the same bound to its arguments once (what
+    ``ClosedLoop.rhs`` calls).
 
     Parameters
     ----------
@@ -822,24 +826,47 @@ def fused_rhs(y, n: int, d: int, laws, formation: dict, masses, position: dict |
         ``r_S``, ``r_S'``, ``r_S''`` (3 each, z 0 in the plane), ``cos phi_S``, ``sin phi_S``,
         ``phi_S'``, ``phi_S''`` at the time.
     """
-    f = formation
-    whole, _ = _rhs_kernel(laws, len(f["params"]), d)
-    k = n * d
-    if y.dtype != np.float64 or not y.flags.c_contiguous:
-        y = np.ascontiguousarray(y, dtype=float)
-    r, v = y[:k].reshape(n, d), y[k:2 * k].reshape(n, d)
-    out = np.empty(2 * k)
-    if position is None:
-        S, fr, terms = _NO_POSITION[d], _NO_FRAME, (0.0,) * 7
-    else:
-        S, fr, terms = position["S"], frame, tuple(position[q] for q in ("rho", "eps", "m2", "KP", "KD", "cp", "cd"))
-    if "w" not in f:            # reused under the lock: fresh (d, m) pages cost more than the pass
-        f["w"] = np.empty((d, f["heads"].shape[0]))
-    with _threads(f["heads"].shape[0]):
-        if not whole(r, v, f["heads"], f["tails"], f["z_star"], f["damping"], *f["params"], *_PAD[len(f["params"])], f["w"],
-                     *f["incidence"], out, masses, S, fr, *terms):
-            return None
-    return out
+    return FusedRhs(n, d, laws, formation, masses, position)(y, frame)
+
+
+class FusedRhs:
+    """:func:`fused_rhs` bound to one closed loop's laws and arrays: the compiled kernel looked up
+    and its arguments gathered once, so that a call is an allocation, a lock and one compiled
+    call (the Python around the kernels runs with caches the kernels have just filled with their
+    own data, at several times its speed in a loop: every statement saved counts). A fresh
+    dy/dt array per call (the caller keeps it); pickled as its arguments."""
+
+    __slots__ = ("args", "whole", "size", "m", "static")
+
+    def __init__(self, n: int, d: int, laws, formation: dict, masses, position: dict | None):
+        f = formation
+        self.args = (n, d, laws, formation, masses, position)
+        self.whole = None           # the kernel, looked up (numba imported) on the first call
+        if "w" not in f:            # reused under the lock: fresh (d, m) pages cost more than the pass
+            f["w"] = np.empty((d, f["heads"].shape[0]))
+        if position is None:
+            S, terms = _NO_POSITION[d], (0.0,) * 7
+        else:
+            S, terms = position["S"], tuple(position[q] for q in ("rho", "eps", "m2", "KP", "KD", "cp", "cd"))
+        self.size, self.m = 2 * n * d, f["heads"].shape[0]
+        self.static = (f["heads"], f["tails"], f["z_star"], f["damping"], *f["params"], *_PAD[len(f["params"])], f["w"],
+                       *f["incidence"], masses, S, *terms)
+
+    def __reduce__(self):
+        return FusedRhs, self.args
+
+    def __call__(self, y, frame=None):
+        """dy/dt (2 n d,) at the flat state y, or None when two coupled agents coincide; ``frame``
+        (13,): the reference frame's values (:func:`fused_rhs`), None without position control."""
+        if y.dtype != np.float64 or not y.flags.c_contiguous:
+            y = np.ascontiguousarray(y, dtype=float)
+        if self.whole is None:
+            self.whole = _rhs_kernel(self.args[2], len(self.args[3]["params"]), self.args[1])[0]
+        out = np.empty(self.size)
+        with _threads(self.m):
+            if not self.whole(y, out, _NO_FRAME if frame is None else frame, *self.static):
+                return None
+        return out
 
 
 _NO_POSITION = {2: np.zeros((1, 2)), 3: np.zeros((1, 3))}

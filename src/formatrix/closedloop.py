@@ -343,17 +343,27 @@ class ClosedLoop:
             Forces on the agents besides the commands (disturbances, linearisation inputs).
         """
         # numpy first: under a JAX trace the loop's own arrays are tracers, and _fused_rhs reads them
-        if external_forces is None and is_numpy(y) and self._fused_rhs is not None and is_numpy(t) \
-                and np.ndim(y) == 1 and np.ndim(t) == 0:
-            from ._backend import fused_rhs
-
-            laws, edges, masses, position = self._fused_rhs
-            ext = self.external
-            out = fused_rhs(y, self.graph.n, self.plant.d, laws, edges, masses, position,
-                            None if position is None else ext.frame_values(float(t)))
+        if type(y) is np.ndarray and external_forces is None and y.ndim == 1 and self._fused_call is not None \
+                and (type(t) is float or is_numpy(t) and np.ndim(t) == 0):
+            call, frame = self._fused_call
+            out = call(y, None if frame is None else frame(float(t)))
             if out is not None:
                 return out
         return self._step(t, y, external_forces, rhs_only=True)["ydot"]
+
+    @cached_property
+    def _fused_call(self):
+        """``(FusedRhs, frame_values or None)`` of :attr:`_fused_rhs` (None where that is None):
+        the fused right-hand side bound to its arguments once (``formatrix._backend.FusedRhs``;
+        the Python around the kernels is a tenth of their time at n = 60,000)."""
+        spec = self._fused_rhs
+        if spec is None:
+            return None
+        from ._backend import FusedRhs
+
+        laws, edges, masses, position = spec
+        return FusedRhs(self.graph.n, self.plant.d, laws, edges, masses, position), \
+            None if position is None else self.external.frame_values
 
     @cached_property
     def _fused_rhs(self):
