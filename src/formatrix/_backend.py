@@ -379,18 +379,29 @@ def _scalar_sqrt(x):
     return math.sqrt(x)
 
 
+def _scalar_minimum(a, b):
+    """``minimum`` of two plain values."""
+    return min(a, b)
+
+
 class ScalarNamespace:
     """The few namespace functions a law on plain values may call: ``where``, ``maximum``,
-    ``sqrt``, for Python floats (numpy's functions on 0-d values cost microseconds each) and as
-    numba compiles them into the fused kernels (:func:`_rhs_kernel`).
+    ``minimum``, ``sqrt``, ``sin``, ``cos``, for Python floats (numpy's functions on 0-d values cost
+    microseconds each: a reference evaluated at one time, once per fused right-hand side) and, the
+    first three, as numba compiles them into the fused kernels (:func:`_rhs_kernel`).
 
     >>> ScalarNamespace.where(2.0 > 1.0, 3.0, 4.0), ScalarNamespace.maximum(1.0, 2.5), ScalarNamespace.sqrt(4.0)
     (3.0, 2.5, 2.0)
+    >>> ScalarNamespace.minimum(1.0, 2.5), ScalarNamespace.sin(0.0), ScalarNamespace.cos(0.0)
+    (1.0, 0.0, 1.0)
     """
 
     where = staticmethod(_scalar_where)
     maximum = staticmethod(_scalar_maximum)
+    minimum = staticmethod(_scalar_minimum)
     sqrt = staticmethod(_scalar_sqrt)
+    sin = staticmethod(math.sin)
+    cos = staticmethod(math.cos)
 
 
 def uniform_or_array(x, size: int):

@@ -921,9 +921,10 @@ class PositionControl:
         t : float [s]
             Time.
         """
-        out = np.zeros(13)
-        for i, x in enumerate(self.frame_position.evaluate(t)):
-            out[3 * i:3 * i + self.d] = np.asarray(x, dtype=float).reshape(-1)[:self.d]
+        out, d = np.zeros(13), self.d
+        # r_S, r_S', r_S'' of one time: (d,) each (the Python around the fused kernels is slow
+        # after them, with the caches full of their data: a few statements here)
+        out[0:d], out[3:3 + d], out[6:6 + d] = self.frame_position.evaluate(t)
         if self.frame_angle is None:
             out[9] = 1.0
         else:
