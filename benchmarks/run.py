@@ -487,6 +487,13 @@ def bench_rhs60k(repeats, out):
     calls = rhs_calls(p, have_jax())
     parts, moved = fused_pass_calls(p)
     calls.update({"pass_" + k: fn for k, fn in parts.items()})
+    cl = p.closed_loop
+    fused = cl._fused_call if parts else None
+    if fused is not None:       # the rhs's pieces outside the two regions, timed in the same turns
+        call, frame_values = fused
+        y, frame = p.y0(), frame_values(0.3)
+        calls["part_frame_values"] = lambda: frame_values(0.3)
+        calls["part_fused_call"] = lambda: call(y, frame)
     a = np.ones(2**27)
     b = np.ones_like(a)
     calls["copy_1GiB"] = lambda: np.copyto(b, a)       # the bandwidth, taking turns with the kernels
@@ -535,6 +542,16 @@ def bench_rhs60k(repeats, out):
         row["fused_regions_sum_s"] = sum(row["fused_regions_s"].values())
         row["edge_pass_ns_per_edge"] = best["pass_edges"] / g.m * 1e9
         row["rhs_outside_regions_s"] = t_np - row["fused_regions_sum_s"]
+    if fused is not None:
+        # what the numpy rhs spends outside the regions, by piece (minima, so roughly): the frame's
+        # reference at t (frame_values, alone), the kernel call with the frame given less its two
+        # regions (allocation, lock, dispatch, the sliding gain), and ClosedLoop.rhs less both
+        # (its checks, and frame_values in the rhs's own cache state rather than alone)
+        t_call, t_frame = best["part_fused_call"], best["part_frame_values"]
+        row["fused_call_s"] = t_call
+        row["rhs_outside_parts_s"] = {"frame_values_alone": t_frame,
+                                      "kernel_call_less_regions": t_call - row.get("fused_regions_sum_s", 0.0),
+                                      "rhs_less_kernel_call": t_np - t_call}
     out["rhs60k"] = row
     return row
 

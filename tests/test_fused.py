@@ -59,6 +59,10 @@ def test_position_law_rhs_takes_the_kernel_with_the_models_numbers(fused):
         r, v, *_ = cl.layout.unpack(y)
         assert set(cl.formation.evaluate(r, v, forces_only=True)) == {"u"}        # the kernel answered
         _close(cl.rhs(t, y), cl._step(t, y)["ydot"])
+    a = cl.rhs(t, y)
+    kept = a.copy()
+    b = cl.rhs(np.float64(t), np.repeat(y, 2)[::2])      # a numpy time and a strided state: the same path
+    assert b is not a and np.array_equal(a, kept) and np.array_equal(a, b)    # each call its own dy/dt
     # the JAX engine traces the same rhs: a traced state (and loop) never reaches the kernels
     import jax
     import jax.numpy as jnp
