@@ -506,6 +506,7 @@ def _edge_kernels(force_law, effort, npar: int, d: int):
     space = d == 3
     at = _value_at
     chunks = CHUNKS_PER_THREAD
+    one, two, dim = np.uint64(1), np.uint64(2), np.uint64(d)
 
     @numba.njit(inline="always")
     def spring(zt, p0, p1, p2, p3, k):
@@ -527,13 +528,15 @@ def _edge_kernels(force_law, effort, npar: int, d: int):
         # an unsigned index: numba then drops its negative-index wraparound, which kept LLVM from
         # vectorising a loop that does not start at a constant
         for k in range(np.uint64(k0), np.uint64(k1)):
-            h, t = heads[k] * d, tails[k] * d         # r, v flat (n d,): index arithmetic by a constant
-            ex, ey = r[h] - r[t], r[h + 1] - r[t + 1]
-            ez = r[h + 2] - r[t + 2] if space else 0.0
+            # r, v flat (n d,): index arithmetic by a constant, unsigned (no wraparound selects)
+            h, t = np.uint64(heads[k]) * dim, np.uint64(tails[k]) * dim
+            h1, t1, h2, t2 = h + one, t + one, h + two, t + two
+            ex, ey = r[h] - r[t], r[h1] - r[t1]
+            ez = r[h2] - r[t2] if space else 0.0
             z = np.sqrt(ex * ex + ey * ey + ez * ez)
             zero += z == 0.0
             iz = 1.0 / z
-            zd = (ex * (v[h] - v[t]) + ey * (v[h + 1] - v[t + 1]) + (ez * (v[h + 2] - v[t + 2]) if space else 0.0)) * iz
+            zd = (ex * (v[h] - v[t]) + ey * (v[h1] - v[t1]) + (ez * (v[h2] - v[t2]) if space else 0.0)) * iz
             sk = effort_nb(spring(z - at(z_star, k), p0, p1, p2, p3, k), at(damping, k), zd) * iz
             w[0, k] = sk * ex           # (d, m): one contiguous row per coordinate, vector stores
             w[1, k] = sk * ey
