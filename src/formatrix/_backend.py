@@ -557,12 +557,12 @@ def _edge_kernels(force_law, effort, npar: int, d: int):
     @numba.njit(error_model="numpy", boundscheck=False, inline="always")
     def agent_force(a, tail_offsets, head_offsets, head_edges, w):
         ux = uy = uz = 0.0
-        for k in range(np.uint64(tail_offsets[a]), np.uint64(tail_offsets[a + 1])):     # a is the tail: +w_k
+        for k in range(np.uint64(tail_offsets[a]), np.uint64(tail_offsets[a + one])):     # a is the tail: +w_k
             ux += w[0, k]
             uy += w[1, k]
             if space:
                 uz += w[2, k]
-        for q in range(np.uint64(head_offsets[a]), np.uint64(head_offsets[a + 1])):     # a is the head: -w_k
+        for q in range(np.uint64(head_offsets[a]), np.uint64(head_offsets[a + one])):     # a is the head: -w_k
             k = np.uint64(head_edges[q])
             ux -= w[0, k]
             uy -= w[1, k]
@@ -573,7 +573,7 @@ def _edge_kernels(force_law, effort, npar: int, d: int):
     @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
     def gather(tail_offsets, head_offsets, head_edges, w, u):
         for a in numba.prange(u.shape[0]):
-            ux, uy, uz = agent_force(a, tail_offsets, head_offsets, head_edges, w)
+            ux, uy, uz = agent_force(np.uint64(a), tail_offsets, head_offsets, head_edges, w)
             u[a, 0] = ux
             u[a, 1] = uy
             if space:
