@@ -728,17 +728,21 @@ def _rhs_kernel(laws, npar: int, d: int):
         return zero, sq
 
     @numba.njit(error_model="numpy", boundscheck=False)
-    def whole(y, out, fr, heads, tails, z_star, damping, p0, p1, p2, p3, w, tail_offsets, head_offsets, head_edges,
-              masses, S, rho, eps, m2, KP, KD, cp, cd):
+    def whole(y, out, fr, serial, heads, tails, z_star, damping, p0, p1, p2, p3, w, tail_offsets, head_offsets,
+              head_edges, masses, S, rho, eps, m2, KP, KD, cp, cd):
         n = tail_offsets.shape[0] - 1
         k = n * d
         r, v = y[:k].reshape((n, d)), y[k:2 * k].reshape((n, d))
+        threads = numba.get_num_threads()
+        if serial:                  # this thread's numba thread count, set here: 5 us less than from Python
+            numba.set_num_threads(1)
         zero, sq = first(r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w, S, fr, cp, cd)
-        if zero:
-            return False
-        g = gain_nb(where_nb, maximum_nb, sqrt_nb, sq, rho, eps) if position else 0.0
-        tail(r, v, tail_offsets, head_offsets, head_edges, w, out, masses, S, fr, g, m2, KP, KD, cp, cd)
-        return True
+        if not zero:
+            g = gain_nb(where_nb, maximum_nb, sqrt_nb, sq, rho, eps) if position else 0.0
+            tail(r, v, tail_offsets, head_offsets, head_edges, w, out, masses, S, fr, g, m2, KP, KD, cp, cd)
+        if serial:
+            numba.set_num_threads(threads)
+        return not zero
 
     _RHS_KERNELS[key] = (whole, first)
     return _RHS_KERNELS[key]
@@ -877,8 +881,8 @@ class FusedRhs:
         if self.whole is None:
             self.whole = _rhs_kernel(self.args[2], len(self.args[3]["params"]), self.args[1])[0]
         out = np.empty(self.size)
-        with _threads(self.m):
-            if not self.whole(y, out, _NO_FRAME if frame is None else frame, *self.static):
+        with _KERNEL_LOCK:      # on one thread below PARALLEL_EDGES (as _threads, set inside the kernel)
+            if not self.whole(y, out, _NO_FRAME if frame is None else frame, self.m < PARALLEL_EDGES, *self.static):
                 return None
         return out
 
