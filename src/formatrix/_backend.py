@@ -748,41 +748,35 @@ def _rhs_kernel(laws, npar: int, d: int):
     return _RHS_KERNELS[key]
 
 
-class _threads:
-    """Enter the kernels: the lock, and numba's threads set for m edges (all from PARALLEL_EDGES)."""
-
-    __slots__ = ("m", "threads")
-
-    def __init__(self, m: int):
-        self.m = m
-
-    def __enter__(self):
-        _KERNEL_LOCK.acquire()
-        self.threads = None
-        if self.m < PARALLEL_EDGES:     # numba's thread count is asked only then: 10 us a call
-            import numba
-
-            self.threads = numba.get_num_threads()
-            if self.threads > 1:
-                numba.set_num_threads(1)
-
-    def __exit__(self, *exc):
-        if self.threads is not None and self.threads > 1:
-            import numba
-
-            numba.set_num_threads(self.threads)
-        _KERNEL_LOCK.release()
+_FORCES_KERNELS: dict = {}
 
 
-def _edge_pass(r, v, formation: dict, force_law, effort) -> bool:
-    """The edge pass of :func:`_edge_kernels` for one state into ``formation["w"]`` (d, m), in the
-    kernels' edge order (the lock held); False when two coupled agents coincide."""
-    f = formation
-    _, edges, _, _ = _edge_kernels(force_law, effort, len(f["params"]), r.shape[1])
-    if "w" not in f:            # reused under the lock: fresh (d, m) pages cost more than the pass
-        f["w"] = np.empty((r.shape[1], f["heads"].shape[0]))
-    params = tuple(f["params"]) + (0.0,) * (4 - len(f["params"]))
-    return not edges(r, v, f["heads"], f["tails"], f["z_star"], f["damping"], *params, f["w"])
+def _forces_kernel(force_law, effort, npar: int, d: int):
+    """The formation law's forces as one compiled call (kept per key): the edge pass, then the
+    agents' gather (:func:`_edge_kernels`), on one numba thread when ``serial`` (set inside the call:
+    5 us a call less than from Python). Returns False when two coupled agents coincide."""
+    key = (force_law, effort, npar, d)
+    if key in _FORCES_KERNELS:
+        return _FORCES_KERNELS[key]
+    import numba
+
+    _, edges, gather, _ = _edge_kernels(force_law, effort, npar, d)
+
+    @numba.njit(error_model="numpy", boundscheck=False)
+    def forces(r, v, serial, heads, tails, z_star, damping, p0, p1, p2, p3, w, tail_offsets, head_offsets, head_edges,
+               u):
+        threads = numba.get_num_threads()
+        if serial:
+            numba.set_num_threads(1)
+        zero = edges(r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w)
+        if not zero:
+            gather(tail_offsets, head_offsets, head_edges, w, u)
+        if serial:
+            numba.set_num_threads(threads)
+        return not zero
+
+    _FORCES_KERNELS[key] = forces
+    return forces
 
 
 def fused_formation_forces(positions, velocities, formation: dict, force_law, effort):
@@ -806,13 +800,17 @@ def fused_formation_forces(positions, velocities, formation: dict, force_law, ef
     effort : callable
         ``effort(f_r, b, zdot)``: the ECB effort (``FormationLaw.effort``).
     """
+    f = formation
     r, v = np.ascontiguousarray(positions, dtype=float), np.ascontiguousarray(velocities, dtype=float)
     u = np.empty(r.shape)
-    _, _, gather, _ = _edge_kernels(force_law, effort, len(formation["params"]), r.shape[1])
-    with _threads(formation["heads"].shape[0]):
-        if not _edge_pass(r, v, formation, force_law, effort):
+    forces = _forces_kernel(force_law, effort, len(f["params"]), r.shape[1])
+    m = f["heads"].shape[0]
+    if "w" not in f:            # reused under the lock: fresh (d, m) pages cost more than the pass
+        f["w"] = np.empty((r.shape[1], m))
+    with _KERNEL_LOCK:          # on one thread below PARALLEL_EDGES
+        if not forces(r, v, m < PARALLEL_EDGES, f["heads"], f["tails"], f["z_star"], f["damping"], *f["params"],
+                      *_PAD[len(f["params"])], f["w"], *f["incidence"], u):
             return None
-        gather(*formation["incidence"], formation["w"], u)
     return u
 
 
@@ -881,7 +879,7 @@ class FusedRhs:
         if self.whole is None:
             self.whole = _rhs_kernel(self.args[2], len(self.args[3]["params"]), self.args[1])[0]
         out = np.empty(self.size)
-        with _KERNEL_LOCK:      # on one thread below PARALLEL_EDGES (as _threads, set inside the kernel)
+        with _KERNEL_LOCK:      # on one thread below PARALLEL_EDGES (set inside the kernel)
             if not self.whole(y, out, _NO_FRAME if frame is None else frame, self.m < PARALLEL_EDGES, *self.static):
                 return None
         return out
