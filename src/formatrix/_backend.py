@@ -902,7 +902,8 @@ def agent_rows(n: int, rows):
     """
     values = [v for _, v in rows]
     if _all_numpy(values):
-        lead = np.broadcast_shapes(*(v.shape[:-1] for v in values))
+        shapes = {v.shape[:-1] for v in values}
+        lead = shapes.pop() if len(shapes) == 1 else np.broadcast_shapes(*shapes)
         out = np.zeros(lead + (n, values[0].shape[-1]))
         for i, v in rows:
             out[..., i, :] += v

@@ -13,6 +13,7 @@ alone evaluates.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -72,12 +73,12 @@ class StateLayout:
     @property
     def attitude_size(self) -> int:
         """Attitude entries per robot (1 for a heading, 4 for a quaternion)."""
-        return int(np.prod(self.attitude, dtype=int))
+        return math.prod(self.attitude)      # (the rhs asks on every evaluation: no numpy call)
 
     @property
     def rate_size(self) -> int:
         """Rate entries per robot (1 for a turn rate, 3 for body rates)."""
-        return int(np.prod(self.rate, dtype=int))
+        return math.prod(self.rate)
 
     @property
     def size(self) -> int:

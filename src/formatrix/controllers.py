@@ -27,7 +27,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _validate
-from ._backend import (FUSED_PARAMETERS, agent_order, agent_rows, edge_difference, edge_lists, fused_available,
+from ._backend import (FUSED_PARAMETERS, _all_numpy, agent_order, agent_rows, edge_difference, edge_lists, fused_available,
                        fused_formation_forces, is_numpy, linear, namespace, pytree, scatter_edges, stack, sum_last,
                        uniform_or_array)
 from .couplings import Coupling
@@ -364,7 +364,7 @@ class LeaderControl:
         dv = pL - positions[..., j, :]
         dx, dy = dv[..., 0], dv[..., 1]
         z2 = dx * dx + dy * dy
-        if is_numpy(z2) and not np.all(z2):
+        if is_numpy(z2) and not z2.all():
             raise DegenerateConfigurationError(f"leader {L} and neighbour {j} coincide: the leader angle is undefined")
         dvel = vL - velocities[..., j, :]
         a = stack([pL[..., 0], pL[..., 1], xp.atan2(dy, dx)])
@@ -799,6 +799,9 @@ class PositionControl:
         z = (S[:, 2], p[..., 2], v[..., 2], acc[..., 2]) if d == 3 else (0.0,) * 4
         out = self.target_law(S[:, 0], S[:, 1], z[0], p[..., 0], p[..., 1], z[1], v[..., 0], v[..., 1], z[2],
                               acc[..., 0], acc[..., 1], z[3], c, s, w, al)
+        if _all_numpy(out):
+            # numpy's stack fills one array of the components' common shape: no broadcast copies
+            return stack(out[0:d]), stack(out[3:3 + d]), stack(out[6:6 + d])
         full = tuple(p.shape[:-2]) + tuple(S.shape)
         xp = namespace(p, v, acc, c, s, w, al)      # JAX's if the frame's angle is, too
         rs, vs, accs = ([xp.broadcast_to(xp.asarray(q), full[:-1]) for q in out[3 * i:3 * i + d]] for i in range(3))

@@ -92,7 +92,7 @@ def _units(dr, edges: np.ndarray, names=None):
     """
     xp = _backend.namespace(dr)
     z = xp.sqrt(_backend.sum_last(dr * dr))
-    if _backend.is_numpy(z) and not np.all(z):
+    if _backend.is_numpy(z) and not z.all():
         k = int(np.flatnonzero(z == 0)[0]) % edges.shape[0]
         i, j = (int(v) for v in edges[k])
         raise DegenerateConfigurationError(

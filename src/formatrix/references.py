@@ -16,7 +16,7 @@ import numpy as np
 from scipy.interpolate import PPoly, make_interp_spline
 
 from . import _validate
-from ._backend import as_float, is_numpy, namespace, pytree, stack
+from ._backend import _all_numpy, as_float, is_numpy, namespace, pytree, stack
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
 __all__ = ["Reference", "ConstantReference", "PaperPath", "HelixPath", "WaypointSpline", "StackedReference"]
@@ -151,9 +151,10 @@ def _quintic_ramp(t, T: float):
     xp = namespace(t)
     tau = xp.minimum(xp.maximum(t / T, 0.0), 1.0)
     inside = (t > 0) & (t < T)
-    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-    ds = xp.where(inside, (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T, 0.0)
-    dds = xp.where(inside, (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2, 0.0)
+    t2, t3, t4 = tau**2, tau**3, tau**4     # each power once (the rhs evaluates this on every call)
+    s = 10 * t3 - 15 * t4 + 6 * tau**5
+    ds = xp.where(inside, (30 * t2 - 60 * t3 + 30 * t4) / T, 0.0)
+    dds = xp.where(inside, (60 * tau - 180 * t2 + 120 * t3) / T**2, 0.0)
     return s, ds, dds
 
 
@@ -363,11 +364,26 @@ class StackedReference(Reference):
 
     def evaluate(self, t):
         outs = [p.evaluate(t) for p in self.parts]
+        if all(_all_numpy(o) for o in outs):
+            # numpy: each output filled part by part (the rhs evaluates this on every call; the
+            # same values as a concatenation, without its per-call overhead)
+            return tuple(_fill_last([o[i] for o in outs]) for i in range(3))
         xp = namespace(*outs[0])
         return tuple(xp.concat([o[i] for o in outs], axis=-1) for i in range(3))
 
     def params(self) -> dict:
         return {"type": "stacked", "parts": [p.params() for p in self.parts]}
+
+
+def _fill_last(xs):
+    """numpy arrays (..., k_i) of one leading shape joined along their last axis into one array."""
+    out = np.empty(tuple(xs[0].shape[:-1]) + (sum(x.shape[-1] for x in xs),))
+    a = 0
+    for x in xs:
+        b = a + x.shape[-1]
+        out[..., a:b] = x
+        a = b
+    return out
 
 
 def _power_basis(spline):
