@@ -19,7 +19,7 @@ from functools import cached_property
 
 import numpy as np
 
-from ._backend import is_numpy, namespace, pytree
+from ._backend import _all_numpy, is_numpy, namespace, pytree
 from .agents import OmniRobot, PointMass, check_plant
 from .diffdrive import DiffDrive
 from .quadrotor import Quadrotor
@@ -100,10 +100,19 @@ class StateLayout:
         """
         blocks = [r, v] + ([phi, w] if self.rigid else []) + ([zt] if self.m_dynamic else [])
         blocks = [np.asarray(b, dtype=float) if isinstance(b, (list, tuple, int, float)) else b for b in blocks]
-        xp = namespace(*blocks)
         lead = tuple(blocks[0].shape[:-2])
-        out = xp.concat([xp.reshape(b, lead + (-1,)) for b in blocks], axis=-1)
-        return out.astype(float, copy=False) if is_numpy(out) else out
+        if _all_numpy(blocks):
+            # numpy: the blocks written into one array (the same values as a concatenation, at a
+            # fraction of its per-call cost: the rhs packs on every evaluation)
+            sizes = [math.prod(b.shape[len(lead):]) for b in blocks]
+            out = np.empty(lead + (sum(sizes),))
+            a = 0
+            for b, k in zip(blocks, sizes):
+                out[..., a:a + k] = b.reshape(lead + (k,))
+                a += k
+            return out
+        xp = namespace(*blocks)
+        return xp.concat([xp.reshape(b, lead + (-1,)) for b in blocks], axis=-1)
 
     def unpack(self, y):
         """``(r, v, phi, w, zt)``; absent blocks are None. Views into ``y`` (no copies, numpy).
@@ -115,21 +124,22 @@ class StateLayout:
         y : (..., size) array
             A flat state (or a batch).
         """
-        xp = namespace(y)
+        # numpy's reshape method (a view) costs a third of the function
+        reshape = (lambda a, shape: a.reshape(shape)) if is_numpy(y) else namespace(y).reshape
         n, d = self.n, self.d
         k = n * d
         lead = tuple(y.shape[:-1])
-        r = xp.reshape(y[..., :k], lead + (n, d))
+        r = reshape(y[..., :k], lead + (n, d))
         o = k + self._kv
-        v = y[..., k:o] if self.nonholonomic else xp.reshape(y[..., k:o], lead + (n, d))
+        v = y[..., k:o] if self.nonholonomic else reshape(y[..., k:o], lead + (n, d))
         phi = w = zt = None
         if self.rigid:
             a, b = n * self.attitude_size, n * self.rate_size
             phi, w = y[..., o:o + a], y[..., o + a:o + a + b]
             if self.attitude:
-                phi = xp.reshape(phi, lead + (n,) + tuple(self.attitude))
+                phi = reshape(phi, lead + (n,) + tuple(self.attitude))
             if self.rate:
-                w = xp.reshape(w, lead + (n,) + tuple(self.rate))
+                w = reshape(w, lead + (n,) + tuple(self.rate))
             o += a + b
         if self.m_dynamic:
             zt = y[..., o:o + self.m_dynamic]
