@@ -15,7 +15,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import xarray as xr
 
 from .exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError
 from .simulation import ENGINES, InitialState, Problem, Result, resolve_problem
@@ -103,6 +102,8 @@ class BatchResult:
         elif "angles" in self.final:
             dv["final_angles"] = (("run", "agent"), self.final["angles"], {"units": "rad"})
             dv["final_angular_velocities"] = (("run", "agent"), self.final["angular_velocities"], {"units": "rad/s"})
+        import xarray as xr     # at first use (see simulation/result.py)
+
         return xr.Dataset(dv, coords={"run": np.arange(N)}, attrs={"engine": self.engine,
                                                                       "wall_time_s": self.wall_time_s})
 

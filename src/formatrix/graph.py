@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import networkx as nx
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
@@ -200,6 +199,8 @@ class Graph:
 
     def to_networkx(self) -> nx.Graph:
         """An undirected ``networkx.Graph``; each edge keeps ``index`` and ``tail`` attributes."""
+        import networkx as nx       # at first use: networkx costs every process 0.2 s to import
+
         g = nx.Graph()
         g.add_nodes_from(range(self.n))
         if self.names is not None:
@@ -456,6 +457,8 @@ def from_networkx(g: nx.Graph, *, names_attr: str = "name") -> Graph:
     >>> from_networkx(g.to_networkx()).edges.tolist()
     [[0, 1], [0, 2], [1, 2]]
     """
+    import networkx as nx
+
     if not isinstance(g, nx.Graph):
         raise FormatrixTypeError(f"expected a networkx.Graph, got {type(g).__name__}")
     if g.is_directed():

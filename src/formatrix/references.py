@@ -13,7 +13,6 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import PPoly, make_interp_spline
 
 from . import _validate
 from ._backend import _all_numpy, as_float, is_numpy, namespace, pytree, stack
@@ -272,6 +271,8 @@ class WaypointSpline(Reference):
         object.__setattr__(self, "times", t)
         object.__setattr__(self, "points", p)
         rest = [(1, np.zeros(p.shape[1])), (2, np.zeros(p.shape[1]))]
+        from scipy.interpolate import make_interp_spline   # at first use: scipy.interpolate costs 0.3 s to import
+
         spline = make_interp_spline(t, p, k=5, bc_type=(rest, rest), axis=0)
         breaks, coef = _power_basis(spline)
         object.__setattr__(self, "_breaks", breaks)
@@ -390,6 +391,8 @@ def _power_basis(spline):
     """A scipy BSpline (values along axis 0) as breakpoints x (w,) and the power-basis
     coefficients of its value, first and second derivative, C (3, k+1, w-1, comp)."""
     c = spline.c.reshape(spline.c.shape[0], -1)
+    from scipy.interpolate import PPoly
+
     parts = [PPoly.from_spline((spline.t, c[:, j], spline.k)) for j in range(c.shape[1])]
     x = parts[0].x
     keep = np.flatnonzero(np.diff(x) > 0)                  # drop the zero-length end intervals

@@ -7,7 +7,6 @@ import json
 import os
 
 import numpy as np
-import xarray as xr
 
 from ..closedloop import ClosedLoop
 from ..exceptions import FormatrixError, FormatrixValueError
@@ -272,6 +271,9 @@ class Result:
             _diagnostic_variables(cl, ser, co, var)
             co.update(tail_coords)
             var.update(tail)
+            import xarray as xr     # at first use: a process that never builds a dataset (the CLI's
+            #                         checks, a worker of a study) does not import xarray and pandas (0.5 s)
+
             return xr.Dataset(var, coords=co, attrs=attrs)
 
         res = cls.__new__(cls)
@@ -486,6 +488,8 @@ class Result:
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise FormatrixValueError(f"no result file at {path!r}")
+        import xarray as xr
+
         try:
             ds = xr.load_dataset(path, engine="h5netcdf")
         except Exception as exc:  # noqa: BLE001 - any reader failure means "not a result file"
