@@ -150,7 +150,7 @@ def sum_last(x):
     array([3., 7.])
     """
     if isinstance(x, _NUMPY_TYPES):
-        return np.sum(x, axis=-1)
+        return x.sum(axis=-1)           # the method: np.sum's wrapper doubles the cost of a small sum
     k = x.shape[-1]
     if k > UNROLL_SUM:
         return namespace(x).sum(x, axis=-1)
@@ -246,6 +246,8 @@ def edge_difference(x, heads: np.ndarray, tails: np.ndarray):
         import jax.numpy as jnp
 
         return jnp.stack([x[..., int(a), :] - x[..., int(b), :] for a, b in zip(heads, tails)], axis=-2)
+    if isinstance(x, np.ndarray):       # the method: without np.take's wrapper
+        return x.take(heads, axis=-2) - x.take(tails, axis=-2)
     xp = namespace(x)
     return xp.take(x, heads, axis=-2) - xp.take(x, tails, axis=-2)
 

@@ -392,7 +392,10 @@ class LeaderControl:
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
         a, adot, dv, z2 = self.state(positions, velocities)
         at = a_ref - a
-        at = xp.concat([at[..., :2], wrap_angle(at[..., 2:])], axis=-1)
+        if type(at) is np.ndarray:      # numpy: the angles wrapped in place (a fresh array), no concatenation
+            at[..., 2:] = wrap_angle(at[..., 2:])
+        else:
+            at = xp.concat([at[..., :2], wrap_angle(at[..., 2:])], axis=-1)
         atdot = a_ref_dot - adot
         w = linear(atdot, self.KPa) + linear(at, self.KIa)
         w2 = w[..., 2] / z2
@@ -420,7 +423,10 @@ class LeaderControl:
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
         a, adot, g = self._state3(positions, velocities)
         at = a_ref - a
-        at = xp.concat([at[..., :3], wrap_angle(at[..., 3:])], axis=-1)
+        if type(at) is np.ndarray:      # numpy: the angles wrapped in place (a fresh array), no concatenation
+            at[..., 3:] = wrap_angle(at[..., 3:])
+        else:
+            at = xp.concat([at[..., :3], wrap_angle(at[..., 3:])], axis=-1)
         atdot = a_ref_dot - adot
         w = linear(atdot, self.KPa) + linear(at, self.KIa)
         turn = w[..., 3:4] * g["psi_L"] + w[..., 4:5] * g["theta_L"]
@@ -890,18 +896,20 @@ class PositionControl:
         rs, vs, acc = self.target(t)
         lead = tuple(positions.shape[:-2])
         k = self.d * self.n
-        rt = xp.reshape(rs - positions, lead + (k,))
-        rtd = xp.reshape(vs - velocities, lead + (k,))
+        # numpy: the reshape method (a view), a third of the function's per-call cost
+        reshape = (lambda a, shape: a.reshape(shape)) if xp is np else xp.reshape
+        rt = reshape(rs - positions, lead + (k,))
+        rtd = reshape(vs - velocities, lead + (k,))
         if self._Q_kind == "diag":
             lam = self.sliding_variable(rt, rtd, self._cp, self._cd)
         else:
             lam = linear(rt, self._cp) + linear(rtd, self._cd)
         omega = _sliding(lam, self.rho, self.eps)
-        nu = self.command(self._m2, xp.reshape(acc, lead + (k,)), _apply(self.KDs, rtd), _apply(self.KPs, rt), omega)
+        nu = self.command(self._m2, reshape(acc, lead + (k,)), _apply(self.KDs, rtd), _apply(self.KPs, rt), omega)
         shp = lead + (self.n, self.d)
-        return {"nu": xp.reshape(nu, shp), "position_error": xp.reshape(rt, shp),
-                "position_error_rate": xp.reshape(rtd, shp), "omega": xp.reshape(omega, shp),
-                "lambda": xp.reshape(lam, shp), "target": rs}
+        return {"nu": reshape(nu, shp), "position_error": reshape(rt, shp),
+                "position_error_rate": reshape(rtd, shp), "omega": reshape(omega, shp),
+                "lambda": reshape(lam, shp), "target": rs}
 
     @cached_property
     def fused_terms(self) -> dict | None:

@@ -129,13 +129,15 @@ class PaperPath(Reference):
         x0, y0 = (float(v) for v in self.start)
         dx, dy = (float(v) for v in self.displacement)
         A, w = float(self.amplitude), 2 * np.pi
-        sn, cs = xp.sin(w * s), xp.cos(w * s)
+        ws = w * s
+        sn, cs = xp.sin(ws), xp.cos(ws)
         x = x0 + dx * s
         y = y0 + dy * s + A * sn
         vx = dx * ds
-        vy = (dy + A * w * cs) * ds
+        gy = dy + A * w * cs                # dy/ds
+        vy = gy * ds
         ax = dx * dds
-        ay = (dy + A * w * cs) * dds - A * w**2 * sn * ds**2
+        ay = gy * dds - A * w**2 * sn * ds**2
         st = lambda a, b: stack([a, b])  # noqa: E731
         return st(x, y), st(vx, vy), st(ax, ay)
 
