@@ -130,6 +130,8 @@ def stack(xs, axis: int = -1):
            [2., 4.]])
     """
     if axis == -1 and _all_numpy(xs):
+        if type(xs[0]) is float and all(type(x) is float for x in xs):     # plain numbers: one small array
+            return np.array(xs)
         out = np.empty(np.broadcast(*xs).shape + (len(xs),))
         for i, x in enumerate(xs):
             out[..., i] = x

@@ -9,13 +9,14 @@ every engine evaluates the same definition.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import _validate
-from ._backend import _all_numpy, as_float, is_numpy, namespace, pytree, stack
+from ._backend import ScalarNamespace, _all_numpy, as_float, is_numpy, namespace, pytree, stack
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
 __all__ = ["Reference", "ConstantReference", "PaperPath", "HelixPath", "WaypointSpline", "StackedReference"]
@@ -123,9 +124,8 @@ class PaperPath(Reference):
         _validate.scalar(self.duration, "duration", positive=True, unit="s")
 
     def evaluate(self, t):
-        t = as_float(t)
-        xp = namespace(t)
-        s, ds, dds = _quintic_ramp(t, float(self.duration))
+        t, xp = _time(t)
+        s, ds, dds = _quintic_ramp(t, float(self.duration), xp)
         x0, y0 = (float(v) for v in self.start)
         dx, dy = (float(v) for v in self.displacement)
         A, w = float(self.amplitude), 2 * np.pi
@@ -137,7 +137,7 @@ class PaperPath(Reference):
         gy = dy + A * w * cs                # dy/ds
         vy = gy * ds
         ax = dx * dds
-        ay = gy * dds - A * w**2 * sn * ds**2
+        ay = gy * dds - A * w**2 * sn * (ds * ds)
         st = lambda a, b: stack([a, b])  # noqa: E731
         return st(x, y), st(vx, vy), st(ax, ay)
 
@@ -146,14 +146,48 @@ class PaperPath(Reference):
                 "amplitude": self.amplitude, "duration": self.duration}
 
 
-def _quintic_ramp(t, T: float):
+class _Floats(ScalarNamespace):
+    """The namespace of a reference evaluated at one time given as a plain number (what the numpy
+    engine's solver and the fused rhs of large teams pass): Python floats, the same IEEE
+    operations as numpy's on one value at a tenth of their per-call cost, and the same values as
+    before this namespace, when one time ran through numpy's 0-d arrays and scalars: the ramp's
+    powers of a numpy scalar were C's ``pow``, as Python's ``**`` is (numpy's ``power`` on arrays
+    differs from it in the last bit for about one number in twenty), a square of a 0-d array
+    numpy's own ``x * x``; ``math``'s sine and cosine give numpy's values bit for bit (300,000
+    random angles, on the project's machine)."""
+
+    minimum = staticmethod(min)
+    sin = staticmethod(math.sin)
+    cos = staticmethod(math.cos)
+
+    @staticmethod
+    def pow(x, k):
+        """``x ** k`` of a float (C's ``pow``)."""
+        return x ** k
+
+
+def _time(t):
+    """``(t, xp)`` for a reference's ``evaluate``: a plain number (or a 0-d numpy array) as a Python
+    float with :class:`_Floats`, anything else as a float array with its namespace."""
+    if type(t) in _PLAIN or (type(t) is np.ndarray and t.ndim == 0):
+        return float(t), _Floats
+    t = as_float(t)
+    return t, namespace(t)
+
+
+_PLAIN = (float, int, np.float64)
+
+
+def _quintic_ramp(t, T: float, xp=None):
     """``s = 10 tau^3 - 15 tau^4 + 6 tau^5``, ``tau = clip(t / T, 0, 1)``, with s' and s'' [1/s, 1/s^2]
-    (zero outside (0, T)): a C2 ramp from 0 to 1 that starts and ends at rest."""
-    xp = namespace(t)
+    (zero outside (0, T)): a C2 ramp from 0 to 1 that starts and ends at rest. ``xp``: the
+    namespace of t (default ``namespace(t)``; :class:`_Floats` for a plain number)."""
+    xp = namespace(t) if xp is None else xp
     tau = xp.minimum(xp.maximum(t / T, 0.0), 1.0)
     inside = (t > 0) & (t < T)
-    t2, t3, t4 = tau**2, tau**3, tau**4     # each power once (the rhs evaluates this on every call)
-    s = 10 * t3 - 15 * t4 + 6 * tau**5
+    # each power once (the rhs evaluates this on every call)
+    t2, t3, t4 = xp.pow(tau, 2), xp.pow(tau, 3), xp.pow(tau, 4)
+    s = 10 * t3 - 15 * t4 + 6 * xp.pow(tau, 5)
     ds = xp.where(inside, (30 * t2 - 60 * t3 + 30 * t4) / T, 0.0)
     dds = xp.where(inside, (60 * tau - 180 * t2 + 120 * t3) / T**2, 0.0)
     return s, ds, dds
@@ -214,9 +248,8 @@ class HelixPath(Reference):
                 "has a position, velocity or acceleration that is not finite: the values are out of range")
 
     def evaluate(self, t):
-        t = as_float(t)
-        xp = namespace(t)
-        s, ds, dds = _quintic_ramp(t, float(self.duration))
+        t, xp = _time(t)
+        s, ds, dds = _quintic_ramp(t, float(self.duration), xp)
         cx, cy, z0 = self.center
         R, k = float(self.radius), 2 * np.pi * float(self.turns)
         phi = np.radians(float(self.phase_deg)) + k * s
