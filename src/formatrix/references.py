@@ -9,7 +9,6 @@ every engine evaluates the same definition.
 
 from __future__ import annotations
 
-import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -147,18 +146,15 @@ class PaperPath(Reference):
 
 
 class _Floats(ScalarNamespace):
-    """The namespace of a reference evaluated at one time given as a plain number (what the numpy
-    engine's solver and the fused rhs of large teams pass): Python floats, the same IEEE
+    """:class:`~formatrix._backend.ScalarNamespace` with ``pow``: the namespace of a reference
+    evaluated at one time given as a plain number (what the numpy engine's solver and the fused
+    rhs of large teams pass): Python floats, the same IEEE
     operations as numpy's on one value at a tenth of their per-call cost, and the same values as
     before this namespace, when one time ran through numpy's 0-d arrays and scalars: the ramp's
     powers of a numpy scalar were C's ``pow``, as Python's ``**`` is (numpy's ``power`` on arrays
     differs from it in the last bit for about one number in twenty), a square of a 0-d array
     numpy's own ``x * x``; ``math``'s sine and cosine give numpy's values bit for bit (300,000
     random angles, on the project's machine)."""
-
-    minimum = staticmethod(min)
-    sin = staticmethod(math.sin)
-    cos = staticmethod(math.cos)
 
     @staticmethod
     def pow(x, k):
