@@ -121,6 +121,9 @@ def as_float(x):
     return x
 
 
+_PLAIN_FLOATS = (float, np.float64)
+
+
 def stack(xs, axis: int = -1):
     """``xp.stack(xs, axis)``; for numpy along the last axis by filling one array (small arrays
     are stacked in a third of ``np.stack``'s time, and the laws stack on every evaluation).
@@ -130,8 +133,8 @@ def stack(xs, axis: int = -1):
            [2., 4.]])
     """
     if axis == -1 and _all_numpy(xs):
-        if type(xs[0]) is float and all(type(x) is float for x in xs):     # plain numbers: one small array
-            return np.array(xs)
+        if type(xs[0]) in _PLAIN_FLOATS and all(type(x) in _PLAIN_FLOATS for x in xs):   # numbers: one small array
+            return np.array(xs, dtype=float)
         out = np.empty(np.broadcast(*xs).shape + (len(xs),))
         for i, x in enumerate(xs):
             out[..., i] = x
