@@ -125,12 +125,16 @@ _PLAIN_FLOATS = (float, np.float64)
 
 
 def stack(xs, axis: int = -1):
-    """``xp.stack(xs, axis)``; for numpy along the last axis by filling one array (small arrays
-    are stacked in a third of ``np.stack``'s time, and the laws stack on every evaluation).
+    """``xp.stack(xs, axis)`` of xs broadcast to one shape; for numpy along the last axis by
+    filling one array (small arrays are stacked in a third of ``np.stack``'s time, with no
+    broadcast copies, and the laws stack on every evaluation).
 
     >>> stack([np.array([1.0, 2.0]), np.array([3.0, 4.0])])
     array([[1., 3.],
            [2., 4.]])
+    >>> stack([np.array([1.0, 2.0]), 5.0])
+    array([[1., 5.],
+           [2., 5.]])
     """
     if axis == -1 and _all_numpy(xs):
         if type(xs[0]) in _PLAIN_FLOATS and all(type(x) in _PLAIN_FLOATS for x in xs):   # numbers: one small array
@@ -139,7 +143,40 @@ def stack(xs, axis: int = -1):
         for i, x in enumerate(xs):
             out[..., i] = x
         return out
-    return namespace(*xs).stack(xs, axis=axis)
+    xp = namespace(*xs)
+    shapes = [tuple(getattr(x, "shape", ())) for x in xs]
+    if len(set(shapes)) > 1:
+        shape = np.broadcast_shapes(*shapes)
+        xs = [xp.broadcast_to(xp.asarray(x), shape) for x in xs]
+    return xp.stack(xs, axis=axis)
+
+
+def concat_last(xs):
+    """``xp.concat(xs, axis=-1)`` of arrays (..., k_i) of one leading shape; numpy fills one
+    array part by part (the same values without the concatenation's per-call overhead, which
+    the laws would pay on every evaluation).
+
+    >>> concat_last([np.array([[1.0], [2.0]]), np.array([[3.0, 4.0], [5.0, 6.0]])])
+    array([[1., 3., 4.],
+           [2., 5., 6.]])
+    """
+    if _all_numpy(xs):
+        out = np.empty(tuple(xs[0].shape[:-1]) + (sum(x.shape[-1] for x in xs),))
+        a = 0
+        for x in xs:
+            b = a + x.shape[-1]
+            out[..., a:b] = x
+            a = b
+        return out
+    return namespace(*xs).concat(xs, axis=-1)
+
+
+def reshape(x, shape):
+    """``xp.reshape(x, shape)``; numpy's method (a view where it can be), without the wrapper
+    function's cost, a third of a small law's per-call time."""
+    if type(x) is np.ndarray:
+        return x.reshape(shape)
+    return namespace(x).reshape(x, shape)
 
 
 #: Sums over a last axis up to this long are written out as additions in the JAX branch.

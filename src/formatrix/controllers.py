@@ -27,8 +27,8 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _validate
-from ._backend import (FUSED_PARAMETERS, _all_numpy, agent_order, agent_rows, edge_difference, edge_lists, fused_available,
-                       fused_formation_forces, is_numpy, linear, namespace, pytree, scatter_edges, stack, sum_last,
+from ._backend import (FUSED_PARAMETERS, agent_order, agent_rows, concat_last, edge_difference, edge_lists, fused_available,
+                       fused_formation_forces, is_numpy, linear, namespace, pytree, reshape, scatter_edges, stack, sum_last,
                        uniform_or_array)
 from .couplings import Coupling
 from .exceptions import DegenerateConfigurationError, FormatrixValueError, GraphError, RigidityError
@@ -392,10 +392,7 @@ class LeaderControl:
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
         a, adot, dv, z2 = self.state(positions, velocities)
         at = a_ref - a
-        if type(at) is np.ndarray:      # numpy: the angles wrapped in place (a fresh array), no concatenation
-            at[..., 2:] = wrap_angle(at[..., 2:])
-        else:
-            at = xp.concat([at[..., :2], wrap_angle(at[..., 2:])], axis=-1)
+        at = concat_last([at[..., :2], wrap_angle(at[..., 2:])])
         atdot = a_ref_dot - adot
         w = linear(atdot, self.KPa) + linear(at, self.KIa)
         w2 = w[..., 2] / z2
@@ -423,10 +420,7 @@ class LeaderControl:
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
         a, adot, g = self._state3(positions, velocities)
         at = a_ref - a
-        if type(at) is np.ndarray:      # numpy: the angles wrapped in place (a fresh array), no concatenation
-            at[..., 3:] = wrap_angle(at[..., 3:])
-        else:
-            at = xp.concat([at[..., :3], wrap_angle(at[..., 3:])], axis=-1)
+        at = concat_last([at[..., :3], wrap_angle(at[..., 3:])])
         atdot = a_ref_dot - adot
         w = linear(atdot, self.KPa) + linear(at, self.KIa)
         turn = w[..., 3:4] * g["psi_L"] + w[..., 4:5] * g["theta_L"]
@@ -805,13 +799,8 @@ class PositionControl:
         z = (S[:, 2], p[..., 2], v[..., 2], acc[..., 2]) if d == 3 else (0.0,) * 4
         out = self.target_law(S[:, 0], S[:, 1], z[0], p[..., 0], p[..., 1], z[1], v[..., 0], v[..., 1], z[2],
                               acc[..., 0], acc[..., 1], z[3], c, s, w, al)
-        if _all_numpy(out):
-            # numpy's stack fills one array of the components' common shape: no broadcast copies
-            return stack(out[0:d]), stack(out[3:3 + d]), stack(out[6:6 + d])
-        full = tuple(p.shape[:-2]) + tuple(S.shape)
-        xp = namespace(p, v, acc, c, s, w, al)      # JAX's if the frame's angle is, too
-        rs, vs, accs = ([xp.broadcast_to(xp.asarray(q), full[:-1]) for q in out[3 * i:3 * i + d]] for i in range(3))
-        return stack(rs), stack(vs), stack(accs)
+        # stack broadcasts the components to their common shape (numpy: filled, no broadcast copies)
+        return stack(out[0:d]), stack(out[3:3 + d]), stack(out[6:6 + d])
 
     #: the sliding term's factor from ``sum lambda^2`` on plain values (the fused right-hand side)
     sliding_gain_law = staticmethod(sliding_gain_law)
@@ -896,8 +885,6 @@ class PositionControl:
         rs, vs, acc = self.target(t)
         lead = tuple(positions.shape[:-2])
         k = self.d * self.n
-        # numpy: the reshape method (a view), a third of the function's per-call cost
-        reshape = (lambda a, shape: a.reshape(shape)) if xp is np else xp.reshape
         rt = reshape(rs - positions, lead + (k,))
         rtd = reshape(vs - velocities, lead + (k,))
         if self._Q_kind == "diag":

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _validate
-from ._backend import ScalarNamespace, _all_numpy, as_float, is_numpy, namespace, pytree, stack
+from ._backend import ScalarNamespace, as_float, concat_last, is_numpy, namespace, pytree, stack
 from .exceptions import FormatrixTypeError, FormatrixValueError
 
 __all__ = ["Reference", "ConstantReference", "PaperPath", "HelixPath", "WaypointSpline", "StackedReference"]
@@ -396,26 +396,10 @@ class StackedReference(Reference):
 
     def evaluate(self, t):
         outs = [p.evaluate(t) for p in self.parts]
-        if all(_all_numpy(o) for o in outs):
-            # numpy: each output filled part by part (the rhs evaluates this on every call; the
-            # same values as a concatenation, without its per-call overhead)
-            return tuple(_fill_last([o[i] for o in outs]) for i in range(3))
-        xp = namespace(*outs[0])
-        return tuple(xp.concat([o[i] for o in outs], axis=-1) for i in range(3))
+        return tuple(concat_last([o[i] for o in outs]) for i in range(3))
 
     def params(self) -> dict:
         return {"type": "stacked", "parts": [p.params() for p in self.parts]}
-
-
-def _fill_last(xs):
-    """numpy arrays (..., k_i) of one leading shape joined along their last axis into one array."""
-    out = np.empty(tuple(xs[0].shape[:-1]) + (sum(x.shape[-1] for x in xs),))
-    a = 0
-    for x in xs:
-        b = a + x.shape[-1]
-        out[..., a:b] = x
-        a = b
-    return out
 
 
 def _power_basis(spline):
