@@ -19,7 +19,7 @@ from functools import cached_property
 
 import numpy as np
 
-from ._backend import _all_numpy, is_numpy, namespace, pytree
+from ._backend import concat_last, is_numpy, pytree, reshape
 from .agents import OmniRobot, PointMass, check_plant
 from .diffdrive import DiffDrive
 from .quadrotor import Quadrotor
@@ -101,18 +101,8 @@ class StateLayout:
         blocks = [r, v] + ([phi, w] if self.rigid else []) + ([zt] if self.m_dynamic else [])
         blocks = [np.asarray(b, dtype=float) if isinstance(b, (list, tuple, int, float)) else b for b in blocks]
         lead = tuple(blocks[0].shape[:-2])
-        if _all_numpy(blocks):
-            # numpy: the blocks written into one array (the same values as a concatenation, at a
-            # fraction of its per-call cost: the rhs packs on every evaluation)
-            sizes = [math.prod(b.shape[len(lead):]) for b in blocks]
-            out = np.empty(lead + (sum(sizes),))
-            a = 0
-            for b, k in zip(blocks, sizes):
-                out[..., a:a + k] = b.reshape(lead + (k,))
-                a += k
-            return out
-        xp = namespace(*blocks)
-        return xp.concat([xp.reshape(b, lead + (-1,)) for b in blocks], axis=-1)
+        # concat_last: numpy fills one array (the rhs packs on every evaluation)
+        return concat_last([reshape(b, lead + (-1,)) for b in blocks])
 
     def unpack(self, y):
         """``(r, v, phi, w, zt)``; absent blocks are None. Views into ``y`` (no copies, numpy).
@@ -124,8 +114,6 @@ class StateLayout:
         y : (..., size) array
             A flat state (or a batch).
         """
-        # numpy's reshape method (a view) costs a third of the function
-        reshape = (lambda a, shape: a.reshape(shape)) if is_numpy(y) else namespace(y).reshape
         n, d = self.n, self.d
         k = n * d
         lead = tuple(y.shape[:-1])

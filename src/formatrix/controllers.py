@@ -388,7 +388,6 @@ class LeaderControl:
         """
         if self.third is not None:
             return self._evaluate3(t, positions, velocities)
-        xp = namespace(positions)
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
         a, adot, dv, z2 = self.state(positions, velocities)
         at = a_ref - a
@@ -415,7 +414,6 @@ class LeaderControl:
 
     def _evaluate3(self, t, positions, velocities) -> dict:
         """:meth:`evaluate` in space: ``nu = A^T w`` with ``w = K_Pa at' + K_Ia at`` (6 rows)."""
-        xp = namespace(positions)
         L, j, k = self.leader, self.neighbour, self.third
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
         a, adot, g = self._state3(positions, velocities)
@@ -881,7 +879,6 @@ class PositionControl:
         velocities : (..., n, d) array [m/s]
             Agent velocities.
         """
-        xp = namespace(positions)
         rs, vs, acc = self.target(t)
         lead = tuple(positions.shape[:-2])
         k = self.d * self.n
