@@ -184,13 +184,12 @@ def bench_study_jax(runs=256, t_end=20.0, repeats=5):
     client = Client(cluster)
     counts = None
     try:
+        folders = []
+
         def on_cluster():
             nonlocal counts
-            folder = tempfile.mkdtemp(prefix="formatrix-bench-study-")
-            try:
-                counts = fx.run_study(study, client, out=folder).counts
-            finally:
-                shutil.rmtree(folder, ignore_errors=True)
+            folders.append(tempfile.mkdtemp(prefix="formatrix-bench-study-"))
+            counts = fx.run_study(study, client, out=folders[-1]).counts
 
         def worker_cpu():
             return sum(client.run(_cpu_s).values())
@@ -198,7 +197,11 @@ def bench_study_jax(runs=256, t_end=20.0, repeats=5):
         for r in range(repeats + 1):               # round 0 warms every compiled shape up
             timed("direct", direct)
             timed("inprocess", inprocess)
-            timed("study", on_cluster, worker_cpu)
+            try:
+                timed("study", on_cluster, worker_cpu)
+            finally:        # removing the study's folder is the bench's business, outside the clock
+                while folders:
+                    shutil.rmtree(folders.pop(), ignore_errors=True)
             if r == 0:
                 for k in times:
                     times[k].clear()

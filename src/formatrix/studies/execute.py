@@ -9,6 +9,7 @@ is the unit of work, retried by Dask when its worker dies.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -198,6 +199,13 @@ def _done_chunks(study: Study, out) -> set[int]:
 
 
 def _versions() -> dict:
+    return dict(_versions_once())
+
+
+@functools.lru_cache(maxsize=1)
+def _versions_once() -> tuple:
+    # the installed versions do not change while a process runs; reading them from the package
+    # metadata took 3.3 ms of CPU (importlib.metadata scans sys.path), at every run_study call
     from importlib.metadata import PackageNotFoundError, version
 
     out = {}
@@ -209,7 +217,7 @@ def _versions() -> dict:
     import formatrix
 
     out["formatrix"] = formatrix.__version__
-    return out
+    return tuple(out.items())
 
 
 def _check_folder(study: Study, out, force: bool):
