@@ -62,3 +62,54 @@ def test_one_run_and_unbatched_outputs():
     np.testing.assert_allclose(np.asarray(F(None, jnp.asarray([1.0]), jnp.ones((3, 1)))), 3.0)
     G = batching.batch_last(lambda a, t, y: a * 2.0)
     np.testing.assert_allclose(np.asarray(G(jnp.ones(2), jnp.zeros(4), jnp.zeros((3, 4)))), np.full((2, 4), 2.0))
+
+
+def _edge_law(heads, tails):
+    """A law written edge by edge on static indices, as ``_backend.edge_difference`` writes small
+    graphs (positions (n, 2) in y), with a heading's sine and cosine used by two components."""
+    def f(args, t, y):
+        x = jnp.reshape(y, (-1, 2))
+        z = jnp.stack([x[int(j)] - x[int(i)] for j, i in zip(heads, tails)], axis=-2)   # (m, 2)
+        a = y[0] + t
+        c, s = jnp.cos(a), jnp.sin(a)
+        return jnp.concatenate([jnp.ravel(z * args), (c * y[1] - s * y[2])[None], (s * y[1] + c * y[2])[None]])
+    return f
+
+
+
+def _live(jaxpr):
+    """The equations of a jaxpr that its outputs depend on (what XLA keeps)."""
+    need = {v for v in jaxpr.outvars if not isinstance(v, jax.extend.core.Literal)}
+    live = []
+    for e in reversed(jaxpr.eqns):
+        if any(v in need for v in e.outvars):
+            live.append(e)
+            need.update(v for v in e.invars if not isinstance(v, jax.extend.core.Literal))
+    return live[::-1]
+
+
+@pytest.mark.parametrize("edges", [[(1, 0)], [(1, 0), (2, 1), (3, 2)], [(0, 1), (2, 0), (2, 4), (3, 1), (4, 3), (2, 1)],
+                                   [(4, 0), (4, 0), (3, 0)]])
+def test_stacked_edge_differences_are_one_subtraction_and_exact(edges):
+    """``stack(x[j_k] - x[i_k])`` of static slices is batched as ``stack(x[j_k]) - stack(x[i_k])``:
+    one subtraction instead of m, and bit for bit the plain stack's numbers (vmap's); a sine and a
+    cosine of one value are computed once, in one conditional (same values to rounding)."""
+    heads, tails = np.array(edges).T
+    f = _edge_law(heads, tails)
+    rng = np.random.default_rng(len(edges))
+    N = 3
+    Y = jnp.asarray(rng.standard_normal((10, N)))
+    T = jnp.asarray(rng.standard_normal(N))
+    w = jnp.asarray(rng.uniform(0.5, 2.0, (len(edges), 2)))
+    F = batching.batch_last(f)
+    out = np.asarray(jax.jit(F)(w, T, Y))
+    ref = np.asarray(jax.vmap(lambda t, y: f(w, t, y), in_axes=(0, 1), out_axes=-1)(T, Y))
+    m2 = 2 * len(edges)
+    np.testing.assert_array_equal(out[:m2], ref[:m2])
+    np.testing.assert_allclose(out[m2:], ref[m2:], rtol=1e-15, atol=1e-15)
+    eqns = _live(jax.make_jaxpr(F)(w, T, Y).jaxpr)
+    names = [e.primitive.name for e in eqns]
+    assert names.count("sub") == 2                     # the m differences, and c y1 - s y2
+    (cond,) = [e for e in eqns if e.primitive.name == "cond"]
+    inner = [e.primitive.name for br in cond.params["branches"] for e in br.jaxpr.eqns]
+    assert sorted(inner) == ["cos", "cos", "sin", "sin"] and "sin" not in names and "cos" not in names

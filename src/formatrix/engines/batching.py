@@ -16,6 +16,17 @@ primitive with the runs last (correct for every primitive, only its speed is vma
 The arithmetic is the one-run function's, primitive for primitive, so each run gets what the
 one-run function gives it (to XLA's rounding choices). The laws stay written once, batch-first
 and array-API generic; only the JAX engine's solver uses this.
+
+Two re-emissions shape the program for XLA:CPU without changing the arithmetic (paper-leader's
+batched right-hand side of 64 runs: 29 -> 13 us of CPU per call; the batch 13 % less CPU per run):
+
+* a stack whose operands were all made by one cheap elementwise primitive from rows of one array
+  (a small graph's edge differences ``x[j] - x[i]``, written edge by edge on static slices) is
+  emitted as that primitive on the stacked rows, one fused loop instead of one per edge
+  (:func:`_stack_hoisted`; bit for bit the same numbers);
+* sines and cosines are computed once per value, inside a conditional (:func:`_trig`): XLA fuses
+  an elementwise producer into each loop that reads it and evaluates it there again, which for
+  paper-leader's headings was three times per evaluation.
 """
 
 from __future__ import annotations
@@ -106,9 +117,34 @@ def _interpret(jaxpr, consts, args, N, fallbacks, memo=None):
             outs = [(o, False) for o in outs]
         else:
             outs = _batched(eqn, ins, N, fallbacks, memo)
+            if len(outs) == 1 and outs[0][1] and eqn.primitive.name in _HOISTED | {"slice", "squeeze"}:
+                memo[("made", id(outs[0][0]))] = (outs[0][0], eqn, ins)      # how it was made (:func:`_stack_hoisted`)
         for v, o in zip(eqn.outvars, outs):
             env[v] = o
     return [read(v) for v in jaxpr.outvars]
+
+
+#: Elementwise primitives computed in a loop of their own (:func:`_trig`), not fused into their users.
+MATERIALISED = frozenset({"sin", "cos"})
+
+
+def _trig(name, x, memo):
+    """``sin(x)`` or ``cos(x)`` of a batched array, both computed once per value in a conditional.
+
+    XLA:CPU fuses an elementwise producer into every fused loop that reads it, and into every part
+    of a fused concatenation, and computes it there again for each: in paper-leader's right-hand
+    side each heading's sine and cosine were evaluated three times per run (in the loops of the
+    two acceleration components and of the angular acceleration), a third of the right-hand
+    side's time. A conditional's branch is a computation XLA does not fuse across, so the sine and
+    cosine are computed once into a buffer, and their users read it. Both branches are the same
+    function (the predicate is any value of the data), so the result does not depend on it.
+    """
+    key = ("trig", id(x))
+    if key not in memo:
+        both = lambda v: (lax.sin(v), lax.cos(v))       # noqa: E731
+        memo[key] = (x, lax.cond(jnp.reshape(x, (-1,))[0] > 0, both, both, x))
+    s, c = memo[key][1]
+    return s if name == "sin" else c
 
 
 def _batched(eqn, ins, N, fallbacks, memo):
@@ -116,6 +152,8 @@ def _batched(eqn, ins, N, fallbacks, memo):
     prim, params = eqn.primitive, dict(eqn.params)
     name = prim.name
     xs = [x for x, _ in ins]
+    if name in MATERIALISED and not params.get("accuracy"):
+        return [(_trig(name, xs[0], memo), True)]
     if name in ELEMENTWISE and not prim.multiple_results:
         shape = eqn.outvars[0].aval.shape
         ops = [x if b else _bcast(lax.broadcast_in_dim(jnp.asarray(x), shape, ()) if jnp.ndim(x) == 0 and shape
@@ -127,6 +165,8 @@ def _batched(eqn, ins, N, fallbacks, memo):
                                                             "custom_jvp_call", "custom_vjp_call",
                                                             "custom_vjp_call_jaxpr", "remat", "checkpoint"):
             return _interpret(inner.jaxpr, inner.consts, ins, N, fallbacks, memo)
+    if name == "stack":
+        return [_stack_hoisted(ins, params["axis"], eqn.outvars[0].aval.shape, N, memo)]
     if len(ins) == 1 or name in ("concatenate", "stack"):
         rule = _STRUCTURAL.get(name)
         if rule is not None:
@@ -134,6 +174,84 @@ def _batched(eqn, ins, N, fallbacks, memo):
             return [(rule(ops, params, N), True)]
     fallbacks.add(name)
     return _fallback(eqn, ins)
+
+
+#: Elementwise primitives that :func:`_stack_hoisted` moves after a stack (cheap: no transcendentals).
+_HOISTED = frozenset({"add", "sub", "mul", "neg"})
+
+
+def _stack_hoisted(ins, axis, shape, N, memo):
+    """``stack(ins, axis)`` (one-run output shape ``shape``) as a (value, batched) pair, with the
+    stack moved before the elementwise operations that made its operands.
+
+    A law that writes a short vector component by component, such as the m edge differences
+    ``x[j] - x[i]`` of a small graph as static slices, gives XLA m tiny loops of its own (18 loops of
+    2 x 64 numbers for paper-leader's positions and velocities, each a kernel launch) and a
+    concatenation. When every operand of the stack was made by the same cheap elementwise
+    primitive (:data:`_HOISTED`, same parameters), the primitive is applied once to the stacked
+    operands instead: ``stack(x[j_k] - x[i_k]) = stack(x[j_k]) - stack(x[i_k])``, and a stack of
+    single-index slices of one array is that array's rows in one concatenation of slices. The
+    arithmetic is the same, element by element (the same operations on the same numbers), so the
+    result is bit for bit that of the plain stack."""
+    axis = axis % len(shape)
+    made = [memo.get(("made", id(x))) if b else None for x, b in ins]
+    rows = _rows_of(made, memo)
+    if rows is not None:
+        X, a, idx = rows
+        if idx == list(range(idx[0], idx[0] + len(idx))):
+            out = lax.slice_in_dim(X, idx[0], idx[0] + len(idx), axis=a)
+        else:
+            out = lax.concatenate([lax.slice_in_dim(X, k, k + 1, axis=a) for k in idx], a)
+        if a != axis:
+            out = jnp.moveaxis(out, a, axis)
+        return out, True
+    if all(m is not None for m in made):
+        eqns = [m[1] for m in made]
+        e0 = eqns[0]
+        one = e0.outvars[0].aval.shape
+        if (e0.primitive.name in _HOISTED and all(e.primitive is e0.primitive and e.params == e0.params for e in eqns)
+                and all(e.outvars[0].aval.shape == one for e in eqns)
+                and all(len(e.invars) == len(e0.invars) for e in eqns)):
+            cols = []
+            for j in range(len(e0.invars)):
+                col = [m[2][j] for m in made]
+                if any(b for _, b in col):
+                    leaf = _rows_of([memo.get(("made", id(x))) if b else None for x, b in col], memo)
+                    if leaf is None or any(e.invars[j].aval.shape != one for e in eqns):
+                        break
+                    cols.append((_stack_hoisted(col, axis, shape, N, memo)[0], True))
+                else:
+                    cols.append((jnp.stack([jnp.broadcast_to(jnp.asarray(x), one) for x, _ in col], axis=axis), False))
+            else:
+                ops = [x if b else _bcast(x, N, memo) for x, b in cols]
+                return e0.primitive.bind(*ops, **e0.params), True
+    ops = [x if b else _bcast(x, N) for x, b in ins]
+    return lax.stack_p.bind(*ops, axis=axis), True
+
+
+def _rows_of(made, memo):
+    """``(X, a, [k...])`` when every stacked operand is ``X[..., k, ...]`` (a slice of one index along
+    axis a of one batched array X, that axis squeezed), else None."""
+    leaves = []
+    for m in made:
+        if m is None or m[1].primitive.name != "squeeze" or len(m[1].params["dimensions"]) != 1:
+            return None
+        (x, b), = m[2]
+        sl = ("made", id(x))
+        if not b or sl not in memo or memo[sl][1].primitive.name != "slice":
+            return None
+        _, seq, (src,) = memo[sl]
+        a = m[1].params["dimensions"][0]
+        start, limit, strides = seq.params["start_indices"], seq.params["limit_indices"], seq.params.get("strides")
+        full = [d for d in range(len(start)) if d != a]
+        shape = src[0].shape
+        if (strides not in (None, (1,) * len(start))) or limit[a] - start[a] != 1 or not src[1] \
+                or any(start[d] != 0 or limit[d] != shape[d] for d in full):
+            return None
+        leaves.append((src[0], a, start[a]))
+    if not leaves or any(X is not leaves[0][0] or a != leaves[0][1] for X, a, _ in leaves):
+        return None
+    return leaves[0][0], leaves[0][1], [k for _, _, k in leaves]
 
 
 def _fallback(eqn, ins):
