@@ -75,7 +75,8 @@ def batch_last(f):
         closed = cache[key]
         t = jnp.broadcast_to(jnp.asarray(t, Y.dtype), (N,))
         vals = [(x, False) for x in leaves] + [(t, True), (Y, True)]
-        (out,) = _interpret(closed.jaxpr, closed.consts, vals, N, fallbacks)
+        memo = {"pred": t[0] > 0}       # the conditionals' predicate (:func:`_trig`): any value will do
+        (out,) = _interpret(closed.jaxpr, closed.consts, vals, N, fallbacks, memo)
         x, batched = out
         return x if batched else _bcast(x, N)
 
@@ -137,12 +138,13 @@ def _trig(name, x, memo):
     two acceleration components and of the angular acceleration), a third of the right-hand
     side's time. A conditional's branch is a computation XLA does not fuse across, so the sine and
     cosine are computed once into a buffer, and their users read it. Both branches are the same
-    function (the predicate is any value of the data), so the result does not depend on it.
+    function (the predicate is any value of the data, one per call), so the result does not depend on it.
     """
     key = ("trig", id(x))
     if key not in memo:
         both = lambda v: (lax.sin(v), lax.cos(v))       # noqa: E731
-        memo[key] = (x, lax.cond(jnp.reshape(x, (-1,))[0] > 0, both, both, x))
+        pred = memo["pred"] if "pred" in memo else jnp.reshape(x, (-1,))[0] > 0
+        memo[key] = (x, lax.cond(pred, both, both, x))
     s, c = memo[key][1]
     return s if name == "sin" else c
 
