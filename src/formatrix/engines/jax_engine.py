@@ -217,8 +217,8 @@ SINGLE_STATE = 4096
 UNROLLED_BATCH_RUNS = 16384
 #: Runs stepping at once per device in a batch without trajectories (a work queue refills a slot when its run
 #: stops: ``dop853.program(slots=)``), and the runs per compiled call then (``chunk``'s default).
-#: Fewer slots keep the 16 stages in the core's L2 cache: 2,048 paper-leader runs took 4.1-4.3 ms of
-#: CPU per run with 64 slots, 4.3-4.5 with 96, 4.8 with 128, 6.0 with 256 (loaded 2-core machine).
+#: Fewer slots keep the 16 stages in the core's L2 cache: 1,024 paper-leader runs took 3.70 ms of CPU
+#: per run with 48 slots, 3.68 with 64, 3.74 with 96, 5.2-5.4 with 128 (loaded 2-core machine, session 8).
 SLOTS = 64
 QUEUE_CHUNK = 16384
 
