@@ -8,21 +8,34 @@ tested on real results in a few seconds.
 
 from __future__ import annotations
 
+import functools
 import os
 
 #: The suite compiles about 200 different JAX programs (one per model structure and engine mode
-#: that some test checks), a quarter of its CPU time. XLA's CPU backend compiles them with LLVM's
-#: cheaper passes (no change to the floating-point semantics: no fast-math; every test that
-#: compares the JAX engine with numpy or scipy checks that): 20 % less CPU for the JAX-heavy files
-#: (test_dop853, test_batch, test_engines, test_batching, test_ground: 133 CPU-s against 167, run
-#: side by side on the shared 2-core machine, the same 87 tests passing; test_dop853, test_batching
-#: and test_batch on the idle machine: 93 against 119). Most of it is the optimisation level
-#: (paper-leader's single-run program, idle, compiled and run: 7.6-7.7 CPU-s with XLA's defaults,
-#: 5.2-6.8 with level 0 alone, 5.6-5.9 with both flags). The whole suite, this and main run at
-#: once: 479 CPU-s in the tests against 530. Only for the tests, and set before JAX starts its backend; an XLA_FLAGS already set (``XLA_FLAGS= make test``: XLA's
-#: defaults, as users get them) is left as it is. Subprocesses the tests start inherit it.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+#: that some test checks), a quarter of its CPU time. XLA's CPU backend compiles them here with
+#: optimisation level 1, LLVM's cheaper passes and its older (elemental) loop emitters instead of the
+#: MLIR fusion emitters. No change to the floating-point semantics (no fast-math); every test that
+#: compares the JAX engine with numpy or scipy checks that, and the DOP853 loop's runs stay bit for
+#: bit independent of the batch width (test_dop853's work-queue test, atol 1e-12: the cheaper
+#: ``--xla_backend_optimization_level=0`` with the older emitters breaks that, 2e-8 apart, so it is
+#: not used). Compile CPU, alternated 3 times in fresh processes, session 8: two Van der Pol DOP853
+#: loops (lock-step and work queue) 2.55-2.71 s against 3.07-3.70 with session 7's flags (level 0 and
+#: the cheaper LLVM passes), paper-leader's single-run program and run 1.26-1.34 s against 1.87-2.03
+#: (its result then equals the one with XLA's defaults, -10.602818687744334 summed, where session 7's
+#: flags gave ...831). Only for the tests, and set before JAX starts its backend; an XLA_FLAGS
+#: already set (``XLA_FLAGS= make test``: XLA's defaults, as users get them) is left as it is.
+#: Subprocesses the tests start inherit it.
+TEST_XLA_FLAGS = ("--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true "
+                  "--xla_cpu_use_fusion_emitters=false")
 os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
+#: Every compiled program goes to the persistent compilation cache (jax_engine keeps only those that took
+#: over 1 s to compile unless this is set): a second `make test` on the machine (the cache is
+#: ``~/.cache/formatrix/jax`` unless $FORMATRIX_JAX_CACHE moves it) loads them all instead of compiling
+#: again, including the many that compile in under a second with the flags above. test_dop853.py twice
+#: on one fresh cache, loaded machine: 27.5 CPU-s, then 10.9 (the threshold at 1 s: 28.7, then 11.2,
+#: 18 of its 25 programs written, a loaded machine's compiles taking over 1 s of wall time); writing
+#: the small programs costs nothing measurable in the first run.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -69,30 +82,37 @@ def paper_problem(name: str, *, t_end: float = SHORT_T_END, snapshot_times=()) -
                    snapshot_times=tuple(snapshot_times), name=name, config=config)
 
 
+#: Snapshot times of the short runs: paper-leader keeps the paper's default (only 2.5 s lies inside
+#: 3 s); the position runs ask for snapshots at 1, 2.5 and 4 s (4 s lies outside).
+SHORT_SNAPSHOTS = {"paper-leader": (), "paper-position": (1.0, 2.5, 4.0), "paper-position-no-omega": (1.0, 2.5, 4.0)}
+
+
+@functools.cache
+def short_paper_result(name: str):
+    """The 3 s run of the paper scenario ``name``, run once per process at its first use (a worker
+    whose tests need only paper-leader's, test_architecture.py's, does not run the other two)."""
+    return simulate(paper_problem(name, snapshot_times=SHORT_SNAPSHOTS[name]))
+
+
 @pytest.fixture(scope="session")
 def short_paper_results():
-    """``{name: Result}`` of 3 s runs of the paper's three scenarios.
-
-    paper-leader keeps the paper's default snapshot times (only 2.5 s lies inside 3 s);
-    the position runs ask for snapshots at 1, 2.5 and 4 s (4 s lies outside).
-    """
-    snaps = {"paper-leader": (), "paper-position": (1.0, 2.5, 4.0), "paper-position-no-omega": (1.0, 2.5, 4.0)}
-    return {name: simulate(paper_problem(name, snapshot_times=s)) for name, s in snaps.items()}
+    """``{name: Result}`` of 3 s runs of the paper's three scenarios (:data:`SHORT_SNAPSHOTS`)."""
+    return {name: short_paper_result(name) for name in SHORT_SNAPSHOTS}
 
 
 @pytest.fixture(scope="session")
-def leader_result(short_paper_results):
-    return short_paper_results["paper-leader"]
+def leader_result():
+    return short_paper_result("paper-leader")
 
 
 @pytest.fixture(scope="session")
-def position_result(short_paper_results):
-    return short_paper_results["paper-position"]
+def position_result():
+    return short_paper_result("paper-position")
 
 
 @pytest.fixture(scope="session")
-def no_omega_result(short_paper_results):
-    return short_paper_results["paper-position-no-omega"]
+def no_omega_result():
+    return short_paper_result("paper-position-no-omega")
 
 
 #: The test files that take the most CPU time, heaviest first (own + child CPU per file, measured

@@ -317,14 +317,17 @@ def test_compiled_programs_persist_between_processes(tmp_path):
     import subprocess
     import sys
 
+    # the cache keeps programs that took over jax_engine's 1 s to compile; the subprocess lowers that
+    # threshold to 0 after the import, so that the program is written whatever the machine's speed (with
+    # the suite's cheaper XLA passes, conftest.TEST_XLA_FLAGS: the compile costs half as much CPU as with
+    # XLA's defaults, and its time no longer decides whether the folder fills)
     code = ("import formatrix as fx; from formatrix.engines import jax_engine as je; import jax; "
             "print(je.compilation_cache_dir(), jax.config.jax_compilation_cache_dir); "
+            "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0); "
             "sc = fx.load_scenario('paper-leader', overrides={'simulation': {'t_end': 0.5}}); "
             "print(fx.simulate(sc, engine='jax').status)")
     cache = tmp_path / "jaxcache"
-    # compiled as users' programs are: the suite's cheaper XLA passes (conftest.TEST_XLA_FLAGS) could bring
-    # the compile under the cache's 1 s threshold on a fast machine
-    env = {**{k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}, "FORMATRIX_JAX_CACHE": str(cache)}
+    env = {**os.environ, "FORMATRIX_JAX_CACHE": str(cache)}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split()[:2] == [str(cache), str(cache)] and out.stdout.split()[-1] == "success"

@@ -75,9 +75,11 @@ if _CACHE is not None:
         _CACHE = None
 if _CACHE is not None and jax.config.jax_compilation_cache_dir is None:
     # JAX's persistent compilation cache (keyed by the program and the compile options); only
-    # programs that took over a second to compile are written
+    # programs that took over a second to compile are written, unless JAX's own setting
+    # $JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS says otherwise (the test suite: 0, every program)
     jax.config.update("jax_compilation_cache_dir", _CACHE)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def _cpu_devices_wanted() -> int:
