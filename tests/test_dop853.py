@@ -11,6 +11,8 @@ accepted by one and rejected by the other: with atol = 1e-12 and state component
 exactly 0 (both orbits), that happens once in the first steps and the counts differ by one
 accepted and three rejected steps, the trajectories by 1e-9."""
 
+import functools
+
 import numpy as np
 import pytest
 import scipy.integrate as si
@@ -62,6 +64,38 @@ def _host_field(f):
     return lambda args, t, y: f(t, y, np)
 
 
+#: What several tests below share, so that each compiled program is compiled once for the file (every
+#: program here costs 1-2 s of CPU to compile, far more than it takes to run): the Van der Pol field,
+#: an event (x < -1.5), 12 starts (runs stopped by the event at a sample, at a step end, and runs that
+#: reach t_end = 3 s) and a grid of 61 samples. The programs depend on the shapes (runs, samples), not
+#: on the values, so a test with other starts of the same number reuses them.
+VDP = _field(van_der_pol)
+
+
+def VDP_EVENT(args, Y):
+    return Y[..., 0] + 1.5
+
+
+_rng = np.random.default_rng(3)
+VDP_STARTS = np.column_stack([_rng.uniform(-2.5, 2.5, 12), _rng.uniform(-3.0, 3.0, 12)])
+VDP_GRID = np.linspace(0.0, 3.0, 61)
+VDP_T_END = 3.0
+
+
+@functools.cache
+def _program(mode, event=True, rolled=True, observe=None, slots=None):
+    """The compiled loop of the shared Van der Pol field (``event``: the shared event)."""
+    return jax.jit(dop853.program(VDP, VDP_EVENT if event else None, mode, rolled, observe=observe, slots=slots))
+
+
+@functools.cache
+def _lock_step_full():
+    """The shared starts in one lock-step batch, mode "full" (the reference of two tests)."""
+    _, _, _, rtol, atol = PROBLEMS["van-der-pol"]
+    c = _program("full")(None, jnp.asarray(VDP_STARTS), jnp.asarray(VDP_GRID), VDP_T_END, rtol, atol)
+    return jax.tree_util.tree_map(np.asarray, c)
+
+
 def _scipy(f, y0, t_end, rtol, atol, grid):
     solver = si.DOP853(lambda t, y: f(t, y, np), 0.0, np.array(y0), t_end, rtol=rtol, atol=atol)
     accepted, dense = 0, []
@@ -95,19 +129,27 @@ def test_dop853_takes_scipys_steps(name, rolled):
 
 
 def test_dop853_event_stops_at_the_first_zero():
-    """An event function stops a run at the step holding its first zero (x of Van der Pol < 0)."""
-    f, starts, t_end, rtol, atol = PROBLEMS["van-der-pol"]
-    grid = np.linspace(0.0, t_end, 201)
-    run = jax.jit(dop853.program(_field(f), lambda args, Y: Y[..., 0], "summary"))
-    c = jax.tree_util.tree_map(np.asarray, run(None, jnp.asarray([[2.0, 0.0]]), jnp.asarray(grid), t_end, rtol, atol))
+    """An event function stops a run at the step holding its first zero (x of Van der Pol from
+    (2, 0) < -1.5, at 2.77 s), the shared starts' program in mode "summary" (the other runs of the
+    batch are those of the work-queue test)."""
+    f, _, _, rtol, atol = PROBLEMS["van-der-pol"]
+    starts = VDP_STARTS.copy()
+    starts[0] = [2.0, 0.0]
+    run = _program("summary")
+    c = jax.tree_util.tree_map(np.asarray, run(None, jnp.asarray(starts), jnp.asarray(VDP_GRID), VDP_T_END, rtol,
+                                               atol))
     assert int(c["status"][0]) == dop853.EVENT
     sol = dop853.dense_output(float(c["hit_t"][0]), float(c["hit_h"][0]), c["hit_y"][0], c["hit_F"][:, 0])
     from scipy.optimize import brentq
 
-    t0 = brentq(lambda t: sol(t)[0], float(c["hit_a"][0]), float(c["hit_b"][0]), xtol=1e-12)
-    ref = si.solve_ivp(lambda t, y: f(t, y, np), (0, t_end), [2.0, 0.0], method="DOP853", rtol=rtol, atol=atol,
-                       events=lambda t, y: y[0])
+    t0 = brentq(lambda t: sol(t)[0] + 1.5, float(c["hit_a"][0]), float(c["hit_b"][0]), xtol=1e-12)
+    ref = si.solve_ivp(lambda t, y: f(t, y, np), (0, VDP_T_END), [2.0, 0.0], method="DOP853", rtol=rtol, atol=atol,
+                       events=lambda t, y: y[0] + 1.5)
     assert abs(t0 - ref.t_events[0][0]) < 1e-7
+
+
+def _xv(args, t, y):
+    return y[:1] * y[1:]                                                            # x v
 
 
 @pytest.mark.parametrize("mode", ["summary", "observe", "full"])
@@ -115,16 +157,14 @@ def test_dop853_work_queue_gives_every_run_its_own_result(mode):
     """With ``slots`` fewer than the runs, a run that stops hands its slot to the next one waiting:
     every run ends as in one lock-step batch (status, steps, state, event bracket, samples), runs
     stopped early by the event (x < -1.5 before t_end = 3) and runs that reach t_end alike."""
-    f, _, t_end, rtol, atol = PROBLEMS["van-der-pol"]
-    rng = np.random.default_rng(7)
-    starts = np.column_stack([rng.uniform(-2.5, 2.5, 11), rng.uniform(-3.0, 3.0, 11)])
-    grid = np.linspace(0.0, 3.0, 25)
-    event = lambda args, Y: Y[..., 0] + 1.5                                       # noqa: E731
+    _, _, _, rtol, atol = PROBLEMS["van-der-pol"]
     out = {}
     for slots in (None, 3):
-        observe = (lambda args, t, y: y[:1] * y[1:]) if mode == "observe" else None         # x v
-        run = jax.jit(dop853.program(_field(f), event, mode, observe=observe, slots=slots))
-        c = run(None, jnp.asarray(starts), jnp.asarray(grid), 3.0, rtol, atol)
+        if mode == "full" and slots is None:
+            out[slots] = _lock_step_full()
+            continue
+        run = _program(mode, observe=_xv if mode == "observe" else None, slots=slots)
+        c = run(None, jnp.asarray(VDP_STARTS), jnp.asarray(VDP_GRID), VDP_T_END, rtol, atol)
         out[slots] = jax.tree_util.tree_map(np.asarray, c)
     lock, queued = out[None], out[3]
     assert set(lock["status"]) == {dop853.DONE, dop853.EVENT}                     # both kinds of ending
@@ -168,16 +208,12 @@ def test_single_run_loop_is_the_batched_loop(monkeypatch, host_first_step):
     after it dropped), at a step end, and runs that reach t_end (to rounding: the stage sums are
     added in another order); without an event, scipy's steps and samples. With ``host_fun`` the
     first step is scipy's, on the host."""
-    f, _, t_end, rtol, atol = PROBLEMS["van-der-pol"]
-    rng = np.random.default_rng(3)
-    starts = np.column_stack([rng.uniform(-2.5, 2.5, 12), rng.uniform(-3.0, 3.0, 12)])
-    grid = np.linspace(0.0, 3.0, 61)
-    event = lambda args, Y: Y[..., 0] + 1.5                                       # noqa: E731
-    ref = jax.tree_util.tree_map(np.asarray, jax.jit(dop853.program(_field(f), event, "full"))(
-        None, jnp.asarray(starts), jnp.asarray(grid), 3.0, rtol, atol))
+    f, _, _, rtol, atol = PROBLEMS["van-der-pol"]
+    starts, grid = VDP_STARTS, VDP_GRID
+    ref = _lock_step_full()
     monkeypatch.setattr(dop853, "HOST_SAMPLES", 2)
     host = _host_field(f) if host_first_step else None
-    one = dop853.single(_field(f), event, chunk=3, host_fun=host)
+    one = dop853.single(VDP, VDP_EVENT, chunk=3, host_fun=host)
     kinds = set()
     for k, y0 in enumerate(starts):
         c = one.run(None, y0[None], grid, 3.0, rtol, atol)
@@ -197,7 +233,7 @@ def test_single_run_loop_is_the_batched_loop(monkeypatch, host_first_step):
     assert kinds == {"sample", "step end", "t_end"}
     # without an event: scipy's steps and samples
     solver, accepted, dense = _scipy(f, starts[0], 3.0, rtol, atol, grid)
-    c = dop853.single(_field(f), None, chunk=3, host_fun=host).run(None, starts[:1], grid, 3.0, rtol, atol)
+    c = dop853.single(VDP, None, chunk=3, host_fun=host).run(None, starts[:1], grid, 3.0, rtol, atol)
     assert int(c["status"][0]) == dop853.DONE and int(c["nacc"][0]) == accepted
     assert dop853.nfev(accepted, int(c["natt"][0])) == solver.nfev
     np.testing.assert_allclose(c["out"][1:, 0], dense, rtol=0, atol=1e-11)
