@@ -114,7 +114,8 @@ def _example_code():
 def test_worked_example_adds_a_coupling_in_one_file(leader_result):
     """docs/architecture.md's new coupling: one class, run by the numpy engine and, with the
     extra, the JAX engine, which agree; its force is the derivative of its energy; the run is
-    not the paper's (``leader_result``: the barrier springs, the session's shared 3 s run)."""
+    not the paper's (``leader_result``: the barrier springs, the session's shared 3 s run; the example
+    runs the same 3 s, all that this comparison reads)."""
     pytest.importorskip("jax")
     ns = {}
     exec(compile(_example_code(), "docs/architecture.md", "exec"), ns)
