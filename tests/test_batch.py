@@ -25,11 +25,18 @@ def _perturbed(sc, N, seed=3):
             "velocities": ini.velocities + 0.1 * rng.standard_normal((N, 6, 2))}
 
 
-def test_numpy_batch_summaries_match_single_runs():
+@pytest.fixture(scope="module")
+def numpy_batch():
+    """The numpy loop over 6 perturbed starts (run 5 has two agents meeting at 2.53 s), with the
+    trajectories: checked against single runs, and the reference of the JAX batch."""
     sc = _scenario()
-    ics = _perturbed(sc, 3)
-    out = fx.simulate_batch(sc, ics, t_end=T_END, full_results=True)
-    assert len(out) == 3 and out.engine == "numpy"
+    ics = _perturbed(sc, 6)
+    return sc, ics, fx.simulate_batch(sc, ics, t_end=T_END, full_results=True)
+
+
+def test_numpy_batch_summaries_match_single_runs(numpy_batch):
+    sc, ics, out = numpy_batch
+    assert len(out) == 6 and out.engine == "numpy"
     for q in range(3):
         ini = dataclasses.replace(sc.problem.initial, positions=ics["positions"][q], velocities=ics["velocities"][q])
         one = fx.simulate(dataclasses.replace(sc.problem, initial=ini, t_end=T_END))
@@ -69,16 +76,14 @@ def test_batch_rejects_unknown_keys_and_engines():
         fx.simulate_batch(sc, 3)
 
 
-def test_jax_batch_equals_numpy_loop(monkeypatch):
+def test_jax_batch_equals_numpy_loop(monkeypatch, numpy_batch):
     """The JAX batch, with the trajectories (lock-step) and as summaries through the work queue
     (one slot per device here: each run steps in a slot freed by the one before), is the numpy loop."""
     pytest.importorskip("jax")
     pytest.importorskip("diffrax")
     from formatrix.engines import jax_engine
 
-    sc = _scenario()
-    ics = _perturbed(sc, 6)            # run 5 has two agents meeting at 2.53 s
-    a = fx.simulate_batch(sc, ics, t_end=T_END)
+    sc, ics, a = numpy_batch           # run 5 has two agents meeting at 2.53 s
     b = fx.simulate_batch(sc, ics, t_end=T_END, engine="jax", full_results=True)
     monkeypatch.setattr(jax_engine, "SLOTS", 1)
     q = fx.simulate_batch(sc, ics, t_end=T_END, engine="jax")
