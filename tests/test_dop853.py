@@ -175,6 +175,19 @@ def test_dop853_work_queue_gives_every_run_its_own_result(mode):
         np.testing.assert_allclose(queued[key], lock[key], rtol=0, atol=1e-12, err_msg=key)
 
 
+def test_dop853_observe_mode_steps_the_runs_of_the_summary_mode():
+    """The observation comes after the stage loop, which is the summary mode's own: the observed
+    runs are the summary runs bit for bit (statuses, steps, states, event values), so a study's
+    table holds the runs that ``simulate_batch`` gives."""
+    _, _, _, rtol, atol = PROBLEMS["van-der-pol"]
+    args = (None, jnp.asarray(VDP_STARTS), jnp.asarray(VDP_GRID), VDP_T_END, rtol, atol)
+    summary = jax.tree_util.tree_map(np.asarray, _program("summary", slots=3)(*args))
+    observed = jax.tree_util.tree_map(np.asarray, _program("observe", observe=_xv, slots=3)(*args))
+    assert set(summary["status"]) == {dop853.DONE, dop853.EVENT}
+    for key in sorted(summary):
+        np.testing.assert_array_equal(observed[key], summary[key], err_msg=key)
+
+
 @pytest.mark.parametrize("rolled", [True, False])
 def test_dop853_observe_mode_reduces_over_the_accepted_step_points(rolled):
     """``observe`` is reduced over t = 0 and every accepted step's end, the points scipy's DOP853

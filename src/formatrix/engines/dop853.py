@@ -193,12 +193,12 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int
     event): ``carry["obs_max"]`` (N, k) the largest value of each (NaN ignored),
     ``carry["obs_after"]`` (N, k) the time of the point after the last one at which it was
     reached (NaN while that is the latest point), ``carry["obs_last"]`` (N, k) its value at the
-    last point: what a study needs of each run without its trajectory. The step end is where
-    the loop evaluates the vector field anyway (stage 12, f(t + h, y_new), the next step's
-    first stage): ``observe`` is traced beside it in one branch, so XLA shares their common part
-    (a controller's commands) and the observation costs a few reductions per step. (Observing
-    at every output sample instead cost 20-37 % of the loop: the observer ran once per sample
-    per run, outside the vector field.) With an
+    last point: what a study needs of each run without its trajectory. The observation is
+    evaluated once per step, at its end (t + h, y_new), after the stage loop, which is then the
+    summary mode's own: the runs are bit for bit those of "summary". (Measured on paper-leader,
+    256 runs of 20 s, idle 2-core machine: +8.4 % CPU over "summary", against +22.0 % with the
+    observer traced beside stage 12 in a conditional branch of the stage loop, the form before;
+    observing at every output sample cost 20-37 % of the loop.) With an
     ``event``, it is tested at the samples and the step ends, and the step holding its first zero
     is kept (``hit_*``: times, state and dense-output coefficients) for an exact root search on
     the host.
@@ -273,21 +273,12 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int
                     return KA.at[st].set(fun(args, t + C[st] * h, y + _stage_sum(st, KA) * hc))
 
                 KA0 = jnp.zeros((_N_EXTENDED,) + y.shape).at[0].set(f)
-                if mode == "observe":
-                    # stage 12 is f(t + h, y_new): there the observation of the step end comes
-                    # with the vector field (a branch of its own, so the other stages skip it)
-                    def stage_observed(st, carry):
-                        KA, ob = carry
-                        tt, yy = t + C[st] * h, y + _stage_sum(st, KA) * hc
-                        dy, ob = jax.lax.cond(st == _NS, lambda: fun_observed(args, tt, yy),
-                                              lambda: (fun(args, tt, yy), ob))
-                        return KA.at[st].set(dy), ob
-
-                    KA, ob_end = jax.lax.fori_loop(1, _N_EXTENDED, stage_observed, (KA0, jnp.zeros_like(c["obs_last"])))
-                else:
-                    KA = jax.lax.fori_loop(1, _N_EXTENDED, stage, KA0)
+                KA = jax.lax.fori_loop(1, _N_EXTENDED, stage, KA0)
                 K = [KA[j] for j in range(_N_EXTENDED)]
                 y_new = y + _combine(K, _A[_NS]) * hc
+                if mode == "observe":
+                    # the step end's observation after the stage loop (see the docstring)
+                    ob_end = observe(args, t + h, y_new)
             else:
                 # every stage written out (XLA fuses across stages; the sums skip the tableau's zeros)
                 K = [f]
