@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +21,9 @@ from .exceptions import FormatrixError, FormatrixTypeError, FormatrixValueError
 from .simulation import ENGINES, InitialState, Problem, Result, resolve_problem
 from .simulation.solvers import simulate as simulate_numpy
 from .simulation.stiffness import resolve_method
+
+if TYPE_CHECKING:              # imported where first used: its import costs every process 0.2-0.5 s
+    import xarray as xr
 
 __all__ = ["simulate_batch", "BatchResult"]
 

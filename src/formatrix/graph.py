@@ -11,12 +11,16 @@ Conventions (written once, used everywhere; see ``docs/conventions.md``):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from .exceptions import FormatrixTypeError, FormatrixValueError, GraphError
+
+if TYPE_CHECKING:              # imported where first used: its import costs every process 0.2-0.5 s
+    import networkx as nx
 
 __all__ = [
     "remap_edge_values",

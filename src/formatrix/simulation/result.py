@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -12,6 +13,9 @@ from ..closedloop import ClosedLoop
 from ..exceptions import FormatrixError, FormatrixValueError
 from .events import _VECTOR_PAIRS, _near_miss_events, _pair_minima, _pair_table, agent_labels
 from .problem import Problem
+
+if TYPE_CHECKING:              # imported where first used: its import costs every process 0.2-0.5 s
+    import xarray as xr
 
 __all__ = ["Result"]
 
