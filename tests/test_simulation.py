@@ -43,6 +43,23 @@ def point_leader_run():
     return fx.simulate(fx.Problem(closed_loop=_leader_loop(pm), initial=_initial(False), t_end=10.0, solver=FAST))
 
 
+def test_cos_sin_of_a_team_is_each_offsets_own_cos_and_sin():
+    """``_backend.cos_sin`` evaluates every offset of an array of headings in one numpy call: the
+    values are those of ``cos(phi + o)``, ``sin(phi + o)`` offset by offset, bit for bit (what the
+    omni plant's G and G^-1 read), for a team and a batch of teams, over many turns."""
+    from formatrix._backend import cos_sin
+
+    rng = np.random.default_rng(12)
+    offsets = (np.pi / 3, 0.0, -np.pi / 3, np.pi / 6, np.pi)
+    for phi in (rng.uniform(-60.0, 60.0, 6), rng.uniform(-1e3, 1e3, (50, 7)), np.array([0.0, np.pi, -np.pi / 3])):
+        got = cos_sin(phi, offsets)
+        assert len(got) == len(offsets)
+        for (c, s), o in zip(got, offsets):
+            assert c.shape == phi.shape and np.array_equal(c, np.cos(phi + o)) and np.array_equal(s, np.sin(phi + o))
+    c, s = cos_sin(np.float64(0.25), (0.0,))[0]          # one heading: numpy scalars, as before
+    assert c == np.cos(0.25) and s == np.sin(0.25) and np.ndim(c) == 0
+
+
 def test_inverse_dynamics_equals_point_mass(rigid_leader_run, point_leader_run):
     """tau = G^-1 (u_r + u_phi + C qdot) cancels the base dynamics exactly: same r(t) as point masses."""
     rigid, point = rigid_leader_run, point_leader_run
