@@ -237,7 +237,9 @@ def test_new_writes_a_commented_scenario_that_runs(tmp_path, capsys):
     sc = fx.load_scenario(f)
     assert sc.graph.n == 4 and sc.graph.names == ("A", "B", "C", "D")
     out = tmp_path / "run"
-    assert main(["--quiet", "run", str(f), "--out", str(out), "--t-end", "2", "--no-animation"]) == 0
+    # no figures: what is checked is that the template runs (the figures of a run: the tests above)
+    assert main(["--quiet", "run", str(f), "--out", str(out), "--t-end", "2", "--no-animation",
+                 "--set", "outputs.figures=false"]) == 0
     assert fx.Result.load(out / "result.nc").success
     # never overwrites without --force (exit 2, the file unchanged)
     f.write_text("# mine\n" + text)
