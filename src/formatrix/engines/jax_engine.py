@@ -95,9 +95,7 @@ try:  # one CPU device per core (only possible before JAX initialises its backen
 except RuntimeError:  # JAX already started: keep its devices
     pass
 
-import diffrax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import optimistix as optx  # noqa: E402
 
 from .. import _backend  # noqa: E402
 from ..exceptions import FormatrixValueError  # noqa: E402
@@ -112,10 +110,13 @@ __all__ = ["simulate", "simulate_many", "compile_time", "vector_field", "EVENT_A
 
 #: Up to this many agents a run stops exactly where two agents meet (all pairs in the compiled loop).
 EVENT_AGENTS = 256
-#: diffrax solvers by name; "DOP853" is the DOP853 loop of :mod:`formatrix.engines.dop853`; "Kvaerno5" is
-#: implicit (ESDIRK, order 5: stiff teams; what method "auto" takes for them on this engine).
-SOLVERS = {"Dopri8": diffrax.Dopri8, "DOP853": diffrax.Dopri8, "Tsit5": diffrax.Tsit5, "RK45": diffrax.Dopri5,
-           "Dopri5": diffrax.Dopri5, "Kvaerno5": diffrax.Kvaerno5}
+#: The methods by name, each with the name of its diffrax solver class; "DOP853" is the DOP853 loop of
+#: :mod:`formatrix.engines.dop853` (no diffrax); "Kvaerno5" is implicit (ESDIRK, order 5: stiff teams; what
+#: method "auto" takes for them on this engine). diffrax (with equinox and optimistix) is imported at the
+#: first run that uses it: importing this module without it costs 0.3-0.45 s of CPU less (every process
+#: that runs the DOP853 loop: a CLI run, a study's Dask worker).
+SOLVERS = {"Dopri8": "Dopri8", "DOP853": "Dopri8", "Tsit5": "Tsit5", "RK45": "Dopri5", "Dopri5": "Dopri5",
+           "Kvaerno5": "Kvaerno5"}
 MAX_STEPS = 5_000_000
 
 
@@ -283,6 +284,9 @@ def _diffrax_jitted(solver_name, check):
     key = ("diffrax", solver_name, check)
     if key in _jitted:
         return _jitted[key]
+    import diffrax
+    import optimistix as optx
+
     if solver_name == "Kvaerno5":
         # Newton with a fresh Jacobian each iteration: diffrax's default (a chord method whose
         # Jacobian is kept over the step) rejects every other step on the stiff teams and takes
@@ -291,7 +295,7 @@ def _diffrax_jitted(solver_name, check):
         # (the Newton tolerances are the step-size controller's, as for diffrax's default)
         solver = diffrax.Kvaerno5(root_finder=diffrax.with_stepsize_controller_tols(optx.Newton)())
     else:
-        solver = SOLVERS[solver_name]()
+        solver = getattr(diffrax, SOLVERS[solver_name])()
     term = diffrax.ODETerm(lambda t, y, args: vector_field(args[0], t, y))
 
     def run(args, y0, ts, t_end, rtol, atol):
@@ -439,6 +443,7 @@ def simulate(problem: Problem, progress=None, *, method: str | None = None) -> R
         t, Y = ts[keep], ys[keep]
         code = int(c["result"])
         status, message = "success", "the run reached t_end"
+        import diffrax
         if code == int(diffrax.RESULTS.event_occurred._value):
             y1 = np.asarray(c["y1"])
             t, Y = np.append(t[t < t1], t1), np.vstack([Y[t < t1], y1[None]])
@@ -449,7 +454,7 @@ def simulate(problem: Problem, progress=None, *, method: str | None = None) -> R
                                       "the error below the tolerances")
         nsteps = int(c["accepted"])
         nfev = int(c["steps"]) * _STAGES[opts.method]
-        solver = SOLVERS[opts.method].__name__ + " (diffrax)"
+        solver = SOLVERS[opts.method] + " (diffrax)"
     if not check and status == "success":
         t, Y, st, msg = _post_check(problem, t, Y)
         if st:
