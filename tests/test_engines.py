@@ -310,29 +310,54 @@ def test_jax_edge_helpers_equal_numpy_on_large_graphs(je, large_graphs, branch):
                                    _backend.scatter_edges(ws, g.heads, g.tails, g.n), rtol=0, atol=1e-12)
 
 
+def _cache_probe():
+    """This process's persistent compilation cache: the folder (or None) its import of the engine gave
+    JAX; with a folder, a program no process compiled before (a fresh constant in it) is written there.
+    (Run as it is in this process and, from its source, in a second one.)"""
+    import pathlib
+    import uuid
+
+    import jax
+
+    from formatrix.engines import jax_engine as je
+
+    folder = je.compilation_cache_dir()
+    assert jax.config.jax_compilation_cache_dir == folder
+    if folder is not None:
+        old = jax.config.jax_persistent_cache_min_compile_time_secs
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)      # every program, however quick
+        before = set(pathlib.Path(folder).iterdir())
+        try:
+            def persist_probe(x):
+                return x * (uuid.uuid4().int / 2.0**128) + 1.0
+
+            jax.jit(persist_probe)(1.0).block_until_ready()
+        finally:
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", old)
+        assert any(p.name.startswith("jit_persist_probe-") for p in set(pathlib.Path(folder).iterdir()) - before)
+    return folder
+
+
 def test_compiled_programs_persist_between_processes(tmp_path):
-    """The persistent compilation cache: a run fills the folder $FORMATRIX_JAX_CACHE names (a real
-    second process then loads the program instead of compiling it); "off" disables it."""
+    """The persistent compilation cache: importing the engine points JAX's cache at the folder
+    $FORMATRIX_JAX_CACHE names, where every compiled program is written (a second process then loads
+    it instead of compiling it); "off" disables it. The setting is read once, at the import: this
+    process (the suite's setting) shows one case and a real second process the other. (Session 8's
+    form ran two subprocesses, one of them compiling and running paper-leader, 7-9 CPU-s: the cache is
+    JAX's, the same for every program, so a small one shows it.)"""
+    import inspect
     import os
     import subprocess
     import sys
 
-    # the cache keeps programs that took over jax_engine's 1 s to compile; the subprocess lowers that
-    # threshold to 0 after the import, so that the program is written whatever the machine's speed (with
-    # the suite's cheaper XLA passes, conftest.TEST_XLA_FLAGS: the compile costs half as much CPU as with
-    # XLA's defaults, and its time no longer decides whether the folder fills)
-    code = ("import formatrix as fx; from formatrix.engines import jax_engine as je; import jax; "
-            "print(je.compilation_cache_dir(), jax.config.jax_compilation_cache_dir); "
-            "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0); "
-            "sc = fx.load_scenario('paper-leader', overrides={'simulation': {'t_end': 0.5}}); "
-            "print(fx.simulate(sc, engine='jax').status)")
-    cache = tmp_path / "jaxcache"
-    env = {**os.environ, "FORMATRIX_JAX_CACHE": str(cache)}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    here = _cache_probe()
+    env = os.environ.get("FORMATRIX_JAX_CACHE")
+    if env is not None:
+        assert here == (None if env.strip().lower() in ("", "off", "0", "none") else os.path.abspath(env))
+    # the other setting in a second process: "off" (or, when this process runs without the cache, a folder)
+    other = None if here is not None else str(tmp_path / "jaxcache")
+    out = subprocess.run([sys.executable, "-c", inspect.getsource(_cache_probe) + "\nprint(_cache_probe())"],
+                         env={**os.environ, "FORMATRIX_JAX_CACHE": other or "off"}, capture_output=True, text=True,
+                         timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split()[:2] == [str(cache), str(cache)] and out.stdout.split()[-1] == "success"
-    assert any(cache.iterdir())                       # the paper-leader program, written once compiled
-    off = subprocess.run([sys.executable, "-c", "from formatrix.engines import jax_engine as je; import jax; "
-                          "print(je.compilation_cache_dir(), jax.config.jax_compilation_cache_dir)"],
-                         env={**os.environ, "FORMATRIX_JAX_CACHE": "off"}, capture_output=True, text=True, timeout=300)
-    assert off.stdout.split() == ["None", "None"], off.stderr[-2000:]
+    assert out.stdout.split()[-1] == str(other), out.stderr[-2000:]
