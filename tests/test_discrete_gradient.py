@@ -23,8 +23,9 @@ def _solver(problem, **kw):
 
 @pytest.mark.parametrize("name", ["paper-leader", "paper-position", "paper-position-no-omega"])
 def test_energy_change_of_every_step_is_dissipation_plus_supply(name):
-    # 1 s: 540-740 steps, W moves by 49-88 J (2 s: twice the steps, the same largest residual)
-    problem = _point_masses(name, 1.0)
+    # 0.25 s: 265-350 steps, W moves by 17-47 J; the largest residual is that of the first, fast steps:
+    # the same to the last digit over 0.25, 0.5, 1 and 2 s (1 s: 540-740 steps, 2.5x the CPU)
+    problem = _point_masses(name, 0.25)
     s = _solver(problem, rtol=1e-6, atol=1e-8)
     W0 = s._energy(s.y)
     while s.status == "running":
@@ -37,7 +38,9 @@ def test_energy_change_of_every_step_is_dissipation_plus_supply(name):
 
 
 def test_runs_through_simulate_and_agrees_with_dop853():
-    problem = _point_masses("paper-leader", 2.5)
+    # 1.25 s: the two runs 4.2e-7 m apart at most, the same largest energy residual and power balance as
+    # over 2.5 s (4.3e-7 m there): the difference is made in the first, fast second
+    problem = _point_masses("paper-leader", 1.25)
     ref = fx.simulate(problem, method="DOP853", rtol=1e-11, atol=1e-12)
     dg = fx.simulate(problem, method="discrete-gradient", rtol=1e-7, atol=1e-9)
     assert dg.success and dg.solver_stats["method"] == "discrete-gradient"
@@ -67,7 +70,7 @@ def test_second_order_at_fixed_steps():
 
 def test_omni_robots_keep_the_translational_balance():
     pr = fx.load_scenario("paper-leader").problem
-    problem = dataclasses.replace(pr, t_end=1.0)
+    problem = dataclasses.replace(pr, t_end=0.25)      # 250 steps; the largest residual as over 1 s (514 steps)
     s = _solver(problem, rtol=1e-6, atol=1e-8)
     while s.status == "running":
         s.step()
