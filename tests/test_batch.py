@@ -80,7 +80,6 @@ def test_jax_batch_equals_numpy_loop(monkeypatch, numpy_batch):
     """The JAX batch, with the trajectories (lock-step) and as summaries through the work queue
     (one slot per device here: each run steps in a slot freed by the one before), is the numpy loop."""
     pytest.importorskip("jax")
-    pytest.importorskip("diffrax")
     from formatrix.engines import jax_engine
 
     sc, ics, a = numpy_batch           # run 5 has two agents meeting at 2.53 s

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 jax = pytest.importorskip("jax")
-pytest.importorskip("diffrax")
 
 import formatrix as fx  # noqa: E402
 from formatrix.engines import batching, jax_engine  # noqa: E402,F401  (the engine enables float64)

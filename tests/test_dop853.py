@@ -18,7 +18,6 @@ import pytest
 import scipy.integrate as si
 
 jax = pytest.importorskip("jax")
-pytest.importorskip("diffrax")
 
 from formatrix.engines import dop853, jax_engine  # noqa: E402,F401  (the engine enables float64)
 import jax.numpy as jnp  # noqa: E402

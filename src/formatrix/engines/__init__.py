@@ -20,11 +20,14 @@ def available() -> list[str]:
     >>> "numpy" in available()
     True
     """
+    import importlib.util
+
     out = ["numpy"]
     try:
-        import diffrax  # noqa: F401
         import jax  # noqa: F401
     except ImportError:
         return out
-    out.append("jax")
+    # diffrax installed, not imported (0.3-0.45 s of CPU): the engine imports it at its first diffrax run
+    if importlib.util.find_spec("diffrax") is not None:
+        out.append("jax")
     return out
