@@ -5,6 +5,7 @@ JAX tests skip cleanly when the optional extra is not installed; they are kept s
 seconds simulated, few compiled programs) because compilation counts."""
 
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -12,20 +13,15 @@ import pytest
 import formatrix as fx
 from formatrix._literal import LiteralModel
 from formatrix.control import make_torque_law
-from paper_data import MASS
 
 SCENARIOS = ["paper-leader", "paper-position", "paper-position-no-omega", "lattice-position"]
 
 
-def _variants():
-    """The built-in scenarios plus point-mass, dynamic-law and rotating-frame variants."""
-    out = {name: fx.load_scenario(name) for name in SCENARIOS}
-    out["leader-point-mass"] = fx.load_scenario("paper-leader", overrides={
-        "agents": {"model": "point_mass", "mass": MASS, "base_mass": None}})
-    return out
-
-
+@functools.cache
 def _loops():
+    """The closed loops the tests below compare, by name (:data:`LOOP_NAMES`), built at the first test
+    that reads them, once per process: collecting this file (every xdist worker does) cost 0.9 CPU-s
+    when they were built at its import."""
     loops = {}
     for name in SCENARIOS:
         loops[name] = fx.load_scenario(name).problem
@@ -60,7 +56,9 @@ def _loops():
     return loops
 
 
-LOOPS = _loops()
+#: The names of :func:`_loops` (the tests' parameters; test_rhs_matches_literal_oracle checks the list).
+LOOP_NAMES = sorted(SCENARIOS + ["leader-dynamic-law", "leader-point-mass", "position-rotating-frame",
+                                 "leader-composite-springs"])
 
 
 def _states(problem, k, rng, spread=0.3):
@@ -80,10 +78,11 @@ def _close(a, b, rtol):
     np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * scale)
 
 
-@pytest.mark.parametrize("name", sorted(LOOPS))
+@pytest.mark.parametrize("name", LOOP_NAMES)
 def test_rhs_matches_literal_oracle(name):
     """The vectorised right-hand side is the paper's dense equations, at random states."""
-    problem = LOOPS[name]
+    assert sorted(_loops()) == LOOP_NAMES
+    problem = _loops()[name]
     cl = problem.closed_loop
     lit = LiteralModel(cl)
     rng = np.random.default_rng(11)
@@ -95,7 +94,7 @@ def test_rhs_matches_literal_oracle(name):
                                   "position-rotating-frame"])
 def test_batched_step_equals_one_state_at_a_time(name):
     """ClosedLoop.rhs / diagnostics over a batch of states (B, size) equal the per-state values."""
-    problem = LOOPS[name]
+    problem = _loops()[name]
     cl = problem.closed_loop
     rng = np.random.default_rng(5)
     states = _states(problem, 5, rng)
@@ -115,7 +114,7 @@ def test_batched_step_equals_one_state_at_a_time(name):
 
 def test_closed_loop_torques_are_the_plant_methods():
     """The closed loop's batched inverse dynamics is OmniRobot.torques / .acceleration."""
-    problem = LOOPS["paper-leader"]
+    problem = _loops()["paper-leader"]
     cl = problem.closed_loop
     rng = np.random.default_rng(2)
     for t, y in _states(problem, 4, rng):
@@ -139,7 +138,7 @@ def _engines():
                                   "position-rotating-frame"])
 def test_realtime_torque_law_matches_simulator(name, engine):
     """The controller alone is ClosedLoop.commands: the simulator's torques, numpy or compiled."""
-    problem = LOOPS[name]
+    problem = _loops()[name]
     cl = problem.closed_loop
     law = make_torque_law(problem, engine=engine)
     rng = np.random.default_rng(8)
@@ -151,7 +150,7 @@ def test_realtime_torque_law_matches_simulator(name, engine):
 
 def test_realtime_torque_law_rejects_point_masses():
     with pytest.raises(fx.FormatrixValueError, match="omni"):
-        make_torque_law(LOOPS["lattice-position"])
+        make_torque_law(_loops()["lattice-position"])
 
 
 def test_unknown_engine_is_an_error():
@@ -169,14 +168,14 @@ def je():
     return jax_engine
 
 
-@pytest.mark.parametrize("name", sorted(LOOPS))
+@pytest.mark.parametrize("name", LOOP_NAMES)
 def test_jax_rhs_matches_literal_oracle(je, name):
     """The closed loop traced by JAX (a pytree argument of the compiled program) is the paper's
     dense equations, one state at a time and batch-first with a time per state."""
     import jax
     import jax.numpy as jnp
 
-    problem = LOOPS[name]
+    problem = _loops()[name]
     cl = problem.closed_loop
     rhs = jax.jit(je.vector_field)
     lit = LiteralModel(cl)
@@ -195,7 +194,7 @@ def test_jax_torques_match_simulator(je):
     import jax
     import jax.numpy as jnp
 
-    problem = LOOPS["paper-leader"]
+    problem = _loops()["paper-leader"]
     cl = problem.closed_loop
     commands = jax.jit(lambda c, t, y: c.commands(t, y))
     for t, y in _states(problem, 3, np.random.default_rng(4)):
