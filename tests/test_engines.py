@@ -5,6 +5,7 @@ JAX tests skip cleanly when the optional extra is not installed; they are kept s
 seconds simulated, few compiled programs) because compilation counts."""
 
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -12,20 +13,15 @@ import pytest
 import formatrix as fx
 from formatrix._literal import LiteralModel
 from formatrix.control import make_torque_law
-from paper_data import MASS
 
 SCENARIOS = ["paper-leader", "paper-position", "paper-position-no-omega", "lattice-position"]
 
 
-def _variants():
-    """The built-in scenarios plus point-mass, dynamic-law and rotating-frame variants."""
-    out = {name: fx.load_scenario(name) for name in SCENARIOS}
-    out["leader-point-mass"] = fx.load_scenario("paper-leader", overrides={
-        "agents": {"model": "point_mass", "mass": MASS, "base_mass": None}})
-    return out
-
-
+@functools.cache
 def _loops():
+    """The closed loops the tests below compare, by name (:data:`LOOP_NAMES`), built at the first test
+    that reads them, once per process: collecting this file (every xdist worker does) cost 0.9 CPU-s
+    when they were built at its import."""
     loops = {}
     for name in SCENARIOS:
         loops[name] = fx.load_scenario(name).problem
@@ -60,7 +56,9 @@ def _loops():
     return loops
 
 
-LOOPS = _loops()
+#: The names of :func:`_loops` (the tests' parameters; test_rhs_matches_literal_oracle checks the list).
+LOOP_NAMES = sorted(SCENARIOS + ["leader-dynamic-law", "leader-point-mass", "position-rotating-frame",
+                                 "leader-composite-springs"])
 
 
 def _states(problem, k, rng, spread=0.3):
@@ -80,10 +78,11 @@ def _close(a, b, rtol):
     np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * scale)
 
 
-@pytest.mark.parametrize("name", sorted(LOOPS))
+@pytest.mark.parametrize("name", LOOP_NAMES)
 def test_rhs_matches_literal_oracle(name):
     """The vectorised right-hand side is the paper's dense equations, at random states."""
-    problem = LOOPS[name]
+    assert sorted(_loops()) == LOOP_NAMES
+    problem = _loops()[name]
     cl = problem.closed_loop
     lit = LiteralModel(cl)
     rng = np.random.default_rng(11)
@@ -95,7 +94,7 @@ def test_rhs_matches_literal_oracle(name):
                                   "position-rotating-frame"])
 def test_batched_step_equals_one_state_at_a_time(name):
     """ClosedLoop.rhs / diagnostics over a batch of states (B, size) equal the per-state values."""
-    problem = LOOPS[name]
+    problem = _loops()[name]
     cl = problem.closed_loop
     rng = np.random.default_rng(5)
     states = _states(problem, 5, rng)
@@ -115,7 +114,7 @@ def test_batched_step_equals_one_state_at_a_time(name):
 
 def test_closed_loop_torques_are_the_plant_methods():
     """The closed loop's batched inverse dynamics is OmniRobot.torques / .acceleration."""
-    problem = LOOPS["paper-leader"]
+    problem = _loops()["paper-leader"]
     cl = problem.closed_loop
     rng = np.random.default_rng(2)
     for t, y in _states(problem, 4, rng):
@@ -139,7 +138,7 @@ def _engines():
                                   "position-rotating-frame"])
 def test_realtime_torque_law_matches_simulator(name, engine):
     """The controller alone is ClosedLoop.commands: the simulator's torques, numpy or compiled."""
-    problem = LOOPS[name]
+    problem = _loops()[name]
     cl = problem.closed_loop
     law = make_torque_law(problem, engine=engine)
     rng = np.random.default_rng(8)
@@ -151,7 +150,7 @@ def test_realtime_torque_law_matches_simulator(name, engine):
 
 def test_realtime_torque_law_rejects_point_masses():
     with pytest.raises(fx.FormatrixValueError, match="omni"):
-        make_torque_law(LOOPS["lattice-position"])
+        make_torque_law(_loops()["lattice-position"])
 
 
 def test_unknown_engine_is_an_error():
@@ -169,14 +168,14 @@ def je():
     return jax_engine
 
 
-@pytest.mark.parametrize("name", sorted(LOOPS))
+@pytest.mark.parametrize("name", LOOP_NAMES)
 def test_jax_rhs_matches_literal_oracle(je, name):
     """The closed loop traced by JAX (a pytree argument of the compiled program) is the paper's
     dense equations, one state at a time and batch-first with a time per state."""
     import jax
     import jax.numpy as jnp
 
-    problem = LOOPS[name]
+    problem = _loops()[name]
     cl = problem.closed_loop
     rhs = jax.jit(je.vector_field)
     lit = LiteralModel(cl)
@@ -195,7 +194,7 @@ def test_jax_torques_match_simulator(je):
     import jax
     import jax.numpy as jnp
 
-    problem = LOOPS["paper-leader"]
+    problem = _loops()["paper-leader"]
     cl = problem.closed_loop
     commands = jax.jit(lambda c, t, y: c.commands(t, y))
     for t, y in _states(problem, 3, np.random.default_rng(4)):
@@ -310,29 +309,54 @@ def test_jax_edge_helpers_equal_numpy_on_large_graphs(je, large_graphs, branch):
                                    _backend.scatter_edges(ws, g.heads, g.tails, g.n), rtol=0, atol=1e-12)
 
 
+def _cache_probe():
+    """This process's persistent compilation cache: the folder (or None) its import of the engine gave
+    JAX; with a folder, a program no process compiled before (a fresh constant in it) is written there.
+    (Run as it is in this process and, from its source, in a second one.)"""
+    import pathlib
+    import uuid
+
+    import jax
+
+    from formatrix.engines import jax_engine as je
+
+    folder = je.compilation_cache_dir()
+    assert jax.config.jax_compilation_cache_dir == folder
+    if folder is not None:
+        old = jax.config.jax_persistent_cache_min_compile_time_secs
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)      # every program, however quick
+        before = set(pathlib.Path(folder).iterdir())
+        try:
+            def persist_probe(x):
+                return x * (uuid.uuid4().int / 2.0**128) + 1.0
+
+            jax.jit(persist_probe)(1.0).block_until_ready()
+        finally:
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", old)
+        assert any(p.name.startswith("jit_persist_probe-") for p in set(pathlib.Path(folder).iterdir()) - before)
+    return folder
+
+
 def test_compiled_programs_persist_between_processes(tmp_path):
-    """The persistent compilation cache: a run fills the folder $FORMATRIX_JAX_CACHE names (a real
-    second process then loads the program instead of compiling it); "off" disables it."""
+    """The persistent compilation cache: importing the engine points JAX's cache at the folder
+    $FORMATRIX_JAX_CACHE names, where every compiled program is written (a second process then loads
+    it instead of compiling it); "off" disables it. The setting is read once, at the import: this
+    process (the suite's setting) shows one case and a real second process the other. (Session 8's
+    form ran two subprocesses, one of them compiling and running paper-leader, 7-9 CPU-s: the cache is
+    JAX's, the same for every program, so a small one shows it.)"""
+    import inspect
     import os
     import subprocess
     import sys
 
-    # the cache keeps programs that took over jax_engine's 1 s to compile; the subprocess lowers that
-    # threshold to 0 after the import, so that the program is written whatever the machine's speed (with
-    # the suite's cheaper XLA passes, conftest.TEST_XLA_FLAGS: the compile costs half as much CPU as with
-    # XLA's defaults, and its time no longer decides whether the folder fills)
-    code = ("import formatrix as fx; from formatrix.engines import jax_engine as je; import jax; "
-            "print(je.compilation_cache_dir(), jax.config.jax_compilation_cache_dir); "
-            "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0); "
-            "sc = fx.load_scenario('paper-leader', overrides={'simulation': {'t_end': 0.5}}); "
-            "print(fx.simulate(sc, engine='jax').status)")
-    cache = tmp_path / "jaxcache"
-    env = {**os.environ, "FORMATRIX_JAX_CACHE": str(cache)}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    here = _cache_probe()
+    env = os.environ.get("FORMATRIX_JAX_CACHE")
+    if env is not None:
+        assert here == (None if env.strip().lower() in ("", "off", "0", "none") else os.path.abspath(env))
+    # the other setting in a second process: "off" (or, when this process runs without the cache, a folder)
+    other = None if here is not None else str(tmp_path / "jaxcache")
+    out = subprocess.run([sys.executable, "-c", inspect.getsource(_cache_probe) + "\nprint(_cache_probe())"],
+                         env={**os.environ, "FORMATRIX_JAX_CACHE": other or "off"}, capture_output=True, text=True,
+                         timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split()[:2] == [str(cache), str(cache)] and out.stdout.split()[-1] == "success"
-    assert any(cache.iterdir())                       # the paper-leader program, written once compiled
-    off = subprocess.run([sys.executable, "-c", "from formatrix.engines import jax_engine as je; import jax; "
-                          "print(je.compilation_cache_dir(), jax.config.jax_compilation_cache_dir)"],
-                         env={**os.environ, "FORMATRIX_JAX_CACHE": "off"}, capture_output=True, text=True, timeout=300)
-    assert off.stdout.split() == ["None", "None"], off.stderr[-2000:]
+    assert out.stdout.split()[-1] == str(other), out.stderr[-2000:]
