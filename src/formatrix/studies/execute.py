@@ -287,8 +287,10 @@ class StudyRun:
 #: every worker and of the scheduler slowed or off. On an idle 1-worker cluster the worker's standing
 #: CPU drops from 0.035-0.045 to 0.013 CPU-s per s of wall time, and a round of 8 JAX chunks
 #: (256 paper-leader runs of 20 s) costs the worker 1.51 instead of 1.61 CPU-s (minima of 6
-#: alternating rounds on 2 cores; docs/studies.md). Kept: the memory monitor (100 ms: memory
-#: limits, spilling), heartbeats, the dashboard's system graphs (at 2 s).
+#: alternating rounds on 2 cores; docs/studies.md). With work stealing off and the memory monitor
+#: at 500 ms the calling process (scheduler, nanny, client) idles at 6.0-6.6 instead of 12.1-12.5 ms
+#: of CPU per s and the worker at 3.5-4.2 instead of 8.1-9.7 (session 9, loaded machine). Kept:
+#: heartbeats, the dashboard's system graphs (at 2 s).
 QUIET_DASK = {
     # the statistical profiler samples each running task's stack every 10 ms (the dashboard's
     # "Profile" page only; JAX stacks are deep)
@@ -297,6 +299,12 @@ QUIET_DASK = {
     "distributed.admin.tick.interval": "1s",
     # CPU / memory / network samples for the dashboard, 500 ms by default
     "distributed.admin.system-monitor.interval": "2s",
+    # a study's tasks are alike and independent: the scheduler's queue hands each to the next free
+    # worker, so there is nothing to steal; the balancing ran every 100 ms
+    "distributed.scheduler.work-stealing": False,
+    # the nanny's and the worker's memory checks (pause, spill, restart at the limits), 100 ms by
+    # default: a study's chunk holds tens of MB, grown over seconds
+    "distributed.worker.memory.monitor-interval": "500ms",
 }
 
 
