@@ -42,7 +42,8 @@ stiff      the stiff team of issue 17 (paper-leader, mu = 1e5 N, damping = 1e4 N
            default method = "auto" (the stiffness estimate picks Radau) against DOP853, one run each.
 study      a study of paper-leader (perturbed starts) on a LocalCluster of 1 and 2 worker processes
            against simulate_batch on the same runs: the 1 -> 2 scaling and the machinery's
-           overhead (benchmarks/study.py).
+           overhead (benchmarks/study.py); with JAX the overhead on 256 runs in chunks of 32 and
+           at a study's usual size, 2,048 runs in the default chunks of 256.
 """
 
 from __future__ import annotations
@@ -976,7 +977,8 @@ def main(argv=None):
              ("solvers", lambda: bench_solvers(out) if have_jax() else None),
              ("sweep", lambda: bench_sweep(args.quick, out)),
              ("stiff", lambda: bench_stiff(out, t_end=2.0 if args.quick else 5.0)),
-             ("study", lambda: bench_study(out, runs=16 if args.quick else 32, jax_runs=64 if args.quick else 256)),
+             ("study", lambda: bench_study(out, runs=16 if args.quick else 32, jax_runs=64 if args.quick else 256,
+                                                  jax_large_runs=512 if args.quick else 2048)),
              ("batch100k", lambda: bench_batch100k(out, runs=(1024, 4096) if args.quick else (4096, 16384, 100_000)))]
     for name, fn in steps:
         if name not in only:

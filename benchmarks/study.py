@@ -60,10 +60,13 @@ def _direct_inputs(study):
 
 
 def bench_study(out, runs=32, t_end=5.0, engine="numpy", chunk=2, repeats=1, jax_runs=256, jax_t_end=20.0,
-                jax_repeats=5):
+                jax_repeats=5, jax_large_runs=2048, jax_large_repeats=2):
     """The study row; with ``repeats`` > 1 every figure is the minimum over that many rounds,
     the study on the cluster and ``simulate_batch`` directly alternating (machine noise).
-    With JAX installed (and ``jax_runs``), ``study_jax``: :func:`bench_study_jax`."""
+    With JAX installed (and ``jax_runs``), ``study_jax``: :func:`bench_study_jax`; with
+    ``jax_large_runs`` also ``study_jax_large``, the same at a study's usual size (2,048 runs in
+    the default chunks of 256: the built-in studies have 2,000), ``jax_large_repeats`` rounds
+    after a warm-up of one chunk each."""
     from distributed import Client
 
     import formatrix as fx
@@ -127,6 +130,8 @@ def bench_study(out, runs=32, t_end=5.0, engine="numpy", chunk=2, repeats=1, jax
     if engine == "numpy" and jax_runs and _jax_installed():
         # the study's default engine when JAX is installed: its overhead is the figure that counts
         row["study_jax"] = bench_study_jax(jax_runs, jax_t_end, jax_repeats)
+        if jax_large_runs:
+            row["study_jax_large"] = bench_study_jax(jax_large_runs, jax_t_end, jax_large_repeats, warm_round=False)
     out["study"] = row
     return row
 
@@ -137,12 +142,14 @@ def _jax_installed() -> bool:
     return importlib.util.find_spec("jax") is not None
 
 
-def bench_study_jax(runs=256, t_end=20.0, repeats=5):
+def bench_study_jax(runs=256, t_end=20.0, repeats=5, warm_round=True):
     """The study's own engine when JAX is installed: the same study through one local worker
     (``run_study``), its chunks through ``run_chunk`` in this process (no Dask) and the same
     chunks through ``simulate_batch`` in this process (the bare program: same runs, same batches,
     so the same compiled shapes), alternating, ``repeats`` rounds after a warm-up round of each
-    (every chunk shape compiled); minima of wall and CPU time (workers + this process)."""
+    (every chunk shape compiled; ``warm_round=False``: the first chunk of each, in the worker
+    too, which compiles the one shape of chunks of 129-256 runs); minima of wall and CPU time
+    (workers + this process)."""
     from distributed import Client
 
     import formatrix as fx
@@ -194,7 +201,11 @@ def bench_study_jax(runs=256, t_end=20.0, repeats=5):
         def worker_cpu():
             return sum(client.run(_cpu_s).values())
 
-        for r in range(repeats + 1):               # round 0 warms every compiled shape up
+        if not warm_round:
+            fx.simulate_batch(sc, inputs[0], engine="jax")
+            run_chunk(study, 0)
+            client.run(_warm_worker, study)
+        for r in range(repeats + int(warm_round)):    # round 0 warms every compiled shape up
             timed("direct", direct)
             timed("inprocess", inprocess)
             try:
@@ -202,7 +213,7 @@ def bench_study_jax(runs=256, t_end=20.0, repeats=5):
             finally:        # removing the study's folder is the bench's business, outside the clock
                 while folders:
                     shutil.rmtree(folders.pop(), ignore_errors=True)
-            if r == 0:
+            if r == 0 and warm_round:
                 for k in times:
                     times[k].clear()
                     cpu[k].clear()
@@ -234,7 +245,7 @@ def table_row(s) -> str:
             f"{s['workers2_runs_per_s']:.3g} runs/s | {s['scaling_1_to_2']:.2f}x from 1 to 2, overhead "
             f"{100 * s['overhead_vs_direct']:+.0f} % | >= 1.8x, <= 10 % | "
             f"{'yes' if s['scaling_1_to_2'] >= 1.8 and s['overhead_vs_direct'] <= 0.10 else 'no'} |"
-            + ("" if "study_jax" not in s else "\n" + table_row_jax(s["study_jax"])))
+            + "".join("\n" + table_row_jax(s[k]) for k in ("study_jax", "study_jax_large") if k in s))
 
 
 def table_row_jax(j) -> str:
@@ -255,10 +266,12 @@ def main(argv=None):
     ap.add_argument("--jax-runs", type=int, default=256, help="runs of the JAX study (0: none)")
     ap.add_argument("--jax-t-end", type=float, default=20.0)
     ap.add_argument("--jax-repeats", type=int, default=5)
+    ap.add_argument("--jax-large-runs", type=int, default=2048, help="runs of the study-sized JAX study (0: none)")
+    ap.add_argument("--jax-large-repeats", type=int, default=2)
     args = ap.parse_args(argv)
     out = {}
     bench_study(out, args.runs, args.t_end, args.engine, args.chunk_size, args.repeats, args.jax_runs, args.jax_t_end,
-                args.jax_repeats)
+                args.jax_repeats, args.jax_large_runs, args.jax_large_repeats)
     print(json.dumps(out["study"], indent=2))
     print(table_row(out["study"]))
     return 0
