@@ -364,12 +364,17 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int
                 new["obs_after"] = jnp.where(reached, jnp.nan, jnp.where(follows, _c(t_new), c["obs_after"]))
                 new["obs_max"] = top
                 new["obs_last"] = jnp.where(kept, ob_end, c["obs_last"])
-            new["hit_a"] = jnp.where(hit, s1["a"], c["hit_a"])
-            new["hit_b"] = jnp.where(hit, s1["b"], c["hit_b"])
-            new["hit_t"] = jnp.where(hit, t, c["hit_t"])
-            new["hit_h"] = jnp.where(hit, h, c["hit_h"])
-            new["hit_y"] = jnp.where(_c(hit), y, c["hit_y"])
-            new["hit_F"] = jnp.where(_c(hit)[None], jnp.stack(F), c["hit_F"])
+            # the step holding the event (at most once per run): written in a conditional taken only
+            # when a run hits, so that the step's dense output is not combined again for it every step
+            hit_keys = ("hit_a", "hit_b", "hit_t", "hit_h", "hit_y", "hit_F")
+
+            def record_hit(old):
+                put = dict(zip(hit_keys, (s1["a"], s1["b"], t, h, y, jnp.stack(F))))
+                return tuple(jnp.where(hit.reshape((1,) * (o.ndim - 1) + (-1,)), put[k], o)
+                             for k, o in zip(hit_keys, old))
+
+            recorded = jax.lax.cond(jnp.any(hit), record_hit, lambda old: old, tuple(c[k] for k in hit_keys))
+            new.update(zip(hit_keys, recorded))
             new["t"] = jnp.where(acc, t_new, t)
             new["y"] = jnp.where(_c(acc), y_new, y)
             new["f"] = jnp.where(_c(acc), f_new, f)
