@@ -70,16 +70,19 @@ def _combine(K, coef):
     return out if out is not None else jnp.zeros_like(K[0])
 
 
-def _stage_sum(st, KA):
-    """``sum_j A[st, j] K_j`` for the stage index ``st`` (traced) and the stacked stages ``KA``
-    (16, S, N): a ``lax.switch`` over the tableau's 16 rows, each a sum with its coefficients as
-    constants (zeros skipped), reading only the stages before ``st``. A tensordot of the row read at
-    ``st`` with all 16 stages (the loop before) took 7 % more CPU per run of a 1,024-run paper-leader
-    batch (4.6-6.2 against 4.5-5.6 ms, alternated in one process, loaded machine; a single run's 840
-    steps: 73 against 15 ms, ``single``)."""
-    rows = [functools.partial(lambda KA, r: _combine([KA[j] for j in range(max(r, 1))], _A[r, :max(r, 1)]), r=r)
-            for r in range(_N_EXTENDED)]
-    return jax.lax.switch(st, rows, KA)
+def _stage_input(st, KA, y, hc):
+    """The state at which stage ``st`` (traced) evaluates the vector field, ``y + h sum_j A[st, j] K_j``,
+    from the stacked stages ``KA`` (16, S, N): a ``lax.switch`` over the tableau's 16 rows, each a sum
+    with its coefficients as constants (zeros skipped), reading only the stages before ``st``, the
+    step's ``y + ... * hc`` inside the branch. A tensordot of the row read at ``st`` with all 16
+    stages (the loop before) took 7 % more CPU per run of a 1,024-run paper-leader batch (4.6-6.2
+    against 4.5-5.6 ms, alternated in one process, loaded machine; a single run's 840 steps: 73
+    against 15 ms, ``single``); the product ``y + sum * hc`` outside the switch 1 % more."""
+    def row(KA, y, hc, r):
+        return y + _combine([KA[j] for j in range(max(r, 1))], _A[r, :max(r, 1)]) * hc
+
+    rows = [functools.partial(row, r=r) for r in range(_N_EXTENDED)]
+    return jax.lax.switch(st, rows, KA, y, hc)
 
 
 def _interpolate(F, y_old, x):
@@ -161,9 +164,12 @@ def _accept(K, y, y_new, f, hc, h_abs, rej, trying, rtol, atol):
     # the dense output of the step (scipy's Dop853DenseOutput)
     dy = y_new - y
     F = [dy, hc * f - dy, 2 * dy - hc * (f_new + f)] + [hc * _combine(K, _D[i]) for i in range(_D.shape[0])]
-    finite = jnp.all(jnp.isfinite(y_new), axis=0)
+    # y_new and every F_i finite, in one pass over them: x * 0 is 0 for a finite x and NaN for an
+    # infinite or NaN one (eight separate tests fused the dense output's sums into each again)
+    zero = y_new * 0.0
     for Fi in F:
-        finite &= jnp.all(jnp.isfinite(Fi), axis=0)
+        zero = zero + Fi * 0.0
+    finite = jnp.all(jnp.isfinite(zero), axis=0)
     nonfin = acc & ~finite
     acc = acc & finite
     return f_new, F, ok, h_next, acc, nonfin
@@ -266,11 +272,11 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int
             if rolled:
                 # every stage, f(t + h, y_new) and the three extra stages of the dense output in
                 # one loop: the vector field appears once in the program instead of 15 times; each
-                # stage sum is a switch over the tableau's rows (:func:`_stage_sum`)
+                # stage's input is a switch over the tableau's rows (:func:`_stage_input`)
                 C = jnp.asarray(_C)
 
                 def stage(st, KA):
-                    return KA.at[st].set(fun(args, t + C[st] * h, y + _stage_sum(st, KA) * hc))
+                    return KA.at[st].set(fun(args, t + C[st] * h, _stage_input(st, KA, y, hc)))
 
                 KA0 = jnp.zeros((_N_EXTENDED,) + y.shape).at[0].set(f)
                 KA = jax.lax.fori_loop(1, _N_EXTENDED, stage, KA0)
@@ -448,21 +454,25 @@ def _queued(body, c, slots):
         nxt = jnp.minimum(nxt + jnp.sum(stopped.astype(jnp.int32)), N).astype(jnp.int32)
         return work, res, slot_run, nxt
 
-    def step(state):
+    def steps(state):
+        # steps until enough runs have stopped (or none runs), then one harvest: a loop inside the
+        # loop, not a conditional harvest after every step (a conditional copies the whole working
+        # carry through its untaken branch)
         work, res, slot_run, nxt = state
-        work = body(work)
-        stopped = (work["status"] != RUNNING) & (slot_run >= 0)
-        count = jnp.sum(stopped.astype(jnp.int32))
-        running = jnp.any(work["status"] == RUNNING)
-        state = (work, res, slot_run, nxt)
-        return jax.lax.cond((count >= least) | ((count > 0) & ~running), harvest, lambda s: s, state)
+
+        def stepping(work):
+            stopped = (work["status"] != RUNNING) & (slot_run >= 0)
+            return (jnp.sum(stopped.astype(jnp.int32)) < least) & jnp.any(work["status"] == RUNNING)
+
+        work = jax.lax.while_loop(stepping, body, work)
+        return harvest((work, res, slot_run, nxt))
 
     def more(state):
         work, res, slot_run, nxt = state
         return jnp.any(work["status"] == RUNNING) | (nxt < N)
 
     state = (work, c, jnp.arange(slots, dtype=jnp.int32), jnp.asarray(slots, jnp.int32))
-    work, res, slot_run, nxt = jax.lax.while_loop(more, step, state)
+    work, res, slot_run, nxt = jax.lax.while_loop(more, steps, state)
     return harvest((work, res, slot_run, nxt))[1]
 
 
