@@ -278,7 +278,9 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int
                 def stage(st, KA):
                     return KA.at[st].set(fun(args, t + C[st] * h, _stage_input(st, KA, y, hc)))
 
-                KA0 = jnp.zeros((_N_EXTENDED,) + y.shape).at[0].set(f)
+                # the stacked stages: the work queue's scratch buffer of the previous step when it
+                # has one (a stage reads only the stages of its own step, so nothing is zeroed)
+                KA0 = (c[_SCRATCH] if _SCRATCH in c else jnp.zeros((_N_EXTENDED,) + y.shape)).at[0].set(f)
                 KA = jax.lax.fori_loop(1, _N_EXTENDED, stage, KA0)
                 K = [KA[j] for j in range(_N_EXTENDED)]
                 y_new = y + _combine(K, _A[_NS]) * hc
@@ -301,6 +303,8 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int
             f_new, F, ok, h_next, acc, nonfin = _accept(K, y, y_new, f, hc, h_abs, c["rej"], running & ~too_small,
                                                         rtol, atol)
             new = dict(c)
+            if _SCRATCH in c:
+                new[_SCRATCH] = KA
             hs = jnp.where(h == 0, 1.0, h)
 
             # the output samples inside the step, one per run per inner iteration
@@ -397,11 +401,14 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int
             return new
 
         if slots is not None and slots < N:
-            return _queued(body, c, slots)
+            return _queued(body, c, slots, rolled)
         return jax.lax.while_loop(lambda c: jnp.any(c["status"] == RUNNING), body, c)
 
     return run
 
+
+#: The work queue's carry entry of the stacked stages (16, S, slots) of the rolled loop.
+_SCRATCH = "_stages"
 
 #: Carry entries whose run axis is not the last one (their axis 1: (G, N, ...)).
 _RUN_AXIS_1 = ("out",)
@@ -426,7 +433,7 @@ def _where_runs(mask, key, new, old):
     return jnp.where(mask.reshape(shape), new, old)
 
 
-def _queued(body, c, slots):
+def _queued(body, c, slots, rolled=False):
     """The loop ``body`` over N runs with at most ``slots`` stepping at once: a work queue.
 
     ``c`` is the initial carry of all N runs (every entry with the runs along its run axis). The
@@ -439,6 +446,9 @@ def _queued(body, c, slots):
     N = c["t"].shape[0]
     keys = sorted(c)
     work = {k: _take(c[k], k, jnp.arange(slots)) for k in keys}
+    if rolled:
+        # the stacked stages of the slots, carried from step to step (not part of any run's carry)
+        work[_SCRATCH] = jnp.zeros((_N_EXTENDED,) + work["y"].shape, work["y"].dtype)
     least = max(1, slots // 32)
 
     def harvest(state):
@@ -449,7 +459,7 @@ def _queued(body, c, slots):
         new = nxt + jnp.cumsum(stopped.astype(jnp.int32), dtype=jnp.int32) - 1   # the next waiting runs, in slot order
         take = stopped & (new < N)
         src = jnp.where(take, new, 0)
-        work = {k: _where_runs(take, k, _take(res[k], k, src), work[k]) for k in keys}
+        work = {**work, **{k: _where_runs(take, k, _take(res[k], k, src), work[k]) for k in keys}}
         slot_run = jnp.where(take, new, jnp.where(stopped, -1, slot_run)).astype(jnp.int32)
         nxt = jnp.minimum(nxt + jnp.sum(stopped.astype(jnp.int32)), N).astype(jnp.int32)
         return work, res, slot_run, nxt
