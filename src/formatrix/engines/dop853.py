@@ -70,16 +70,19 @@ def _combine(K, coef):
     return out if out is not None else jnp.zeros_like(K[0])
 
 
-def _stage_sum(st, KA):
-    """``sum_j A[st, j] K_j`` for the stage index ``st`` (traced) and the stacked stages ``KA``
-    (16, S, N): a ``lax.switch`` over the tableau's 16 rows, each a sum with its coefficients as
-    constants (zeros skipped), reading only the stages before ``st``. A tensordot of the row read at
-    ``st`` with all 16 stages (the loop before) took 7 % more CPU per run of a 1,024-run paper-leader
-    batch (4.6-6.2 against 4.5-5.6 ms, alternated in one process, loaded machine; a single run's 840
-    steps: 73 against 15 ms, ``single``)."""
-    rows = [functools.partial(lambda KA, r: _combine([KA[j] for j in range(max(r, 1))], _A[r, :max(r, 1)]), r=r)
-            for r in range(_N_EXTENDED)]
-    return jax.lax.switch(st, rows, KA)
+def _stage_input(st, KA, y, hc):
+    """The state at which stage ``st`` (traced) evaluates the vector field, ``y + h sum_j A[st, j] K_j``,
+    from the stacked stages ``KA`` (16, S, N): a ``lax.switch`` over the tableau's 16 rows, each a sum
+    with its coefficients as constants (zeros skipped), reading only the stages before ``st``, the
+    step's ``y + ... * hc`` inside the branch. A tensordot of the row read at ``st`` with all 16
+    stages (the loop before) took 7 % more CPU per run of a 1,024-run paper-leader batch (4.6-6.2
+    against 4.5-5.6 ms, alternated in one process, loaded machine; a single run's 840 steps: 73
+    against 15 ms, ``single``); the product ``y + sum * hc`` outside the switch 1 % more."""
+    def row(KA, y, hc, r):
+        return y + _combine([KA[j] for j in range(max(r, 1))], _A[r, :max(r, 1)]) * hc
+
+    rows = [functools.partial(row, r=r) for r in range(_N_EXTENDED)]
+    return jax.lax.switch(st, rows, KA, y, hc)
 
 
 def _interpolate(F, y_old, x):
@@ -161,9 +164,12 @@ def _accept(K, y, y_new, f, hc, h_abs, rej, trying, rtol, atol):
     # the dense output of the step (scipy's Dop853DenseOutput)
     dy = y_new - y
     F = [dy, hc * f - dy, 2 * dy - hc * (f_new + f)] + [hc * _combine(K, _D[i]) for i in range(_D.shape[0])]
-    finite = jnp.all(jnp.isfinite(y_new), axis=0)
+    # y_new and every F_i finite, in one pass over them: x * 0 is 0 for a finite x and NaN for an
+    # infinite or NaN one (eight separate tests fused the dense output's sums into each again)
+    zero = y_new * 0.0
     for Fi in F:
-        finite &= jnp.all(jnp.isfinite(Fi), axis=0)
+        zero = zero + Fi * 0.0
+    finite = jnp.all(jnp.isfinite(zero), axis=0)
     nonfin = acc & ~finite
     acc = acc & finite
     return f_new, F, ok, h_next, acc, nonfin
@@ -266,13 +272,15 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int
             if rolled:
                 # every stage, f(t + h, y_new) and the three extra stages of the dense output in
                 # one loop: the vector field appears once in the program instead of 15 times; each
-                # stage sum is a switch over the tableau's rows (:func:`_stage_sum`)
+                # stage's input is a switch over the tableau's rows (:func:`_stage_input`)
                 C = jnp.asarray(_C)
 
                 def stage(st, KA):
-                    return KA.at[st].set(fun(args, t + C[st] * h, y + _stage_sum(st, KA) * hc))
+                    return KA.at[st].set(fun(args, t + C[st] * h, _stage_input(st, KA, y, hc)))
 
-                KA0 = jnp.zeros((_N_EXTENDED,) + y.shape).at[0].set(f)
+                # the stacked stages: the work queue's scratch buffer of the previous step when it
+                # has one (a stage reads only the stages of its own step, so nothing is zeroed)
+                KA0 = (c[_SCRATCH] if _SCRATCH in c else jnp.zeros((_N_EXTENDED,) + y.shape)).at[0].set(f)
                 KA = jax.lax.fori_loop(1, _N_EXTENDED, stage, KA0)
                 K = [KA[j] for j in range(_N_EXTENDED)]
                 y_new = y + _combine(K, _A[_NS]) * hc
@@ -295,6 +303,8 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int
             f_new, F, ok, h_next, acc, nonfin = _accept(K, y, y_new, f, hc, h_abs, c["rej"], running & ~too_small,
                                                         rtol, atol)
             new = dict(c)
+            if _SCRATCH in c:
+                new[_SCRATCH] = KA
             hs = jnp.where(h == 0, 1.0, h)
 
             # the output samples inside the step, one per run per inner iteration
@@ -364,12 +374,17 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int
                 new["obs_after"] = jnp.where(reached, jnp.nan, jnp.where(follows, _c(t_new), c["obs_after"]))
                 new["obs_max"] = top
                 new["obs_last"] = jnp.where(kept, ob_end, c["obs_last"])
-            new["hit_a"] = jnp.where(hit, s1["a"], c["hit_a"])
-            new["hit_b"] = jnp.where(hit, s1["b"], c["hit_b"])
-            new["hit_t"] = jnp.where(hit, t, c["hit_t"])
-            new["hit_h"] = jnp.where(hit, h, c["hit_h"])
-            new["hit_y"] = jnp.where(_c(hit), y, c["hit_y"])
-            new["hit_F"] = jnp.where(_c(hit)[None], jnp.stack(F), c["hit_F"])
+            # the step holding the event (at most once per run): written in a conditional taken only
+            # when a run hits, so that the step's dense output is not combined again for it every step
+            hit_keys = ("hit_a", "hit_b", "hit_t", "hit_h", "hit_y", "hit_F")
+
+            def record_hit(old):
+                put = dict(zip(hit_keys, (s1["a"], s1["b"], t, h, y, jnp.stack(F))))
+                return tuple(jnp.where(hit.reshape((1,) * (o.ndim - 1) + (-1,)), put[k], o)
+                             for k, o in zip(hit_keys, old))
+
+            recorded = jax.lax.cond(jnp.any(hit), record_hit, lambda old: old, tuple(c[k] for k in hit_keys))
+            new.update(zip(hit_keys, recorded))
             new["t"] = jnp.where(acc, t_new, t)
             new["y"] = jnp.where(_c(acc), y_new, y)
             new["f"] = jnp.where(_c(acc), f_new, f)
@@ -386,11 +401,14 @@ def program(fun, event, mode: str, rolled: bool = True, observe=None, slots: int
             return new
 
         if slots is not None and slots < N:
-            return _queued(body, c, slots)
+            return _queued(body, c, slots, rolled)
         return jax.lax.while_loop(lambda c: jnp.any(c["status"] == RUNNING), body, c)
 
     return run
 
+
+#: The work queue's carry entry of the stacked stages (16, S, slots) of the rolled loop.
+_SCRATCH = "_stages"
 
 #: Carry entries whose run axis is not the last one (their axis 1: (G, N, ...)).
 _RUN_AXIS_1 = ("out",)
@@ -415,7 +433,7 @@ def _where_runs(mask, key, new, old):
     return jnp.where(mask.reshape(shape), new, old)
 
 
-def _queued(body, c, slots):
+def _queued(body, c, slots, rolled=False):
     """The loop ``body`` over N runs with at most ``slots`` stepping at once: a work queue.
 
     ``c`` is the initial carry of all N runs (every entry with the runs along its run axis). The
@@ -428,6 +446,9 @@ def _queued(body, c, slots):
     N = c["t"].shape[0]
     keys = sorted(c)
     work = {k: _take(c[k], k, jnp.arange(slots)) for k in keys}
+    if rolled:
+        # the stacked stages of the slots, carried from step to step (not part of any run's carry)
+        work[_SCRATCH] = jnp.zeros((_N_EXTENDED,) + work["y"].shape, work["y"].dtype)
     least = max(1, slots // 32)
 
     def harvest(state):
@@ -438,26 +459,30 @@ def _queued(body, c, slots):
         new = nxt + jnp.cumsum(stopped.astype(jnp.int32), dtype=jnp.int32) - 1   # the next waiting runs, in slot order
         take = stopped & (new < N)
         src = jnp.where(take, new, 0)
-        work = {k: _where_runs(take, k, _take(res[k], k, src), work[k]) for k in keys}
+        work = {**work, **{k: _where_runs(take, k, _take(res[k], k, src), work[k]) for k in keys}}
         slot_run = jnp.where(take, new, jnp.where(stopped, -1, slot_run)).astype(jnp.int32)
         nxt = jnp.minimum(nxt + jnp.sum(stopped.astype(jnp.int32)), N).astype(jnp.int32)
         return work, res, slot_run, nxt
 
-    def step(state):
+    def steps(state):
+        # steps until enough runs have stopped (or none runs), then one harvest: a loop inside the
+        # loop, not a conditional harvest after every step (a conditional copies the whole working
+        # carry through its untaken branch)
         work, res, slot_run, nxt = state
-        work = body(work)
-        stopped = (work["status"] != RUNNING) & (slot_run >= 0)
-        count = jnp.sum(stopped.astype(jnp.int32))
-        running = jnp.any(work["status"] == RUNNING)
-        state = (work, res, slot_run, nxt)
-        return jax.lax.cond((count >= least) | ((count > 0) & ~running), harvest, lambda s: s, state)
+
+        def stepping(work):
+            stopped = (work["status"] != RUNNING) & (slot_run >= 0)
+            return (jnp.sum(stopped.astype(jnp.int32)) < least) & jnp.any(work["status"] == RUNNING)
+
+        work = jax.lax.while_loop(stepping, body, work)
+        return harvest((work, res, slot_run, nxt))
 
     def more(state):
         work, res, slot_run, nxt = state
         return jnp.any(work["status"] == RUNNING) | (nxt < N)
 
     state = (work, c, jnp.arange(slots, dtype=jnp.int32), jnp.asarray(slots, jnp.int32))
-    work, res, slot_run, nxt = jax.lax.while_loop(more, step, state)
+    work, res, slot_run, nxt = jax.lax.while_loop(more, steps, state)
     return harvest((work, res, slot_run, nxt))[1]
 
 
