@@ -77,7 +77,10 @@ def test_position_law_rhs_takes_the_kernel_with_the_models_numbers(fused):
 
 
 def test_leader_law_rhs_takes_the_kernel_with_the_models_numbers(fused):
-    """Leader control on a random minimally rigid graph of 1,500 point masses (2,997 edges)."""
+    """Leader control on a random minimally rigid graph of 1,500 point masses (2,997 edges): per-edge
+    z*, uniform mu and damping, the lattice's parameter kinds, so that the test shares its forces
+    kernel (each kind of parameter, a float or an array, compiles its own; per-edge damping in the
+    plane: ``test_fused_rhs_of_the_formation_law_alone``)."""
     g = fx.henneberg_graph(1500, 3)
     rng = np.random.default_rng(5)
     pos = 20.0 * rng.random((g.n, 2))
@@ -86,9 +89,10 @@ def test_leader_law_rhs_takes_the_kernel_with_the_models_numbers(fused):
                               reference=fx.ConstantReference(value=[1.0, 2.0, 0.3]))
     cl = fx.ClosedLoop(plant=fx.PointMass(masses=1.5, n=g.n),
                        formation=fx.FormationLaw(graph=g, coupling=fx.BarrierSpring(z_star=z_star, mu=10.0, m=g.m),
-                                                 damping=rng.uniform(1.0, 5.0, g.m)),
+                                                 damping=3.0),
                        external=leader)
     assert cl.formation._fused
+    assert {type(x) for x in (cl.formation.fused_edges["z_star"], *cl.formation.fused_edges["params"])} == {np.ndarray, float}
     for k in range(3):
         y = cl.initial_state(pos + 0.3 * rng.standard_normal(pos.shape), rng.standard_normal(pos.shape))
         _close(cl.rhs(0.1 * k, y), cl._step(0.1 * k, y)["ydot"])
@@ -178,9 +182,11 @@ def test_without_numba_the_unfused_law_serves(fused, monkeypatch):
 
 
 # ---------------------------------------------------------------------------- the fused right-hand side
-def _space_team(rng, n=700, angle=True, rotation=True):
+def _space_team(rng, n=700, angle=True, rotation=True, quadratic=False):
     """Point masses in space on a random minimally rigid graph, position control against a VRS that
-    turns (a yaw spline) after a constant attitude, per-agent masses and per-edge parameters."""
+    turns (a yaw spline) after a constant attitude, per-agent masses and per-edge parameters
+    (``quadratic``: linear springs with per-edge k and a uniform damping, the parameter kinds of
+    ``test_quadratic_springs_in_space_take_the_kernel``, whose forces kernel it then shares)."""
     g = fx.henneberg_graph(n, 4, d=3)
     shape = 10.0 * rng.random((n, 3))
     z_star = np.linalg.norm(shape[g.heads] - shape[g.tails], axis=1)
@@ -195,8 +201,11 @@ def _space_team(rng, n=700, angle=True, rotation=True):
                              rho=30.0, eps=0.1, frame_position=fx.HelixPath(radius=2.0, climb=1.0, duration=5.0),
                              frame_angle=yaw, frame_rotation=R0)
     mu = rng.uniform(5, 15, g.m)
-    law = fx.FormationLaw(graph=g, coupling=fx.BarrierSpring(z_star=z_star, mu=mu, m=g.m),
-                          damping=rng.uniform(1, 5, g.m))
+    if quadratic:
+        law = fx.FormationLaw(graph=g, coupling=fx.QuadraticSpring(z_star=z_star, k=mu), damping=2.0)
+    else:
+        law = fx.FormationLaw(graph=g, coupling=fx.BarrierSpring(z_star=z_star, mu=mu, m=g.m),
+                              damping=rng.uniform(1, 5, g.m))
     return fx.ClosedLoop(plant=fx.PointMass(masses=masses, n=n, d=3), formation=law, external=pos), shape
 
 
@@ -215,14 +224,15 @@ def test_fused_rhs_in_space_is_the_models(fused):
 
 
 def test_fused_rhs_of_the_formation_law_alone(fused):
-    """No external law: dy/dt = (v, -F^T f / m), fused, in the plane."""
+    """No external law: dy/dt = (v, -F^T f / m), fused, in the plane, per-edge damping."""
     rng = np.random.default_rng(3)
     g = fx.henneberg_graph(1200, 6)
     pos = 30.0 * rng.random((g.n, 2))
     z_star = np.linalg.norm(pos[g.heads] - pos[g.tails], axis=1) * rng.uniform(0.8, 1.2, g.m)
     cl = fx.ClosedLoop(plant=fx.PointMass(masses=rng.uniform(1, 2, g.n), n=g.n),
-                       formation=fx.FormationLaw(graph=g, coupling=fx.QuadraticSpring(z_star=z_star, k=3.0), damping=2.0))
-    assert cl._fused_rhs is not None
+                       formation=fx.FormationLaw(graph=g, coupling=fx.QuadraticSpring(z_star=z_star, k=3.0),
+                                                 damping=rng.uniform(1, 3, g.m)))
+    assert cl._fused_rhs is not None and isinstance(cl.formation.fused_edges["damping"], np.ndarray)
     y = cl.initial_state(pos, rng.standard_normal(pos.shape))
     _close(cl.rhs(0.0, y), cl._step(0.0, y)["ydot"])
 
@@ -233,7 +243,7 @@ def test_what_the_fused_rhs_leaves_to_the_laws_on_arrays(fused):
     import dataclasses
 
     rng = np.random.default_rng(4)
-    cl, shape = _space_team(rng, n=500, angle=False, rotation=False)
+    cl, shape = _space_team(rng, n=500, angle=False, rotation=False, quadratic=True)
     y = cl.initial_state(shape + 0.3 * rng.standard_normal(shape.shape), rng.standard_normal(shape.shape))
     ground = dataclasses.replace(cl, plant=fx.PointMass(masses=cl.masses, n=cl.graph.n, d=3, ground=fx.Ground()))
     stopped = dataclasses.replace(cl, stopped=(3,))
