@@ -448,8 +448,8 @@ def fused_pass_calls(p):
     k = n * d
     r, v = y[:k].reshape(n, d), y[k:].reshape(n, d)
     laws = cl._fused_rhs[0]
-    _, edges, _, agent_force = be._edge_kernels(type(fo.coupling).force_law, fo.effort, len(f["params"]), d)
-    _, norm, tail = be._agent_kernels(type(ext).target_law, type(ext).sliding_variable, type(ext).command,
+    _, edges, _, agent_force, _, _ = be._edge_kernels(type(fo.coupling).force_law, fo.effort, len(f["params"]), d)
+    _, norm, tail, _ = be._agent_kernels(type(ext).target_law, type(ext).sliding_variable, type(ext).command,
                                       cl.plant.fused_acceleration, agent_force, d)
     _, first = be._rhs_kernel(laws, len(f["params"]), d)
     params = tuple(f["params"]) + (0.0,) * (4 - len(f["params"]))

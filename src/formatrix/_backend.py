@@ -534,7 +534,7 @@ CHUNKS_PER_THREAD = 4
 
 
 def _edge_kernels(force_law, effort, npar: int, d: int):
-    """``(edge_range, edges, gather, agent_force)``: the formation law's forces for one force law,
+    """``(edge_range, edges, gather, agent_force, edge_pass, gather_pass)``: the formation law's forces for one force law,
     its parameter count and dimension d (compiled on first use, kept per key), on the edges sorted
     by tail (:func:`agent_order`).
 
@@ -550,7 +550,17 @@ def _edge_kernels(force_law, effort, npar: int, d: int):
     * ``agent_force(a, ...)``: ``u_a = -sum (+-w_k)``, agent a's forces (a contiguous sum over the
       edges it is the tail of, less a gather over those it is the head of): the scatter-add of
       :func:`scatter_edges` as a gather, without write conflicts; ``gather``: every agent's,
-      parallel over agents.
+      parallel over agents;
+    * ``edge_pass``, ``gather_pass``: the parallel loops of ``edges`` and ``gather``, inlined
+      into the one compiled call that runs them (:func:`_forces_kernel`, :func:`_rhs_kernel`).
+
+    Compile time (numba's own passes, in Python, are most of it; a kernel is compiled once per
+    process, law and kind of each parameter): ``edge_range`` is compiled once per key and
+    parameter kinds and called, not inlined by numba, from every parallel loop that runs it
+    (LLVM still inlines it: the same speed), and each compiled call runs its parallel loops
+    itself instead of calling parallel functions (each one more numba compilation of its loop
+    body). ``agent_force`` stays inlined by numba: called per agent (with it left to LLVM as
+    well, the forces took 0.63 instead of 0.40 ms at n = 60,000).
     """
     key = (force_law, effort, npar, d)
     if key in _EDGE_KERNELS:
@@ -579,7 +589,7 @@ def _edge_kernels(force_law, effort, npar: int, d: int):
             return law_nb(where_nb, zt, at(p0, k), at(p1, k), at(p2, k))
         return law_nb(where_nb, zt, at(p0, k), at(p1, k), at(p2, k), at(p3, k))
 
-    @numba.njit(error_model="numpy", boundscheck=False, inline="always")
+    @numba.njit(error_model="numpy", boundscheck=False)
     def edge_range(k0, k1, r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w):
         zero = 0
         # an unsigned index: numba then drops its negative-index wraparound, which kept LLVM from
@@ -601,15 +611,18 @@ def _edge_kernels(force_law, effort, npar: int, d: int):
                 w[2, k] = sk * ez
         return zero
 
-    @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
-    def edges(r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w):
+    @numba.njit(inline="always")
+    def edge_pass(rf, vf, heads, tails, z_star, damping, p0, p1, p2, p3, w):      # rf, vf flat (n d,)
         m = heads.shape[0]
         P = chunks * numba.get_num_threads()
-        rf, vf = r.reshape(r.size), v.reshape(v.size)
         zero = 0
         for c in numba.prange(P):
             zero += edge_range(c * m // P, (c + 1) * m // P, rf, vf, heads, tails, z_star, damping, p0, p1, p2, p3, w)
         return zero
+
+    @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
+    def edges(r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w):
+        return edge_pass(r.reshape(r.size), v.reshape(v.size), heads, tails, z_star, damping, p0, p1, p2, p3, w)
 
     @numba.njit(error_model="numpy", boundscheck=False, inline="always")
     def agent_force(a, tail_offsets, head_offsets, head_edges, w):
@@ -627,8 +640,8 @@ def _edge_kernels(force_law, effort, npar: int, d: int):
                 uz -= w[2, k]
         return ux, uy, uz
 
-    @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
-    def gather(tail_offsets, head_offsets, head_edges, w, u):
+    @numba.njit(inline="always")
+    def gather_pass(tail_offsets, head_offsets, head_edges, w, u):
         for a in numba.prange(u.shape[0]):
             ux, uy, uz = agent_force(np.uint64(a), tail_offsets, head_offsets, head_edges, w)
             u[a, 0] = ux
@@ -636,12 +649,16 @@ def _edge_kernels(force_law, effort, npar: int, d: int):
             if space:
                 u[a, 2] = uz
 
-    _EDGE_KERNELS[key] = (edge_range, edges, gather, agent_force)
+    @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
+    def gather(tail_offsets, head_offsets, head_edges, w, u):
+        gather_pass(tail_offsets, head_offsets, head_edges, w, u)
+
+    _EDGE_KERNELS[key] = (edge_range, edges, gather, agent_force, edge_pass, gather_pass)
     return _EDGE_KERNELS[key]
 
 
 def _agent_kernels(target_law, sliding, command, accel, agent_force, d: int):
-    """``(norm_range, norm, tail)``: the per-agent passes of the fused right-hand side of point
+    """``(norm_range, norm, tail, tail_pass)``: the per-agent passes of the fused right-hand side of point
     masses, for the plain-value laws of position control (``target_law``, ``sliding_variable``,
     ``command``; None: no external law) and of the plant (``acceleration_law``), with the edge
     forces' ``agent_force`` (:func:`_edge_kernels`), in dimension d.
@@ -653,7 +670,8 @@ def _agent_kernels(target_law, sliding, command, accel, agent_force, d: int):
     * ``tail`` (parallel over chunks of agents, a few per thread, ``agent_range`` each): the agent's
       edge forces ``u_a`` (``agent_force``, in the same pass: u is never stored), then the VRS
       target once and per coordinate ``nu = command(...)`` with the gain of the norm, and
-      ``dy/dt = (v, acceleration_law(u + nu, m))`` written once.
+      ``dy/dt = (v, acceleration_law(u + nu, m))`` written once; ``tail_pass``: its parallel loop,
+      inlined into the rhs's one compiled call (:func:`_rhs_kernel`).
 
     Agent indices are unsigned: a signed index makes numba wrap negative values around, and those
     selects kept LLVM from vectorising the norm (0.14 against 0.09 ms at n = 60,000 on one thread)
@@ -734,16 +752,19 @@ def _agent_kernels(target_law, sliding, command, accel, agent_force, d: int):
                 if space:
                     out[j + two] = accel_nb(uz, mass)
 
-    @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
-    def tail(r, v, tail_offsets, head_offsets, head_edges, w, out, masses, S, fr, gain, m2, KP, KD, cp, cd):
-        n = r.shape[0]
+    @numba.njit(inline="always")
+    def tail_pass(n, rf, vf, tail_offsets, head_offsets, head_edges, w, out, masses, Sf, fr, gain, m2, KP, KD, cp, cd):
         P = chunks * numba.get_num_threads()
-        rf, vf, Sf = r.reshape(r.size), v.reshape(v.size), S.reshape(S.size)
         for c in numba.prange(P):
             agent_range(c * n // P, (c + 1) * n // P, rf, vf, tail_offsets, head_offsets, head_edges, w, out, masses, Sf,
                         fr, gain, m2, KP, KD, cp, cd)
 
-    _AGENT_KERNELS[key] = (norm_range, norm, tail)
+    @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
+    def tail(r, v, tail_offsets, head_offsets, head_edges, w, out, masses, S, fr, gain, m2, KP, KD, cp, cd):
+        tail_pass(r.shape[0], r.reshape(r.size), v.reshape(v.size), tail_offsets, head_offsets, head_edges, w, out,
+                  masses, S.reshape(S.size), fr, gain, m2, KP, KD, cp, cd)
+
+    _AGENT_KERNELS[key] = (norm_range, norm, tail, tail_pass)
     return _AGENT_KERNELS[key]
 
 
@@ -752,30 +773,30 @@ _RHS_KERNELS: dict = {}
 
 def _rhs_kernel(laws, npar: int, d: int):
     """``(whole, first)``: the fused right-hand side of point masses as one compiled call (compiled on first
-    use, kept per key) in two parallel regions: ``first`` (each chunk its edges, ``edge_range`` of
-    :func:`_edge_kernels`, and its agents' ``sum lambda^2``, ``norm_range`` of
+    use, kept per key) in two parallel regions, its own loops (``first_pass``: each chunk its edges,
+    ``edge_range`` of :func:`_edge_kernels`, and its agents' ``sum lambda^2``, ``norm_range`` of
     :func:`_agent_kernels`), the sliding term's factor (the model's ``sliding_gain_law``, compiled
-    by numba too), then ``tail``; no Python runs between them. Returns False when two coupled
-    agents coincide."""
+    by numba too), then ``tail_pass`` (:func:`_agent_kernels`); no Python runs between them.
+    Returns False when two coupled agents coincide. ``first``: the first region alone (compiled
+    only where called: the benchmark times the regions apart)."""
     key = (laws, npar, d)
     if key in _RHS_KERNELS:
         return _RHS_KERNELS[key]
     import numba
 
     force_law, effort, target_law, sliding, command, gain_law, accel = laws
-    edge_range, _, _, agent_force = _edge_kernels(force_law, effort, npar, d)
-    norm_range, _, tail = _agent_kernels(target_law, sliding, command, accel, agent_force, d)
+    edge_range, _, _, agent_force, _, _ = _edge_kernels(force_law, effort, npar, d)
+    norm_range, _, _, tail_pass = _agent_kernels(target_law, sliding, command, accel, agent_force, d)
     position = target_law is not None
     jit = numba.njit(error_model="numpy", inline="always")
     where_nb, maximum_nb, sqrt_nb = (jit(q) for q in (_scalar_where, _scalar_maximum, _scalar_sqrt))   # ScalarNamespace
     gain_nb = jit(gain_law) if position else None
     chunks = CHUNKS_PER_THREAD
 
-    @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
-    def first(r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w, S, fr, cp, cd):
-        m, n = heads.shape[0], r.shape[0]
+    @numba.njit(inline="always")
+    def first_pass(n, rf, vf, heads, tails, z_star, damping, p0, p1, p2, p3, w, Sf, fr, cp, cd):   # flat (n d,)
+        m = heads.shape[0]
         P = chunks * numba.get_num_threads()
-        rf, vf, Sf = r.reshape(r.size), v.reshape(v.size), S.reshape(S.size)
         zero = 0
         sq = 0.0
         for c in numba.prange(P):
@@ -784,19 +805,24 @@ def _rhs_kernel(laws, npar: int, d: int):
                 sq += norm_range(c * n // P, (c + 1) * n // P, rf, vf, Sf, fr, cp, cd)
         return zero, sq
 
-    @numba.njit(error_model="numpy", boundscheck=False)
+    @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
+    def first(r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w, S, fr, cp, cd):
+        return first_pass(r.shape[0], r.reshape(r.size), v.reshape(v.size), heads, tails, z_star, damping, p0, p1, p2,
+                          p3, w, S.reshape(S.size), fr, cp, cd)
+
+    @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
     def whole(y, out, fr, serial, heads, tails, z_star, damping, p0, p1, p2, p3, w, tail_offsets, head_offsets,
               head_edges, masses, S, rho, eps, m2, KP, KD, cp, cd):
         n = tail_offsets.shape[0] - 1
         k = n * d
-        r, v = y[:k].reshape((n, d)), y[k:2 * k].reshape((n, d))
+        rf, vf, Sf = y[:k], y[k:2 * k], S.reshape(S.size)
         threads = numba.get_num_threads()
         if serial:                  # this thread's numba thread count, set here: 5 us less than from Python
             numba.set_num_threads(1)
-        zero, sq = first(r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w, S, fr, cp, cd)
+        zero, sq = first_pass(n, rf, vf, heads, tails, z_star, damping, p0, p1, p2, p3, w, Sf, fr, cp, cd)
         if not zero:
             g = gain_nb(where_nb, maximum_nb, sqrt_nb, sq, rho, eps) if position else 0.0
-            tail(r, v, tail_offsets, head_offsets, head_edges, w, out, masses, S, fr, g, m2, KP, KD, cp, cd)
+            tail_pass(n, rf, vf, tail_offsets, head_offsets, head_edges, w, out, masses, Sf, fr, g, m2, KP, KD, cp, cd)
         if serial:
             numba.set_num_threads(threads)
         return not zero
@@ -817,17 +843,17 @@ def _forces_kernel(force_law, effort, npar: int, d: int):
         return _FORCES_KERNELS[key]
     import numba
 
-    _, edges, gather, _ = _edge_kernels(force_law, effort, npar, d)
+    _, _, _, _, edge_pass, gather_pass = _edge_kernels(force_law, effort, npar, d)
 
-    @numba.njit(error_model="numpy", boundscheck=False)
+    @numba.njit(parallel=True, error_model="numpy", boundscheck=False)
     def forces(r, v, serial, heads, tails, z_star, damping, p0, p1, p2, p3, w, tail_offsets, head_offsets, head_edges,
                u):
         threads = numba.get_num_threads()
         if serial:
             numba.set_num_threads(1)
-        zero = edges(r, v, heads, tails, z_star, damping, p0, p1, p2, p3, w)
+        zero = edge_pass(r.reshape(r.size), v.reshape(v.size), heads, tails, z_star, damping, p0, p1, p2, p3, w)
         if not zero:
-            gather(tail_offsets, head_offsets, head_edges, w, u)
+            gather_pass(tail_offsets, head_offsets, head_edges, w, u)
         if serial:
             numba.set_num_threads(threads)
         return not zero
