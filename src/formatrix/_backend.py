@@ -557,7 +557,7 @@ def _edge_kernels(force_law, effort, npar: int, d: int):
     Compile time (numba's own passes, in Python, are most of it; a kernel is compiled once per
     process, law and kind of each parameter): ``edge_range`` is compiled once per key and
     parameter kinds and called, not inlined by numba, from every parallel loop that runs it
-    (LLVM still inlines it: the same speed), and each compiled call runs its parallel loops
+    (at the same speed), and each compiled call runs its parallel loops
     itself instead of calling parallel functions (each one more numba compilation of its loop
     body). ``agent_force`` stays inlined by numba: called per agent (with it left to LLVM as
     well, the forces took 0.63 instead of 0.40 ms at n = 60,000).
