@@ -226,6 +226,16 @@ def _rhs(closed_loop, t, y, f):
 
 _JAX_JACOBIAN = []   # the jitted Jacobian, built on first use (compiled once per team structure)
 
+#: XLA options of the Jacobian's program: it is evaluated once per operating point (every `run`,
+#: `show` and `reproduce` of a team structure compiles it), so XLA's optimisation passes cost far
+#: more than they could save: the paper teams' program compiles in 0.28-0.43 s instead of
+#: 1.4-1.8 s with XLA's defaults (0.71-0.75 s with the test suite's cheaper flags) and runs in
+#: 3 ms either way. Not fast-math: the same IEEE operations, fused and ordered differently, so
+#: entries of A move by rounding only (paper-leader: 3.9e-14 absolute against XLA's defaults,
+#: the same as the test suite's flags give; docs/linearization.md).
+_ONE_SHOT_XLA = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True,
+                 "xla_cpu_use_fusion_emitters": False}
+
 
 def _jax_jacobians(cl, t, y, f):
     try:
@@ -235,7 +245,7 @@ def _jax_jacobians(cl, t, y, f):
     except ImportError:
         return None
     if not _JAX_JACOBIAN:
-        _JAX_JACOBIAN.append(jax.jit(jax.jacfwd(_rhs, argnums=(2, 3))))
+        _JAX_JACOBIAN.append(jax.jit(jax.jacfwd(_rhs, argnums=(2, 3)), compiler_options=_ONE_SHOT_XLA))
     A, B = _JAX_JACOBIAN[0](cl, jnp.asarray(float(t)), jnp.asarray(y), jnp.asarray(f))
     return np.asarray(A).reshape(y.size, y.size), np.asarray(B).reshape(y.size, f.size), 0.0
 
