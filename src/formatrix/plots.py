@@ -31,6 +31,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.legend_handler import HandlerTuple
 from matplotlib.lines import Line2D
+from matplotlib.mathtext import MathTextParser
 from matplotlib.patches import Circle
 
 from ._io import atomic_path
@@ -1103,9 +1104,38 @@ def _snapshot_times(result, kind):
     return [float(s) for s in times]
 
 
+#: One mathtext parser for every figure of the process. matplotlib gives each renderer a parser of
+#: its own, and the parse cache is keyed by the parser, so the same ``$10^{-3}$`` tick label or
+#: ``time $t$ [s]`` was parsed again in every figure: 134 parses for the 20 figures of a paper-leader
+#: and a paper-position run, 65 with the shared parser (the parse is a function of the text, the
+#: font, the dpi and the hinting, all in the cache's key: the same pixels).
+_MATHTEXT = MathTextParser("path")
+
+
 def _save(fig, path, dpi):
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", dpi=dpi)
+    """Write ``fig`` as a PNG at ``dpi``, atomically.
+
+    A figure with a layout engine (the time plots: constrained layout) is laid out once, here, at
+    the output dpi, and then drawn: ``savefig`` itself would lay it out inside a full draw with
+    the drawing switched off and then draw it again (the layout engine is set back afterwards). The
+    same pixels as ``fig.savefig(path, dpi=dpi)`` (every figure kind compared pixel by pixel),
+    10-15 % less CPU per time plot.
+    """
+    if not hasattr(fig.canvas, "get_renderer"):
+        FigureCanvasAgg(fig)
+    dpi0, engine = fig.dpi, fig.get_layout_engine()
+    try:
+        fig.set_dpi(dpi)
+        fig.canvas.get_renderer().mathtext_parser = _MATHTEXT    # the renderer savefig draws with
+        if engine is not None:
+            engine.execute(fig)
+            fig.set_layout_engine(None)
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, format="png", dpi=dpi)
+    finally:
+        if engine is not None:
+            fig.set_layout_engine(engine)
+        fig.set_dpi(dpi0)
     return os.fspath(path)
 
 
