@@ -120,24 +120,27 @@ t_end = 20.0
 
 
 def test_force_replaces_formatrix_outputs_and_keeps_the_users_files(tmp_path, capsys):
-    """Also what the second (5 s) run reports: the snapshots it drops, by name, and honest timings."""
+    """Also what the second (0.5 s) run reports: the snapshots it drops, by name, and honest timings."""
     out = tmp_path / "run"
-    assert main(["--quiet", "run", "paper-position", "--out", str(out), "--t-end", "11", "--no-animation"]) == 0
-    assert (out / "figures" / "plane_t=10s.png").exists()
+    # paper-position's snapshot list at a tenth of its times (4, 10, 30, 80 s): the same cases in
+    # runs of 1.1 and 0.5 s instead of 11 and 5 s (the early transient is the costly part of a run)
+    snaps = ["--set", "outputs.snapshots=[0.4, 1.0, 3.0, 8.0]"]
+    assert main(["--quiet", "run", "paper-position", "--out", str(out), "--t-end", "1.1", "--no-animation", *snaps]) == 0
+    assert (out / "figures" / "plane_t=1s.png").exists()
     (out / "notes.txt").write_text("mine")
     (out / "figures" / "my-sketch.png").write_bytes(b"not formatrix's")
     capsys.readouterr()
-    assert main(["run", "paper-position", "--out", str(out), "--t-end", "5", "--no-animation", "--force"]) == 0
+    assert main(["run", "paper-position", "--out", str(out), "--t-end", "0.5", "--no-animation", "--force", *snaps]) == 0
     err = capsys.readouterr().err
-    # paper-position lists snapshots at 4, 10, 30 and 80 s; a 5 s run draws the 4 s one and says so of the rest
-    for t in (10, 30, 80):
-        assert f"no plane snapshot at t = {t} s for paper-position: the run ends at 5 s" in err
+    # a 0.5 s run draws the 0.4 s snapshot and says so of the rest
+    for t in (1, 3, 8):
+        assert f"no plane snapshot at t = {t} s for paper-position: the run ends at 0.5 s" in err
     assert "done in" in err and "(simulation" in err and "figures" in err              # the timings of each part
-    # the 11 s run's snapshot is gone with the rest of its outputs; the user's files stay
-    assert not (out / "figures" / "plane_t=10s.png").exists()
-    assert (out / "figures" / "plane_t=4s.png").exists()
+    # the 1.1 s run's snapshot is gone with the rest of its outputs; the user's files stay
+    assert not (out / "figures" / "plane_t=1s.png").exists()
+    assert (out / "figures" / "plane_t=0.4s.png").exists()
     assert (out / "notes.txt").read_text() == "mine" and (out / "figures" / "my-sketch.png").exists()
-    assert json.loads((out / "summary.json").read_text())["t_end"] == 5.0
+    assert json.loads((out / "summary.json").read_text())["t_end"] == 0.5
     assert not [p for p in out.iterdir() if p.name.startswith(".formatrix-staging")]
 
 
