@@ -1,5 +1,6 @@
 """Faults during a run stop it cleanly; the partial result is kept, saved, reloads and plots."""
 
+import json
 import os
 import signal
 import subprocess
@@ -98,4 +99,7 @@ def test_sigint_saves_partial_result(tmp_path):
     res = fx.Result.load(out / "result.nc")
     assert res.status == "interrupted"
     assert 0 < res.t[-1] < 1000.0
+    # what the run measured, and no linearisation after the interrupt (the command ends at once)
+    conv = json.loads((out / "summary.json").read_text())["convergence"]
+    assert "measured_decay_rate" in conv and "predicted_decay_rate" not in conv
     assert not [p for p in out.iterdir() if p.name.startswith(".tmp-")]

@@ -184,7 +184,9 @@ def run_scenario(scenario, out: str, rep: _Reporter, *, animation: bool = True, 
                               "final_deviation_from_continuous_m": float(np.max(np.linalg.norm(
                                   result.positions[k] - cont.positions[k], axis=1))),
                               "compared_at_s": float(result.t[k])}
-    prediction = _prediction(scenario, rep)
+    # an interrupted run ends at once with what it has: no linearisation (with JAX, 2-3 s to import and
+    # compile in a fresh process; `formatrix show` prints the prediction, a property of the scenario)
+    prediction = None if result.status == "interrupted" else _prediction(scenario, rep)
     summ["convergence"] = convergence_summary(prediction, result)
     _write_json(os.path.join(out, "summary.json"), summ)
     figures = []

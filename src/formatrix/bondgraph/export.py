@@ -222,10 +222,10 @@ def formation_layout(graph, shape=None, *, with_input: bool = True) -> dict[str,
     >>> round(pos["I2"][0] - pos["I1"][0], 3), pos["I1"][1] == pos["I2"][1]
     (3.4, True)
     """
-    import networkx as nx
-
     n, edges = graph.n, np.asarray(graph.edges, dtype=int).reshape(-1, 2)
     if shape is None:
+        import networkx as nx       # only for a team without a shape (0.2 s to import)
+
         g = nx.Graph()
         g.add_nodes_from(range(n))
         g.add_edges_from(edges.tolist())
