@@ -324,9 +324,17 @@ class _Numeric:
                                      f"parameters: {', '.join(pnames)}")
         argsyms = [s for g in self.groups for s in g]
         phis, where, rep = [], [], {}
+        # the efforts dH/dq as plain symbols with fresh names, not Dummies: one Dummy among the
+        # arguments makes lambdify replace every argument by a Dummy, each a substitution over the
+        # whole expression (two thirds of the IPS checks' lambdify time)
+        taken = {str(x) for x in (*argsyms, *expr.free_symbols, *(d for d, _ in eqs.definitions))}
         for name, H, q in eqs.energies:
-            for qi in q:
-                phi = sympy.Dummy(f"dH_{name}")
+            for j, qi in enumerate(q):
+                fresh = "_dH_" + re.sub(r"\W", "_", f"{name}_{j}")
+                while fresh in taken:
+                    fresh = "_" + fresh
+                taken.add(fresh)
+                phi = sympy.Symbol(fresh)
                 rep[sympy.Derivative(H(*q), qi)] = phi
                 phis.append(phi)
                 if qi not in argsyms:
