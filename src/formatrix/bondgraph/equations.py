@@ -73,8 +73,23 @@ class _Model:
 
     def modulus(self, e) -> sympy.Matrix:
         if e.name not in self._mod:
-            self._mod[e.name] = sympy.Matrix([[parse_expr(v, local_dict=dict(self.syms)) for v in row] for row in e.modulus])
+            self._mod[e.name] = sympy.Matrix([[self._entry(v) for v in row] for row in e.modulus])
         return self._mod[e.name]
+
+    def _entry(self, v: str):
+        """One modulus entry. The IPS's MTF has an entry per agent coordinate and edge, almost all
+        ``0``, ``c3`` or ``-s3``: those are read directly (the expression parse_expr gives them,
+        without its tokenizer and ``exec``: a fifth of a team's bond-graph time); anything else is
+        parsed."""
+        t = v.strip()
+        name = t[1:].lstrip() if t.startswith("-") else t
+        if name in self.syms:
+            x = self.syms[name]
+        elif name.isdigit():
+            x = sympy.Integer(name)
+        else:
+            return parse_expr(v, local_dict=dict(self.syms))
+        return -x if t.startswith("-") else x
 
     def sides(self, e):
         ports = self.bg.ports(e.name)
