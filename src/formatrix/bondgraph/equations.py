@@ -622,8 +622,12 @@ def derive_equations(bg: BondGraph, report: CausalityReport | None = None, *, me
                           method=used, name=bg.name)
 
 
-def control_law(bg: BondGraph, report: CausalityReport | None = None, *, method: str = "auto") -> ControlLaw:
+def control_law(bg: BondGraph, report: CausalityReport | None = None, *, method: str = "auto",
+                equations: StateEquations | None = None) -> ControlLaw:
     """Read the control law off the agents' bonds: the effort into every I element, with its flow as input.
+
+    ``equations``: ``derive_equations(bg, report, method=method)`` when the caller has it already
+    (it is not derived again).
 
     The I elements are the plant (the agents), the rest of the bond graph the
     controller; on each I bond the controller receives ``rdot`` and returns
@@ -637,7 +641,7 @@ def control_law(bg: BondGraph, report: CausalityReport | None = None, *, method:
     """
     if not isinstance(bg, BondGraph):
         raise FormatrixTypeError(f"`bg` must be a BondGraph, got {type(bg).__name__}")
-    eqs = derive_equations(bg, report, method=method)
+    eqs = derive_equations(bg, report, method=method) if equations is None else equations
     taken = set(bg.symbol_roles())
     agents, vel, over = [], [], {}
     for e in bg.elements_of("I"):

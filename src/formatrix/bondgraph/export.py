@@ -731,7 +731,7 @@ def write_bondgraph_outputs(graph, out_dir, *, coupling=None, damping=None, mass
     bg = ips_bond_graph(graph, with_input=with_input, masses=masses, damping=damping, name=name)
     report = assign_causality(bg)
     eqs = derive_equations(bg, report)
-    law = control_law(bg, report)
+    law = control_law(bg, report, equations=eqs)
     checks = {}
     if coupling is not None and damping is not None and masses is not None:
         checks.update(_numeric_checks(graph, bg, eqs, law, coupling, damping, masses, with_input))
