@@ -73,8 +73,23 @@ class _Model:
 
     def modulus(self, e) -> sympy.Matrix:
         if e.name not in self._mod:
-            self._mod[e.name] = sympy.Matrix([[parse_expr(v, local_dict=dict(self.syms)) for v in row] for row in e.modulus])
+            self._mod[e.name] = sympy.Matrix([[self._entry(v) for v in row] for row in e.modulus])
         return self._mod[e.name]
+
+    def _entry(self, v: str):
+        """One modulus entry. The IPS's MTF has an entry per agent coordinate and edge, almost all
+        ``0``, ``c3`` or ``-s3``: those are read directly (the expression parse_expr gives them,
+        without its tokenizer and ``exec``: a fifth of a team's bond-graph time); anything else is
+        parsed."""
+        t = v.strip()
+        name = t[1:].lstrip() if t.startswith("-") else t
+        if name in self.syms:
+            x = self.syms[name]
+        elif name.isdigit():
+            x = sympy.Integer(name)
+        else:
+            return parse_expr(v, local_dict=dict(self.syms))
+        return -x if t.startswith("-") else x
 
     def sides(self, e):
         ports = self.bg.ports(e.name)
@@ -324,9 +339,17 @@ class _Numeric:
                                      f"parameters: {', '.join(pnames)}")
         argsyms = [s for g in self.groups for s in g]
         phis, where, rep = [], [], {}
+        # the efforts dH/dq as plain symbols with fresh names, not Dummies: one Dummy among the
+        # arguments makes lambdify replace every argument by a Dummy, each a substitution over the
+        # whole expression (two thirds of the IPS checks' lambdify time)
+        taken = {str(x) for x in (*argsyms, *expr.free_symbols, *(d for d, _ in eqs.definitions))}
         for name, H, q in eqs.energies:
-            for qi in q:
-                phi = sympy.Dummy(f"dH_{name}")
+            for j, qi in enumerate(q):
+                fresh = "_dH_" + re.sub(r"\W", "_", f"{name}_{j}")
+                while fresh in taken:
+                    fresh = "_" + fresh
+                taken.add(fresh)
+                phi = sympy.Symbol(fresh)
                 rep[sympy.Derivative(H(*q), qi)] = phi
                 phis.append(phi)
                 if qi not in argsyms:
@@ -599,8 +622,12 @@ def derive_equations(bg: BondGraph, report: CausalityReport | None = None, *, me
                           method=used, name=bg.name)
 
 
-def control_law(bg: BondGraph, report: CausalityReport | None = None, *, method: str = "auto") -> ControlLaw:
+def control_law(bg: BondGraph, report: CausalityReport | None = None, *, method: str = "auto",
+                equations: StateEquations | None = None) -> ControlLaw:
     """Read the control law off the agents' bonds: the effort into every I element, with its flow as input.
+
+    ``equations``: ``derive_equations(bg, report, method=method)`` when the caller has it already
+    (it is not derived again).
 
     The I elements are the plant (the agents), the rest of the bond graph the
     controller; on each I bond the controller receives ``rdot`` and returns
@@ -614,7 +641,7 @@ def control_law(bg: BondGraph, report: CausalityReport | None = None, *, method:
     """
     if not isinstance(bg, BondGraph):
         raise FormatrixTypeError(f"`bg` must be a BondGraph, got {type(bg).__name__}")
-    eqs = derive_equations(bg, report, method=method)
+    eqs = derive_equations(bg, report, method=method) if equations is None else equations
     taken = set(bg.symbol_roles())
     agents, vel, over = [], [], {}
     for e in bg.elements_of("I"):
