@@ -144,9 +144,10 @@ def _jax_installed() -> bool:
 
 def bench_study_jax(runs=256, t_end=20.0, repeats=5, warm_round=True):
     """The study's own engine when JAX is installed: the same study through one local worker
-    (``run_study``), its chunks through ``run_chunk`` in this process (no Dask) and the same
+    (``run_study``), its chunks through ``run_chunk`` in this process (no Dask), the same
     chunks through ``simulate_batch`` in this process (the bare program: same runs, same batches,
-    so the same compiled shapes), alternating, ``repeats`` rounds after a warm-up round of each
+    so the same compiled shapes) and through ``simulate_batch(..., observe=SampleObservables(...))``
+    (the observe program ``run_chunk`` calls, without the rest of ``run_chunk``), alternating, ``repeats`` rounds after a warm-up round of each
     (every chunk shape compiled; ``warm_round=False``: the first chunk of each, in the worker
     too, which compiles the one shape of chunks of 129-256 runs); minima of wall and CPU time
     (workers + this process)."""
@@ -155,6 +156,7 @@ def bench_study_jax(runs=256, t_end=20.0, repeats=5, warm_round=True):
     import formatrix as fx
     from formatrix.studies import run_chunk
     from formatrix.studies.execute import local_cluster
+    from formatrix.studies.outcome import SampleObservables
     from formatrix.studies.spec import default_chunk_size
     import numpy as np
 
@@ -165,7 +167,8 @@ def bench_study_jax(runs=256, t_end=20.0, repeats=5, warm_round=True):
     for i in range(study.n_chunks):
         inputs.append([study.initial_state(sc, rng, values)
                        for values, rng in (study.run_plan(q) for q in study.chunk_runs(i))])
-    times = {"direct": [], "inprocess": [], "study": []}
+    times = {"direct": [], "observe": [], "inprocess": [], "study": []}
+    observer = SampleObservables(distance=study.tolerances.distance)      # run_chunk's own
     cpu = {k: [] for k in times}
     worker = []          # of the study's CPU time, the worker's (the rest: client + scheduler, this process)
 
@@ -182,6 +185,10 @@ def bench_study_jax(runs=256, t_end=20.0, repeats=5, warm_round=True):
     def direct():
         for ini in inputs:
             fx.simulate_batch(sc, ini, engine="jax")
+
+    def observed():
+        for ini in inputs:
+            fx.simulate_batch(sc, ini, engine="jax", observe=observer)
 
     def inprocess():
         for i in range(study.n_chunks):
@@ -207,6 +214,7 @@ def bench_study_jax(runs=256, t_end=20.0, repeats=5, warm_round=True):
             client.run(_warm_worker, study)
         for r in range(repeats + int(warm_round)):    # round 0 warms every compiled shape up
             timed("direct", direct)
+            timed("observe", observed)
             timed("inprocess", inprocess)
             try:
                 timed("study", on_cluster, worker_cpu)
@@ -233,7 +241,10 @@ def bench_study_jax(runs=256, t_end=20.0, repeats=5, warm_round=True):
     # the load changing between rounds than the ratio of minima
     row["overhead_paired_median"] = float(np.median(np.array(times["study"]) / np.array(times["direct"]))) - 1.0
     row["overhead_cpu_paired_median"] = float(np.median(np.array(cpu["study"]) / np.array(cpu["direct"]))) - 1.0
-    # where it goes: the study's observation and metrics (run_chunk in one process) and Dask
+    # where it goes: the observe program, the study's observation and metrics (run_chunk in one process)
+    # and Dask
+    row["overhead_observe"] = row["observe_s"] / row["direct_s"] - 1.0
+    row["overhead_observe_cpu"] = row["observe_cpu_s"] / row["direct_cpu_s"] - 1.0
     row["overhead_inprocess"] = row["inprocess_s"] / row["direct_s"] - 1.0
     row["overhead_inprocess_cpu"] = row["inprocess_cpu_s"] / row["direct_cpu_s"] - 1.0
     return row
@@ -251,7 +262,8 @@ def table_row(s) -> str:
 def table_row_jax(j) -> str:
     return (f"| study (jax): {j['runs']} paper-leader runs, {j['t_end_s']:g} s, chunks of {j['chunk_size']} | "
             f"simulate_batch on the same chunks {j['direct_s']:.2f} s | 1 worker {j['study_s']:.2f} s (in one "
-            f"process {j['inprocess_s']:.2f} s) | overhead {100 * j['overhead']:+.1f} % wall, "
+            f"process {j['inprocess_s']:.2f} s; the observe program alone {j['observe_s']:.2f} s, "
+            f"{100 * j['overhead_observe_cpu']:+.1f} % CPU) | overhead {100 * j['overhead']:+.1f} % wall, "
             f"{100 * j['overhead_cpu']:+.1f} % CPU (median of rounds {100 * j['overhead_paired_median']:+.1f} %) | "
             f"<= 10 % | {'yes' if j['overhead'] <= 0.10 else 'no'} |")
 
