@@ -24,7 +24,7 @@ import threading
 import array_api_compat
 import numpy as np
 
-__all__ = ["namespace", "is_numpy", "as_float", "cos_sin", "remainder", "stack", "sum_last", "matrix", "matvec", "linear", "edge_difference", "scatter_edges", "agent_rows", "pytree", "Static",
+__all__ = ["namespace", "is_numpy", "as_float", "components", "all_nonzero", "cos_sin", "remainder", "stack", "sum_last", "matrix", "matvec", "linear", "edge_difference", "scatter_edges", "agent_rows", "pytree", "Static",
            "register_all", "fused_available", "agent_order", "uniform_or_array", "fused_formation_forces", "fused_rhs", "FusedRhs"]
 
 #: Up to this many edges the JAX branch writes edge sums out edge by edge with static indices
@@ -78,34 +78,50 @@ def is_numpy(x) -> bool:
     return type(x) in _FAST_TYPES or isinstance(x, (np.ndarray, np.generic, float, int))
 
 
-def cos_sin(phi, offsets):
-    """``[(cos(phi + o), sin(phi + o)) for o in offsets]`` for static offsets o [rad].
+def cos_sin(phi, offsets, *, scale=(), divisor=None):
+    """``[(cos(phi + o), sin(phi + o)) for o in offsets]`` for static offsets o [rad], each value
+    times the factors of ``scale`` in turn, then divided by ``divisor`` when given:
+    ``((cos(phi + o) * f1) * f2) / divisor`` (arrays that broadcast with phi).
 
-    numpy evaluates each; JAX evaluates cos(phi) and sin(phi) once and the rest by the
-    angle-sum formulas (XLA's trigonometric functions are the most expensive operations of a
-    right-hand side; the two agree to rounding).
+    numpy evaluates each offset in one cos and one sin of (k, ...) and scales all k at once; JAX
+    evaluates cos(phi) and sin(phi) once and the rest by the angle-sum formulas (XLA's
+    trigonometric functions are the most expensive operations of a right-hand side; the two agree
+    to rounding), and scales each.
 
     >>> [(round(float(c), 6), round(float(s), 6)) for c, s in cos_sin(np.array(0.0), (0.0, np.pi / 2))]
     [(1.0, 0.0), (0.0, 1.0)]
+    >>> [(c.tolist(), s.tolist()) for c, s in cos_sin(np.array([0.0]), (0.0,), scale=(2.0,), divisor=np.array([4.0]))]
+    [([0.5], [0.0])]
     """
     if is_numpy(phi):
         if type(phi) is np.ndarray and phi.ndim:
             # every offset in one cos and one sin of (k, ...): the same sums phi + o and the same
             # values bit for bit, in 4 numpy calls instead of 3 k (the omni plant's G and G^-1 of 6
-            # robots, 4 and 3 offsets: 6.5 and 4.7 us -> 3.6 and 3.3 us)
+            # robots, 4 and 3 offsets: 6.5 and 4.7 us -> 3.6 and 3.3 us); the factors too, for all k
+            # at once (the same products, value by value)
             o = _OFFSETS.get(offsets)
             if o is None:           # the callers' offsets are constants: a few tuples in all
                 o = _OFFSETS.setdefault(offsets, np.array(offsets, dtype=float))
             a = np.add.outer(o, phi)
-            return list(zip(np.cos(a), np.sin(a)))
-        return [(np.cos(phi + o), np.sin(phi + o)) for o in offsets]
-    xp = namespace(phi)
-    c, s = xp.cos(phi), xp.sin(phi)
-    out = []
-    for o in offsets:
-        co, so = math.cos(o), math.sin(o)
-        out.append((c * co - s * so, s * co + c * so))
-    return out
+            c, s = np.cos(a), np.sin(a)
+            for f in scale:
+                c, s = c * f, s * f
+            if divisor is not None:
+                c, s = c / divisor, s / divisor
+            return list(zip(c, s))
+        pairs = [(np.cos(phi + o), np.sin(phi + o)) for o in offsets]
+    else:
+        xp = namespace(phi)
+        c, s = xp.cos(phi), xp.sin(phi)
+        pairs = []
+        for o in offsets:
+            co, so = math.cos(o), math.sin(o)
+            pairs.append((c * co - s * so, s * co + c * so))
+    for f in scale:
+        pairs = [(c * f, s * f) for c, s in pairs]
+    if divisor is not None:
+        pairs = [(c / divisor, s / divisor) for c, s in pairs]
+    return pairs
 
 
 #: :func:`cos_sin`'s static offsets as arrays, one per tuple of offsets
@@ -135,6 +151,26 @@ def as_float(x):
 
 
 _PLAIN_FLOATS = (float, np.float64)
+
+
+def components(x):
+    """The components of x (..., k) along its last axis, as a list of k values: Python floats for
+    one numpy vector (k,) (a law on one state then runs on plain values, the same IEEE operations
+    as numpy's on each element at a tenth of their per-call cost), ``x[..., j]`` otherwise.
+
+    >>> components(np.array([1.0, 2.0]))
+    [1.0, 2.0]
+    >>> components(np.ones((2, 2)))[1]
+    array([1., 1.])
+    """
+    if type(x) is np.ndarray and x.ndim == 1:
+        return x.tolist()
+    return [x[..., j] for j in range(x.shape[-1])]
+
+
+def all_nonzero(x) -> bool:
+    """Whether every value of x (an array, or one plain value) is nonzero (numpy and plain values only)."""
+    return bool(x.all()) if isinstance(x, np.ndarray) else bool(x)
 
 
 def stack(xs, axis: int = -1):
@@ -256,6 +292,14 @@ def matvec(A, x):
     """
     if _all_numpy([x for row in A for x in row] if isinstance(A, list) else [A]) and \
             _all_numpy(x if isinstance(x, list) else [x]):
+        if isinstance(A, list) and len(A[0]) == 3:
+            # entries given: the sums written out in einsum's order for three terms, (0 + 2) + 1
+            # (bit for bit its values; without assembling A and x: 40 % less time for 3 x 3 of 6 robots)
+            c0, c1, c2 = x if isinstance(x, list) else (x[..., 0], x[..., 1], x[..., 2])
+            out = np.empty(np.broadcast(*[a for row in A for a in row], c0, c1, c2).shape + (len(A),))
+            for i, (a0, a1, a2) in enumerate(A):
+                out[..., i] = (a0 * c0 + a2 * c2) + a1 * c1
+            return out
         A = matrix(A) if isinstance(A, list) else A
         x = stack(x) if isinstance(x, list) else x
         return np.einsum("...ij,...j->...i", A, x)

@@ -360,9 +360,10 @@ def _floats(*xs):
 
 def _input_rows(phi, R, L):
     """The entries of ``G(q)`` (each (..., n)), row i, column j, as the paper writes them."""
-    (c1, s1), (c, s), (c3, _), (c6, _) = cos_sin(phi, (np.pi / 3, 0.0, -np.pi / 3, np.pi / 6))
+    # each entry over R (numpy: one division for all four offsets); (-c) / R is -(c / R) bit for bit
+    (c1, s1), (c, s), (c3, _), (c6, _) = cos_sin(phi, (np.pi / 3, 0.0, -np.pi / 3, np.pi / 6), divisor=R)
     LR = L / R + 0.0 * phi
-    return [[c1 / R, -c / R, c3 / R], [s1 / R, -s / R, -c6 / R], [LR, LR, LR]]
+    return [[c1, -c, c3], [s1, -s, -c6], [LR, LR, LR]]
 
 
 def _inverse_rows(phi, R, L):
@@ -370,8 +371,8 @@ def _inverse_rows(phi, R, L):
     ``R (2/3 cos(a_w), 2/3 sin(a_w), 1 / (3 L))`` with the wheel directions
     ``a = (phi + pi/3, phi + pi, phi - pi/3)``."""
     third = (1.0 / (3.0 * L)) * R + 0.0 * phi
-    return [[((2.0 / 3.0) * c) * R, ((2.0 / 3.0) * s) * R, third]
-            for c, s in cos_sin(phi, (np.pi / 3, np.pi, -np.pi / 3))]
+    # ((2/3) c) R: the products of every wheel at once (numpy)
+    return [[c, s, third] for c, s in cos_sin(phi, (np.pi / 3, np.pi, -np.pi / 3), scale=(2.0 / 3.0, R))]
 
 
 def omni_input_matrix(phi, wheel_radius, arm) -> np.ndarray:

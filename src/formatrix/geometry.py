@@ -286,6 +286,9 @@ def wrap_angle(a):
     >>> float(wrap_angle(np.pi))
     3.141592653589793
     """
+    if type(a) is float:        # one plain value (a law on one state): Python's % is numpy's mod, bit for bit
+        w = (a + np.pi) % (2 * np.pi) - np.pi
+        return np.pi if w == -np.pi else w
     a = _backend.as_float(a)
     xp = _backend.namespace(a)
     w = _backend.remainder(a + np.pi, 2 * np.pi) - np.pi

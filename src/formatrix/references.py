@@ -9,8 +9,10 @@ every engine evaluates the same definition.
 
 from __future__ import annotations
 
+import bisect
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -67,6 +69,9 @@ class ConstantReference(Reference):
         v = np.atleast_1d(_validate.float_array(value, "value")).astype(float)
         v.flags.writeable = False
         object.__setattr__(self, "value", v)
+        zero = np.zeros_like(v)
+        zero.flags.writeable = False
+        object.__setattr__(self, "_zero", zero)     # the rates at one time (the rhs asks on every call)
 
     @property
     def size(self) -> int:
@@ -74,6 +79,8 @@ class ConstantReference(Reference):
         return int(self.value.shape[0])
 
     def evaluate(self, t):
+        if type(t) in _PLAIN:                       # one time as a number: no array to build
+            return self.value, self._zero, self._zero
         t = as_float(t)
         xp = namespace(t, self.value)
         v = self.value if t.ndim == 0 else xp.broadcast_to(self.value, tuple(t.shape) + tuple(self.value.shape))
@@ -122,12 +129,16 @@ class PaperPath(Reference):
         _validate.scalar(self.amplitude, "amplitude")
         _validate.scalar(self.duration, "duration", positive=True, unit="s")
 
+    @cached_property
+    def _numbers(self) -> tuple:
+        """``(x0, y0, dx, dy, A, T)`` as floats (the rhs evaluates the path on every call)."""
+        return tuple(float(v) for v in (*self.start, *self.displacement, self.amplitude, self.duration))
+
     def evaluate(self, t):
         t, xp = _time(t)
-        s, ds, dds = _quintic_ramp(t, float(self.duration), xp)
-        x0, y0 = (float(v) for v in self.start)
-        dx, dy = (float(v) for v in self.displacement)
-        A, w = float(self.amplitude), 2 * np.pi
+        x0, y0, dx, dy, A, T = self._numbers
+        s, ds, dds = _quintic_ramp(t, T, xp)
+        w = 2 * np.pi
         ws = w * s
         sn, cs = xp.sin(ws), xp.cos(ws)
         x = x0 + dx * s
@@ -137,8 +148,9 @@ class PaperPath(Reference):
         vy = gy * ds
         ax = dx * dds
         ay = gy * dds - A * w**2 * sn * (ds * ds)
-        st = lambda a, b: stack([a, b])  # noqa: E731
-        return st(x, y), st(vx, vy), st(ax, ay)
+        if xp is _Floats:       # one time: plain numbers
+            return np.array((x, y)), np.array((vx, vy)), np.array((ax, ay))
+        return stack([x, y]), stack([vx, vy]), stack([ax, ay])
 
     def params(self) -> dict:
         return {"type": "paper_path", "start": list(self.start), "displacement": list(self.displacement),
@@ -317,6 +329,8 @@ class WaypointSpline(Reference):
     def evaluate(self, t):
         """The spline and its first two derivatives by Horner's rule on its power-basis pieces
         (scipy fits it; the evaluation is array-API code, the same in every engine)."""
+        if type(t) in _PLAIN or (type(t) is np.ndarray and t.ndim == 0):
+            return self._evaluate_one(float(t))
         t = as_float(t)
         xp = namespace(t, self._breaks)
         x, C = self._breaks, self._coefficients              # (w,), (3, k+1, w-1, comp)
@@ -337,6 +351,24 @@ class WaypointSpline(Reference):
             acc = acc if q == 0 else xp.where(inside, acc, 0.0)
             outs.append(xp.reshape(acc, shape + (C.shape[-1],)))
         return tuple(outs)
+
+    def _evaluate_one(self, t: float):
+        """:meth:`evaluate` at one time given as a number (what the numpy engine's solver passes): the
+        piece found by ``bisect`` and Horner's rule on its coefficients of the value and both
+        derivatives at once (3, comp), the same operations value by value as the array branch."""
+        x, C = self._breaks, self._coefficients
+        t0, t1 = float(self.times[0]), float(self.times[-1])
+        tc = min(max(t, t0), t1)
+        i = min(max(bisect.bisect_right(x, tc) - 1, 0), x.shape[0] - 2)     # searchsorted(side="right") - 1
+        h = tc - float(x[i])
+        Ci = C[:, :, i, :]                                                   # (3, k+1, comp)
+        acc = Ci[:, 0]
+        for p in range(1, C.shape[1]):
+            acc = acc * h + Ci[:, p]
+        if not t0 < t < t1:             # at rest at and beyond the end waypoints: derivatives exactly 0
+            zero = np.zeros(C.shape[-1])
+            return acc[0], zero, zero.copy()
+        return acc[0], acc[1], acc[2]
 
     def _evaluate_unrolled(self, xp, tf, tc, shape):
         """:meth:`evaluate` for JAX with few pieces: each piece's polynomial where t lies in it, summed
@@ -396,6 +428,8 @@ class StackedReference(Reference):
 
     def evaluate(self, t):
         outs = [p.evaluate(t) for p in self.parts]
+        if type(t) in _PLAIN:       # one time: (k_i,) numpy parts, joined by numpy's C loop
+            return tuple(np.concatenate([o[i] for o in outs]) for i in range(3))
         return tuple(concat_last([o[i] for o in outs]) for i in range(3))
 
     def params(self) -> dict:
