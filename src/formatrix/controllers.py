@@ -27,7 +27,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _validate
-from ._backend import (FUSED_PARAMETERS, agent_order, agent_rows, all_nonzero, components, concat_last, edge_difference, edge_lists, fused_available,
+from ._backend import (FUSED_PARAMETERS, ScalarNamespace, agent_order, agent_rows, all_nonzero, components, concat_last, edge_difference, edge_lists, fused_available,
                        fused_formation_forces, is_numpy, linear, namespace, pytree, reshape, scatter_edges, stack, sum_last,
                        uniform_or_array)
 from .couplings import Coupling
@@ -526,6 +526,9 @@ def _sliding(lam, rho, eps):
     # spin on the cores that the fused kernel's threads want next (a 4x slower rhs at n = 8,000)
     if is_numpy(lam):
         sq = xp.vecdot(lam, lam, axis=-1) if lam.shape[-1] <= SLIDING_BLAS else np.einsum("...i,...i->...", lam, lam)
+        if lam.ndim == 1 and np.ndim(rho) == 0 and np.ndim(eps) == 0:
+            # one state: the gain on plain values (the same IEEE operations, a tenth of the calls' cost)
+            return _sliding_gain(ScalarNamespace, float(sq), float(rho), float(eps)) * lam
     else:
         sq = sum_last(lam * lam)
     return _sliding_gain(xp, sq, rho, eps)[..., None] * lam
@@ -798,7 +801,12 @@ class PositionControl:
             full = tuple(p.shape[:-2]) + tuple(S.shape)
             return p + S, xp.broadcast_to(v, full), xp.broadcast_to(acc, full)
         ph, w, al = (x[..., 0:1] for x in self.frame_angle.evaluate(t))   # each (..., 1)
-        c, s = xp.cos(ph), xp.sin(ph)
+        if type(ph) is np.ndarray and ph.shape == (1,) and type(w) is np.ndarray and type(al) is np.ndarray:
+            # one time: plain values (math's sine and cosine are numpy's, bit for bit: references.py)
+            ph, w, al = ph.item(), w.item(), al.item()
+            c, s = math.cos(ph), math.sin(ph)
+        else:
+            c, s = xp.cos(ph), xp.sin(ph)
         d = S.shape[1]
         z = (S[:, 2], p[..., 2], v[..., 2], acc[..., 2]) if d == 3 else (0.0,) * 4
         out = self.target_law(S[:, 0], S[:, 1], z[0], p[..., 0], p[..., 1], z[1], v[..., 0], v[..., 1], z[2],
