@@ -16,6 +16,8 @@ Two ways to use F:
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import LinearOperator
@@ -339,32 +341,37 @@ def _leader_geometry3(pL, pj, pk):
     numpy arrays, non-finite values under tracing.
     """
     xp = _backend.namespace(pL, pj, pk)
-    ex, ey, ez = (pL[..., i] - pj[..., i] for i in range(3))
-    wx, wy, wz = (pk[..., i] - pL[..., i] for i in range(3))
+    # component by component: plain floats for one numpy state (``components``), the same operations
+    (Lx, Ly, Lz), (jx, jy, jz), (kx, ky, kz) = (_backend.components(x) for x in (pL, pj, pk))
+    ex, ey, ez = Lx - jx, Ly - jy, Lz - jz
+    wx, wy, wz = kx - Lx, ky - Ly, kz - Lz
     rho2 = ex * ex + ey * ey
     z2 = rho2 + ez * ez
     qx, qy = -ey, ex                                     # rho e_psi
-    if _backend.is_numpy(rho2) and not np.all(rho2 > 0):
+    if _backend.is_numpy(rho2) and not _backend.all_nonzero(rho2 > 0):
         raise DegenerateConfigurationError(
             "the leader edge r_L - r_j is vertical: its azimuth is undefined (a gimbal-like alignment of the "
             "leader matrix in space; keep the leader edge away from the z axis)")
-    rho = xp.sqrt(rho2)
-    zn = xp.sqrt(z2)
+    plain = type(rho2) is float
+    sqrt = math.sqrt if plain else xp.sqrt                # math's sqrt is numpy's, bit for bit (IEEE)
+    col = (lambda x: x) if plain else (lambda x: x[..., None])   # noqa: E731  (a value per sample on (..., 3))
+    rho = sqrt(rho2)
+    zn = sqrt(z2)
     # w . e_psi and w . e_theta (e_theta = (-ez ex, -ez ey, rho^2) / (rho |e|))
     q = (qx * wx + qy * wy) / rho
     p = (-ez * (ex * wx + ey * wy) + rho2 * wz) / (rho * zn)
     s2 = p * p + q * q
-    if _backend.is_numpy(s2) and not np.all(s2 > 1e-300):
+    if _backend.is_numpy(s2) and not _backend.all_nonzero(s2 > 1e-300):
         raise DegenerateConfigurationError(
             "the third agent lies on the line of the leader edge: the rotation about the leader edge is undefined")
     angles = _backend.stack([xp.atan2(ey, ex), xp.atan2(ez, rho), xp.atan2(p, q)])
-    e_psi = _backend.stack([qx / rho, qy / rho, xp.zeros_like(rho)])
+    e_psi = _backend.stack([qx / rho, qy / rho, 0.0 if plain else xp.zeros_like(rho)])
     e_th = _backend.stack([-ez * ex / (rho * zn), -ez * ey / (rho * zn), rho / zn])
-    n_g = (q[..., None] * e_th - p[..., None] * e_psi) / s2[..., None]
+    n_g = (col(q) * e_th - col(p) * e_psi) / col(s2)
     c = (ex * wx + ey * wy + ez * wz) / z2               # (w . e_hat) / |e|
     t = ez / (rho * zn)                                  # tan(theta) / |e|
-    g_j = c[..., None] * n_g + t[..., None] * e_psi
-    grads = {"psi_L": e_psi / rho[..., None], "theta_L": e_th / zn[..., None],
+    g_j = col(c) * n_g + col(t) * e_psi
+    grads = {"psi_L": e_psi / col(rho), "theta_L": e_th / col(zn),
              "gamma_L": -(n_g + g_j), "gamma_j": g_j, "gamma_k": n_g}
     return angles, grads
 
