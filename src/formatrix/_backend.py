@@ -201,15 +201,21 @@ def stack(xs, axis: int = -1):
 
 
 def concat_last(xs):
-    """``xp.concat(xs, axis=-1)`` of arrays (..., k_i) of one leading shape; numpy fills one
-    array part by part (the same values without the concatenation's per-call overhead, which
-    the laws would pay on every evaluation).
+    """``xp.concat(xs, axis=-1)`` of arrays (..., k_i) of one leading shape (numpy: float64; leading
+    shapes that only broadcast together are filled into one array part by part).
 
     >>> concat_last([np.array([[1.0], [2.0]]), np.array([[3.0, 4.0], [5.0, 6.0]])])
     array([[1., 3., 4.],
            [2., 5., 6.]])
     """
     if _all_numpy(xs):
+        try:
+            # numpy's own concatenation: a third of the time of filling an array part by part
+            out = np.concatenate(xs, axis=-1)
+            if out.dtype == np.float64:
+                return out
+        except ValueError:      # leading shapes that only broadcast: filled below
+            pass
         out = np.empty(tuple(xs[0].shape[:-1]) + (sum(x.shape[-1] for x in xs),))
         a = 0
         for x in xs:

@@ -362,7 +362,7 @@ def _input_rows(phi, R, L):
     """The entries of ``G(q)`` (each (..., n)), row i, column j, as the paper writes them."""
     # each entry over R (numpy: one division for all four offsets); (-c) / R is -(c / R) bit for bit
     (c1, s1), (c, s), (c3, _), (c6, _) = cos_sin(phi, (np.pi / 3, 0.0, -np.pi / 3, np.pi / 6), divisor=R)
-    LR = L / R + 0.0 * phi
+    LR = L / R          # (n,): matvec and matrix broadcast the entries to phi's shape
     return [[c1, -c, c3], [s1, -s, -c6], [LR, LR, LR]]
 
 
@@ -370,7 +370,7 @@ def _inverse_rows(phi, R, L):
     """The entries of ``G(q)^-1`` in closed form (each (..., n)): row w is
     ``R (2/3 cos(a_w), 2/3 sin(a_w), 1 / (3 L))`` with the wheel directions
     ``a = (phi + pi/3, phi + pi, phi - pi/3)``."""
-    third = (1.0 / (3.0 * L)) * R + 0.0 * phi
+    third = (1.0 / (3.0 * L)) * R      # (n,): broadcast by matvec and matrix
     # ((2/3) c) R: the products of every wheel at once (numpy)
     return [[c, s, third] for c, s in cos_sin(phi, (np.pi / 3, np.pi, -np.pi / 3), scale=(2.0 / 3.0, R))]
 

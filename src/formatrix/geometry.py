@@ -292,6 +292,10 @@ def wrap_angle(a):
         w = (a + np.pi) % (2 * np.pi) - np.pi
         return np.pi if w == -np.pi else w
     a = _backend.as_float(a)
+    if type(a) is np.ndarray and a.ndim:
+        w = np.mod(a + np.pi, 2 * np.pi) - np.pi
+        w[w == -np.pi] = np.pi          # our own new array: set in place (a third of where's time)
+        return w
     xp = _backend.namespace(a)
     w = _backend.remainder(a + np.pi, 2 * np.pi) - np.pi
     return xp.where(w == -np.pi, np.pi, w)
