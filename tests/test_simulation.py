@@ -60,6 +60,64 @@ def test_cos_sin_of_a_team_is_each_offsets_own_cos_and_sin():
     assert c == np.cos(0.25) and s == np.sin(0.25) and np.ndim(c) == 0
 
 
+def test_the_numpy_helpers_written_out_give_numpys_own_values():
+    """The numpy branches that write a small operation out (for the per-call cost of a small team's
+    rhs) give the values of the plain numpy expression they replace, bit for bit: ``matvec`` of
+    3 x 3 entries is einsum of the assembled matrices, ``cos_sin``'s factors and divisor are the
+    products offset by offset, ``scatter_edges``'s flat bincount is one bincount per coordinate,
+    ``wrap_angle`` of a float is that of an array, ``concat_last`` is a concatenation."""
+    from formatrix._backend import concat_last, cos_sin, matrix, matvec, scatter_edges
+    from formatrix.geometry import wrap_angle
+
+    rng = np.random.default_rng(3)
+    for shape in [(1,), (6,), (7,), (5, 6), ()]:
+        A = [[rng.standard_normal(shape) * 10.0 ** rng.uniform(-4, 4) for _ in range(3)] for _ in range(3)]
+        x = rng.standard_normal(shape + (3,)) * 10.0 ** rng.uniform(-4, 4, 3)
+        want = np.einsum("...ij,...j->...i", matrix(A), x)
+        assert np.array_equal(matvec(A, x), want) and np.array_equal(matvec(A, [x[..., j] for j in range(3)]), want)
+        phi, R = rng.uniform(-50.0, 50.0, shape), rng.uniform(0.01, 1.0, shape)
+        offsets = (np.pi / 3, np.pi, -np.pi / 3)
+        for (c, s), o in zip(cos_sin(phi, offsets, scale=(2.0 / 3.0, R)), offsets):
+            assert np.array_equal(c, ((2.0 / 3.0) * np.cos(phi + o)) * R) and np.array_equal(s, ((2.0 / 3.0) * np.sin(phi + o)) * R)
+        for (c, s), o in zip(cos_sin(phi, offsets, divisor=R), offsets):
+            assert np.array_equal(c, np.cos(phi + o) / R) and np.array_equal(s, np.sin(phi + o) / R)
+    for n, m, d in [(6, 9, 2), (8, 18, 3), (3, 1, 2)]:
+        heads = rng.integers(0, n, m)
+        tails = (heads + rng.integers(1, n, m)) % n
+        w = rng.standard_normal((m, d)) * 10.0 ** rng.uniform(-5, 5, (m, d))
+        want = np.stack([np.bincount(heads, w[:, a], minlength=n) - np.bincount(tails, w[:, a], minlength=n)
+                         for a in range(d)], axis=-1)
+        assert np.array_equal(scatter_edges(w, heads, tails, n), want)
+        assert np.array_equal(scatter_edges(w[None], heads, tails, n)[0], want)
+    angles = np.concatenate([rng.standard_normal(2000) * 10.0 ** rng.uniform(-8, 3, 2000),
+                             [0.0, np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 2 * np.pi]])
+    wrapped = wrap_angle(angles)
+    assert wrapped.max() <= np.pi and wrapped.min() > -np.pi
+    assert np.array_equal([wrap_angle(float(a)) for a in angles], wrapped)
+    parts = [rng.standard_normal((4, 2)), rng.standard_normal((4, 3))]
+    assert np.array_equal(concat_last(parts), np.concatenate(parts, axis=-1))
+    assert np.array_equal(concat_last([np.ones((2, 1)), np.zeros(3)]), [[1.0, 0, 0, 0], [1.0, 0, 0, 0]])   # broadcast
+
+
+def test_one_state_on_plain_values_is_the_batch_bit_for_bit():
+    """Every built-in's rhs and commands at one state and a float time (the numpy engine's call: the
+    references, the leader laws and the sliding gain then run on plain floats) equal those of the
+    same states as a batch (arrays throughout), bit for bit."""
+    from formatrix.scenarios.loader import list_scenarios
+
+    rng = np.random.default_rng(8)
+    for name in list_scenarios():
+        problem = fx.load_scenario(name).problem
+        cl = problem.closed_loop
+        y0 = problem.y0()
+        Y = y0 + 0.05 * rng.standard_normal((3, y0.size))
+        T = np.array([0.0, 7.3, 31.0])
+        batch, commands = cl.rhs(T, Y), cl.commands(T, Y)
+        for k in range(3):
+            assert np.array_equal(cl.rhs(float(T[k]), Y[k]), batch[k]), name
+            assert np.array_equal(cl.commands(float(T[k]), Y[k]), commands[k]), name
+
+
 def test_inverse_dynamics_equals_point_mass(rigid_leader_run, point_leader_run):
     """tau = G^-1 (u_r + u_phi + C qdot) cancels the base dynamics exactly: same r(t) as point masses."""
     rigid, point = rigid_leader_run, point_leader_run

@@ -395,10 +395,11 @@ def scatter_edges(w, heads: np.ndarray, tails: np.ndarray, n: int):
     d = w.shape[-1]
     lead = w.shape[:-2]
     if not lead:
-        out = np.empty((n, d))
-        for a in range(d):
-            out[:, a] = np.bincount(heads, w[:, a], minlength=n) - np.bincount(tails, w[:, a], minlength=n)
-        return out
+        # one bincount per end over the flat (m d,) values, bin ``d agent + coordinate``: each bin
+        # sums its edges in edge order, as a bincount per coordinate did (bit for bit; 3x faster)
+        wf = np.ascontiguousarray(w).reshape(-1)
+        return (np.bincount(_flat_bins(heads, d), wf, minlength=n * d)
+                - np.bincount(_flat_bins(tails, d), wf, minlength=n * d)).reshape(n, d)
     # a batch: one bincount over all samples, agent indices offset by sample, so that each
     # sample is bit for bit the unbatched sum
     B = int(np.prod(lead))
@@ -410,6 +411,25 @@ def scatter_edges(w, heads: np.ndarray, tails: np.ndarray, n: int):
         wa = w[:, :, a].ravel()
         out[:, :, a] = (np.bincount(hs, wa, minlength=B * n) - np.bincount(ts, wa, minlength=B * n)).reshape(B, n)
     return out.reshape(lead + (n, d))
+
+
+#: :func:`_flat_bins` of the graphs in use: id(index array) -> (the array, d, bins); the array is
+#: kept, so its id stays its own; a few graphs at a time (topology changes make new ones)
+_FLAT_BINS: dict = {}
+
+
+def _flat_bins(idx: np.ndarray, d: int) -> np.ndarray:
+    """``d idx_k + a`` for every edge k and coordinate a, edge-major (m d,): the bins of a flat scatter."""
+    hit = _FLAT_BINS.get(id(idx))
+    if hit is not None and hit[0] is idx and hit[1] == d:
+        return hit[2]
+    bins = (np.asarray(idx, dtype=np.intp)[:, None] * d + np.arange(d)).reshape(-1)
+    if idx.base is not None:        # a view made per call (a large graph's edge lists): not kept
+        return bins
+    if len(_FLAT_BINS) >= 64:
+        _FLAT_BINS.clear()
+    _FLAT_BINS[id(idx)] = (idx, d, bins)
+    return bins
 
 
 def _scatter_jax(w, heads, tails, n):
