@@ -65,8 +65,9 @@ def test_the_numpy_helpers_written_out_give_numpys_own_values():
     rhs) give the values of the plain numpy expression they replace, bit for bit: ``matvec`` of
     3 x 3 entries is einsum of the assembled matrices, ``cos_sin``'s factors and divisor are the
     products offset by offset, ``scatter_edges``'s flat bincount is one bincount per coordinate,
-    ``wrap_angle`` of a float is that of an array, ``concat_last`` is a concatenation."""
-    from formatrix._backend import concat_last, cos_sin, matrix, matvec, scatter_edges
+    ``wrap_angle`` of a float is that of an array, ``concat_last`` is a concatenation, ``clip`` is
+    numpy's."""
+    from formatrix._backend import clip, concat_last, cos_sin, matrix, matvec, scatter_edges
     from formatrix.geometry import wrap_angle
 
     rng = np.random.default_rng(3)
@@ -94,6 +95,10 @@ def test_the_numpy_helpers_written_out_give_numpys_own_values():
     wrapped = wrap_angle(angles)
     assert wrapped.max() <= np.pi and wrapped.min() > -np.pi
     assert np.array_equal([wrap_angle(float(a)) for a in angles], wrapped)
+    x = np.concatenate([rng.standard_normal(500) * 10.0 ** rng.uniform(-5, 5, 500), [np.nan, np.inf, -np.inf, -0.0]])
+    lo, hi = rng.standard_normal(x.size) - 1.0, rng.standard_normal(x.size) + 1.0
+    lo[::7] = hi[::7] + 0.5                          # crossed bounds: numpy's clip gives hi
+    assert np.array_equal(clip(x, lo, hi), np.clip(x, lo, hi), equal_nan=True)
     parts = [rng.standard_normal((4, 2)), rng.standard_normal((4, 3))]
     assert np.array_equal(concat_last(parts), np.concatenate(parts, axis=-1))
     assert np.array_equal(concat_last([np.ones((2, 1)), np.zeros(3)]), [[1.0, 0, 0, 0], [1.0, 0, 0, 0]])   # broadcast

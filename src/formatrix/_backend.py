@@ -24,7 +24,7 @@ import threading
 import array_api_compat
 import numpy as np
 
-__all__ = ["namespace", "is_numpy", "as_float", "components", "all_nonzero", "cos_sin", "remainder", "stack", "sum_last", "matrix", "matvec", "linear", "edge_difference", "scatter_edges", "agent_rows", "pytree", "Static",
+__all__ = ["namespace", "is_numpy", "as_float", "components", "all_nonzero", "cos_sin", "clip", "remainder", "stack", "sum_last", "matrix", "matvec", "linear", "edge_difference", "scatter_edges", "agent_rows", "pytree", "Static",
            "register_all", "fused_available", "agent_order", "uniform_or_array", "fused_formation_forces", "fused_rhs", "FusedRhs"]
 
 #: Up to this many edges the JAX branch writes edge sums out edge by edge with static indices
@@ -126,6 +126,18 @@ def cos_sin(phi, offsets, *, scale=(), divisor=None):
 
 #: :func:`cos_sin`'s static offsets as arrays, one per tuple of offsets
 _OFFSETS: dict = {}
+
+
+def clip(x, lo, hi):
+    """``clip(x, lo, hi)`` of the namespace; numpy as ``minimum(maximum(x, lo), hi)``, numpy's own
+    definition of clip, the same values (NaN included) at half its per-call cost on small arrays.
+
+    >>> clip(np.array([-2.0, 0.5, 3.0]), -1.0, 1.0)
+    array([-1. ,  0.5,  1. ])
+    """
+    if isinstance(x, np.ndarray) and is_numpy(lo) and is_numpy(hi):
+        return np.minimum(np.maximum(x, lo), hi)
+    return namespace(x, lo, hi).clip(x, lo, hi)
 
 
 def remainder(a, b: float):

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _validate
-from ._backend import as_float, cos_sin, matrix, matvec, namespace, pytree, stack
+from ._backend import as_float, clip, cos_sin, matrix, matvec, namespace, pytree, stack
 from .exceptions import FormatrixValueError
 from .graph import _count
 
@@ -615,7 +615,7 @@ class OmniRobot(_Holonomic):
         """
         if self.max_wheel_torque is not None:        # the motors deliver at most their limit
             lim = self.max_wheel_torque[:, None]
-            commands = namespace(commands).clip(commands, -lim, lim)
+            commands = clip(commands, -lim, lim)
         cw = self.coriolis_coefficient * angular_velocities
         w = matvec(_input_rows(angles, self.wheel_radius, self.arm), commands)
         acc = stack([w[..., 0] - cw * velocities[..., 1], w[..., 1] + cw * velocities[..., 0]])

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _validate
-from ._backend import namespace, pytree, stack
+from ._backend import clip, namespace, pytree, stack
 from .agents import check_lumped
 from .exceptions import FormatrixValueError
 from .graph import _count
@@ -230,7 +230,7 @@ class DiffDrive:
         speeds = ((v - half * w) / R, (v + half * w) / R)
         accels = ((vdot - half * wdot) / R, (vdot + half * wdot) / R)
         lim = self.max_wheel_speed
-        left, right = (xp.clip(a, -SPEED_RATE * (lim + om), SPEED_RATE * (lim - om)) for om, a in zip(speeds, accels))
+        left, right = (clip(a, -SPEED_RATE * (lim + om), SPEED_RATE * (lim - om)) for om, a in zip(speeds, accels))
         return 0.5 * R * (left + right), R * (right - left) / self.track_width
 
     def dynamics(self, angles, velocities, angular_velocities, commands, external_forces=None, positions=None):
@@ -341,7 +341,7 @@ class DiffDriveRobot(DiffDrive):
         tau = stack([0.5 * self.wheel_radius * (force - moment), 0.5 * self.wheel_radius * (force + moment)])
         if self.max_wheel_torque is not None:
             lim = self.max_wheel_torque[:, None]
-            tau = namespace(tau).clip(tau, -lim, lim)
+            tau = clip(tau, -lim, lim)
         return tau
 
     def _rates(self, commands):
