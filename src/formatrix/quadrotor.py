@@ -35,6 +35,7 @@ instantaneous (no motor lag).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,13 +75,20 @@ CRAZYFLIE2 = {
 }
 
 
+#: sqrt(2) (the mixer's arm factor; a constant rather than numpy's sqrt on every call: the same value)
+_SQRT2 = math.sqrt(2.0)
+
+
 def _rotation_rows(q):
     """The entries ``R[i][j]`` (each (...)) of the rotation of a quaternion q (..., 4) (any q != 0)."""
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    s = 2.0 / (w * w + x * x + y * y + z * z)
-    return [[1.0 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)],
-            [s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x)],
-            [s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y)]]
+    # each product once (numpy repeats what it is asked; the values are the same)
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    s = 2.0 / (w * w + xx + yy + zz)
+    return [[1.0 - s * (yy + zz), s * (xy - wz), s * (xz + wy)],
+            [s * (xy + wz), 1.0 - s * (xx + zz), s * (yz - wx)],
+            [s * (xz - wy), s * (yz + wx), 1.0 - s * (xx + yy)]]
 
 
 def rotation_matrix(q) -> np.ndarray:
@@ -205,11 +213,12 @@ class AttitudeControl:
         b2 = [b * inv2 for b in b2]
         return _cross(b2, b3), b2, b3
 
-    def evaluate(self, angles, angular_velocities, force, inertia, level=None) -> dict:
+    def evaluate(self, angles, angular_velocities, force, inertia, level=None, *, diagonal=True) -> dict:
         """Thrust f (..., n) [N], moments M (..., n, 3) [N m], ``e_R`` (..., n, 3) [rad] and
         ``E = R_d^T R`` (nested lists of (..., n)); where ``level`` holds (a robot on or just above
         the ground) the moments only damp the rates (``e_R`` taken as 0: no tilt demand, and
-        nothing that builds up while the ground holds the body).
+        nothing that builds up while the ground holds the body). ``diagonal=False`` leaves E's
+        diagonal out (None; the loop needs only the rest: the inverse dynamics on every rhs).
 
         Parameters
         ----------
@@ -223,10 +232,13 @@ class AttitudeControl:
             Principal inertias J.
         level : (..., n) booleans, optional
             Robots to hold level (default None: none).
+        diagonal : bool
+            Compute E's diagonal too (default True).
         """
         R = _rotation_rows(angles)
         b = self.desired_frame(force)
-        E = [[b[i][0] * R[0][j] + b[i][1] * R[1][j] + b[i][2] * R[2][j] for j in range(3)] for i in range(3)]
+        E = [[b[i][0] * R[0][j] + b[i][1] * R[1][j] + b[i][2] * R[2][j] if diagonal or i != j else None
+              for j in range(3)] for i in range(3)]
         eR = [0.5 * (E[2][1] - E[1][2]), 0.5 * (E[0][2] - E[2][0]), 0.5 * (E[1][0] - E[0][1])]
         w = [angular_velocities[..., k] for k in range(3)]
         gyro = _cross(w, [inertia[:, k] * w[k] for k in range(3)])
@@ -414,7 +426,7 @@ class Quadrotor(_Holonomic):
         """
         thrusts = as_float(thrusts)
         f1, f2, f3, f4 = (thrusts[..., i] for i in range(4))
-        a, k = self.arm / np.sqrt(2.0), self.drag_ratio
+        a, k = self.arm / _SQRT2, self.drag_ratio
         return stack([f1 + f2 + f3 + f4, a * (-f1 - f2 + f3 + f4), a * (-f1 + f2 + f3 - f4), k * (-f1 + f2 - f3 + f4)])
 
     def rotor_thrusts(self, commands, *, clip: bool = True):
@@ -430,7 +442,7 @@ class Quadrotor(_Holonomic):
         """
         commands = as_float(commands)
         f = commands[..., 0]
-        mx, my = commands[..., 1] * (np.sqrt(2.0) / self.arm), commands[..., 2] * (np.sqrt(2.0) / self.arm)
+        mx, my = commands[..., 1] * (_SQRT2 / self.arm), commands[..., 2] * (_SQRT2 / self.arm)
         mz = commands[..., 3] / self.drag_ratio
         out = [0.25 * (f - mx - my - mz), 0.25 * (f - mx + my + mz), 0.25 * (f + mx + my - mz), 0.25 * (f + mx - my + mz)]
         if clip:
@@ -488,7 +500,7 @@ class Quadrotor(_Holonomic):
                 raise FormatrixValueError("quadrotors with a ground need the `positions` for their attitude loop")
             level = self.ground.near(as_float(positions))
         out = self.attitude.evaluate(as_float(angles), as_float(angular_velocities), self.desired_force(u_r), self.inertia,
-                                     level)
+                                     level, diagonal=False)
         M = out["moments"]
         return stack([out["thrust"], M[..., 0], M[..., 1], M[..., 2]])
 
