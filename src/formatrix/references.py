@@ -69,14 +69,18 @@ class ConstantReference(Reference):
         v = np.atleast_1d(_validate.float_array(value, "value")).astype(float)
         v.flags.writeable = False
         object.__setattr__(self, "value", v)
-        zero = np.zeros_like(v)
-        zero.flags.writeable = False
-        object.__setattr__(self, "_zero", zero)     # the rates at one time (the rhs asks on every call)
 
     @property
     def size(self) -> int:
         """Number of components k."""
         return int(self.value.shape[0])
+
+    @cached_property
+    def _zero(self) -> np.ndarray:
+        """The rates at one time, made once (read-only; the rhs asks on every call)."""
+        zero = np.zeros_like(np.asarray(self.value, dtype=float))
+        zero.flags.writeable = False
+        return zero
 
     def evaluate(self, t):
         if type(t) in _PLAIN:                       # one time as a number: no array to build
