@@ -24,7 +24,7 @@ import threading
 import array_api_compat
 import numpy as np
 
-__all__ = ["namespace", "is_numpy", "as_float", "cos_sin", "remainder", "stack", "sum_last", "matrix", "matvec", "linear", "edge_difference", "scatter_edges", "agent_rows", "pytree", "Static",
+__all__ = ["namespace", "is_numpy", "as_float", "components", "all_nonzero", "cos_sin", "clip", "remainder", "stack", "sum_last", "matrix", "matvec", "linear", "edge_difference", "scatter_edges", "agent_rows", "pytree", "Static",
            "register_all", "fused_available", "agent_order", "uniform_or_array", "fused_formation_forces", "fused_rhs", "FusedRhs"]
 
 #: Up to this many edges the JAX branch writes edge sums out edge by edge with static indices
@@ -78,38 +78,66 @@ def is_numpy(x) -> bool:
     return type(x) in _FAST_TYPES or isinstance(x, (np.ndarray, np.generic, float, int))
 
 
-def cos_sin(phi, offsets):
-    """``[(cos(phi + o), sin(phi + o)) for o in offsets]`` for static offsets o [rad].
+def cos_sin(phi, offsets, *, scale=(), divisor=None):
+    """``[(cos(phi + o), sin(phi + o)) for o in offsets]`` for static offsets o [rad], each value
+    times the factors of ``scale`` in turn, then divided by ``divisor`` when given:
+    ``((cos(phi + o) * f1) * f2) / divisor`` (arrays that broadcast with phi).
 
-    numpy evaluates each; JAX evaluates cos(phi) and sin(phi) once and the rest by the
-    angle-sum formulas (XLA's trigonometric functions are the most expensive operations of a
-    right-hand side; the two agree to rounding).
+    numpy evaluates each offset in one cos and one sin of (k, ...) and scales all k at once; JAX
+    evaluates cos(phi) and sin(phi) once and the rest by the angle-sum formulas (XLA's
+    trigonometric functions are the most expensive operations of a right-hand side; the two agree
+    to rounding), and scales each.
 
     >>> [(round(float(c), 6), round(float(s), 6)) for c, s in cos_sin(np.array(0.0), (0.0, np.pi / 2))]
     [(1.0, 0.0), (0.0, 1.0)]
+    >>> [(c.tolist(), s.tolist()) for c, s in cos_sin(np.array([0.0]), (0.0,), scale=(2.0,), divisor=np.array([4.0]))]
+    [([0.5], [0.0])]
     """
     if is_numpy(phi):
         if type(phi) is np.ndarray and phi.ndim:
             # every offset in one cos and one sin of (k, ...): the same sums phi + o and the same
             # values bit for bit, in 4 numpy calls instead of 3 k (the omni plant's G and G^-1 of 6
-            # robots, 4 and 3 offsets: 6.5 and 4.7 us -> 3.6 and 3.3 us)
+            # robots, 4 and 3 offsets: 6.5 and 4.7 us -> 3.6 and 3.3 us); the factors too, for all k
+            # at once (the same products, value by value)
             o = _OFFSETS.get(offsets)
             if o is None:           # the callers' offsets are constants: a few tuples in all
                 o = _OFFSETS.setdefault(offsets, np.array(offsets, dtype=float))
             a = np.add.outer(o, phi)
-            return list(zip(np.cos(a), np.sin(a)))
-        return [(np.cos(phi + o), np.sin(phi + o)) for o in offsets]
-    xp = namespace(phi)
-    c, s = xp.cos(phi), xp.sin(phi)
-    out = []
-    for o in offsets:
-        co, so = math.cos(o), math.sin(o)
-        out.append((c * co - s * so, s * co + c * so))
-    return out
+            c, s = np.cos(a), np.sin(a)
+            for f in scale:
+                c, s = c * f, s * f
+            if divisor is not None:
+                c, s = c / divisor, s / divisor
+            return list(zip(c, s))
+        pairs = [(np.cos(phi + o), np.sin(phi + o)) for o in offsets]
+    else:
+        xp = namespace(phi)
+        c, s = xp.cos(phi), xp.sin(phi)
+        pairs = []
+        for o in offsets:
+            co, so = math.cos(o), math.sin(o)
+            pairs.append((c * co - s * so, s * co + c * so))
+    for f in scale:
+        pairs = [(c * f, s * f) for c, s in pairs]
+    if divisor is not None:
+        pairs = [(c / divisor, s / divisor) for c, s in pairs]
+    return pairs
 
 
 #: :func:`cos_sin`'s static offsets as arrays, one per tuple of offsets
 _OFFSETS: dict = {}
+
+
+def clip(x, lo, hi):
+    """``clip(x, lo, hi)`` of the namespace; numpy as ``minimum(maximum(x, lo), hi)``, numpy's own
+    definition of clip, the same values (NaN included) at half its per-call cost on small arrays.
+
+    >>> clip(np.array([-2.0, 0.5, 3.0]), -1.0, 1.0)
+    array([-1. ,  0.5,  1. ])
+    """
+    if isinstance(x, np.ndarray) and is_numpy(lo) and is_numpy(hi):
+        return np.minimum(np.maximum(x, lo), hi)
+    return namespace(x, lo, hi).clip(x, lo, hi)
 
 
 def remainder(a, b: float):
@@ -135,6 +163,26 @@ def as_float(x):
 
 
 _PLAIN_FLOATS = (float, np.float64)
+
+
+def components(x):
+    """The components of x (..., k) along its last axis, as a list of k values: Python floats for
+    one numpy vector (k,) (a law on one state then runs on plain values, the same IEEE operations
+    as numpy's on each element at a tenth of their per-call cost), ``x[..., j]`` otherwise.
+
+    >>> components(np.array([1.0, 2.0]))
+    [1.0, 2.0]
+    >>> components(np.ones((2, 2)))[1]
+    array([1., 1.])
+    """
+    if type(x) is np.ndarray and x.ndim == 1:
+        return x.tolist()
+    return [x[..., j] for j in range(x.shape[-1])]
+
+
+def all_nonzero(x) -> bool:
+    """Whether every value of x (an array, or one plain value) is nonzero (numpy and plain values only)."""
+    return bool(x.all()) if isinstance(x, np.ndarray) else bool(x)
 
 
 def stack(xs, axis: int = -1):
@@ -165,15 +213,21 @@ def stack(xs, axis: int = -1):
 
 
 def concat_last(xs):
-    """``xp.concat(xs, axis=-1)`` of arrays (..., k_i) of one leading shape; numpy fills one
-    array part by part (the same values without the concatenation's per-call overhead, which
-    the laws would pay on every evaluation).
+    """``xp.concat(xs, axis=-1)`` of arrays (..., k_i) of one leading shape (numpy: float64; leading
+    shapes that only broadcast together are filled into one array part by part).
 
     >>> concat_last([np.array([[1.0], [2.0]]), np.array([[3.0, 4.0], [5.0, 6.0]])])
     array([[1., 3., 4.],
            [2., 5., 6.]])
     """
     if _all_numpy(xs):
+        try:
+            # numpy's own concatenation: a third of the time of filling an array part by part
+            out = np.concatenate(xs, axis=-1)
+            if out.dtype == np.float64:
+                return out
+        except ValueError:      # leading shapes that only broadcast: filled below
+            pass
         out = np.empty(tuple(xs[0].shape[:-1]) + (sum(x.shape[-1] for x in xs),))
         a = 0
         for x in xs:
@@ -256,6 +310,14 @@ def matvec(A, x):
     """
     if _all_numpy([x for row in A for x in row] if isinstance(A, list) else [A]) and \
             _all_numpy(x if isinstance(x, list) else [x]):
+        if isinstance(A, list) and len(A[0]) == 3:
+            # entries given: the sums written out in einsum's order for three terms, (0 + 2) + 1
+            # (bit for bit its values; without assembling A and x: 40 % less time for 3 x 3 of 6 robots)
+            c0, c1, c2 = x if isinstance(x, list) else (x[..., 0], x[..., 1], x[..., 2])
+            out = np.empty(np.broadcast(*[a for row in A for a in row], c0, c1, c2).shape + (len(A),))
+            for i, (a0, a1, a2) in enumerate(A):
+                out[..., i] = (a0 * c0 + a2 * c2) + a1 * c1
+            return out
         A = matrix(A) if isinstance(A, list) else A
         x = stack(x) if isinstance(x, list) else x
         return np.einsum("...ij,...j->...i", A, x)
@@ -345,10 +407,11 @@ def scatter_edges(w, heads: np.ndarray, tails: np.ndarray, n: int):
     d = w.shape[-1]
     lead = w.shape[:-2]
     if not lead:
-        out = np.empty((n, d))
-        for a in range(d):
-            out[:, a] = np.bincount(heads, w[:, a], minlength=n) - np.bincount(tails, w[:, a], minlength=n)
-        return out
+        # one bincount per end over the flat (m d,) values, bin ``d agent + coordinate``: each bin
+        # sums its edges in edge order, as a bincount per coordinate did (bit for bit; 3x faster)
+        wf = np.ascontiguousarray(w).reshape(-1)
+        return (np.bincount(_flat_bins(heads, d), wf, minlength=n * d)
+                - np.bincount(_flat_bins(tails, d), wf, minlength=n * d)).reshape(n, d)
     # a batch: one bincount over all samples, agent indices offset by sample, so that each
     # sample is bit for bit the unbatched sum
     B = int(np.prod(lead))
@@ -360,6 +423,25 @@ def scatter_edges(w, heads: np.ndarray, tails: np.ndarray, n: int):
         wa = w[:, :, a].ravel()
         out[:, :, a] = (np.bincount(hs, wa, minlength=B * n) - np.bincount(ts, wa, minlength=B * n)).reshape(B, n)
     return out.reshape(lead + (n, d))
+
+
+#: :func:`_flat_bins` of the graphs in use: id(index array) -> (the array, d, bins); the array is
+#: kept, so its id stays its own; a few graphs at a time (topology changes make new ones)
+_FLAT_BINS: dict = {}
+
+
+def _flat_bins(idx: np.ndarray, d: int) -> np.ndarray:
+    """``d idx_k + a`` for every edge k and coordinate a, edge-major (m d,): the bins of a flat scatter."""
+    hit = _FLAT_BINS.get(id(idx))
+    if hit is not None and hit[0] is idx and hit[1] == d:
+        return hit[2]
+    bins = (np.asarray(idx, dtype=np.intp)[:, None] * d + np.arange(d)).reshape(-1)
+    if idx.base is not None:        # a view made per call (a large graph's edge lists): not kept
+        return bins
+    if len(_FLAT_BINS) >= 64:
+        _FLAT_BINS.clear()
+    _FLAT_BINS[id(idx)] = (idx, d, bins)
+    return bins
 
 
 def _scatter_jax(w, heads, tails, n):

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _validate
-from ._backend import as_float, cos_sin, matrix, matvec, namespace, pytree, stack
+from ._backend import as_float, clip, cos_sin, matrix, matvec, namespace, pytree, stack
 from .exceptions import FormatrixValueError
 from .graph import _count
 
@@ -360,18 +360,19 @@ def _floats(*xs):
 
 def _input_rows(phi, R, L):
     """The entries of ``G(q)`` (each (..., n)), row i, column j, as the paper writes them."""
-    (c1, s1), (c, s), (c3, _), (c6, _) = cos_sin(phi, (np.pi / 3, 0.0, -np.pi / 3, np.pi / 6))
-    LR = L / R + 0.0 * phi
-    return [[c1 / R, -c / R, c3 / R], [s1 / R, -s / R, -c6 / R], [LR, LR, LR]]
+    # each entry over R (numpy: one division for all four offsets); (-c) / R is -(c / R) bit for bit
+    (c1, s1), (c, s), (c3, _), (c6, _) = cos_sin(phi, (np.pi / 3, 0.0, -np.pi / 3, np.pi / 6), divisor=R)
+    LR = L / R          # (n,): matvec and matrix broadcast the entries to phi's shape
+    return [[c1, -c, c3], [s1, -s, -c6], [LR, LR, LR]]
 
 
 def _inverse_rows(phi, R, L):
     """The entries of ``G(q)^-1`` in closed form (each (..., n)): row w is
     ``R (2/3 cos(a_w), 2/3 sin(a_w), 1 / (3 L))`` with the wheel directions
     ``a = (phi + pi/3, phi + pi, phi - pi/3)``."""
-    third = (1.0 / (3.0 * L)) * R + 0.0 * phi
-    return [[((2.0 / 3.0) * c) * R, ((2.0 / 3.0) * s) * R, third]
-            for c, s in cos_sin(phi, (np.pi / 3, np.pi, -np.pi / 3))]
+    third = (1.0 / (3.0 * L)) * R      # (n,): broadcast by matvec and matrix
+    # ((2/3) c) R: the products of every wheel at once (numpy)
+    return [[c, s, third] for c, s in cos_sin(phi, (np.pi / 3, np.pi, -np.pi / 3), scale=(2.0 / 3.0, R))]
 
 
 def omni_input_matrix(phi, wheel_radius, arm) -> np.ndarray:
@@ -614,7 +615,7 @@ class OmniRobot(_Holonomic):
         """
         if self.max_wheel_torque is not None:        # the motors deliver at most their limit
             lim = self.max_wheel_torque[:, None]
-            commands = namespace(commands).clip(commands, -lim, lim)
+            commands = clip(commands, -lim, lim)
         cw = self.coriolis_coefficient * angular_velocities
         w = matvec(_input_rows(angles, self.wheel_radius, self.arm), commands)
         acc = stack([w[..., 0] - cw * velocities[..., 1], w[..., 1] + cw * velocities[..., 0]])
