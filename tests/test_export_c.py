@@ -13,7 +13,11 @@ import formatrix as fx
 from formatrix.cli import main
 
 CC = shutil.which("cc") or shutil.which("gcc")
-FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", "-shared", "-fPIC"]
+# -O0: these tests check values, and the generated code gives the same doubles at any -O level
+# (ISO C99 on x86-64: no contraction into FMA, no fast math; every law of this file at -O0 and -O2
+# was equal bit for bit at 200 random states each, session 10); -O2 compiles took 2-3x the CPU.
+# The -O2 build users get is the one fx.controller(engine="c") makes (test_fx_controller_runs_the_c_law).
+FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O0", "-shared", "-fPIC"]
 RNG_SEED = 14
 
 

@@ -72,11 +72,12 @@ def test_study_on_a_real_scheduler_writes_every_output(scheduler, tmp_path, caps
     spec = tmp_path / "s.toml"
     spec.write_text(STUDY)
     out = tmp_path / "out"
-    p = subprocess.run([sys.executable, "-m", "formatrix.cli", "study", str(spec), "--out", str(out),
-                        "--scheduler", scheduler, "--no-figures"], capture_output=True, text=True, env=_env(), timeout=300)
-    assert p.returncode == 0, p.stderr
-    assert "3/3 runs" in p.stderr and "runs/s" in p.stderr and "ETA" in p.stderr
-    assert "cli-study: 3 runs" in p.stdout
+    # the command in this process (its imports, the study's scenario and the client in a third Python
+    # process cost about 2-3 CPU-s); the scheduler and the worker are the subprocesses it reaches
+    assert main(["study", str(spec), "--out", str(out), "--scheduler", scheduler, "--no-figures"]) == 0
+    captured = capsys.readouterr()
+    assert "3/3 runs" in captured.err and "runs/s" in captured.err and "ETA" in captured.err, captured.err
+    assert "cli-study: 3 runs" in captured.out
     assert sorted(os.listdir(out / "runs")) == ["chunk-000000.parquet", "chunk-000001.parquet"]
     meta = json.loads((out / "study.json").read_text())
     assert meta["chunk_size"] == 2 and len(meta["hash"]) == 64 and "dask" in meta["versions"]
