@@ -203,6 +203,19 @@ def test_scenario_extends_a_path_relative_to_the_study_file(tmp_path):
 
 
 # ---------------------------------------------------------------- execution on Dask
+@pytest.fixture(scope="module", autouse=True)
+def _workers_from_a_forkserver():
+    """This module's cluster (conftest's ``client``, the replacement of the killed worker too) forks
+    its worker processes from one forkserver that has Dask, numpy and pandas imported (Dask's own
+    test setting), instead of spawning each as a fresh interpreter: a 4-run study on the two
+    workers cost them 5.0-5.5 instead of 7.7-8.1 CPU-s (session 10, loaded machine). They are
+    the same worker processes, started another way."""
+    import dask
+
+    with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
+        yield
+
+
 def _table(out):
     return read_table(out).drop(columns=["wall_time_s"])
 
