@@ -208,11 +208,19 @@ def _workers_from_a_forkserver():
     """This module's cluster (conftest's ``client``, the replacement of the killed worker too) forks
     its worker processes from one forkserver that has Dask, numpy and pandas imported (Dask's own
     test setting), instead of spawning each as a fresh interpreter: a 4-run study on the two
-    workers cost them 5.0-5.5 instead of 7.7-8.1 CPU-s (session 10, loaded machine). They are
-    the same worker processes, started another way."""
+    workers cost them 5.0-5.5 instead of 7.7-8.1 CPU-s (session 10, loaded machine). The server
+    also imports what every task imports first: ``formatrix.studies`` and PyRigi (the rigidity
+    check of every leader scenario's build; 0.85 CPU-s an interpreter). They are the same worker
+    processes running the same code, started another way."""
+    import multiprocessing
+
     import dask
+    from distributed.utils import get_mp_context
 
     with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
+        get_mp_context()              # Dask's preload list, set once per process; extended before the server starts
+        multiprocessing.get_context("forkserver").set_forkserver_preload(
+            ["distributed", "numpy", "pandas", "formatrix.studies", "pyrigi"])
         yield
 
 
