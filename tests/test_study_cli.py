@@ -54,13 +54,14 @@ def scheduler(tmp_path):
     procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                                "--scheduler-file", str(sfile)], **common)]
     try:
+        # started at once: the worker reads the scheduler's address from the file when it appears
+        procs.append(subprocess.Popen([dask, "worker", "--scheduler-file", str(sfile), "--nthreads", "1",
+                                       "--no-nanny", "--no-dashboard", "--host", "127.0.0.1", "--preload", "formatrix.studies"],
+                                      **common))
         deadline = time.monotonic() + 60
         while not sfile.is_file() or not sfile.read_text().strip():
             assert time.monotonic() < deadline, "the dask scheduler did not start"
             time.sleep(0.1)
-        procs.append(subprocess.Popen([dask, "worker", "--scheduler-file", str(sfile), "--nthreads", "1",
-                                       "--no-nanny", "--no-dashboard", "--host", "127.0.0.1", "--preload", "formatrix.studies"],
-                                      **common))
         yield json.loads(sfile.read_text())["address"]
     finally:
         for p in reversed(procs):                  # our two processes, by handle
