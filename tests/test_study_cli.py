@@ -54,13 +54,14 @@ def scheduler(tmp_path):
     procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                                "--scheduler-file", str(sfile)], **common)]
     try:
+        # started at once: the worker reads the scheduler's address from the file when it appears
+        procs.append(subprocess.Popen([dask, "worker", "--scheduler-file", str(sfile), "--nthreads", "1",
+                                       "--no-nanny", "--no-dashboard", "--host", "127.0.0.1", "--preload", "formatrix.studies"],
+                                      **common))
         deadline = time.monotonic() + 60
         while not sfile.is_file() or not sfile.read_text().strip():
             assert time.monotonic() < deadline, "the dask scheduler did not start"
             time.sleep(0.1)
-        procs.append(subprocess.Popen([dask, "worker", "--scheduler-file", str(sfile), "--nthreads", "1",
-                                       "--no-nanny", "--no-dashboard", "--host", "127.0.0.1", "--preload", "formatrix.studies"],
-                                      **common))
         yield json.loads(sfile.read_text())["address"]
     finally:
         for p in reversed(procs):                  # our two processes, by handle
@@ -72,11 +73,12 @@ def test_study_on_a_real_scheduler_writes_every_output(scheduler, tmp_path, caps
     spec = tmp_path / "s.toml"
     spec.write_text(STUDY)
     out = tmp_path / "out"
-    p = subprocess.run([sys.executable, "-m", "formatrix.cli", "study", str(spec), "--out", str(out),
-                        "--scheduler", scheduler, "--no-figures"], capture_output=True, text=True, env=_env(), timeout=300)
-    assert p.returncode == 0, p.stderr
-    assert "3/3 runs" in p.stderr and "runs/s" in p.stderr and "ETA" in p.stderr
-    assert "cli-study: 3 runs" in p.stdout
+    # the command in this process (its imports, the study's scenario and the client in a third Python
+    # process cost about 2-3 CPU-s); the scheduler and the worker are the subprocesses it reaches
+    assert main(["study", str(spec), "--out", str(out), "--scheduler", scheduler, "--no-figures"]) == 0
+    captured = capsys.readouterr()
+    assert "3/3 runs" in captured.err and "runs/s" in captured.err and "ETA" in captured.err, captured.err
+    assert "cli-study: 3 runs" in captured.out
     assert sorted(os.listdir(out / "runs")) == ["chunk-000000.parquet", "chunk-000001.parquet"]
     meta = json.loads((out / "study.json").read_text())
     assert meta["chunk_size"] == 2 and len(meta["hash"]) == 64 and "dask" in meta["versions"]
