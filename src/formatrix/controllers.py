@@ -27,7 +27,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _validate
-from ._backend import (FUSED_PARAMETERS, ScalarNamespace, agent_order, agent_rows, all_nonzero, components, concat_last, edge_difference, edge_lists, fused_available,
+from ._backend import (FUSED_PARAMETERS, ScalarNamespace, agent_order, agent_rows, concat_last, edge_difference, edge_lists, fused_available,
                        fused_formation_forces, is_numpy, linear, namespace, pytree, reshape, scatter_edges, stack, sum_last,
                        uniform_or_array)
 from .couplings import Coupling
@@ -358,23 +358,18 @@ class LeaderControl:
             a, adot, _ = self._state3(positions, velocities)
             dv = positions[..., self.leader, :] - positions[..., self.neighbour, :]
             return a, adot, dv, sum_last(dv * dv)
-        a, adot, (dx, dy), z2 = self._state2(positions, velocities)
-        return stack(a), stack(adot), stack([dx, dy]), z2
-
-    def _state2(self, positions, velocities):
-        """:meth:`state` in the plane, component by component: ``a`` and ``adot`` as lists of 3,
-        the leader edge vector as ``(dx, dy)`` (plain floats for one numpy state: ``components``)."""
         L, j = self.leader, self.neighbour
         xp = namespace(positions)
-        (xL, yL), (xj, yj) = components(positions[..., L, :]), components(positions[..., j, :])
-        (uL, vL), (uj, vj) = components(velocities[..., L, :]), components(velocities[..., j, :])
-        dx, dy = xL - xj, yL - yj
+        pL, vL = positions[..., L, :], velocities[..., L, :]
+        dv = pL - positions[..., j, :]
+        dx, dy = dv[..., 0], dv[..., 1]
         z2 = dx * dx + dy * dy
-        if is_numpy(z2) and not all_nonzero(z2):
+        if is_numpy(z2) and not z2.all():
             raise DegenerateConfigurationError(f"leader {L} and neighbour {j} coincide: the leader angle is undefined")
-        du, dw = uL - uj, vL - vj
-        angle = xp.atan2(dy, dx) if xp is not np or type(dy) is not float else float(np.arctan2(dy, dx))
-        return [xL, yL, angle], [uL, vL, (dx * dw - dy * du) / z2], (dx, dy), z2
+        dvel = vL - velocities[..., j, :]
+        a = stack([pL[..., 0], pL[..., 1], xp.atan2(dy, dx)])
+        adot = stack([vL[..., 0], vL[..., 1], (dx * dvel[..., 1] - dy * dvel[..., 0]) / z2])
+        return a, adot, dv, z2
 
     def evaluate(self, t, positions, velocities) -> dict:
         """``nu`` (..., n, d) [N], the error ``at`` (..., p) and its rate ``atdot`` (..., p)
@@ -394,17 +389,16 @@ class LeaderControl:
         if self.third is not None:
             return self._evaluate3(t, positions, velocities)
         a_ref, a_ref_dot, _ = self.reference.evaluate(t)
-        a, adot, (dx, dy), z2 = self._state2(positions, velocities)
-        # component by component (plain floats for one numpy state), the angle error wrapped
-        at = [r - v for r, v in zip(components(a_ref), a)]
-        at[2] = wrap_angle(at[2])
-        atdot = [r - v for r, v in zip(components(a_ref_dot), adot)]
-        at, atdot = stack(at), stack(atdot)
-        w0, w1, w2 = components(linear(atdot, self.KPa) + linear(at, self.KIa))
-        w2 = w2 / z2
+        a, adot, dv, z2 = self.state(positions, velocities)
+        at = a_ref - a
+        at = concat_last([at[..., :2], wrap_angle(at[..., 2:])])
+        atdot = a_ref_dot - adot
+        w = linear(atdot, self.KPa) + linear(at, self.KIa)
+        w2 = w[..., 2] / z2
         # w_alpha d alpha / d r_L = w_alpha (-dy, dx) / z^2; at the neighbour r_j, minus that
-        gx, gy = -dy * w2, dx * w2
-        nu = agent_rows(self.graph.n, [(self.leader, stack([w0 + gx, w1 + gy])), (self.neighbour, stack([-gx, -gy]))])
+        gx, gy = -dv[..., 1] * w2, dv[..., 0] * w2
+        nu = agent_rows(self.graph.n, [(self.leader, stack([w[..., 0] + gx, w[..., 1] + gy])),
+                                       (self.neighbour, stack([-gx, -gy]))])
         return {"nu": nu, "leader_error": at, "leader_error_rate": atdot}
 
     def _state3(self, positions, velocities):
