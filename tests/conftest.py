@@ -136,12 +136,34 @@ def pytest_collection_modifyitems(session, config, items):
 @pytest.fixture(scope="module")
 def client():
     """A real ``distributed.LocalCluster`` of two worker processes (one thread each), per test module:
-    the one ``run_study`` starts itself (``studies.execute.local_cluster``)."""
+    the one ``run_study`` starts itself (``studies.execute.local_cluster``).
+
+    Its worker processes (the replacement of a killed one too) are forked from one forkserver that
+    has Dask, numpy and pandas imported (Dask's own test setting) instead of spawned as fresh
+    interpreters. The server also imports what every task imports first: ``formatrix.studies`` and
+    PyRigi (the rigidity check of every leader scenario's build; 0.85 CPU-s an interpreter). A 4-run
+    study on the two workers cost them 3.9-4.4 CPU-s, spawned 7.3-7.5 (session 10, loaded machine).
+    They are the same worker processes running the same code, started another way."""
     distributed = pytest.importorskip("distributed")
+    import multiprocessing
+    import multiprocessing.forkserver
+
+    import dask
+    from distributed.utils import get_mp_context
     from formatrix.studies.execute import local_cluster
 
-    cluster = local_cluster(2)
-    cl = distributed.Client(cluster)
-    yield cl
-    cl.close()
-    cluster.close()
+    with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
+        get_mp_context()              # Dask's preload list, set once per process; extended before the server starts
+        multiprocessing.get_context("forkserver").set_forkserver_preload(
+            ["distributed", "numpy", "pandas", "formatrix.studies", "pyrigi"])
+        cluster = local_cluster(2)
+        cl = distributed.Client(cluster)
+        yield cl
+        cl.close()
+        cluster.close()
+    # the server reaps the workers; stopped and reaped here so that their CPU time counts in this
+    # process's children (an orphaned server would take it to init at exit). A private method of
+    # the standard library's forkserver: skipped if it is gone (the server then ends at exit).
+    stop = getattr(getattr(multiprocessing.forkserver, "_forkserver", None), "_stop", None)
+    if stop is not None:
+        stop()

@@ -203,34 +203,6 @@ def test_scenario_extends_a_path_relative_to_the_study_file(tmp_path):
 
 
 # ---------------------------------------------------------------- execution on Dask
-@pytest.fixture(scope="module", autouse=True)
-def _workers_from_a_forkserver():
-    """This module's cluster (conftest's ``client``, the replacement of the killed worker too) forks
-    its worker processes from one forkserver that has Dask, numpy and pandas imported (Dask's own
-    test setting), instead of spawning each as a fresh interpreter. The server also imports what
-    every task imports first: ``formatrix.studies`` and PyRigi (the rigidity check of every leader
-    scenario's build; 0.85 CPU-s an interpreter). A 4-run study on the two workers cost them
-    3.9-4.4 CPU-s, spawned 7.3-7.5 (session 10, loaded machine). They are the same worker
-    processes running the same code, started another way."""
-    import multiprocessing
-    import multiprocessing.forkserver
-
-    import dask
-    from distributed.utils import get_mp_context
-
-    with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
-        get_mp_context()              # Dask's preload list, set once per process; extended before the server starts
-        multiprocessing.get_context("forkserver").set_forkserver_preload(
-            ["distributed", "numpy", "pandas", "formatrix.studies", "pyrigi"])
-        yield
-    # the server reaps the workers; stopped and reaped here so that their CPU time counts in this
-    # process's children (an orphaned server would take it to init at exit). A private method of
-    # the standard library's forkserver: skipped if it is gone (the server then ends at exit).
-    stop = getattr(getattr(multiprocessing.forkserver, "_forkserver", None), "_stop", None)
-    if stop is not None:
-        stop()
-
-
 def _table(out):
     return read_table(out).drop(columns=["wall_time_s"])
 
